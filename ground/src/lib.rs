@@ -1,0 +1,90 @@
+//! aerotouch-ground: the operator station.
+//!
+//! This version holds the profile side of it: building the force profiles an operator
+//! streams (the paper's sine and smoothed trapezoid, constant, ramp), checking them the way
+//! the agent will (range, C⁴ ends, Theorem 1's z_f,d > 0) and previewing them with their
+//! derivatives. The Zenoh link, the live input devices, Rerun and the web panel build on it.
+
+use aerotouch_proto::{ForceProfile, ProfileError};
+
+/// What a profile looks like, as the agent will see it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProfileSummary {
+    pub duration_s: f64,
+    pub min_n: f64,
+    pub max_n: f64,
+    /// Largest |dⁿf/dtⁿ| for n = 1..4.
+    pub max_abs_derivative: [f64; 4],
+    /// Smallest z_f,d = ḟ_d + λ1·f_d over the profile.
+    pub min_z_fd: f64,
+}
+
+/// Samples `profile` every `1/rate_hz` seconds: rows of (t, f, ḟ, f̈, f⃛, f⁗, z_f,d).
+pub fn samples(profile: &ForceProfile, rate_hz: f64, lambda1: f64) -> Vec<[f64; 7]> {
+    let n = (profile.duration_s() * rate_hz).round() as usize;
+    (0..=n)
+        .map(|i| {
+            let t = i as f64 / rate_hz;
+            let j = profile.eval(t).0;
+            [t, j[0], j[1], j[2], j[3], j[4], j[1] + lambda1 * j[0]]
+        })
+        .collect()
+}
+
+/// Checks the profile as the agent would (force range [0, max_force_n], flat end, z_f,d > 0)
+/// and summarizes it.
+pub fn check(profile: &ForceProfile, max_force_n: f64, lambda1: f64) -> Result<ProfileSummary, ProfileError> {
+    profile.validate(0.0, max_force_n, lambda1)?;
+    let rows = samples(profile, 1000.0, lambda1);
+    let mut s = ProfileSummary {
+        duration_s: profile.duration_s(),
+        min_n: f64::INFINITY,
+        max_n: f64::NEG_INFINITY,
+        max_abs_derivative: [0.0; 4],
+        min_z_fd: f64::INFINITY,
+    };
+    for r in &rows {
+        s.min_n = s.min_n.min(r[1]);
+        s.max_n = s.max_n.max(r[1]);
+        for k in 0..4 {
+            s.max_abs_derivative[k] = s.max_abs_derivative[k].max(r[2 + k].abs());
+        }
+        s.min_z_fd = s.min_z_fd.min(r[6]);
+    }
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_sine_summary() {
+        let s = check(&ForceProfile::paper_sine(30.0), 8.0, 60.0).expect("valid");
+        assert!((s.min_n - 1.0).abs() < 1e-9 && (s.max_n - 3.0).abs() < 1e-6);
+        // |ḟ| ≤ A·ω = π/5.
+        assert!((s.max_abs_derivative[0] - std::f64::consts::PI / 5.0).abs() < 1e-4);
+        assert!(s.min_z_fd > 59.0);
+    }
+
+    #[test]
+    fn samples_cover_the_profile() {
+        let rows = samples(&ForceProfile::paper_trapezoid(1.0), 10.0, 10.0);
+        assert_eq!(rows.len(), 201);
+        assert_eq!(rows[0][0], 0.0);
+        assert!((rows[200][0] - 20.0).abs() < 1e-12);
+        assert!((rows[100][1] - 3.0).abs() < 1e-12, "held at the peak mid-way");
+    }
+
+    #[test]
+    fn bad_profiles_are_rejected() {
+        assert!(matches!(
+            check(&ForceProfile::paper_sine(2.5), 8.0, 60.0),
+            Err(ProfileError::NotFlatAtEnd { .. })
+        ));
+        assert!(matches!(
+            check(&ForceProfile::paper_sine(30.0), 2.0, 60.0),
+            Err(ProfileError::OutOfRange { .. })
+        ));
+    }
+}

@@ -1,0 +1,619 @@
+//! The mode state machine: hover → align → approach → track → retreat → hover.
+//!
+//! Pure: it sees booleans and the measured force, keeps its own timers from the `dt` it
+//! is given, and says which mode the loop is in and why it changed. The control loop
+//! owns what each mode *does*.
+//!
+//! | from | to | when |
+//! |---|---|---|
+//! | hover | align | `Align` command, features fresh (else rejected: `NoFeatures`) |
+//! | align | approach | `Approach` command or auto-advance, aligned for the dwell time (else `NotAligned`) |
+//! | align | hover | `Hold`/`Retreat` command; features lost (`FeatureLoss`) |
+//! | approach | track | contact: force above threshold for the debounce time (t0 latched) |
+//! | approach | hover | `Hold` command; features lost |
+//! | approach | retreat | `Retreat` command; past the expected contact depth (`NoContact`) |
+//! | track | retreat | `Retreat`/`Hold` command; profile done (auto-advance); over force; features lost; detached longer than allowed |
+//! | retreat | hover | stand-off reached; `Hold` once out of contact (refused while touching: `InContact`) |
+//!
+//! In track a short detachment is not a mode change: the filter keeps running and, by
+//! Theorem 1 (z_f,d > 0), drives the tool back onto the surface. Over-force is checked
+//! in every mode that can touch (approach, track) and wins over everything else.
+
+use aerotouch_proto::{Mode, ModeCommand, TransitionReason};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModeParams {
+    /// Alignment errors must stay below their tolerances this long.
+    pub aligned_dwell_s: f64,
+    /// Contact: measured force above this for `contact_debounce_s`.
+    pub contact_threshold_n: f64,
+    pub contact_debounce_s: f64,
+    /// Detached: measured force below this for `contact_debounce_s`.
+    pub release_threshold_n: f64,
+    /// Longest detachment tolerated in track before retreating.
+    pub max_detach_s: f64,
+    /// Retreat at once above this measured force.
+    pub force_limit_n: f64,
+    /// Advance align → approach and track → retreat without operator commands.
+    pub auto_advance: bool,
+}
+
+/// What the machine looks at each tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ModeInputs {
+    pub command: Option<ModeCommand>,
+    /// A valid feature set arrived within the feature timeout.
+    pub features_fresh: bool,
+    /// Alignment errors are below their tolerances now.
+    pub aligned: bool,
+    /// Measured contact force, N.
+    pub force_n: f64,
+    /// The force profile has finished.
+    pub profile_done: bool,
+    /// The retreat has reached the stand-off (or its blind distance).
+    pub retreat_done: bool,
+    /// The approach passed the expected contact depth without touching.
+    pub approach_exhausted: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Transition {
+    pub from: Mode,
+    pub to: Mode,
+    pub reason: TransitionReason,
+}
+
+/// Why a command was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Rejection {
+    #[error("no valid features: cannot align")]
+    NoFeatures,
+    #[error("not aligned yet: cannot approach")]
+    NotAligned,
+    #[error("in contact: retreat first")]
+    InContact,
+    #[error("command {command:?} does not apply in mode {mode}")]
+    NotApplicable { mode: Mode, command: ModeCommand },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModeStep {
+    pub mode: Mode,
+    pub transition: Option<Transition>,
+    pub rejected: Option<Rejection>,
+    /// Debounced contact state.
+    pub in_contact: bool,
+    /// In track but out of contact (the Theorem 1 re-contact phase).
+    pub detached: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct ModeMachine {
+    params: ModeParams,
+    mode: Mode,
+    aligned_for_s: f64,
+    above_for_s: f64,
+    below_for_s: f64,
+    in_contact: bool,
+    detached_for_s: f64,
+}
+
+impl ModeMachine {
+    pub fn new(params: ModeParams) -> Self {
+        ModeMachine {
+            params,
+            mode: Mode::Hover,
+            aligned_for_s: 0.0,
+            above_for_s: 0.0,
+            below_for_s: 0.0,
+            in_contact: false,
+            detached_for_s: 0.0,
+        }
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    pub fn in_contact(&self) -> bool {
+        self.in_contact
+    }
+
+    pub fn update(&mut self, input: &ModeInputs, dt: f64) -> ModeStep {
+        let p = self.params;
+        // Debounced contact.
+        self.above_for_s = if input.force_n > p.contact_threshold_n {
+            self.above_for_s + dt
+        } else {
+            0.0
+        };
+        self.below_for_s = if input.force_n < p.release_threshold_n {
+            self.below_for_s + dt
+        } else {
+            0.0
+        };
+        if self.above_for_s >= p.contact_debounce_s {
+            self.in_contact = true;
+        }
+        if self.below_for_s >= p.contact_debounce_s {
+            self.in_contact = false;
+        }
+        self.aligned_for_s = if self.mode == Mode::Align && input.aligned && input.features_fresh {
+            self.aligned_for_s + dt
+        } else {
+            0.0
+        };
+        self.detached_for_s = if self.mode == Mode::Track && !self.in_contact {
+            self.detached_for_s + dt
+        } else {
+            0.0
+        };
+
+        let (next, rejected) = self.decide(input);
+        let transition = next.map(|(to, reason)| Transition {
+            from: self.mode,
+            to,
+            reason,
+        });
+        if let Some(t) = transition {
+            self.mode = t.to;
+            self.aligned_for_s = 0.0;
+            self.detached_for_s = 0.0;
+        }
+        ModeStep {
+            mode: self.mode,
+            transition,
+            rejected,
+            in_contact: self.in_contact,
+            detached: self.mode == Mode::Track && !self.in_contact,
+        }
+    }
+
+    fn decide(&self, input: &ModeInputs) -> (Option<(Mode, TransitionReason)>, Option<Rejection>) {
+        use Mode::*;
+        use ModeCommand as C;
+        use TransitionReason as R;
+        let p = self.params;
+        let cmd = input.command;
+        let aligned = self.aligned_for_s >= p.aligned_dwell_s;
+        let not_applicable = |command| Rejection::NotApplicable {
+            mode: self.mode,
+            command,
+        };
+        // Safety first: over-force in any mode that may touch.
+        if matches!(self.mode, Approach | Track) && input.force_n > p.force_limit_n {
+            return (Some((Retreat, R::OverForce)), None);
+        }
+        match self.mode {
+            Hover => match cmd {
+                Some(C::Align) if input.features_fresh => (Some((Align, R::Commanded)), None),
+                Some(C::Align) => (None, Some(Rejection::NoFeatures)),
+                Some(C::Approach) => (None, Some(Rejection::NotAligned)),
+                Some(c @ C::Retreat) => (None, Some(not_applicable(c))),
+                Some(C::Hold) | None => (None, None),
+            },
+            Align => {
+                if !input.features_fresh {
+                    return (Some((Hover, R::FeatureLoss)), None);
+                }
+                match cmd {
+                    Some(C::Hold | C::Retreat) => (Some((Hover, R::Commanded)), None),
+                    Some(C::Approach) if aligned => (Some((Approach, R::Commanded)), None),
+                    Some(C::Approach) => (None, Some(Rejection::NotAligned)),
+                    Some(C::Align) => (None, None),
+                    None if p.auto_advance && aligned => (Some((Approach, R::Aligned)), None),
+                    None => (None, None),
+                }
+            }
+            Approach => {
+                if self.in_contact {
+                    return (Some((Track, R::Contact)), None);
+                }
+                if !input.features_fresh {
+                    return (Some((Hover, R::FeatureLoss)), None);
+                }
+                match cmd {
+                    Some(C::Hold) => (Some((Hover, R::Commanded)), None),
+                    Some(C::Retreat) => (Some((Retreat, R::Commanded)), None),
+                    Some(c @ C::Align) => (None, Some(not_applicable(c))),
+                    Some(C::Approach) | None if input.approach_exhausted => (Some((Retreat, R::NoContact)), None),
+                    Some(C::Approach) | None => (None, None),
+                }
+            }
+            Track => {
+                if !input.features_fresh {
+                    return (Some((Retreat, R::FeatureLoss)), None);
+                }
+                if self.detached_for_s > p.max_detach_s {
+                    return (Some((Retreat, R::ContactLost)), None);
+                }
+                match cmd {
+                    Some(C::Retreat | C::Hold) => (Some((Retreat, R::Commanded)), None),
+                    Some(c @ (C::Align | C::Approach)) => (None, Some(not_applicable(c))),
+                    None if p.auto_advance && input.profile_done => (Some((Retreat, R::ProfileDone)), None),
+                    None => (None, None),
+                }
+            }
+            Retreat => {
+                if input.retreat_done {
+                    return (Some((Hover, R::RetreatDone)), None);
+                }
+                match cmd {
+                    Some(C::Hold) if self.in_contact => (None, Some(Rejection::InContact)),
+                    Some(C::Hold) => (Some((Hover, R::Commanded)), None),
+                    Some(c @ (C::Align | C::Approach)) => (None, Some(not_applicable(c))),
+                    Some(C::Retreat) | None => (None, None),
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DT: f64 = 0.005;
+
+    fn params() -> ModeParams {
+        ModeParams {
+            aligned_dwell_s: 1.0,
+            contact_threshold_n: 0.3,
+            contact_debounce_s: 0.02,
+            release_threshold_n: 0.1,
+            max_detach_s: 2.0,
+            force_limit_n: 8.0,
+            auto_advance: false,
+        }
+    }
+
+    fn ok() -> ModeInputs {
+        ModeInputs {
+            features_fresh: true,
+            ..Default::default()
+        }
+    }
+
+    /// Drives the machine `seconds` with the same inputs; returns the first transition.
+    fn run(m: &mut ModeMachine, input: ModeInputs, seconds: f64) -> Option<Transition> {
+        let mut first = None;
+        let mut inp = input;
+        for _ in 0..((seconds / DT).round() as usize).max(1) {
+            let step = m.update(&inp, DT);
+            first = first.or(step.transition);
+            inp.command = None;
+        }
+        first
+    }
+
+    fn cmd(c: ModeCommand) -> ModeInputs {
+        ModeInputs {
+            command: Some(c),
+            ..ok()
+        }
+    }
+
+    /// A machine brought to `mode` through the normal sequence.
+    fn machine_in(mode: Mode) -> ModeMachine {
+        let mut m = ModeMachine::new(params());
+        if mode == Mode::Hover {
+            return m;
+        }
+        run(&mut m, cmd(ModeCommand::Align), DT);
+        if mode == Mode::Align {
+            return m;
+        }
+        run(&mut m, ModeInputs { aligned: true, ..ok() }, 1.1);
+        run(
+            &mut m,
+            ModeInputs {
+                aligned: true,
+                ..cmd(ModeCommand::Approach)
+            },
+            DT,
+        );
+        if mode == Mode::Approach {
+            return m;
+        }
+        run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 0.05);
+        if mode == Mode::Track {
+            return m;
+        }
+        run(
+            &mut m,
+            ModeInputs {
+                force_n: 1.0,
+                ..cmd(ModeCommand::Retreat)
+            },
+            DT,
+        );
+        assert_eq!(m.mode(), Mode::Retreat);
+        m
+    }
+
+    fn expect(t: Option<Transition>, from: Mode, to: Mode, reason: TransitionReason) {
+        assert_eq!(t, Some(Transition { from, to, reason }));
+    }
+
+    #[test]
+    fn the_normal_sequence() {
+        for mode in Mode::ALL {
+            assert_eq!(machine_in(mode).mode(), mode);
+        }
+        let mut m = machine_in(Mode::Retreat);
+        expect(
+            run(
+                &mut m,
+                ModeInputs {
+                    retreat_done: true,
+                    ..ok()
+                },
+                DT,
+            ),
+            Mode::Retreat,
+            Mode::Hover,
+            TransitionReason::RetreatDone,
+        );
+    }
+
+    #[test]
+    fn align_needs_features() {
+        let mut m = ModeMachine::new(params());
+        let step = m.update(
+            &ModeInputs {
+                command: Some(ModeCommand::Align),
+                ..Default::default()
+            },
+            DT,
+        );
+        assert_eq!(step.rejected, Some(Rejection::NoFeatures));
+        assert_eq!(step.mode, Mode::Hover);
+        let step = m.update(&cmd(ModeCommand::Approach), DT);
+        assert_eq!(step.rejected, Some(Rejection::NotAligned));
+    }
+
+    #[test]
+    fn approach_needs_the_full_dwell() {
+        let mut m = machine_in(Mode::Align);
+        run(&mut m, ModeInputs { aligned: true, ..ok() }, 0.5);
+        let step = m.update(
+            &ModeInputs {
+                aligned: true,
+                ..cmd(ModeCommand::Approach)
+            },
+            DT,
+        );
+        assert_eq!(step.rejected, Some(Rejection::NotAligned));
+        // A glitch resets the dwell.
+        run(&mut m, ModeInputs { aligned: true, ..ok() }, 0.7);
+        run(&mut m, ok(), DT);
+        run(&mut m, ModeInputs { aligned: true, ..ok() }, 0.7);
+        let step = m.update(
+            &ModeInputs {
+                aligned: true,
+                ..cmd(ModeCommand::Approach)
+            },
+            DT,
+        );
+        assert_eq!(step.rejected, Some(Rejection::NotAligned));
+        run(&mut m, ModeInputs { aligned: true, ..ok() }, 0.4);
+        let step = m.update(
+            &ModeInputs {
+                aligned: true,
+                ..cmd(ModeCommand::Approach)
+            },
+            DT,
+        );
+        assert_eq!(step.mode, Mode::Approach);
+    }
+
+    #[test]
+    fn auto_advance_runs_the_task_without_commands() {
+        let mut m = ModeMachine::new(ModeParams {
+            auto_advance: true,
+            ..params()
+        });
+        run(&mut m, cmd(ModeCommand::Align), DT);
+        expect(
+            run(&mut m, ModeInputs { aligned: true, ..ok() }, 1.2),
+            Mode::Align,
+            Mode::Approach,
+            TransitionReason::Aligned,
+        );
+        run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 0.05);
+        assert_eq!(m.mode(), Mode::Track);
+        expect(
+            run(
+                &mut m,
+                ModeInputs {
+                    force_n: 1.0,
+                    profile_done: true,
+                    ..ok()
+                },
+                DT,
+            ),
+            Mode::Track,
+            Mode::Retreat,
+            TransitionReason::ProfileDone,
+        );
+        // Without auto-advance a finished profile keeps tracking its last value.
+        let mut m = machine_in(Mode::Track);
+        assert_eq!(
+            run(
+                &mut m,
+                ModeInputs {
+                    force_n: 1.0,
+                    profile_done: true,
+                    ..ok()
+                },
+                1.0
+            ),
+            None
+        );
+    }
+
+    #[test]
+    fn contact_is_debounced() {
+        let mut m = machine_in(Mode::Approach);
+        // One noisy sample above threshold is not contact.
+        run(&mut m, ModeInputs { force_n: 0.5, ..ok() }, DT);
+        assert_eq!(run(&mut m, ok(), 0.1), None);
+        expect(
+            run(&mut m, ModeInputs { force_n: 0.5, ..ok() }, 0.03),
+            Mode::Approach,
+            Mode::Track,
+            TransitionReason::Contact,
+        );
+    }
+
+    #[test]
+    fn over_force_retreats_from_approach_and_track() {
+        for mode in [Mode::Approach, Mode::Track] {
+            let mut m = machine_in(mode);
+            expect(
+                run(&mut m, ModeInputs { force_n: 9.0, ..ok() }, DT),
+                mode,
+                Mode::Retreat,
+                TransitionReason::OverForce,
+            );
+        }
+    }
+
+    #[test]
+    fn short_detachment_is_tolerated_long_one_is_not() {
+        let mut m = machine_in(Mode::Track);
+        let step = {
+            run(&mut m, ok(), 1.0);
+            m.update(&ok(), DT)
+        };
+        assert!(step.detached && step.mode == Mode::Track);
+        // Re-contact (Theorem 1) clears the timer.
+        run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 0.05);
+        assert_eq!(run(&mut m, ok(), 1.9), None);
+        run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 0.05);
+        expect(
+            run(&mut m, ok(), 2.2),
+            Mode::Track,
+            Mode::Retreat,
+            TransitionReason::ContactLost,
+        );
+    }
+
+    #[test]
+    fn feature_loss_is_safe_in_every_mode() {
+        let lost = ModeInputs {
+            features_fresh: false,
+            force_n: 1.0,
+            ..Default::default()
+        };
+        let mut m = machine_in(Mode::Align);
+        expect(
+            run(&mut m, lost, DT),
+            Mode::Align,
+            Mode::Hover,
+            TransitionReason::FeatureLoss,
+        );
+        let mut m = machine_in(Mode::Approach);
+        expect(
+            run(&mut m, ModeInputs { force_n: 0.0, ..lost }, DT),
+            Mode::Approach,
+            Mode::Hover,
+            TransitionReason::FeatureLoss,
+        );
+        let mut m = machine_in(Mode::Track);
+        expect(
+            run(&mut m, lost, DT),
+            Mode::Track,
+            Mode::Retreat,
+            TransitionReason::FeatureLoss,
+        );
+        // Retreat continues blind (the loop backs off along the last optical axis).
+        let mut m = machine_in(Mode::Retreat);
+        assert_eq!(run(&mut m, lost, 0.5), None);
+    }
+
+    #[test]
+    fn approach_without_contact_gives_up() {
+        let mut m = machine_in(Mode::Approach);
+        expect(
+            run(
+                &mut m,
+                ModeInputs {
+                    approach_exhausted: true,
+                    ..ok()
+                },
+                DT,
+            ),
+            Mode::Approach,
+            Mode::Retreat,
+            TransitionReason::NoContact,
+        );
+    }
+
+    #[test]
+    fn hold_in_contact_means_retreat() {
+        let mut m = machine_in(Mode::Track);
+        expect(
+            run(
+                &mut m,
+                ModeInputs {
+                    force_n: 1.0,
+                    ..cmd(ModeCommand::Hold)
+                },
+                DT,
+            ),
+            Mode::Track,
+            Mode::Retreat,
+            TransitionReason::Commanded,
+        );
+        let step = m.update(
+            &ModeInputs {
+                force_n: 1.0,
+                ..cmd(ModeCommand::Hold)
+            },
+            DT,
+        );
+        assert_eq!(step.rejected, Some(Rejection::InContact));
+        run(&mut m, ok(), 0.05);
+        let step = m.update(&cmd(ModeCommand::Hold), DT);
+        assert_eq!(step.mode, Mode::Hover);
+    }
+
+    /// Every (mode, command) pair gives a transition, a rejection, or a deliberate no-op,
+    /// and never leaves the mode set.
+    #[test]
+    fn every_command_in_every_mode_is_defined() {
+        let commands = [
+            ModeCommand::Hold,
+            ModeCommand::Align,
+            ModeCommand::Approach,
+            ModeCommand::Retreat,
+        ];
+        for mode in Mode::ALL {
+            for c in commands {
+                let mut m = machine_in(mode);
+                let force = if matches!(mode, Mode::Track | Mode::Retreat) {
+                    1.0
+                } else {
+                    0.0
+                };
+                let step = m.update(
+                    &ModeInputs {
+                        force_n: force,
+                        ..cmd(c)
+                    },
+                    DT,
+                );
+                let noop = step.transition.is_none() && step.rejected.is_none();
+                let expected_noop = matches!(
+                    (mode, c),
+                    (Mode::Hover, ModeCommand::Hold)
+                        | (Mode::Align, ModeCommand::Align)
+                        | (Mode::Approach, ModeCommand::Approach)
+                        | (Mode::Retreat, ModeCommand::Retreat)
+                );
+                assert_eq!(noop, expected_noop, "{mode} {c:?}: {step:?}");
+            }
+        }
+    }
+}

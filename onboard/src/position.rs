@@ -1,0 +1,347 @@
+//! Disturbance-observer-based position controller (ref. [22], reconstructed from
+//! REFERENCE.md) producing an attitude and thrust setpoint, as the paper sends to its
+//! Pixhawk 4.
+//!
+//! Per world axis, with the nominal model p̈ = u:
+//! - u_c = p̈_d + K_v·(ṗ_d − ṗ) + K_p·(p_d − p)
+//! - d̂ = Q[s²·p] − Q[u],  Q(s) = a0 / ((τs)² + a1·τs + a0)
+//! - u = u_c − d̂
+//!
+//! Q[s²·p] is realized without differentiating p: z = Q[p] with
+//! z̈ = (a0/τ²)(p − z) − (a1/τ)·ż, and Q[s²·p] = z̈. Q[u] is fed the acceleration
+//! actually commanded (after the tilt and thrust limits), so saturation does not wind
+//! the observer up. The thrust vector F = m_n·(u + g·e3) gives the attitude (body z
+//! along F, heading from the yaw setpoint) and the normalized thrust |F|/T_max.
+
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+
+pub const GRAVITY_MPS2: f64 = 9.80665;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PositionGains {
+    pub kp: Vector3<f64>,
+    pub kv: Vector3<f64>,
+    /// c_ff: the share of ṗ_d fed forward, in [0, 1].
+    pub velocity_feedforward: f64,
+    /// Q filter time constant τ and coefficients (a1, a0).
+    pub dob_tau_s: f64,
+    pub dob_a1: f64,
+    pub dob_a0: f64,
+    /// τ_a: the nominal model's first-order lag from commanded to actual acceleration, s.
+    pub attitude_lag_s: f64,
+    /// Bound on |d̂| per axis, m/s².
+    pub max_disturbance_mps2: f64,
+    /// The controller's model of the vehicle.
+    pub nominal_mass_kg: f64,
+    /// Total thrust at full throttle (normalized thrust 1.0), N.
+    pub max_thrust_n: f64,
+    /// Largest tilt of the thrust vector from vertical, rad.
+    pub max_tilt_rad: f64,
+    /// Bound on the horizontal and vertical commanded acceleration, m/s².
+    pub max_accel_mps2: f64,
+}
+
+/// What goes to the flight controller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeSetpoint {
+    /// Desired attitude, world (ENU) from body (FLU).
+    pub world_from_body: UnitQuaternion<f64>,
+    /// Collective thrust in [0, 1] of the vehicle's maximum.
+    pub thrust: f64,
+}
+
+/// One tick's references and measurements (world frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PositionInput {
+    pub p_d: Vector3<f64>,
+    pub v_d: Vector3<f64>,
+    pub a_d: Vector3<f64>,
+    pub yaw_d: f64,
+    pub p: Vector3<f64>,
+    pub v: Vector3<f64>,
+    /// External force the nominal model should include (zero: none known), N.
+    pub known_force_n: Vector3<f64>,
+}
+
+impl PositionInput {
+    /// Hold `p_d` with no feed-forward and no known force.
+    pub fn hold(p_d: Vector3<f64>, p: Vector3<f64>, v: Vector3<f64>, yaw_d: f64) -> Self {
+        PositionInput {
+            p_d,
+            v_d: Vector3::zeros(),
+            a_d: Vector3::zeros(),
+            yaw_d,
+            p,
+            v,
+            known_force_n: Vector3::zeros(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PositionOutput {
+    pub setpoint: AttitudeSetpoint,
+    /// The acceleration commanded after limits (u), m/s².
+    pub accel_cmd_mps2: Vector3<f64>,
+    /// The disturbance estimate d̂, m/s².
+    pub disturbance_mps2: Vector3<f64>,
+}
+
+/// A second-order low-pass Q with states (z, ż), integrated with semi-implicit Euler.
+#[derive(Debug, Clone, Copy)]
+struct QFilter {
+    z: Vector3<f64>,
+    zdot: Vector3<f64>,
+}
+
+impl QFilter {
+    fn accel(&self, input: &Vector3<f64>, g: &PositionGains) -> Vector3<f64> {
+        let tau = g.dob_tau_s;
+        (input - self.z) * (g.dob_a0 / (tau * tau)) - self.zdot * (g.dob_a1 / tau)
+    }
+
+    fn step(&mut self, input: &Vector3<f64>, g: &PositionGains, dt: f64) {
+        let zddot = self.accel(input, g);
+        self.zdot += zddot * dt;
+        self.z += self.zdot * dt;
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct PositionController {
+    gains: PositionGains,
+    q_p: Option<QFilter>,
+    q_u: QFilter,
+    /// G_a·u: the commanded acceleration through the nominal lag.
+    u_lagged: Vector3<f64>,
+}
+
+impl PositionController {
+    pub fn new(gains: PositionGains) -> Self {
+        PositionController {
+            gains,
+            q_p: None,
+            q_u: QFilter {
+                z: Vector3::zeros(),
+                zdot: Vector3::zeros(),
+            },
+            u_lagged: Vector3::zeros(),
+        }
+    }
+
+    pub fn gains(&self) -> &PositionGains {
+        &self.gains
+    }
+
+    /// Drops the horizontal part of the disturbance estimate (d̂_x = d̂_y = 0 now) and
+    /// keeps the vertical part (weight and thrust-model error). Called when the tool
+    /// leaves the surface: the observer has learnt the contact reaction as a disturbance,
+    /// and compensating a force that is no longer there would throw the vehicle at the
+    /// surface while the estimate decays (~τ).
+    ///
+    /// `known_force_n` is the known force the next updates will pass: the observer's state
+    /// is set as if thrust had produced p̈ − F/m all along, so d̂ stays at zero.
+    pub fn forget_horizontal_disturbance(&mut self, p: &Vector3<f64>, known_force_n: &Vector3<f64>) {
+        let g = self.gains;
+        if let Some(q_p) = self.q_p.as_ref() {
+            let zddot = q_p.accel(p, &g);
+            for i in 0..2 {
+                self.q_u.z[i] = zddot[i];
+                self.q_u.zdot[i] = 0.0;
+                self.u_lagged[i] = zddot[i] - known_force_n[i] / g.nominal_mass_kg;
+            }
+        }
+    }
+
+    pub fn update(&mut self, input: &PositionInput, dt: f64) -> PositionOutput {
+        let g = self.gains;
+        let PositionInput {
+            p_d,
+            v_d,
+            a_d,
+            yaw_d,
+            p,
+            v,
+            known_force_n,
+        } = *input;
+        let (p, p_d) = (&p, &p_d);
+        // Q[p] starts at rest at the current position, so d̂ starts at zero.
+        let q_p = self.q_p.get_or_insert(QFilter {
+            z: *p,
+            zdot: Vector3::zeros(),
+        });
+        let d_hat = (q_p.accel(p, &g) - self.q_u.z).map(|d| d.clamp(-g.max_disturbance_mps2, g.max_disturbance_mps2));
+        let u_c = a_d + g.kv.component_mul(&(v_d * g.velocity_feedforward - v)) + g.kp.component_mul(&(p_d - p));
+        let u = limit_accel(&(u_c - d_hat), &g);
+        // Advance both Q filters with this tick's inputs (Q[G_a·u]'s output is its z).
+        q_p.step(p, &g, dt);
+        if g.attitude_lag_s > 0.0 {
+            self.u_lagged += (u - self.u_lagged) * (1.0 - (-dt / g.attitude_lag_s).exp());
+        } else {
+            self.u_lagged = u;
+        }
+        let nominal_accel = self.u_lagged + known_force_n / g.nominal_mass_kg;
+        self.q_u.step(&nominal_accel, &g, dt);
+
+        let thrust_vec = (u + Vector3::z() * GRAVITY_MPS2) * g.nominal_mass_kg;
+        let thrust_n = thrust_vec.norm();
+        let b3 = thrust_vec / thrust_n;
+        let heading = Vector3::new(yaw_d.cos(), yaw_d.sin(), 0.0);
+        let b2 = b3.cross(&heading).normalize();
+        let b1 = b2.cross(&b3);
+        let r = Matrix3::from_columns(&[b1, b2, b3]);
+        let q = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(r));
+        PositionOutput {
+            setpoint: AttitudeSetpoint {
+                world_from_body: q,
+                thrust: (thrust_n / g.max_thrust_n).clamp(0.0, 1.0),
+            },
+            accel_cmd_mps2: u,
+            disturbance_mps2: d_hat,
+        }
+    }
+}
+
+/// Bounds the commanded acceleration: each axis to ±max_accel, then the tilt of
+/// u + g·e3 to max_tilt (keeping the vertical part), and never below 20 % of hover
+/// thrust (a vehicle that cuts thrust to zero cannot recover).
+fn limit_accel(u: &Vector3<f64>, g: &PositionGains) -> Vector3<f64> {
+    let mut u = u.map(|a| a.clamp(-g.max_accel_mps2, g.max_accel_mps2));
+    u.z = u.z.max(-0.8 * GRAVITY_MPS2);
+    let vertical = u.z + GRAVITY_MPS2;
+    let horizontal = (u.x * u.x + u.y * u.y).sqrt();
+    let max_h = vertical * g.max_tilt_rad.tan();
+    if horizontal > max_h {
+        let s = max_h / horizontal;
+        u.x *= s;
+        u.y *= s;
+    }
+    u
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gains() -> PositionGains {
+        PositionGains {
+            kp: Vector3::repeat(4.0),
+            kv: Vector3::repeat(4.0),
+            velocity_feedforward: 1.0,
+            dob_tau_s: 0.2,
+            dob_a1: 2.0,
+            dob_a0: 1.0,
+            attitude_lag_s: 0.0,
+            max_disturbance_mps2: 5.0,
+            nominal_mass_kg: 2.7,
+            max_thrust_n: 60.0,
+            max_tilt_rad: 0.5,
+            max_accel_mps2: 5.0,
+        }
+    }
+
+    /// A point mass p̈ = a_true(thrust) + d with an unknown constant push d and a 10 %
+    /// mass error: the DOB removes the steady position error a plain PD would keep.
+    #[test]
+    fn dob_rejects_a_constant_disturbance() {
+        let run = |use_dob: bool| {
+            let mut g = gains();
+            if !use_dob {
+                g.max_disturbance_mps2 = 0.0;
+            }
+            let mut ctl = PositionController::new(g);
+            let true_mass = 2.7 * 1.1;
+            let push = Vector3::new(-3.0, 1.0, 0.0); // N, e.g. a contact reaction
+            let (mut p, mut v) = (Vector3::zeros(), Vector3::zeros());
+            let dt = 0.005;
+            for _ in 0..4000 {
+                let out = ctl.update(&PositionInput::hold(Vector3::zeros(), p, v, 0.0), dt);
+                let f = out.setpoint.world_from_body * Vector3::z() * (out.setpoint.thrust * 60.0);
+                let a = (f + push) / true_mass - Vector3::z() * GRAVITY_MPS2;
+                v += a * dt;
+                p += v * dt;
+            }
+            p.norm()
+        };
+        let with = run(true);
+        let without = run(false);
+        assert!(with < 1e-3, "DOB steady error {with}");
+        assert!(without > 0.1, "plain PD should keep an offset, got {without}");
+    }
+
+    #[test]
+    fn forgetting_the_horizontal_disturbance_zeroes_it_and_keeps_the_vertical() {
+        let mut ctl = PositionController::new(gains());
+        let (mut p, mut v) = (Vector3::zeros(), Vector3::zeros());
+        let push = Vector3::new(-3.0, 0.0, 0.0);
+        let dt = 0.005;
+        let mut out = None;
+        for _ in 0..2000 {
+            let o = ctl.update(&PositionInput::hold(Vector3::zeros(), p, v, 0.0), dt);
+            let f = o.setpoint.world_from_body * Vector3::z() * (o.setpoint.thrust * 60.0);
+            let a = (f + push) / (2.7 * 1.1) - Vector3::z() * GRAVITY_MPS2;
+            v += a * dt;
+            p += v * dt;
+            out = Some(o);
+        }
+        let before = out.expect("ran").disturbance_mps2;
+        assert!(
+            before.x < -0.9 && before.z.abs() > 0.5,
+            "learnt push and weight error: {before}"
+        );
+        ctl.forget_horizontal_disturbance(&p, &Vector3::zeros());
+        let after = ctl.update(&PositionInput::hold(Vector3::zeros(), p, v, 0.0), dt);
+        assert!(after.disturbance_mps2.x.abs() < 0.05, "{}", after.disturbance_mps2);
+        assert!((after.disturbance_mps2.z - before.z).abs() < 0.05);
+    }
+
+    /// A known (measured) external force is not a disturbance: the observer leaves it to
+    /// the PD, so the vehicle yields to it instead of fighting it.
+    #[test]
+    fn a_known_force_is_not_compensated() {
+        let run = |known: bool| {
+            let mut ctl = PositionController::new(gains());
+            let (mut p, mut v) = (Vector3::zeros(), Vector3::zeros());
+            let push = Vector3::new(-2.7, 0.0, 0.0);
+            let dt = 0.005;
+            for _ in 0..4000 {
+                let mut inp = PositionInput::hold(Vector3::zeros(), p, v, 0.0);
+                if known {
+                    inp.known_force_n = push;
+                }
+                let o = ctl.update(&inp, dt);
+                let f = o.setpoint.world_from_body * Vector3::z() * (o.setpoint.thrust * 60.0);
+                let a = (f + push) / 2.7 - Vector3::z() * GRAVITY_MPS2;
+                v += a * dt;
+                p += v * dt;
+            }
+            p.x
+        };
+        assert!(run(false).abs() < 1e-3, "unknown push is rejected");
+        // Known: the PD alone holds it, deflecting by F/(m·K_p) = 1/4 m.
+        assert!((run(true) + 0.25).abs() < 0.01, "{}", run(true));
+    }
+
+    #[test]
+    fn setpoint_respects_tilt_and_yaw() {
+        let mut ctl = PositionController::new(gains());
+        let far = Vector3::new(100.0, 0.0, 0.0);
+        let out = ctl.update(
+            &PositionInput::hold(far, Vector3::zeros(), Vector3::zeros(), 0.7),
+            0.005,
+        );
+        let z = out.setpoint.world_from_body * Vector3::z();
+        let tilt = z.z.acos();
+        assert!(tilt <= 0.5 + 1e-9, "tilt {tilt}");
+        let x = out.setpoint.world_from_body * Vector3::x();
+        assert!((x.y.atan2(x.x) - 0.7).abs() < 0.15);
+        // Hover: level, thrust = m·g/T_max.
+        let mut ctl = PositionController::new(gains());
+        let out = ctl.update(
+            &PositionInput::hold(Vector3::zeros(), Vector3::zeros(), Vector3::zeros(), 0.0),
+            0.005,
+        );
+        assert!((out.setpoint.thrust - 2.7 * GRAVITY_MPS2 / 60.0).abs() < 1e-12);
+        assert!(out.setpoint.world_from_body.angle() < 1e-12);
+    }
+}

@@ -1,0 +1,499 @@
+//! The world's configuration: `[world]` in a scenario file.
+//!
+//! Defaults describe the paper's hardware (Sec. VI-A) as REFERENCE.md estimates it; each
+//! field says where its number comes from. `sim/scenarios/default.toml` lists every key
+//! with its default and a test keeps the two identical.
+
+use aerotouch_onboard::camera::CameraIntrinsics;
+use aerotouch_onboard::kinematics::ArmGeometry;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WorldConfig {
+    /// Rigid-body integration rate, Hz (the flight controller, sensors and the control loop
+    /// run at divisors of it).
+    pub physics_hz: f64,
+    pub vehicle: VehicleConfig,
+    pub flight_controller: FlightControllerConfig,
+    pub arm: ArmConfig,
+    pub surface: SurfaceConfig,
+    pub board: BoardConfig,
+    pub camera: CameraConfig,
+    pub force_sensor: ForceSensorConfig,
+    pub estimator: EstimatorConfig,
+    pub initial: InitialConfig,
+    /// External pushes on the vehicle (gusts, a bump), world frame.
+    pub disturbances: Vec<Disturbance>,
+    /// Intervals in which something blocks the camera's view of the markers.
+    pub occlusions: Vec<Occlusion>,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        WorldConfig {
+            physics_hz: 1000.0,
+            vehicle: VehicleConfig::default(),
+            flight_controller: FlightControllerConfig::default(),
+            arm: ArmConfig::default(),
+            surface: SurfaceConfig::default(),
+            board: BoardConfig::default(),
+            camera: CameraConfig::default(),
+            force_sensor: ForceSensorConfig::default(),
+            estimator: EstimatorConfig::default(),
+            initial: InitialConfig::default(),
+            disturbances: Vec::new(),
+            occlusions: Vec::new(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VehicleConfig {
+    /// DJI S500 frame, four U3-KV700 motors, Intel NUC, 4S + 6S LiPo, 2-DOF arm:
+    /// REFERENCE.md estimates 2.6–2.9 kg all-up.
+    pub mass_kg: f64,
+    /// Principal moments of inertia, kg·m² (S500-class with batteries).
+    pub inertia_kgm2: [f64; 3],
+    /// Rotor distance from the centre: 480 mm wheelbase / 2.
+    pub rotor_arm_m: f64,
+    /// 11-inch props on U3-KV700 at 6S: ≈ 1.5 kgf each, ≈ 60 N total.
+    pub max_thrust_per_rotor_n: f64,
+    /// ESC/motor/prop response, first order (11-inch props are slow: 30–50 ms).
+    pub motor_time_constant_s: f64,
+    /// Reaction torque per newton of thrust (propeller drag), m.
+    pub yaw_moment_per_thrust_m: f64,
+    /// Linear aerodynamic drag, N per m/s.
+    pub drag_nspm: f64,
+    /// Rotational damping, N·m per rad/s.
+    pub angular_damping_nmsprad: f64,
+}
+
+impl Default for VehicleConfig {
+    fn default() -> Self {
+        VehicleConfig {
+            mass_kg: 2.8,
+            inertia_kgm2: [0.035, 0.035, 0.06],
+            rotor_arm_m: 0.24,
+            max_thrust_per_rotor_n: 15.0,
+            motor_time_constant_s: 0.04,
+            yaw_moment_per_thrust_m: 0.016,
+            drag_nspm: 0.3,
+            angular_damping_nmsprad: 0.005,
+        }
+    }
+}
+
+/// A Pixhawk-like attitude controller: attitude P → body-rate setpoint → rate PID →
+/// torque → mixer (PX4's structure; gains in physical units).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FlightControllerConfig {
+    /// Loop rate, Hz (PX4 runs the attitude loop at 250 Hz and rates at the gyro rate).
+    pub rate_hz: f64,
+    /// Attitude P per axis (roll, pitch, yaw), 1/s: PX4's MC_ROLL_P, MC_PITCH_P = 6.5,
+    /// MC_YAW_P = 2.8.
+    pub attitude_p: [f64; 3],
+    /// Rate loop gains: angular acceleration per rad/s of error (P), per rad (I),
+    /// per rad/s² (D).
+    pub rate_p: [f64; 3],
+    pub rate_i: [f64; 3],
+    pub rate_d: [f64; 3],
+    /// Bound on the rate integrator, rad/s² of angular acceleration.
+    pub rate_i_limit: f64,
+    /// Body-rate setpoint limits, deg/s (PX4 MC_ROLLRATE_MAX 220).
+    pub max_rate_dps: [f64; 3],
+    /// Gyro and attitude-estimate noise seen by the flight controller.
+    pub gyro_noise_radps: f64,
+    pub attitude_noise_rad: f64,
+    /// Setpoint timeout: with no setpoint for this long the controller levels out and
+    /// holds hover thrust (PX4 leaves offboard mode after 0.5 s).
+    pub setpoint_timeout_s: f64,
+}
+
+impl Default for FlightControllerConfig {
+    fn default() -> Self {
+        FlightControllerConfig {
+            rate_hz: 500.0,
+            attitude_p: [6.5, 6.5, 2.8],
+            rate_p: [15.0, 15.0, 8.0],
+            rate_i: [5.0, 5.0, 2.0],
+            rate_d: [0.1, 0.1, 0.0],
+            rate_i_limit: 3.0,
+            max_rate_dps: [220.0, 220.0, 200.0],
+            gyro_noise_radps: 0.003,
+            attitude_noise_rad: 0.001,
+            setpoint_timeout_s: 0.5,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ArmConfig {
+    /// The true geometry (the controller has its own, possibly different, copy).
+    pub geometry: ArmGeometry,
+    /// Moving mass of the arm (XH540 165 g + XM430 82 g + links and tool), kg. Its
+    /// centre of mass is halfway along the tool; the vehicle is balanced at θ = 0.
+    pub mass_kg: f64,
+    /// Dynamixel position loop, first order, s.
+    pub servo_time_constant_s: f64,
+    /// XH540-W270 no-load speed at 12 V: 46 rpm ≈ 4.8 rad/s.
+    pub servo_max_rate_radps: f64,
+    /// Encoder resolution: 4096 counts per turn.
+    pub encoder_counts_per_rev: f64,
+    pub roll_limits_deg: [f64; 2],
+    pub pitch_limits_deg: [f64; 2],
+}
+
+impl Default for ArmConfig {
+    fn default() -> Self {
+        ArmConfig {
+            geometry: ArmGeometry::default(),
+            mass_kg: 0.45,
+            servo_time_constant_s: 0.03,
+            servo_max_rate_radps: 4.8,
+            encoder_counts_per_rev: 4096.0,
+            roll_limits_deg: [-60.0, 60.0],
+            pitch_limits_deg: [-90.0, 90.0],
+        }
+    }
+}
+
+/// The contact surface: an infinite plane through `point_m` whose inward normal (into the
+/// board, away from the vehicle) is Rz(yaw)·Ry(tilt)·x. With FLU pitch, an aligned tool
+/// has φ2 + θ2 = tilt (the paper's −6° board).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SurfaceConfig {
+    /// A point of the plane (the centre of the marker pattern), world ENU, m.
+    pub point_m: [f64; 3],
+    pub tilt_deg: f64,
+    pub yaw_deg: f64,
+    /// Normal stiffness k_e, N/m: a whiteboard on a stand. REFERENCE.md: 50–300 N/m; the
+    /// paper's gains are unstable at ~1000 N/m.
+    pub stiffness_npm: f64,
+    /// Normal damping, N·s/m.
+    pub damping_nspm: f64,
+    /// Coulomb friction coefficient of the tool tip on the board.
+    pub friction: f64,
+    /// Speed below which friction is regularized (viscous), m/s.
+    pub friction_slip_mps: f64,
+}
+
+impl Default for SurfaceConfig {
+    fn default() -> Self {
+        SurfaceConfig {
+            // The camera hovers 0.6 m in front of the markers at start (see InitialConfig).
+            point_m: [0.92, 0.0, 1.47],
+            tilt_deg: 0.0,
+            yaw_deg: 0.0,
+            stiffness_npm: 100.0,
+            damping_nspm: 2.0,
+            friction: 0.3,
+            friction_slip_mps: 0.01,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BoardKind {
+    /// Four round markers at the corners of a rectangle (paper Fig. 5a).
+    Markers,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BoardConfig {
+    pub kind: BoardKind,
+    /// Width and height of the marker rectangle (centre to centre), m.
+    pub marker_spacing_m: [f64; 2],
+    /// Marker radius, m (the whole marker must be in view to count as visible).
+    pub marker_radius_m: f64,
+}
+
+impl Default for BoardConfig {
+    fn default() -> Self {
+        BoardConfig {
+            kind: BoardKind::Markers,
+            marker_spacing_m: [0.14, 0.14],
+            marker_radius_m: 0.012,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraConfig {
+    /// The true intrinsics.
+    pub intrinsics: CameraIntrinsics,
+    /// The paper: 752×480 at 20 fps.
+    pub rate_hz: f64,
+    /// Exposure + transfer + extraction: 30–50 ms (REFERENCE.md).
+    pub latency_s: f64,
+    /// Centroid noise per coordinate, px.
+    pub pixel_noise_px: f64,
+    /// Points closer than this to the camera plane are not imaged, m.
+    pub min_depth_m: f64,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig {
+            intrinsics: CameraIntrinsics::default(),
+            rate_hz: 20.0,
+            latency_s: 0.04,
+            pixel_noise_px: 0.5,
+            min_depth_m: 0.05,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ForceSensorConfig {
+    pub rate_hz: f64,
+    /// Gaussian noise, N (REFERENCE.md: 0.05–0.2 N).
+    pub noise_n: f64,
+    pub bias_n: f64,
+    /// Honeywell FSS2000NSB: 2000 gf ≈ 19.6 N full scale, compression only.
+    pub saturation_n: f64,
+}
+
+impl Default for ForceSensorConfig {
+    fn default() -> Self {
+        ForceSensorConfig {
+            rate_hz: 200.0,
+            noise_n: 0.1,
+            bias_n: 0.0,
+            saturation_n: 19.6,
+        }
+    }
+}
+
+/// The state estimate the agent gets (OptiTrack through the flight controller's EKF).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EstimatorConfig {
+    pub rate_hz: f64,
+    pub position_noise_m: f64,
+    pub velocity_noise_mps: f64,
+    pub attitude_noise_rad: f64,
+    pub rate_noise_radps: f64,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        EstimatorConfig {
+            rate_hz: 200.0,
+            position_noise_m: 0.0005,
+            velocity_noise_mps: 0.005,
+            attitude_noise_rad: 0.002,
+            rate_noise_radps: 0.005,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct InitialConfig {
+    /// Hover position at t = 0, world ENU, m.
+    pub position_m: [f64; 3],
+    pub yaw_deg: f64,
+    /// Uniform random offsets per seed (± this much), m and deg: so trials differ the way
+    /// real take-offs do.
+    pub position_jitter_m: [f64; 3],
+    pub yaw_jitter_deg: f64,
+}
+
+impl Default for InitialConfig {
+    fn default() -> Self {
+        InitialConfig {
+            position_m: [0.0, 0.0, 1.5],
+            yaw_deg: 0.0,
+            position_jitter_m: [0.03, 0.03, 0.03],
+            yaw_jitter_deg: 2.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Disturbance {
+    /// Start time from the beginning of the run, s.
+    pub start_s: f64,
+    pub duration_s: f64,
+    /// Force on the vehicle's centre of mass, world ENU, N.
+    pub force_n: [f64; 3],
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Occlusion {
+    pub start_s: f64,
+    pub duration_s: f64,
+}
+
+/// A world value that cannot work.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("world.{key} = {value}: {expected}")]
+pub struct WorldConfigError {
+    pub key: String,
+    pub value: String,
+    pub expected: &'static str,
+}
+
+impl WorldConfig {
+    /// Checks every value; rates must divide the physics rate.
+    pub fn validate(&self) -> Result<(), WorldConfigError> {
+        let err = |key: &str, value: f64, expected: &'static str| WorldConfigError {
+            key: key.to_string(),
+            value: value.to_string(),
+            expected,
+        };
+        let positive = |key: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(err(key, v, "must be finite and > 0"))
+            }
+        };
+        let non_negative = |key: &str, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(err(key, v, "must be finite and ≥ 0"))
+            }
+        };
+        positive("physics_hz", self.physics_hz)?;
+        for (key, rate) in [
+            ("flight_controller.rate_hz", self.flight_controller.rate_hz),
+            ("camera.rate_hz", self.camera.rate_hz),
+            ("force_sensor.rate_hz", self.force_sensor.rate_hz),
+            ("estimator.rate_hz", self.estimator.rate_hz),
+        ] {
+            positive(key, rate)?;
+            self.divisor(rate)
+                .ok_or_else(|| err(key, rate, "must divide world.physics_hz"))?;
+        }
+        let v = &self.vehicle;
+        positive("vehicle.mass_kg", v.mass_kg)?;
+        for i in v.inertia_kgm2 {
+            positive("vehicle.inertia_kgm2", i)?;
+        }
+        positive("vehicle.rotor_arm_m", v.rotor_arm_m)?;
+        positive("vehicle.max_thrust_per_rotor_n", v.max_thrust_per_rotor_n)?;
+        if 4.0 * v.max_thrust_per_rotor_n <= v.mass_kg * 9.81 * 1.2 {
+            return Err(err(
+                "vehicle.max_thrust_per_rotor_n",
+                v.max_thrust_per_rotor_n,
+                "four rotors must lift at least 1.2 × the weight",
+            ));
+        }
+        positive("vehicle.motor_time_constant_s", v.motor_time_constant_s)?;
+        non_negative("vehicle.yaw_moment_per_thrust_m", v.yaw_moment_per_thrust_m)?;
+        non_negative("vehicle.drag_nspm", v.drag_nspm)?;
+        non_negative("vehicle.angular_damping_nmsprad", v.angular_damping_nmsprad)?;
+        let fc = &self.flight_controller;
+        for (key, g) in [
+            ("flight_controller.attitude_p", fc.attitude_p),
+            ("flight_controller.rate_p", fc.rate_p),
+            ("flight_controller.max_rate_dps", fc.max_rate_dps),
+        ] {
+            for x in g {
+                positive(key, x)?;
+            }
+        }
+        for (key, g) in [
+            ("flight_controller.rate_i", fc.rate_i),
+            ("flight_controller.rate_d", fc.rate_d),
+        ] {
+            for x in g {
+                non_negative(key, x)?;
+            }
+        }
+        non_negative("flight_controller.rate_i_limit", fc.rate_i_limit)?;
+        non_negative("flight_controller.gyro_noise_radps", fc.gyro_noise_radps)?;
+        non_negative("flight_controller.attitude_noise_rad", fc.attitude_noise_rad)?;
+        positive("flight_controller.setpoint_timeout_s", fc.setpoint_timeout_s)?;
+        let a = &self.arm;
+        non_negative("arm.mass_kg", a.mass_kg)?;
+        positive("arm.servo_time_constant_s", a.servo_time_constant_s)?;
+        positive("arm.servo_max_rate_radps", a.servo_max_rate_radps)?;
+        positive("arm.encoder_counts_per_rev", a.encoder_counts_per_rev)?;
+        for (key, [lo, hi]) in [
+            ("arm.roll_limits_deg", a.roll_limits_deg),
+            ("arm.pitch_limits_deg", a.pitch_limits_deg),
+        ] {
+            if !(lo < 0.0 && hi > 0.0 && lo.is_finite() && hi.is_finite()) {
+                return Err(err(key, lo, "must be [lo < 0, hi > 0]"));
+            }
+        }
+        let s = &self.surface;
+        for x in s.point_m {
+            if !x.is_finite() {
+                return Err(err("surface.point_m", x, "must be finite"));
+            }
+        }
+        if !(s.tilt_deg.abs() < 60.0 && s.yaw_deg.abs() < 90.0) {
+            return Err(err(
+                "surface.tilt_deg/yaw_deg",
+                s.tilt_deg,
+                "must be |tilt| < 60 and |yaw| < 90",
+            ));
+        }
+        positive("surface.stiffness_npm", s.stiffness_npm)?;
+        non_negative("surface.damping_nspm", s.damping_nspm)?;
+        non_negative("surface.friction", s.friction)?;
+        positive("surface.friction_slip_mps", s.friction_slip_mps)?;
+        for x in self.board.marker_spacing_m {
+            positive("board.marker_spacing_m", x)?;
+        }
+        positive("board.marker_radius_m", self.board.marker_radius_m)?;
+        let c = &self.camera;
+        c.intrinsics.validate().map_err(|e| WorldConfigError {
+            key: "camera.intrinsics".into(),
+            value: e,
+            expected: "positive focal lengths, finite centre, |distortion| < 1",
+        })?;
+        non_negative("camera.latency_s", c.latency_s)?;
+        non_negative("camera.pixel_noise_px", c.pixel_noise_px)?;
+        positive("camera.min_depth_m", c.min_depth_m)?;
+        let f = &self.force_sensor;
+        non_negative("force_sensor.noise_n", f.noise_n)?;
+        if !f.bias_n.is_finite() {
+            return Err(err("force_sensor.bias_n", f.bias_n, "must be finite"));
+        }
+        positive("force_sensor.saturation_n", f.saturation_n)?;
+        let e = &self.estimator;
+        non_negative("estimator.position_noise_m", e.position_noise_m)?;
+        non_negative("estimator.velocity_noise_mps", e.velocity_noise_mps)?;
+        non_negative("estimator.attitude_noise_rad", e.attitude_noise_rad)?;
+        non_negative("estimator.rate_noise_radps", e.rate_noise_radps)?;
+        let i = &self.initial;
+        for x in i.position_m.iter().chain(&i.position_jitter_m) {
+            if !x.is_finite() {
+                return Err(err("initial.position_m", *x, "must be finite"));
+            }
+        }
+        non_negative("initial.yaw_jitter_deg", i.yaw_jitter_deg)?;
+        for d in &self.disturbances {
+            non_negative("disturbances.start_s", d.start_s)?;
+            non_negative("disturbances.duration_s", d.duration_s)?;
+        }
+        for o in &self.occlusions {
+            non_negative("occlusions.start_s", o.start_s)?;
+            non_negative("occlusions.duration_s", o.duration_s)?;
+        }
+        Ok(())
+    }
+
+    /// Physics steps per period of `rate_hz`, when it divides the physics rate exactly.
+    pub fn divisor(&self, rate_hz: f64) -> Option<u64> {
+        let ratio = self.physics_hz / rate_hz;
+        let n = ratio.round();
+        ((ratio - n).abs() < 1e-9 && n >= 1.0).then_some(n as u64)
+    }
+}

@@ -1,0 +1,20 @@
+//! aerotouch-sim: the world the agent flies in when there is no vehicle, and the
+//! deterministic lockstep scenario runner.
+
+pub mod arm;
+pub mod bench;
+pub mod cli;
+pub mod config;
+pub mod contact;
+pub mod flight_controller;
+pub mod metrics;
+pub mod plot;
+pub mod progress;
+pub mod report;
+pub mod results;
+pub mod rng;
+pub mod runner;
+pub mod scenario;
+pub mod sensors;
+pub mod vehicle;
+pub mod world;

@@ -1,0 +1,12 @@
+use clap::Parser;
+
+fn main() {
+    let cli = aerotouch_sim::cli::Cli::parse();
+    match aerotouch_sim::cli::main_with(cli) {
+        Ok(code) => std::process::exit(code),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(2);
+        }
+    }
+}

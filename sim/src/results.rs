@@ -1,0 +1,334 @@
+//! `aerotouch-sim results`: the results page, regenerated from the built-in scenarios.
+//!
+//! Everything on the page is computed here from deterministic runs, so the page and its
+//! plots regenerate byte for byte; `--check` proves it (CI runs it).
+
+use crate::cli::{run_set, ResultsArgs};
+use crate::metrics::Metrics;
+use crate::report;
+use crate::runner::RunResult;
+use crate::scenario::{self, ScenarioSet};
+use anyhow::{Context, Result};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+/// The paper's Table III (real flights).
+const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
+    ("four markers, tilted −6°, trials 1–5 (avg)", 0.892, 0.229, 0.169),
+    ("four markers, tilted −6°, trials 6–10 (avg)", 1.11, 0.280, 0.226),
+    ("grid pattern, vertical, trial 1", 1.44, 0.358, 0.268),
+    ("grid pattern, vertical, trial 2", 0.721, 0.179, 0.133),
+];
+
+/// The scenarios on the page, in order.
+const SCENARIOS: [&str; 8] = [
+    "reproducibility-markers",
+    "filter-variants",
+    "comparison-sine",
+    "comparison-trapezoid",
+    "lambda3-sweep",
+    "recontact",
+    "sensitivity-position",
+    "sensitivity-stiffness",
+];
+
+fn mean_metrics(ms: &[Metrics]) -> Option<Metrics> {
+    if ms.is_empty() {
+        return None;
+    }
+    let n = ms.len() as f64;
+    Some(Metrics {
+        max_abs_error_n: ms.iter().map(|m| m.max_abs_error_n).sum::<f64>() / n,
+        mean_abs_error_n: ms.iter().map(|m| m.mean_abs_error_n).sum::<f64>() / n,
+        std_abs_error_n: ms.iter().map(|m| m.std_abs_error_n).sum::<f64>() / n,
+        contact_lost_s: ms.iter().map(|m| m.contact_lost_s).sum::<f64>() / n,
+    })
+}
+
+fn m3(m: Option<Metrics>) -> String {
+    match m {
+        Some(m) => format!(
+            "{:.3} | {:.3} | {:.3}",
+            m.max_abs_error_n, m.mean_abs_error_n, m.std_abs_error_n
+        ),
+        None => "– | – | –".into(),
+    }
+}
+
+fn lost(m: Option<Metrics>) -> String {
+    m.map_or("–".into(), |m| format!("{:.2}", m.contact_lost_s))
+}
+
+fn run_table(s: &mut String, runs: &[RunResult]) {
+    let _ = writeln!(
+        s,
+        "| run | filter | offset | λ2 | λ3 | M [N] | μ [N] | σ [N] | M true | μ true | σ true | off surface [s] | outcome |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for r in runs {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.label,
+            report::filter_name(r.filter),
+            report::offset_name(r.offset),
+            r.gains.lambda2,
+            r.gains.lambda3,
+            m3(r.metrics),
+            m3(r.metrics_true),
+            lost(r.metrics_true),
+            r.outcome.label()
+        );
+    }
+    let _ = writeln!(s);
+}
+
+/// Averages per label prefix (the part before ` #`), in order of first appearance.
+fn group_table(s: &mut String, runs: &[RunResult]) {
+    let mut groups: Vec<(String, Vec<&RunResult>)> = Vec::new();
+    for r in runs {
+        let key = r.label.split(" #").next().unwrap_or(&r.label).to_string();
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => v.push(r),
+            None => groups.push((key, vec![r])),
+        }
+    }
+    let _ = writeln!(
+        s,
+        "| variant | trials | M [N] | μ [N] | σ [N] | M true | μ true | σ true | trials off the surface |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for (key, rs) in &groups {
+        let measured: Vec<Metrics> = rs.iter().filter_map(|r| r.metrics).collect();
+        let truth: Vec<Metrics> = rs.iter().filter_map(|r| r.metrics_true).collect();
+        let off = truth.iter().filter(|m| m.contact_lost_s > 0.0).count();
+        let _ = writeln!(
+            s,
+            "| {key} | {} | {} | {} | {off} |",
+            rs.len(),
+            m3(mean_metrics(&measured)),
+            m3(mean_metrics(&truth))
+        );
+    }
+    let _ = writeln!(s);
+}
+
+/// One computed sentence: the run with the lowest measured μ, and the baseline's.
+fn ranking(s: &mut String, runs: &[RunResult]) {
+    let mu = |r: &RunResult| r.metrics.map_or(f64::INFINITY, |m| m.mean_abs_error_n);
+    if let Some(best) = runs.iter().min_by(|a, b| mu(a).total_cmp(&mu(b))) {
+        let _ = write!(s, "Lowest measured μ: `{}` ({:.3} N)", best.label, mu(best));
+        if let Some(base) = runs.iter().find(|r| r.label == "baseline") {
+            let _ = write!(s, "; the baseline (no offset): {:.3} N", mu(base));
+        }
+        let _ = writeln!(s, ".\n");
+    }
+}
+
+fn heading(s: &mut String, title: &str, set: &ScenarioSet) {
+    let _ = writeln!(s, "## {title} — `{}`\n\n{}.\n", set.name, set.description);
+}
+
+fn window_note(s: &mut String, set: &ScenarioSet) {
+    let w = &set.runs[0].scenario.window;
+    let _ = writeln!(s, "Metric window: t0 + {} s to t0 + {} s.\n", w.start_s, w.end_s);
+}
+
+/// Builds every file of the page: path relative to the page's directory → contents.
+pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
+    let mut files = BTreeMap::new();
+    let mut sets: BTreeMap<&str, (ScenarioSet, Vec<RunResult>)> = BTreeMap::new();
+    for name in SCENARIOS {
+        let set = scenario::load(name, None)?;
+        eprintln!("{name}: {} run(s)", set.runs.len());
+        let results = run_set(&set, jobs, true)?;
+        sets.insert(name, (set, results));
+    }
+    let plot = |files: &mut BTreeMap<String, String>, md: &mut String, name: &str, true_force: bool| {
+        let (set, rs) = &sets[name];
+        let rel = format!("results/{name}.svg");
+        files.insert(rel.clone(), report::overlay_figure(&set.name, rs, true_force).to_svg());
+        let _ = writeln!(md, "![{name}]({rel})\n");
+    };
+
+    let mut md = String::new();
+    let _ = writeln!(md, "# Results: the paper's experiments in the lockstep simulator\n");
+    let _ = writeln!(
+        md,
+        "Every number and plot on this page comes from one command, run on the built-in scenario files in \
+         `sim/scenarios/`, deterministically (same seed, same trace, bit for bit):\n\n\
+         ```sh\ncargo run -p aerotouch-sim -- results          # rewrites docs/results.md and docs/results/*.svg\n\
+         cargo run -p aerotouch-sim -- results --check  # regenerates in memory, fails if this page is stale (CI runs it)\n```\n\n\
+         Each section names its scenario: `cargo run -p aerotouch-sim -- run --scenario NAME` prints the same numbers \
+         as a table (`--json FILE` and `--out DIR` add the JSON report, the CSV traces and per-run plots).\n"
+    );
+    let _ = writeln!(
+        md,
+        "**What the numbers are.** M = max |e_f|, μ = mean |e_f|, σ = standard deviation of |e_f| over the window, \
+         e_f = f_d − f, as the paper computes them, on the raw measured force (the simulated sensor has σ = 0.1 N of \
+         noise, sampled at 200 Hz). The *true* columns are the same on the simulator's noise-free contact force; \
+         \"off surface\" is the time the tool was not touching inside the window. The world and the controller are \
+         the defaults of `sim/scenarios/default.toml` (S500-class vehicle under a PX4-like attitude loop, 2-DOF arm, \
+         whiteboard with k_e = 100 N/m, 20 fps camera with 40 ms latency) unless a scenario says otherwise.\n"
+    );
+
+    // Reproducibility, beside Table III.
+    {
+        let (set, rep) = &sets["reproducibility-markers"];
+        heading(&mut md, "Reproducibility (paper Table III)", set);
+        window_note(&mut md, set);
+        let of = |rs: &[RunResult], true_force: bool| -> Vec<Metrics> {
+            rs.iter()
+                .filter_map(|r| if true_force { r.metrics_true } else { r.metrics })
+                .collect()
+        };
+        let (first, second) = rep.split_at(rep.len().min(5));
+        let _ = writeln!(md, "| | M [N] | μ [N] | σ [N] |\n|---|---|---|---|");
+        for (label, m, mu, sd) in PAPER_TABLE_III.iter().take(2) {
+            let _ = writeln!(md, "| paper, real flight: {label} | {m:.3} | {mu:.3} | {sd:.3} |");
+        }
+        for (label, rs) in [("trials 1–5 (avg)", first), ("trials 6–10 (avg)", second)] {
+            let _ = writeln!(
+                md,
+                "| ours, measured force: {label} | {} |",
+                m3(mean_metrics(&of(rs, false)))
+            );
+            let _ = writeln!(
+                md,
+                "| ours, true force: {label} | {} |",
+                m3(mean_metrics(&of(rs, true)))
+            );
+        }
+        for (label, m, mu, sd) in PAPER_TABLE_III.iter().skip(2) {
+            let _ = writeln!(md, "| paper, real flight: {label} | {m:.3} | {mu:.3} | {sd:.3} |");
+        }
+        let _ = writeln!(
+            md,
+            "| ours: grid pattern | not yet: the `reproducibility-grid` scenario needs the rendered camera | | |\n"
+        );
+        let _ = writeln!(
+            md,
+            "Per trial (the trials differ in their seed: take-off jitter and every noise stream):\n"
+        );
+        run_table(&mut md, rep);
+        plot(&mut files, &mut md, "reproducibility-markers", false);
+        let best = rep.iter().filter(|r| r.metrics.is_some()).min_by(|a, b| {
+            let key = |r: &RunResult| r.metrics.map_or(f64::INFINITY, |m| m.mean_abs_error_n);
+            key(a).total_cmp(&key(b))
+        });
+        if let Some(best) = best {
+            let tilt = set.runs[0].scenario.world.surface.tilt_deg;
+            files.insert(
+                "results/reproducibility-best.svg".into(),
+                report::run_figure(&set.name, best, tilt).to_svg(),
+            );
+            let _ = writeln!(
+                md,
+                "The best trial (`{}`, lowest measured μ) in detail, as the paper's Fig. 8: the force, s_z against \
+                 s_z,d, the feature errors e_s,t and e_s,r, and φ2 + θ2 settling at the board's −6°. s_z,d swings \
+                 far from s_z: the position loop is compliant (see the sensitivity sections), so the filter moves the \
+                 setpoint several centimetres for each newton.\n\n![best trial](results/reproducibility-best.svg)\n",
+                best.label
+            );
+        }
+    }
+
+    {
+        let (set, rs) = &sets["filter-variants"];
+        heading(&mut md, "The two choices in eq. 11", set);
+        window_note(&mut md, set);
+        let _ = writeln!(
+            md,
+            "REFERENCE.md flags eq. 16's sign: with the IBVS law of eq. 12 the error obeys ė_s = −k1·e_s, so the \
+             printed stiffness −k1(b_d + k1·m_d) does not cancel as the proof of Theorem 2 assumes; \
+             +k1(b_d − k1·m_d) does. We use the consistent one by default (every other section) and keep the \
+             printed one as `controller.filter.stiffness = \"printed\"`: with a vehicle that lags its setpoint \
+             the printed term is positive feedback on s_z,d − s_z. The z_f0 offset of eq. 11 is the other choice \
+             (`controller.filter.offset`, default as printed). Averages over the trials:\n"
+        );
+        group_table(&mut md, rs);
+    }
+
+    for (name, title, true_force) in [
+        (
+            "comparison-sine",
+            "Comparison, sinusoidal profile (paper Fig. 10)",
+            true,
+        ),
+        (
+            "comparison-trapezoid",
+            "Comparison, smoothed trapezoid (paper Fig. 11)",
+            true,
+        ),
+        ("lambda3-sweep", "The λ3 trend (paper Figs. 10–11)", true),
+    ] {
+        let (set, rs) = &sets[name];
+        heading(&mut md, title, set);
+        window_note(&mut md, set);
+        run_table(&mut md, rs);
+        ranking(&mut md, rs);
+        plot(&mut files, &mut md, name, true_force);
+    }
+
+    {
+        let (set, rs) = &sets["recontact"];
+        heading(&mut md, "Re-contact after a detachment (Theorem 1)", set);
+        window_note(&mut md, set);
+        run_table(&mut md, rs);
+        if let Some(r) = rs.first() {
+            let tilt = set.runs[0].scenario.world.surface.tilt_deg;
+            files.insert(
+                "results/recontact.svg".into(),
+                report::run_figure(&set.name, r, tilt).to_svg(),
+            );
+            let _ = writeln!(md, "![recontact](results/recontact.svg)\n");
+        }
+    }
+
+    for (name, title) in [
+        ("sensitivity-position", "Sensitivity: the position loop's stiffness"),
+        ("sensitivity-stiffness", "Sensitivity: the surface's stiffness"),
+    ] {
+        let (set, rs) = &sets[name];
+        heading(&mut md, title, set);
+        window_note(&mut md, set);
+        run_table(&mut md, rs);
+        plot(&mut files, &mut md, name, true);
+    }
+
+    files.insert("results.md".into(), md);
+    Ok(files)
+}
+
+pub fn results_command(args: &ResultsArgs) -> Result<i32> {
+    let files = build(args.jobs)?;
+    if args.check {
+        let mut stale = Vec::new();
+        for (rel, content) in &files {
+            let path = args.dir.join(rel);
+            match std::fs::read_to_string(&path) {
+                Ok(on_disk) if on_disk == *content => {}
+                Ok(_) => stale.push(format!("{} differs", path.display())),
+                Err(_) => stale.push(format!("{} is missing", path.display())),
+            }
+        }
+        if stale.is_empty() {
+            println!("{} files in {} are up to date", files.len(), args.dir.display());
+            return Ok(0);
+        }
+        for s in &stale {
+            eprintln!("stale: {s}");
+        }
+        eprintln!("regenerate with `cargo run -p aerotouch-sim -- results`");
+        return Ok(1);
+    }
+    for (rel, content) in &files {
+        let path = args.dir.join(rel);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        }
+        std::fs::write(&path, content).with_context(|| format!("writing {}", path.display()))?;
+    }
+    println!("wrote {} files under {}", files.len(), args.dir.display());
+    Ok(0)
+}

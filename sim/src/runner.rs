@@ -1,0 +1,269 @@
+//! The lockstep runner: world and agent advance together on one simulated clock.
+//!
+//! Per physics step: the world samples its sensors; on control ticks the agent's
+//! [`ControlLoop`] reads them (and any operator command due) and commands the flight
+//! controller and the servos; then the world integrates one step. No wall clock is read
+//! except to report how long the run took, so a seed fixes the whole trace.
+
+use crate::metrics::{Metrics, MetricsAccumulator};
+use crate::scenario::RunSpec;
+use crate::world::World;
+use aerotouch_onboard::config::Gains;
+use aerotouch_onboard::control::LoopError;
+use aerotouch_onboard::filter::{FilterVariant, OffsetTerm};
+use aerotouch_onboard::{ControlLoop, LoopInput};
+use aerotouch_proto::{Mode, TransitionReason};
+use serde::Serialize;
+use std::time::Instant;
+
+/// One row of the trace, at the control rate. Angles in degrees here (for reading).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceRow {
+    pub t_s: f64,
+    pub mode: Mode,
+    pub f_d_n: f64,
+    pub f_meas_n: f64,
+    pub f_true_n: f64,
+    pub s_z: Option<f64>,
+    pub s_z_d: f64,
+    pub e_s_t: Option<[f64; 3]>,
+    pub e_s_r: Option<[f64; 3]>,
+    /// True φ2 + θ2.
+    pub tool_pitch_deg: f64,
+    pub p_d_m: [f64; 3],
+    pub p_m: [f64; 3],
+    pub euler_deg: [f64; 3],
+    pub theta_deg: [f64; 2],
+    pub thrust: f64,
+    /// The position controller's commanded acceleration and disturbance estimate, world.
+    pub accel_cmd_mps2: [f64; 3],
+    pub disturbance_mps2: [f64; 3],
+    pub camera_depth_m: f64,
+    pub penetration_m: f64,
+    pub in_contact: bool,
+    pub features_fresh: bool,
+}
+
+/// A mode change, for the run's event log.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Event {
+    pub t_s: f64,
+    pub from: Mode,
+    pub to: Mode,
+    pub reason: TransitionReason,
+}
+
+/// How the run ended, judged on the metric window.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "status", rename_all = "snake_case")]
+pub enum Outcome {
+    /// Tracked through the whole window.
+    Ok,
+    /// Never touched the surface.
+    NoContact,
+    /// Left track before the window ended.
+    Aborted { at_s: f64, reason: TransitionReason },
+    /// The run's duration ended before the window did.
+    TooShort,
+}
+
+impl Outcome {
+    pub fn label(&self) -> String {
+        match self {
+            Outcome::Ok => "ok".into(),
+            Outcome::NoContact => "no contact".into(),
+            Outcome::Aborted { at_s, reason } => format!("aborted at {at_s:.2} s ({})", reason.as_str()),
+            Outcome::TooShort => "too short".into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct RunResult {
+    pub label: String,
+    pub seed: u64,
+    pub filter: FilterVariant,
+    pub offset: OffsetTerm,
+    pub gains: Gains,
+    pub t0_s: Option<f64>,
+    /// On the measured (noisy) force, as the paper computes them.
+    pub metrics: Option<Metrics>,
+    /// On the simulator's true axial force.
+    pub metrics_true: Option<Metrics>,
+    pub outcome: Outcome,
+    pub events: Vec<Event>,
+    pub trace: Vec<TraceRow>,
+    pub sim_s: f64,
+    pub wall_s: f64,
+    /// Control-tick durations in nanoseconds, when requested.
+    pub tick_ns: Vec<u32>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("world: {0}")]
+    World(#[from] crate::config::WorldConfigError),
+    #[error("controller: {0}")]
+    Controller(#[from] LoopError),
+}
+
+/// Options that do not change the result.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RunOptions {
+    /// Time each control tick (for the benchmark).
+    pub time_ticks: bool,
+}
+
+/// Runs one scenario run to its end. `progress(fraction)` is called about 100 times.
+pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -> Result<RunResult, RunError> {
+    let started = Instant::now();
+    let sc = &spec.scenario;
+    let mut world = World::new(sc.world.clone(), spec.seed)?;
+    let mut agent = ControlLoop::new(sc.controller, sc.profile.clone())?;
+    let control_every = sc.world.divisor(sc.control_hz).unwrap_or(1);
+    let control_dt = 1.0 / sc.control_hz;
+    let total_steps = (sc.duration_s * sc.world.physics_hz).round() as u64;
+    let ticks = (total_steps / control_every + 1) as usize;
+    let mut trace = Vec::with_capacity(ticks);
+    let mut events = Vec::new();
+    let mut tick_ns = Vec::with_capacity(if options.time_ticks { ticks } else { 0 });
+    let window_ticks = ((sc.window.end_s - sc.window.start_s) * sc.control_hz) as usize + 2;
+    let mut measured = MetricsAccumulator::new(control_dt, window_ticks);
+    let mut truth_acc = MetricsAccumulator::new(control_dt, window_ticks);
+    let mut commands = sc.commands.clone();
+    commands.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+    let mut next_command = 0;
+    let mut t0: Option<f64> = None;
+    let mut left_track: Option<(f64, TransitionReason)> = None;
+    let mut finished_at: Option<f64> = None;
+    let report_every = (total_steps / 100).max(1);
+
+    for k in 0..=total_steps {
+        world.sense();
+        let t = world.time_s();
+        if k % control_every == 0 {
+            let command = match commands.get(next_command) {
+                Some(c) if c.at_s <= t + 1e-9 => {
+                    next_command += 1;
+                    Some(c.command)
+                }
+                _ => None,
+            };
+            let input = LoopInput {
+                time_s: t,
+                state: world.estimate(),
+                joint_angles_rad: world.joint_encoders_rad(),
+                force_n: world.force_reading_n(),
+                frame: world.take_frame(),
+                command,
+                yaw_rate_cmd_radps: 0.0,
+            };
+            let tick_start = options.time_ticks.then(Instant::now);
+            let out = agent.update(&input, control_dt);
+            if let Some(start) = tick_start {
+                tick_ns.push(start.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32);
+            }
+            world.command(out.setpoint, out.joint_target_rad);
+            let tel = &out.telemetry;
+            if let Some(tr) = tel.transition {
+                events.push(Event {
+                    t_s: t,
+                    from: tr.from,
+                    to: tr.to,
+                    reason: tr.reason,
+                });
+                if tr.to == Mode::Track && t0.is_none() {
+                    t0 = Some(t);
+                }
+                if tr.from == Mode::Track && left_track.is_none() {
+                    left_track = Some((t, tr.reason));
+                }
+                if tr.reason == TransitionReason::RetreatDone && finished_at.is_none() {
+                    finished_at = Some(t);
+                }
+            }
+            let truth = world.truth();
+            if let Some(t0) = t0 {
+                let tau = t - t0;
+                if tau >= sc.window.start_s - 1e-9 && tau <= sc.window.end_s + 1e-9 {
+                    // f_d from the profile itself, so an aborted track still scores its
+                    // whole window.
+                    let f_d = sc.profile.eval(tau).value();
+                    measured.push(f_d, tel.force_n, tel.mode != Mode::Track || tel.detached);
+                    truth_acc.push(f_d, truth.axial_force_n, truth.contact.normal_force_n <= 0.0);
+                }
+            }
+            let (roll, pitch, yaw) = truth.body.world_from_body.euler_angles();
+            trace.push(TraceRow {
+                t_s: t,
+                mode: tel.mode,
+                f_d_n: tel.f_d_n,
+                f_meas_n: tel.force_n,
+                f_true_n: truth.axial_force_n,
+                s_z: tel.s_z,
+                s_z_d: tel.s_z_d,
+                e_s_t: tel.e_s_t.map(|e| [e.x, e.y, e.z]),
+                e_s_r: tel.e_s_r.map(|e| [e.x, e.y, e.z]),
+                tool_pitch_deg: (pitch + truth.joint_angles_rad.y).to_degrees(),
+                p_d_m: tel.p_d_m.into(),
+                p_m: truth.body.position_m.into(),
+                euler_deg: [roll.to_degrees(), pitch.to_degrees(), yaw.to_degrees()],
+                theta_deg: [
+                    truth.joint_angles_rad.x.to_degrees(),
+                    truth.joint_angles_rad.y.to_degrees(),
+                ],
+                thrust: out.setpoint.thrust,
+                accel_cmd_mps2: tel.accel_cmd_mps2.into(),
+                disturbance_mps2: tel.disturbance_mps2.into(),
+                camera_depth_m: truth.camera_depth_m,
+                penetration_m: truth.contact.penetration_m,
+                in_contact: tel.in_contact,
+                features_fresh: tel.features_fresh,
+            });
+        }
+        if finished_at.is_some_and(|f| t >= f + sc.settle_s) {
+            break;
+        }
+        if k % report_every == 0 {
+            progress(k as f64 / total_steps as f64);
+        }
+        world.step();
+    }
+    progress(1.0);
+    let sim_s = world.time_s();
+    let window_end = t0.map(|t| t + sc.window.end_s);
+    let outcome = match window_end {
+        None => Outcome::NoContact,
+        Some(end) => match left_track {
+            Some((at, reason)) if at < end - 1e-9 => Outcome::Aborted { at_s: at, reason },
+            _ if sim_s < end - 1e-9 => Outcome::TooShort,
+            _ => Outcome::Ok,
+        },
+    };
+    Ok(RunResult {
+        label: spec.label.clone(),
+        seed: spec.seed,
+        filter: sc.controller.filter.variant,
+        offset: sc.controller.filter.offset,
+        gains: effective_gains(&spec.scenario.controller),
+        t0_s: t0,
+        metrics: measured.finish(),
+        metrics_true: truth_acc.finish(),
+        outcome,
+        events,
+        trace,
+        sim_s,
+        wall_s: started.elapsed().as_secs_f64(),
+        tick_ns,
+    })
+}
+
+/// The gains in effect (λ2 = λ3 = 0 for the baseline).
+pub fn effective_gains(c: &aerotouch_onboard::ControllerConfig) -> Gains {
+    let (lambda2, lambda3) = c.filter_params().effective_lambdas();
+    Gains {
+        lambda2,
+        lambda3,
+        ..c.gains
+    }
+}

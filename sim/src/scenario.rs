@@ -1,0 +1,384 @@
+//! Scenario files: one TOML file describes the world, the controller, the force
+//! profile, the operator's commands, the metric window, and the runs to compare.
+//!
+//! Every key has a default (`scenarios/default.toml` lists them all, commented), so a
+//! scenario file states only what differs. A file may hold several `[[runs]]`; each has a
+//! `label`, optional `trials` (repeat with consecutive seeds) and `seed_offset`, and any
+//! other keys override the file's own, with the same names: a run table
+//! `[runs.controller.gains] lambda3 = 0.1` changes one gain. Overrides merge table by
+//! table; a table that names a `kind` (the profile) replaces the whole table instead.
+//! Unknown keys anywhere are errors.
+
+use crate::config::WorldConfig;
+use aerotouch_onboard::ControllerConfig;
+use aerotouch_proto::{ForceProfile, ModeCommand};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The built-in scenarios, by name.
+pub const BUILTIN: &[(&str, &str)] = &[
+    (
+        "reproducibility-markers",
+        include_str!("../scenarios/reproducibility-markers.toml"),
+    ),
+    ("comparison-sine", include_str!("../scenarios/comparison-sine.toml")),
+    (
+        "comparison-trapezoid",
+        include_str!("../scenarios/comparison-trapezoid.toml"),
+    ),
+    ("lambda3-sweep", include_str!("../scenarios/lambda3-sweep.toml")),
+    ("recontact", include_str!("../scenarios/recontact.toml")),
+    ("feature-loss", include_str!("../scenarios/feature-loss.toml")),
+    ("filter-variants", include_str!("../scenarios/filter-variants.toml")),
+    (
+        "sensitivity-position",
+        include_str!("../scenarios/sensitivity-position.toml"),
+    ),
+    (
+        "sensitivity-stiffness",
+        include_str!("../scenarios/sensitivity-stiffness.toml"),
+    ),
+];
+
+/// Every key with its default value, commented: the reference for scenario authors.
+pub const DEFAULT_TOML: &str = include_str!("../scenarios/default.toml");
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimedCommand {
+    /// Time from the start of the run, s.
+    pub at_s: f64,
+    pub command: ModeCommand,
+}
+
+/// The metric window, relative to first contact t0.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Window {
+    pub start_s: f64,
+    pub end_s: f64,
+}
+
+impl Default for Window {
+    /// The paper's Table III window: t0 + 5 s to t0 + 25 s.
+    fn default() -> Self {
+        Window {
+            start_s: 5.0,
+            end_s: 25.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    pub description: String,
+    /// Base seed: run `i` of a `trials = n` entry uses seed + seed_offset + i.
+    pub seed: u64,
+    /// Longest simulated time per run, s.
+    pub duration_s: f64,
+    /// The onboard loop rate, Hz (must divide world.physics_hz).
+    pub control_hz: f64,
+    /// Keep simulating this long after the task has ended in hover, s.
+    pub settle_s: f64,
+    pub window: Window,
+    pub profile: ForceProfile,
+    /// The operator's commands (with `controller.modes.auto_advance` one `align` runs
+    /// the whole task).
+    pub commands: Vec<TimedCommand>,
+    pub world: WorldConfig,
+    pub controller: ControllerConfig,
+}
+
+impl Default for Scenario {
+    fn default() -> Self {
+        Scenario {
+            name: "default".into(),
+            description: String::new(),
+            seed: 1,
+            duration_s: 60.0,
+            control_hz: 200.0,
+            settle_s: 1.0,
+            window: Window::default(),
+            profile: ForceProfile::paper_sine(30.0),
+            commands: vec![TimedCommand {
+                at_s: 1.0,
+                command: ModeCommand::Align,
+            }],
+            world: WorldConfig::default(),
+            controller: ControllerConfig::default(),
+        }
+    }
+}
+
+/// One simulation to run: a fully resolved scenario and its seed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunSpec {
+    pub label: String,
+    pub seed: u64,
+    pub scenario: Scenario,
+}
+
+/// A scenario file, resolved into its runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScenarioSet {
+    pub name: String,
+    pub description: String,
+    pub seed: u64,
+    pub runs: Vec<RunSpec>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    #[error("unknown scenario `{0}` (built-in: {list}); or give a path to a .toml file", list = builtin_names().join(", "))]
+    Unknown(String),
+    #[error("cannot read {path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("{origin}: {message}")]
+    Parse { origin: String, message: String },
+    #[error("{origin}, run `{label}`: {message}")]
+    Invalid {
+        origin: String,
+        label: String,
+        message: String,
+    },
+}
+
+pub fn builtin_names() -> Vec<&'static str> {
+    BUILTIN.iter().map(|(n, _)| *n).collect()
+}
+
+/// Loads a built-in scenario by name, or a file by path.
+pub fn load(name_or_path: &str, seed: Option<u64>) -> Result<ScenarioSet, ScenarioError> {
+    if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
+        return parse(text, name_or_path, seed);
+    }
+    let path = Path::new(name_or_path);
+    if path.extension().is_some_and(|e| e == "toml") || path.exists() {
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            path: name_or_path.to_string(),
+            source,
+        })?;
+        return parse(&text, name_or_path, seed);
+    }
+    Err(ScenarioError::Unknown(name_or_path.to_string()))
+}
+
+/// Merges `over` into `base`: tables merge recursively, except a table with a `kind`
+/// key, which replaces; any other value replaces.
+fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) if !o.contains_key("kind") => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+/// Parses scenario text; `origin` names it in errors; `seed` overrides the file's seed.
+pub fn parse(text: &str, origin: &str, seed: Option<u64>) -> Result<ScenarioSet, ScenarioError> {
+    let parse_err = |message: String| ScenarioError::Parse {
+        origin: origin.to_string(),
+        message,
+    };
+    let mut base: toml::Table = text.parse().map_err(|e: toml::de::Error| parse_err(e.to_string()))?;
+    let runs = match base.remove("runs") {
+        None => Vec::new(),
+        Some(toml::Value::Array(a)) => a,
+        Some(_) => return Err(parse_err("`runs` must be an array of tables ([[runs]])".into())),
+    };
+    let head: Scenario = toml::Value::Table(base.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| parse_err(e.to_string()))?;
+    let seed = seed.unwrap_or(head.seed);
+    let mut specs = Vec::new();
+    let templates = if runs.is_empty() {
+        vec![toml::Value::Table(toml::Table::from_iter([(
+            "label".to_string(),
+            toml::Value::String(head.name.clone()),
+        )]))]
+    } else {
+        runs
+    };
+    for (i, run) in templates.into_iter().enumerate() {
+        let toml::Value::Table(mut over) = run else {
+            return Err(parse_err(format!("runs[{i}] must be a table")));
+        };
+        let label = match over.remove("label") {
+            Some(toml::Value::String(s)) => s,
+            None => format!("run {}", i + 1),
+            Some(_) => return Err(parse_err(format!("runs[{i}].label must be a string"))),
+        };
+        let int = |over: &mut toml::Table, key: &str| -> Result<Option<u64>, ScenarioError> {
+            match over.remove(key) {
+                None => Ok(None),
+                Some(toml::Value::Integer(n)) if n >= 0 => Ok(Some(n as u64)),
+                Some(_) => Err(parse_err(format!("runs[{i}].{key} must be a non-negative integer"))),
+            }
+        };
+        let trials = int(&mut over, "trials")?.unwrap_or(1);
+        let seed_offset = int(&mut over, "seed_offset")?.unwrap_or(0);
+        if trials == 0 {
+            return Err(parse_err(format!("runs[{i}].trials must be ≥ 1")));
+        }
+        let mut merged = base.clone();
+        merge(&mut merged, &over);
+        let scenario: Scenario =
+            toml::Value::Table(merged)
+                .try_into()
+                .map_err(|e: toml::de::Error| ScenarioError::Invalid {
+                    origin: origin.to_string(),
+                    label: label.clone(),
+                    message: e.to_string(),
+                })?;
+        validate(&scenario).map_err(|message| ScenarioError::Invalid {
+            origin: origin.to_string(),
+            label: label.clone(),
+            message,
+        })?;
+        for t in 0..trials {
+            specs.push(RunSpec {
+                label: if trials > 1 {
+                    format!("{label} #{}", t + 1)
+                } else {
+                    label.clone()
+                },
+                seed: seed + seed_offset + t,
+                scenario: scenario.clone(),
+            });
+        }
+    }
+    Ok(ScenarioSet {
+        name: head.name,
+        description: head.description,
+        seed,
+        runs: specs,
+    })
+}
+
+/// Checks what the world and the controller do not check themselves.
+fn validate(s: &Scenario) -> Result<(), String> {
+    s.world.validate().map_err(|e| e.to_string())?;
+    aerotouch_onboard::ControlLoop::new(s.controller, s.profile.clone()).map_err(|e| e.to_string())?;
+    if !(s.duration_s.is_finite() && s.duration_s > 0.0) {
+        return Err(format!("duration_s = {} must be > 0", s.duration_s));
+    }
+    if !(s.control_hz > 0.0 && s.world.divisor(s.control_hz).is_some()) {
+        return Err(format!(
+            "control_hz = {} must divide world.physics_hz = {}",
+            s.control_hz, s.world.physics_hz
+        ));
+    }
+    if !(s.window.start_s >= 0.0 && s.window.end_s > s.window.start_s) {
+        return Err(format!(
+            "window [{}, {}] s must have 0 ≤ start < end",
+            s.window.start_s, s.window.end_s
+        ));
+    }
+    if s.window.end_s > s.profile.duration_s() + 1e-9 {
+        return Err(format!(
+            "window ends at t0 + {} s, after the profile ({} s)",
+            s.window.end_s,
+            s.profile.duration_s()
+        ));
+    }
+    if s.settle_s.is_nan() || s.settle_s < 0.0 {
+        return Err(format!("settle_s = {} must be ≥ 0", s.settle_s));
+    }
+    for c in &s.commands {
+        if !(c.at_s >= 0.0 && c.at_s < s.duration_s) {
+            return Err(format!("command {:?} at {} s is outside the run", c.command, c.at_s));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The commented reference is exactly the defaults (so the docs cannot drift).
+    #[test]
+    fn default_toml_lists_the_defaults() {
+        let parsed: Scenario = toml::from_str(DEFAULT_TOML).expect("default.toml parses");
+        assert_eq!(parsed, Scenario::default());
+        // And it names every key: serializing the defaults gives no key it lacks.
+        let listed: toml::Table = DEFAULT_TOML.parse().expect("table");
+        let full: toml::Table = toml::Value::try_from(Scenario::default())
+            .expect("serialize")
+            .try_into()
+            .expect("table");
+        fn missing(prefix: &str, full: &toml::Table, listed: &toml::Table, out: &mut Vec<String>) {
+            for (k, v) in full {
+                let key = format!("{prefix}{k}");
+                match (v, listed.get(k)) {
+                    (_, None) => out.push(key),
+                    (toml::Value::Table(f), Some(toml::Value::Table(l))) => missing(&format!("{key}."), f, l, out),
+                    _ => {}
+                }
+            }
+        }
+        let mut out = Vec::new();
+        missing("", &full, &listed, &mut out);
+        assert!(out.is_empty(), "default.toml lacks {out:?}");
+    }
+
+    #[test]
+    fn builtins_parse_and_validate() {
+        for (name, _) in BUILTIN {
+            let set = load(name, None).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert!(!set.runs.is_empty());
+            assert_eq!(&set.name, name);
+        }
+    }
+
+    #[test]
+    fn runs_override_merge_and_trials_expand() {
+        let text = r#"
+            name = "t"
+            seed = 10
+            [controller.gains]
+            lambda3 = 0.5
+            [[runs]]
+            label = "a"
+            trials = 3
+            [[runs]]
+            label = "b"
+            seed_offset = 100
+            [runs.controller.gains]
+            lambda2 = 0.0
+            [runs.profile]
+            kind = "constant"
+            force_n = 2.0
+            duration_s = 30.0
+        "#;
+        let set = parse(text, "test", None).expect("valid");
+        let labels: Vec<_> = set.runs.iter().map(|r| (r.label.as_str(), r.seed)).collect();
+        assert_eq!(labels, [("a #1", 10), ("a #2", 11), ("a #3", 12), ("b", 110)]);
+        let b = &set.runs[3].scenario;
+        assert_eq!(b.controller.gains.lambda2, 0.0);
+        assert_eq!(b.controller.gains.lambda3, 0.5, "untouched keys keep the file's value");
+        assert!(matches!(b.profile, ForceProfile::Constant { .. }));
+        assert_eq!(parse(text, "test", Some(7)).expect("valid").runs[0].seed, 7);
+    }
+
+    #[test]
+    fn bad_files_say_what_is_wrong() {
+        let unknown = parse("[controller.gains]\nlambda9 = 1.0", "x.toml", None).expect_err("unknown key");
+        assert!(unknown.to_string().contains("lambda9"), "{unknown}");
+        let bad_run = parse(
+            "[[runs]]\nlabel = \"r\"\n[runs.world.camera]\nrate_hz = 33.0",
+            "x.toml",
+            None,
+        )
+        .expect_err("bad rate");
+        let msg = bad_run.to_string();
+        assert!(msg.contains("run `r`") && msg.contains("camera.rate_hz"), "{msg}");
+        let window = parse("[window]\nend_s = 100.0", "x.toml", None).expect_err("window");
+        assert!(window.to_string().contains("after the profile"));
+        assert!(matches!(load("no-such-scenario", None), Err(ScenarioError::Unknown(_))));
+    }
+}

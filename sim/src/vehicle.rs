@@ -1,0 +1,176 @@
+//! The quadrotor: a 6-DOF rigid body with four first-order rotors in X configuration.
+//!
+//! World ENU, body FLU, `world_from_body` as a unit quaternion; the body origin is the
+//! centre of mass. Rotors sit at ±45° and ±135° from the nose at `rotor_arm_m`.
+//! Integration is semi-implicit Euler at the physics rate (1 kHz by default: the
+//! fastest dynamics, the rotor lag and the rate loop, are ≥ 25× slower).
+
+use crate::config::VehicleConfig;
+use aerotouch_onboard::position::GRAVITY_MPS2;
+use nalgebra::{Matrix3, Matrix4, UnitQuaternion, Vector3, Vector4};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RigidBodyState {
+    pub position_m: Vector3<f64>,
+    pub velocity_mps: Vector3<f64>,
+    pub world_from_body: UnitQuaternion<f64>,
+    pub body_rate_radps: Vector3<f64>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Quadrotor {
+    cfg: VehicleConfig,
+    pub state: RigidBodyState,
+    /// Current rotor thrusts, N.
+    thrust_n: Vector4<f64>,
+    /// Commanded rotor thrusts, N.
+    command_n: Vector4<f64>,
+    /// [total thrust; τx; τy; τz] = allocation · rotor thrusts.
+    allocation: Matrix4<f64>,
+    mixer: Matrix4<f64>,
+    inertia: Matrix3<f64>,
+    inertia_inv: Matrix3<f64>,
+}
+
+impl Quadrotor {
+    pub fn new(cfg: VehicleConfig, state: RigidBodyState) -> Self {
+        let l = cfg.rotor_arm_m;
+        let km = cfg.yaw_moment_per_thrust_m;
+        // (angle from the nose, spin reaction sign): diagonal pairs spin alike.
+        let rotors = [(45f64, 1.0), (-45f64, -1.0), (135f64, -1.0), (-135f64, 1.0)];
+        let mut allocation = Matrix4::zeros();
+        for (i, (deg, spin)) in rotors.iter().enumerate() {
+            let (s, c) = deg.to_radians().sin_cos();
+            let (x, y) = (l * c, l * s);
+            // Torque of a thrust T along body z at (x, y, 0): (y·T, −x·T, 0).
+            allocation[(0, i)] = 1.0;
+            allocation[(1, i)] = y;
+            allocation[(2, i)] = -x;
+            allocation[(3, i)] = spin * km;
+        }
+        let mixer = allocation.try_inverse().unwrap_or_else(Matrix4::zeros);
+        let inertia = Matrix3::from_diagonal(&Vector3::from(cfg.inertia_kgm2));
+        let hover = cfg.mass_kg * GRAVITY_MPS2 / 4.0;
+        Quadrotor {
+            cfg,
+            state,
+            thrust_n: Vector4::repeat(hover),
+            command_n: Vector4::repeat(hover),
+            allocation,
+            mixer,
+            inertia,
+            inertia_inv: inertia.try_inverse().unwrap_or_else(Matrix3::zeros),
+        }
+    }
+
+    pub fn config(&self) -> &VehicleConfig {
+        &self.cfg
+    }
+
+    pub fn inertia(&self) -> &Matrix3<f64> {
+        &self.inertia
+    }
+
+    pub fn max_total_thrust_n(&self) -> f64 {
+        4.0 * self.cfg.max_thrust_per_rotor_n
+    }
+
+    /// Rotor thrusts for a collective thrust and body torque, each clipped to
+    /// [5 %, 100 %] of the rotor maximum (rotors idle but never stop in flight).
+    pub fn mix(&self, total_thrust_n: f64, torque_body: &Vector3<f64>) -> Vector4<f64> {
+        let t = self.mixer * Vector4::new(total_thrust_n, torque_body.x, torque_body.y, torque_body.z);
+        let max = self.cfg.max_thrust_per_rotor_n;
+        t.map(|x| x.clamp(0.05 * max, max))
+    }
+
+    pub fn command(&mut self, rotor_thrust_n: Vector4<f64>) {
+        self.command_n = rotor_thrust_n;
+    }
+
+    pub fn rotor_thrust_n(&self) -> Vector4<f64> {
+        self.thrust_n
+    }
+
+    /// Advances by `dt` under an external force (world, through the centre of mass) and
+    /// an external torque (body).
+    pub fn step(&mut self, dt: f64, force_world: &Vector3<f64>, torque_body: &Vector3<f64>) {
+        let alpha = 1.0 - (-dt / self.cfg.motor_time_constant_s).exp();
+        self.thrust_n += (self.command_n - self.thrust_n) * alpha;
+        let wrench = self.allocation * self.thrust_n;
+        let s = &mut self.state;
+        let thrust_world = s.world_from_body * Vector3::new(0.0, 0.0, wrench[0]);
+        let accel = (thrust_world + force_world - s.velocity_mps * self.cfg.drag_nspm) / self.cfg.mass_kg
+            - Vector3::z() * GRAVITY_MPS2;
+        s.velocity_mps += accel * dt;
+        s.position_m += s.velocity_mps * dt;
+        let w = s.body_rate_radps;
+        let torque = Vector3::new(wrench[1], wrench[2], wrench[3]) + torque_body
+            - w * self.cfg.angular_damping_nmsprad
+            - w.cross(&(self.inertia * w));
+        s.body_rate_radps += self.inertia_inv * torque * dt;
+        s.world_from_body *= UnitQuaternion::from_scaled_axis(s.body_rate_radps * dt);
+        s.world_from_body.renormalize();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at_rest() -> RigidBodyState {
+        RigidBodyState {
+            position_m: Vector3::new(0.0, 0.0, 1.0),
+            velocity_mps: Vector3::zeros(),
+            world_from_body: UnitQuaternion::identity(),
+            body_rate_radps: Vector3::zeros(),
+        }
+    }
+
+    #[test]
+    fn hover_thrust_holds_the_vehicle() {
+        let cfg = VehicleConfig::default();
+        let mut q = Quadrotor::new(cfg, at_rest());
+        let cmd = q.mix(cfg.mass_kg * GRAVITY_MPS2, &Vector3::zeros());
+        q.command(cmd);
+        for _ in 0..5000 {
+            q.step(1e-3, &Vector3::zeros(), &Vector3::zeros());
+        }
+        assert!((q.state.position_m - Vector3::new(0.0, 0.0, 1.0)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn mixer_inverts_the_allocation_and_torques_turn_the_right_way() {
+        let cfg = VehicleConfig::default();
+        let q = Quadrotor::new(cfg, at_rest());
+        let torque = Vector3::new(0.3, -0.2, 0.05);
+        let t = q.mix(27.0, &torque);
+        let w = q.allocation * t;
+        assert!((w - Vector4::new(27.0, 0.3, -0.2, 0.05)).norm() < 1e-9);
+        // Positive roll torque spins the vehicle about +x.
+        let mut q = Quadrotor::new(cfg, at_rest());
+        q.command(q.mix(27.0, &Vector3::new(0.2, 0.0, 0.0)));
+        for _ in 0..100 {
+            q.step(1e-3, &Vector3::zeros(), &Vector3::zeros());
+        }
+        assert!(q.state.body_rate_radps.x > 0.0);
+        assert!(q.state.body_rate_radps.y.abs() < 1e-9);
+    }
+
+    #[test]
+    fn free_fall_without_thrust() {
+        let cfg = VehicleConfig {
+            drag_nspm: 0.0,
+            ..VehicleConfig::default()
+        };
+        let mut q = Quadrotor::new(cfg, at_rest());
+        // Rotors stopped (command() does not clip; the mixer would).
+        q.command(Vector4::zeros());
+        q.thrust_n = Vector4::zeros();
+        for _ in 0..1000 {
+            q.step(1e-3, &Vector3::zeros(), &Vector3::zeros());
+        }
+        // z(1 s) = 1 − g/2 (semi-implicit Euler adds g·dt/2).
+        let z = q.state.position_m.z;
+        assert!((z - (1.0 - 0.5 * GRAVITY_MPS2)).abs() < 0.01, "{z}");
+    }
+}

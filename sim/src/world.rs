@@ -1,0 +1,332 @@
+//! The simulated world: vehicle, flight controller, arm, surface, sensors, camera.
+//!
+//! One physics step of `1/physics_hz`: [`World::sense`] samples every sensor due at the
+//! current time (from the state at that time), the caller may then run its controller
+//! and [`World::command`] it, and [`World::step`] runs the flight controller when due and
+//! integrates the dynamics. Everything is seeded: one seed, one trajectory.
+
+use crate::arm::Arm;
+use crate::config::{WorldConfig, WorldConfigError};
+use crate::contact::{contact, ContactState, Plane};
+use crate::flight_controller::FlightController;
+use crate::rng::Rng;
+use crate::sensors::{Camera, Estimator, ForceSensor};
+use crate::vehicle::{Quadrotor, RigidBodyState};
+use aerotouch_onboard::position::{AttitudeSetpoint, GRAVITY_MPS2};
+use aerotouch_onboard::{PointObservation, VehicleState};
+use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
+
+/// Ground truth at one instant, for traces and metrics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Truth {
+    pub time_s: f64,
+    pub body: RigidBodyState,
+    pub joint_angles_rad: Vector2<f64>,
+    pub contact: ContactState,
+    /// The compression along the tool axis the force sensor would read without noise.
+    pub axial_force_n: f64,
+    /// The camera's depth to the surface along its optical axis, m.
+    pub camera_depth_m: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct World {
+    cfg: WorldConfig,
+    dt: f64,
+    step_index: u64,
+    fc_every: u64,
+    camera_every: u64,
+    force_every: u64,
+    estimator_every: u64,
+    vehicle: Quadrotor,
+    fc: FlightController,
+    arm: Arm,
+    plane: Plane,
+    markers: [Vector3<f64>; 4],
+    force_sensor: ForceSensor,
+    estimator: Estimator,
+    camera: Camera,
+    contact: ContactState,
+    axial_force_n: f64,
+}
+
+impl World {
+    pub fn new(cfg: WorldConfig, seed: u64) -> Result<Self, WorldConfigError> {
+        cfg.validate()?;
+        let every = |rate: f64| cfg.divisor(rate).unwrap_or(1);
+        let mut jitter = Rng::stream(seed, "initial");
+        let init = &cfg.initial;
+        let position =
+            Vector3::from(init.position_m) + Vector3::from(init.position_jitter_m).map(|j| jitter.range(-j, j));
+        let yaw = (init.yaw_deg + jitter.range(-init.yaw_jitter_deg, init.yaw_jitter_deg)).to_radians();
+        let body = RigidBodyState {
+            position_m: position,
+            velocity_mps: Vector3::zeros(),
+            world_from_body: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+            body_rate_radps: Vector3::zeros(),
+        };
+        let plane = Plane::new(&cfg.surface);
+        let [w, h] = cfg.board.marker_spacing_m;
+        // Bottom-left, top-left, top-right, bottom-right as the camera sees them (the
+        // camera's right is the board's −left).
+        let markers = [(1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0)]
+            .map(|(l, u)| plane.point + plane.left() * (0.5 * w * l) + plane.up() * (0.5 * h * u));
+        let mut world = World {
+            dt: 1.0 / cfg.physics_hz,
+            step_index: 0,
+            fc_every: every(cfg.flight_controller.rate_hz),
+            camera_every: every(cfg.camera.rate_hz),
+            force_every: every(cfg.force_sensor.rate_hz),
+            estimator_every: every(cfg.estimator.rate_hz),
+            vehicle: Quadrotor::new(cfg.vehicle, body),
+            fc: FlightController::new(cfg.flight_controller, seed),
+            arm: Arm::new(cfg.arm),
+            plane,
+            markers,
+            force_sensor: ForceSensor::new(cfg.force_sensor, seed),
+            estimator: Estimator::new(cfg.estimator, seed),
+            camera: Camera::new(cfg.camera, seed),
+            contact: ContactState::default(),
+            axial_force_n: 0.0,
+            cfg,
+        };
+        world.update_contact();
+        Ok(world)
+    }
+
+    pub fn config(&self) -> &WorldConfig {
+        &self.cfg
+    }
+
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    pub fn time_s(&self) -> f64 {
+        self.step_index as f64 * self.dt
+    }
+
+    pub fn step_index(&self) -> u64 {
+        self.step_index
+    }
+
+    pub fn plane(&self) -> &Plane {
+        &self.plane
+    }
+
+    pub fn markers(&self) -> &[Vector3<f64>; 4] {
+        &self.markers
+    }
+
+    /// World pose of the tool frame and the camera.
+    fn tool_rotation_world(&self) -> Matrix3<f64> {
+        self.vehicle.state.world_from_body.to_rotation_matrix().into_inner()
+            * self.cfg.arm.geometry.tool_rotation(&self.arm.angle_rad())
+    }
+
+    pub fn camera_pose(&self) -> (Matrix3<f64>, Vector3<f64>) {
+        let r_ib = self.vehicle.state.world_from_body.to_rotation_matrix().into_inner();
+        let (r_bc, p_bc) = self.cfg.arm.geometry.camera_in_body(&self.arm.angle_rad());
+        (r_ib * r_bc, self.vehicle.state.position_m + r_ib * p_bc)
+    }
+
+    fn update_contact(&mut self) {
+        let s = &self.vehicle.state;
+        let r_ib = s.world_from_body.to_rotation_matrix().into_inner();
+        let geometry = &self.cfg.arm.geometry;
+        let theta = self.arm.angle_rad();
+        let tip_b = geometry.tip_in_body(&theta);
+        let tip = s.position_m + r_ib * tip_b;
+        let tip_rate_b =
+            s.body_rate_radps.cross(&tip_b) + geometry.point_jacobian(&theta, &geometry.p_at()) * self.arm.rate_radps();
+        let tip_velocity = s.velocity_mps + r_ib * tip_rate_b;
+        self.contact = contact(&self.plane, &self.cfg.surface, &tip, &tip_velocity);
+        let tool_axis = self.tool_rotation_world() * Vector3::x();
+        self.axial_force_n = -self.contact.force_world_n.dot(&tool_axis);
+    }
+
+    fn occluded(&self, t: f64) -> bool {
+        self.cfg
+            .occlusions
+            .iter()
+            .any(|o| t >= o.start_s && t < o.start_s + o.duration_s)
+    }
+
+    /// Samples every sensor due at the current time.
+    pub fn sense(&mut self) {
+        let k = self.step_index;
+        let t = self.time_s();
+        if k % self.force_every == 0 {
+            self.force_sensor.sample(self.axial_force_n);
+        }
+        if k % self.estimator_every == 0 {
+            self.estimator.sample(&self.vehicle.state);
+        }
+        if k % self.camera_every == 0 {
+            let (r, p) = self.camera_pose();
+            let occluded = self.occluded(t);
+            self.camera.capture(
+                t,
+                &r,
+                &p,
+                &self.markers,
+                &self.plane.normal(),
+                self.cfg.board.marker_radius_m,
+                occluded,
+            );
+        }
+    }
+
+    /// The latest state estimate (sensed at least once by [`Self::sense`] at t = 0).
+    pub fn estimate(&self) -> VehicleState {
+        self.estimator.estimate().unwrap_or(VehicleState {
+            position_m: self.vehicle.state.position_m,
+            velocity_mps: self.vehicle.state.velocity_mps,
+            world_from_body: self.vehicle.state.world_from_body,
+            body_rate_radps: self.vehicle.state.body_rate_radps,
+        })
+    }
+
+    pub fn force_reading_n(&self) -> f64 {
+        self.force_sensor.reading_n()
+    }
+
+    pub fn joint_encoders_rad(&self) -> Vector2<f64> {
+        self.arm.encoder_rad()
+    }
+
+    /// The newest camera frame available now (after its latency), if a new one is.
+    pub fn take_frame(&mut self) -> Option<PointObservation> {
+        let t = self.time_s();
+        self.camera.take_ready(t)
+    }
+
+    pub fn camera_counters(&self) -> (u64, u64) {
+        (self.camera.frames_captured, self.camera.frames_without_points)
+    }
+
+    /// The agent's outputs: an attitude setpoint to the flight controller, joint targets
+    /// to the servos.
+    pub fn command(&mut self, setpoint: AttitudeSetpoint, joint_target_rad: Vector2<f64>) {
+        let t = self.time_s();
+        self.fc.set_setpoint(setpoint, t);
+        self.arm.set_target(joint_target_rad);
+    }
+
+    pub fn truth(&self) -> Truth {
+        let (r, p) = self.camera_pose();
+        let axis = r * Vector3::z();
+        let along = axis.dot(&self.plane.normal());
+        let depth = if along > 1e-6 {
+            -(p - self.plane.point).dot(&self.plane.normal()) / along
+        } else {
+            f64::INFINITY
+        };
+        Truth {
+            time_s: self.time_s(),
+            body: self.vehicle.state,
+            joint_angles_rad: self.arm.angle_rad(),
+            contact: self.contact,
+            axial_force_n: self.axial_force_n,
+            camera_depth_m: depth,
+        }
+    }
+
+    /// One physics step.
+    pub fn step(&mut self) {
+        let t = self.time_s();
+        if self.step_index % self.fc_every == 0 {
+            let fc_dt = self.dt * self.fc_every as f64;
+            self.fc.update(&mut self.vehicle, t, fc_dt);
+        }
+        let s = self.vehicle.state;
+        let r_ib = s.world_from_body.to_rotation_matrix().into_inner();
+        let geometry = self.cfg.arm.geometry;
+        let theta = self.arm.angle_rad();
+        // Contact wrench at the tool tip.
+        let tip_b = geometry.tip_in_body(&theta);
+        let contact_b = r_ib.transpose() * self.contact.force_world_n;
+        let mut torque_b = tip_b.cross(&contact_b);
+        // Gravity of the arm's centre of mass (halfway along the tool), relative to the
+        // balanced pose θ = 0.
+        let com = |th: &Vector2<f64>| geometry.p_ba() + geometry.tool_rotation(th) * (geometry.p_at() * 0.5);
+        let arm_weight_b = r_ib.transpose() * Vector3::new(0.0, 0.0, -self.cfg.arm.mass_kg * GRAVITY_MPS2);
+        torque_b += (com(&theta) - com(&Vector2::zeros())).cross(&arm_weight_b);
+        let mut force = self.contact.force_world_n;
+        for d in &self.cfg.disturbances {
+            if t >= d.start_s && t < d.start_s + d.duration_s {
+                force += Vector3::from(d.force_n);
+            }
+        }
+        self.vehicle.step(self.dt, &force, &torque_b);
+        self.arm.step(self.dt);
+        self.step_index += 1;
+        self.update_contact();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Under its own flight controller with a level hover setpoint the vehicle stays put.
+    #[test]
+    fn level_hover_holds_station() {
+        let mut cfg = WorldConfig::default();
+        cfg.initial.position_jitter_m = [0.0; 3];
+        cfg.initial.yaw_jitter_deg = 0.0;
+        let mut w = World::new(cfg, 1).expect("valid");
+        let hover = w.config().vehicle.mass_kg * GRAVITY_MPS2 / 60.0;
+        for _ in 0..2000 {
+            w.sense();
+            w.command(
+                AttitudeSetpoint {
+                    world_from_body: UnitQuaternion::identity(),
+                    thrust: hover,
+                },
+                Vector2::zeros(),
+            );
+            w.step();
+        }
+        let t = w.truth();
+        // Open-loop in position: only noise-driven drift is allowed.
+        assert!((t.body.position_m - Vector3::new(0.0, 0.0, 1.5)).norm() < 0.05);
+        assert_eq!(t.contact.normal_force_n, 0.0);
+        // The markers are in view, 0.6 m ahead.
+        assert!((t.camera_depth_m - 0.6).abs() < 1e-3, "{}", t.camera_depth_m);
+        let frame = {
+            let mut last = None;
+            for _ in 0..100 {
+                w.sense();
+                w.step();
+                last = w.take_frame().or(last);
+            }
+            last.expect("frames arrive")
+        };
+        assert!(frame.points_px.is_some());
+    }
+
+    #[test]
+    fn same_seed_same_world() {
+        let run = |seed| {
+            let mut w = World::new(WorldConfig::default(), seed).expect("valid");
+            let mut readings = Vec::new();
+            for _ in 0..500 {
+                w.sense();
+                readings.push(w.estimate().position_m.x);
+                w.step();
+            }
+            (readings, w.truth().body.position_m)
+        };
+        assert_eq!(run(5), run(5));
+        assert_ne!(run(5).0, run(6).0);
+    }
+
+    #[test]
+    fn rates_must_divide_the_physics_rate() {
+        let mut cfg = WorldConfig::default();
+        cfg.camera.rate_hz = 30.0;
+        let err = World::new(cfg, 1).expect_err("1000/30 is not an integer");
+        assert_eq!(err.key, "camera.rate_hz");
+    }
+}

@@ -1,0 +1,234 @@
+//! The whole loop in lockstep: the agent's laws against the simulated world.
+
+use aerotouch_proto::{Mode, TransitionReason};
+use aerotouch_sim::report::write_trace_csv;
+use aerotouch_sim::runner::{run, Outcome, RunOptions, RunResult};
+use aerotouch_sim::scenario::{self, RunSpec};
+
+fn spec(name: &str) -> RunSpec {
+    scenario::load(name, None)
+        .unwrap_or_else(|e| panic!("{name}: {e}"))
+        .runs
+        .remove(0)
+}
+
+fn simulate(spec: &RunSpec) -> RunResult {
+    run(spec, RunOptions::default(), &mut |_| {}).expect("run")
+}
+
+fn csv(r: &RunResult) -> Vec<u8> {
+    let mut out = Vec::new();
+    write_trace_csv(r, &mut out).expect("csv");
+    out
+}
+
+fn reasons(r: &RunResult) -> Vec<(Mode, Mode, TransitionReason)> {
+    r.events.iter().map(|e| (e.from, e.to, e.reason)).collect()
+}
+
+/// Determinism is a contract: same seed, same trace, bit for bit; another seed differs.
+#[test]
+fn same_seed_same_trace() {
+    let a = spec("reproducibility-markers");
+    let first = simulate(&a);
+    let second = simulate(&a);
+    assert!(!first.trace.is_empty());
+    assert_eq!(csv(&first), csv(&second));
+    assert_eq!(first.metrics, second.metrics);
+    let mut b = a.clone();
+    b.seed += 1;
+    assert_ne!(csv(&first), csv(&simulate(&b)));
+}
+
+/// The paper's reproducibility run: the task runs end to end, the tool stays on the
+/// surface through the whole metric window, and the tracking error is within a bound.
+///
+/// The bound is the paper's own worst reported flight (Table III, grid trial 1:
+/// M = 1.44 N, μ = 0.358 N), applied to the simulator's *true* force: the simulated
+/// vehicle must do at least as well as the real one did, before sensor noise.
+#[test]
+fn reproducibility_run_keeps_contact_and_tracks() {
+    let r = simulate(&spec("reproducibility-markers"));
+    assert_eq!(r.outcome, Outcome::Ok, "{:?}", reasons(&r));
+    assert_eq!(
+        reasons(&r),
+        vec![
+            (Mode::Hover, Mode::Align, TransitionReason::Commanded),
+            (Mode::Align, Mode::Approach, TransitionReason::Aligned),
+            (Mode::Approach, Mode::Track, TransitionReason::Contact),
+            (Mode::Track, Mode::Retreat, TransitionReason::ProfileDone),
+            (Mode::Retreat, Mode::Hover, TransitionReason::RetreatDone),
+        ]
+    );
+    let truth = r.metrics_true.expect("metrics");
+    assert_eq!(truth.contact_lost_s, 0.0);
+    assert!(truth.max_abs_error_n < 1.44, "M_true = {}", truth.max_abs_error_n);
+    assert!(truth.mean_abs_error_n < 0.358, "mu_true = {}", truth.mean_abs_error_n);
+    // The measured metrics include the sensor's 0.1 N noise: never better than the truth.
+    let measured = r.metrics.expect("metrics");
+    assert!(measured.mean_abs_error_n >= truth.mean_abs_error_n - 0.02);
+    // φ2 + θ2 settles at the board's tilt while tracking (paper Fig. 8a).
+    let t0 = r.t0_s.expect("contact");
+    let pitches: Vec<f64> = r
+        .trace
+        .iter()
+        .filter(|row| row.t_s > t0 + 5.0 && row.t_s < t0 + 25.0)
+        .map(|row| row.tool_pitch_deg)
+        .collect();
+    let mean = pitches.iter().sum::<f64>() / pitches.len() as f64;
+    assert!((mean + 6.0).abs() < 0.3, "mean φ2+θ2 = {mean}°");
+}
+
+/// Theorem 1: after a gust pulls the tool off the surface the loop re-contacts by itself
+/// and the task continues in track.
+#[test]
+fn gust_detaches_and_the_filter_recontacts() {
+    let s = spec("recontact");
+    let gust = s.scenario.world.disturbances[0];
+    let r = simulate(&s);
+    assert_eq!(r.outcome, Outcome::Ok, "{:?}", reasons(&r));
+    let after: Vec<_> = r.trace.iter().filter(|row| row.t_s >= gust.start_s).collect();
+    let off = after
+        .iter()
+        .position(|row| row.f_true_n == 0.0)
+        .expect("the gust detaches the tool");
+    let back = after[off..]
+        .iter()
+        .position(|row| row.f_true_n > 0.5)
+        .expect("the tool comes back");
+    let off_s = (back as f64) / s.scenario.control_hz;
+    assert!(
+        off_s > 0.2 && off_s < s.scenario.controller.modes.max_detach_s,
+        "off the surface for {off_s} s"
+    );
+    assert!(after
+        .iter()
+        .all(|row| row.f_true_n < s.scenario.controller.modes.force_limit_n));
+}
+
+/// Losing the features in contact: retreat at once (blind, along the optical axis), the
+/// force goes to zero and stays there, the task ends in hover.
+#[test]
+fn feature_loss_in_contact_retreats_blind() {
+    let s = spec("feature-loss");
+    let occ = s.scenario.world.occlusions[0];
+    let r = simulate(&s);
+    let loss = r
+        .events
+        .iter()
+        .find(|e| e.reason == TransitionReason::FeatureLoss)
+        .expect("feature loss detected");
+    assert_eq!((loss.from, loss.to), (Mode::Track, Mode::Retreat));
+    // The last frame before the occlusion was captured ≤ 50 ms before it; the timeout is
+    // 0.25 s: detection within 0.3 s of the occlusion.
+    assert!(
+        loss.t_s - occ.start_s < 0.3,
+        "detected after {} s",
+        loss.t_s - occ.start_s
+    );
+    // The force ramps down as the vehicle backs off: off the surface within 2 s and for good.
+    let contact_after = r
+        .trace
+        .iter()
+        .filter(|row| row.t_s > loss.t_s + 2.0 && row.f_true_n > 0.0)
+        .count();
+    assert_eq!(contact_after, 0, "the tool must leave the surface and stay off");
+    let peak_after = r
+        .trace
+        .iter()
+        .filter(|row| row.t_s > loss.t_s)
+        .map(|row| row.f_true_n)
+        .fold(0.0, f64::max);
+    let at_loss = r
+        .trace
+        .iter()
+        .find(|row| row.t_s >= loss.t_s)
+        .map_or(0.0, |row| row.f_true_n);
+    assert!(
+        peak_after < at_loss + 0.5,
+        "retreating must not push harder: {peak_after} N after {at_loss} N"
+    );
+    assert_eq!(r.events.last().map(|e| e.to), Some(Mode::Hover));
+    assert!(matches!(
+        r.outcome,
+        Outcome::Aborted {
+            reason: TransitionReason::FeatureLoss,
+            ..
+        }
+    ));
+}
+
+/// A gust pushes the tool into the surface beyond the force limit: the agent retreats
+/// on the first sample over the limit, the tool is off the surface soon after the gust,
+/// and the agent does not resume by itself.
+#[test]
+fn over_force_retreats() {
+    let mut s = spec("reproducibility-markers");
+    let gust = aerotouch_sim::config::Disturbance {
+        start_s: 20.0,
+        duration_s: 0.5,
+        force_n: [10.0, 0.0, 0.0],
+    };
+    s.scenario.world.disturbances.push(gust);
+    let limit = s.scenario.controller.modes.force_limit_n;
+    let r = simulate(&s);
+    let over = r
+        .events
+        .iter()
+        .find(|e| e.reason == TransitionReason::OverForce)
+        .expect("over-force detected");
+    assert_eq!((over.from, over.to), (Mode::Track, Mode::Retreat));
+    let first_over = r
+        .trace
+        .iter()
+        .find(|row| row.f_meas_n > limit)
+        .expect("a sample over the limit");
+    assert!(
+        over.t_s - first_over.t_s < 1e-9,
+        "reacted {} s late",
+        over.t_s - first_over.t_s
+    );
+    assert!(
+        r.events.iter().all(|e| !(e.to == Mode::Track && e.t_s > over.t_s)),
+        "never resumes by itself"
+    );
+    let end = gust.start_s + gust.duration_s + 2.0;
+    assert!(r
+        .trace
+        .iter()
+        .filter(|row| row.t_s > end)
+        .all(|row| row.f_true_n == 0.0));
+}
+
+/// No surface where the agent expects one: the approach gives up and retreats.
+#[test]
+fn approach_without_contact_gives_up() {
+    let mut s = spec("reproducibility-markers");
+    // The board is visible but 0.25 m further than the tool can reach at the approach's end.
+    s.scenario.world.surface.point_m[0] += 0.25;
+    s.scenario.world.board.marker_spacing_m = [0.2, 0.2];
+    s.scenario.controller.target.marker_diagonal_m = 0.2 * std::f64::consts::SQRT_2 * 0.7;
+    let r = simulate(&s);
+    assert!(
+        r.events.iter().any(|e| e.reason == TransitionReason::NoContact),
+        "{:?}",
+        reasons(&r)
+    );
+    assert_eq!(r.outcome, Outcome::NoContact);
+    assert!(r.metrics.is_none());
+}
+
+/// RISATE against the baseline on the paper's comparison profiles: every run keeps the
+/// tool on the surface for most of the window and the report carries the gains in effect.
+#[test]
+fn comparison_runs_complete() {
+    let set = scenario::load("comparison-sine", None).expect("scenario");
+    for s in &set.runs {
+        let r = simulate(s);
+        let m = r.metrics_true.expect("contact");
+        assert!(m.contact_lost_s < 2.0, "{}: lost {} s", s.label, m.contact_lost_s);
+        if s.scenario.controller.filter.variant == aerotouch_onboard::filter::FilterVariant::Baseline {
+            assert_eq!((r.gains.lambda2, r.gains.lambda3), (0.0, 0.0));
+        }
+    }
+}
