@@ -36,27 +36,30 @@ struct ProfileArgs {
     rate: f64,
 }
 
+/// The raised cosine both paper profiles are made of.
+#[derive(Debug, clap::Args)]
+struct Wave {
+    #[arg(long, default_value_t = 2.0)]
+    mean: f64,
+    #[arg(long, default_value_t = 1.0)]
+    amplitude: f64,
+    #[arg(long, default_value_t = 10.0)]
+    period: f64,
+}
+
 #[derive(Debug, Subcommand)]
 enum Kind {
     /// The paper's f_sine: mean − amplitude·cos(2π t / period).
     Sine {
-        #[arg(long, default_value_t = 2.0)]
-        mean: f64,
-        #[arg(long, default_value_t = 1.0)]
-        amplitude: f64,
-        #[arg(long, default_value_t = 10.0)]
-        period: f64,
+        #[command(flatten)]
+        wave: Wave,
         #[arg(long, default_value_t = 30.0)]
         duration: f64,
     },
     /// The paper's smoothed trapezoid, made C⁴ by degree-9 blends of `blend` seconds.
     Trapezoid {
-        #[arg(long, default_value_t = 2.0)]
-        mean: f64,
-        #[arg(long, default_value_t = 1.0)]
-        amplitude: f64,
-        #[arg(long, default_value_t = 10.0)]
-        period: f64,
+        #[command(flatten)]
+        wave: Wave,
         #[arg(long, default_value_t = 10.0)]
         hold: f64,
         #[arg(long, default_value_t = 1.0)]
@@ -84,27 +87,16 @@ enum Kind {
 
 fn profile_of(kind: &Kind) -> ForceProfile {
     match *kind {
-        Kind::Sine {
-            mean,
-            amplitude,
-            period,
-            duration,
-        } => ForceProfile::Sine {
-            mean_n: mean,
-            amplitude_n: amplitude,
-            period_s: period,
+        Kind::Sine { ref wave, duration } => ForceProfile::Sine {
+            mean_n: wave.mean,
+            amplitude_n: wave.amplitude,
+            period_s: wave.period,
             duration_s: duration,
         },
-        Kind::Trapezoid {
-            mean,
-            amplitude,
-            period,
-            hold,
-            blend,
-        } => ForceProfile::Trapezoid {
-            mean_n: mean,
-            amplitude_n: amplitude,
-            period_s: period,
+        Kind::Trapezoid { ref wave, hold, blend } => ForceProfile::Trapezoid {
+            mean_n: wave.mean,
+            amplitude_n: wave.amplitude,
+            period_s: wave.period,
             hold_s: hold,
             blend_s: blend,
         },

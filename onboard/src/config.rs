@@ -8,7 +8,7 @@ use crate::camera::CameraIntrinsics;
 use crate::filter::{FilterParams, FilterVariant, OffsetTerm, StiffnessSign};
 use crate::ibvs::IbvsGains;
 use crate::kinematics::ArmGeometry;
-use crate::modes::ModeParams;
+use crate::modes::ModesConfig;
 use crate::position::PositionGains;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -142,100 +142,6 @@ impl Default for TargetConfig {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PositionConfig {
-    pub kp: [f64; 3],
-    pub kv: [f64; 3],
-    /// Share of ṗ_Ib,d fed forward (0: track the integrated p_Ib,d only, as the paper).
-    pub velocity_feedforward: f64,
-    pub dob_tau_s: f64,
-    pub dob_a1: f64,
-    pub dob_a0: f64,
-    /// The attitude loop's lag in the observer's nominal model, s.
-    pub attitude_lag_s: f64,
-    pub max_disturbance_mps2: f64,
-    pub nominal_mass_kg: f64,
-    pub max_thrust_n: f64,
-    pub max_tilt_deg: f64,
-    pub max_accel_mps2: f64,
-    /// Bound on the integrated velocity setpoint ṗ_Ib,d, m/s.
-    pub max_speed_mps: f64,
-    /// The position setpoint is kept within this distance of the vehicle, m (no wind-up
-    /// when the vehicle cannot follow).
-    pub max_position_error_m: f64,
-}
-
-impl Default for PositionConfig {
-    fn default() -> Self {
-        PositionConfig {
-            kp: [1.2, 1.2, 6.0],
-            kv: [2.2, 2.2, 5.0],
-            velocity_feedforward: 0.0,
-            dob_tau_s: 0.7,
-            dob_a1: 2.0,
-            dob_a0: 1.0,
-            attitude_lag_s: 0.15,
-            max_disturbance_mps2: 4.0,
-            nominal_mass_kg: 2.8,
-            max_thrust_n: 60.0,
-            max_tilt_deg: 25.0,
-            max_accel_mps2: 4.0,
-            max_speed_mps: 0.5,
-            max_position_error_m: 0.3,
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ModesConfig {
-    /// Camera depth s_z,d to align at and retreat to, m.
-    pub standoff_m: f64,
-    /// ṡ_z,d during approach (REFERENCE: ≤ 5 cm/s), m/s.
-    pub approach_speed_mps: f64,
-    /// Give up the approach this far past the expected contact depth l_cee, m.
-    pub approach_overtravel_m: f64,
-    pub retreat_speed_mps: f64,
-    /// Blind retreat (features lost in contact): back off this far along the optical axis.
-    pub blind_retreat_m: f64,
-    pub contact_threshold_n: f64,
-    pub contact_debounce_s: f64,
-    pub release_threshold_n: f64,
-    pub max_detach_s: f64,
-    pub force_limit_n: f64,
-    /// Aligned: |e_s,r|∞ below this (rad) and |e_s,t|∞ below `aligned_trans_tol_m`.
-    pub aligned_rot_tol_rad: f64,
-    pub aligned_trans_tol_m: f64,
-    pub aligned_dwell_s: f64,
-    /// Features older than this are stale (feature loss), s.
-    pub feature_timeout_s: f64,
-    /// Advance align → approach and track → retreat by themselves.
-    pub auto_advance: bool,
-}
-
-impl Default for ModesConfig {
-    fn default() -> Self {
-        ModesConfig {
-            standoff_m: 0.5,
-            approach_speed_mps: 0.05,
-            approach_overtravel_m: 0.1,
-            retreat_speed_mps: 0.05,
-            blind_retreat_m: 0.2,
-            contact_threshold_n: 0.3,
-            contact_debounce_s: 0.015,
-            release_threshold_n: 0.1,
-            max_detach_s: 2.0,
-            force_limit_n: 8.0,
-            aligned_rot_tol_rad: 0.03,
-            aligned_trans_tol_m: 0.02,
-            aligned_dwell_s: 1.0,
-            feature_timeout_s: 0.25,
-            auto_advance: true,
-        }
-    }
-}
-
 /// Where the yaw rate comes from (paper Sec. VI-B: the operator).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -275,19 +181,13 @@ pub struct ControllerConfig {
     /// The arm geometry the agent believes.
     pub arm: ArmGeometry,
     pub joints: JointLimits,
-    pub position: PositionConfig,
+    pub position: PositionGains,
     pub modes: ModesConfig,
     pub yaw: YawSource,
 }
 
-/// A configuration value that cannot work.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("controller.{key} = {value}: {expected}")]
-pub struct ConfigError {
-    pub key: &'static str,
-    pub value: String,
-    pub expected: &'static str,
-}
+/// A configuration value that cannot work (keys are full: `controller.gains.m_d`).
+pub type ConfigError = aerotouch_proto::validate::Invalid;
 
 impl ControllerConfig {
     pub fn filter_params(&self) -> FilterParams {
@@ -328,164 +228,110 @@ impl ControllerConfig {
         }
     }
 
-    pub fn position_gains(&self) -> PositionGains {
-        let p = &self.position;
-        PositionGains {
-            kp: Vector3::from(p.kp),
-            kv: Vector3::from(p.kv),
-            velocity_feedforward: p.velocity_feedforward,
-            dob_tau_s: p.dob_tau_s,
-            dob_a1: p.dob_a1,
-            dob_a0: p.dob_a0,
-            attitude_lag_s: p.attitude_lag_s,
-            max_disturbance_mps2: p.max_disturbance_mps2,
-            nominal_mass_kg: p.nominal_mass_kg,
-            max_thrust_n: p.max_thrust_n,
-            max_tilt_rad: p.max_tilt_deg.to_radians(),
-            max_accel_mps2: p.max_accel_mps2,
-        }
-    }
-
-    pub fn mode_params(&self) -> ModeParams {
-        let m = &self.modes;
-        ModeParams {
-            aligned_dwell_s: m.aligned_dwell_s,
-            contact_threshold_n: m.contact_threshold_n,
-            contact_debounce_s: m.contact_debounce_s,
-            release_threshold_n: m.release_threshold_n,
-            max_detach_s: m.max_detach_s,
-            force_limit_n: m.force_limit_n,
-            auto_advance: m.auto_advance,
-        }
-    }
-
     /// Checks every value the loop divides by, integrates with, or relies on.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        fn positive(key: &'static str, v: f64) -> Result<(), ConfigError> {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(ConfigError {
-                    key,
-                    value: v.to_string(),
-                    expected: "must be finite and > 0",
-                })
-            }
-        }
-        fn non_negative(key: &'static str, v: f64) -> Result<(), ConfigError> {
-            if v.is_finite() && v >= 0.0 {
-                Ok(())
-            } else {
-                Err(ConfigError {
-                    key,
-                    value: v.to_string(),
-                    expected: "must be finite and ≥ 0",
-                })
-            }
-        }
+        use aerotouch_proto::validate::{ensure, non_negative, positive, symmetric_range};
         let g = &self.gains;
-        positive("gains.m_d", g.m_d)?;
-        positive("gains.b_d", g.b_d)?;
-        positive("gains.k", g.k)?;
-        positive("gains.k1", g.k1)?;
-        positive("gains.k_t1", g.k_t1)?;
-        positive("gains.k_t2", g.k_t2)?;
-        positive("gains.k_r1", g.k_r1)?;
-        positive("gains.k_r2", g.k_r2)?;
-        positive("gains.k_r3", g.k_r3)?;
-        positive("gains.lambda1", g.lambda1)?;
-        non_negative("gains.lambda2", g.lambda2)?;
-        non_negative("gains.lambda3", g.lambda3)?;
-        positive("gains.epsilon", g.epsilon)?;
-        positive("filter.max_step_s", self.filter.max_step_s)?;
-        positive("filter.force_rate_tau_s", self.filter.force_rate_tau_s)?;
-        positive("filter.max_lead_m", self.filter.max_lead_m)?;
-        positive("ibvs.min_det_l_rr", self.ibvs.min_det_l_rr)?;
-        positive("ibvs.max_linear_mps", self.ibvs.max_linear_mps)?;
-        positive("ibvs.max_angular_radps", self.ibvs.max_angular_radps)?;
-        for x in self.ibvs.free_flight_k_t.iter().chain(&self.ibvs.free_flight_k_r) {
-            positive("ibvs.free_flight_k_t/k_r", *x)?;
-        }
-        positive("target.marker_diagonal_m", self.target.marker_diagonal_m)?;
-        self.camera.validate().map_err(|e| ConfigError {
-            key: "camera",
-            value: e,
-            expected: "positive focal lengths, finite centre, |distortion| < 1",
-        })?;
-        positive("arm (l_cee)", self.arm.l_cee())?;
-        let p = &self.position;
-        for (key, v) in [("position.kp", p.kp), ("position.kv", p.kv)] {
-            for x in v {
-                positive(key, x)?;
-            }
-        }
-        if !(0.0..=1.0).contains(&p.velocity_feedforward) {
-            return Err(ConfigError {
-                key: "position.velocity_feedforward",
-                value: p.velocity_feedforward.to_string(),
-                expected: "must be in [0, 1]",
-            });
-        }
-        positive("position.dob_tau_s", p.dob_tau_s)?;
-        positive("position.dob_a1", p.dob_a1)?;
-        positive("position.dob_a0", p.dob_a0)?;
-        non_negative("position.attitude_lag_s", p.attitude_lag_s)?;
-        non_negative("position.max_disturbance_mps2", p.max_disturbance_mps2)?;
-        positive("position.nominal_mass_kg", p.nominal_mass_kg)?;
-        positive("position.max_thrust_n", p.max_thrust_n)?;
-        positive("position.max_tilt_deg", p.max_tilt_deg)?;
-        if p.max_tilt_deg >= 60.0 {
-            return Err(ConfigError {
-                key: "position.max_tilt_deg",
-                value: p.max_tilt_deg.to_string(),
-                expected: "must be < 60",
-            });
-        }
-        positive("position.max_accel_mps2", p.max_accel_mps2)?;
-        positive("position.max_speed_mps", p.max_speed_mps)?;
-        positive("position.max_position_error_m", p.max_position_error_m)?;
-        let m = &self.modes;
-        positive("modes.standoff_m", m.standoff_m)?;
-        if m.standoff_m <= self.arm.l_cee() {
-            return Err(ConfigError {
-                key: "modes.standoff_m",
-                value: m.standoff_m.to_string(),
-                expected: "must exceed l_cee (the contact depth of the camera)",
-            });
-        }
-        positive("modes.approach_speed_mps", m.approach_speed_mps)?;
-        positive("modes.approach_overtravel_m", m.approach_overtravel_m)?;
-        positive("modes.retreat_speed_mps", m.retreat_speed_mps)?;
-        positive("modes.blind_retreat_m", m.blind_retreat_m)?;
-        positive("modes.contact_threshold_n", m.contact_threshold_n)?;
-        non_negative("modes.contact_debounce_s", m.contact_debounce_s)?;
-        non_negative("modes.release_threshold_n", m.release_threshold_n)?;
-        if m.release_threshold_n >= m.contact_threshold_n {
-            return Err(ConfigError {
-                key: "modes.release_threshold_n",
-                value: m.release_threshold_n.to_string(),
-                expected: "must be below modes.contact_threshold_n (hysteresis)",
-            });
-        }
-        positive("modes.max_detach_s", m.max_detach_s)?;
-        positive("modes.force_limit_n", m.force_limit_n)?;
-        positive("modes.aligned_rot_tol_rad", m.aligned_rot_tol_rad)?;
-        positive("modes.aligned_trans_tol_m", m.aligned_trans_tol_m)?;
-        non_negative("modes.aligned_dwell_s", m.aligned_dwell_s)?;
-        positive("modes.feature_timeout_s", m.feature_timeout_s)?;
-        for (key, [lo, hi]) in [
-            ("joints.roll_deg", self.joints.roll_deg),
-            ("joints.pitch_deg", self.joints.pitch_deg),
+        for (key, v) in [
+            ("controller.gains.m_d", g.m_d),
+            ("controller.gains.b_d", g.b_d),
+            ("controller.gains.k", g.k),
+            ("controller.gains.k1", g.k1),
+            ("controller.gains.k_t1", g.k_t1),
+            ("controller.gains.k_t2", g.k_t2),
+            ("controller.gains.k_r1", g.k_r1),
+            ("controller.gains.k_r2", g.k_r2),
+            ("controller.gains.k_r3", g.k_r3),
+            ("controller.gains.lambda1", g.lambda1),
+            ("controller.gains.epsilon", g.epsilon),
+            ("controller.filter.max_step_s", self.filter.max_step_s),
+            ("controller.filter.force_rate_tau_s", self.filter.force_rate_tau_s),
+            ("controller.filter.max_lead_m", self.filter.max_lead_m),
+            ("controller.ibvs.min_det_l_rr", self.ibvs.min_det_l_rr),
+            ("controller.ibvs.max_linear_mps", self.ibvs.max_linear_mps),
+            ("controller.ibvs.max_angular_radps", self.ibvs.max_angular_radps),
+            ("controller.target.marker_diagonal_m", self.target.marker_diagonal_m),
+            (
+                "controller.arm (l_cee, tip minus camera along the tool)",
+                self.arm.l_cee(),
+            ),
         ] {
-            if !(lo.is_finite() && hi.is_finite() && lo < 0.0 && hi > 0.0) {
-                return Err(ConfigError {
-                    key,
-                    value: format!("[{lo}, {hi}]"),
-                    expected: "must be [lo < 0, hi > 0]",
-                });
-            }
+            positive(key, &[v])?;
         }
-        Ok(())
+        non_negative("controller.gains.lambda2", &[g.lambda2])?;
+        non_negative("controller.gains.lambda3", &[g.lambda3])?;
+        positive("controller.ibvs.free_flight_k_t", &self.ibvs.free_flight_k_t)?;
+        positive("controller.ibvs.free_flight_k_r", &self.ibvs.free_flight_k_r)?;
+        self.camera.validate().map_err(|e| {
+            ConfigError::new(
+                "controller.camera",
+                e,
+                "positive focal lengths, finite centre, |distortion| < 1",
+            )
+        })?;
+        let p = &self.position;
+        positive("controller.position.kp", &p.kp)?;
+        positive("controller.position.kv", &p.kv)?;
+        for (key, v) in [
+            ("controller.position.dob_tau_s", p.dob_tau_s),
+            ("controller.position.dob_a1", p.dob_a1),
+            ("controller.position.dob_a0", p.dob_a0),
+            ("controller.position.nominal_mass_kg", p.nominal_mass_kg),
+            ("controller.position.max_thrust_n", p.max_thrust_n),
+            ("controller.position.max_tilt_deg", p.max_tilt_deg),
+            ("controller.position.max_accel_mps2", p.max_accel_mps2),
+            ("controller.position.max_speed_mps", p.max_speed_mps),
+            ("controller.position.max_position_error_m", p.max_position_error_m),
+        ] {
+            positive(key, &[v])?;
+        }
+        non_negative("controller.position.attitude_lag_s", &[p.attitude_lag_s])?;
+        non_negative("controller.position.max_disturbance_mps2", &[p.max_disturbance_mps2])?;
+        ensure(
+            (0.0..=1.0).contains(&p.velocity_feedforward),
+            "controller.position.velocity_feedforward",
+            p.velocity_feedforward,
+            "must be in [0, 1]",
+        )?;
+        ensure(
+            p.max_tilt_deg < 60.0,
+            "controller.position.max_tilt_deg",
+            p.max_tilt_deg,
+            "must be < 60",
+        )?;
+        let m = &self.modes;
+        for (key, v) in [
+            ("controller.modes.standoff_m", m.standoff_m),
+            ("controller.modes.approach_speed_mps", m.approach_speed_mps),
+            ("controller.modes.approach_overtravel_m", m.approach_overtravel_m),
+            ("controller.modes.retreat_speed_mps", m.retreat_speed_mps),
+            ("controller.modes.blind_retreat_m", m.blind_retreat_m),
+            ("controller.modes.contact_threshold_n", m.contact_threshold_n),
+            ("controller.modes.max_detach_s", m.max_detach_s),
+            ("controller.modes.force_limit_n", m.force_limit_n),
+            ("controller.modes.aligned_rot_tol_rad", m.aligned_rot_tol_rad),
+            ("controller.modes.aligned_trans_tol_m", m.aligned_trans_tol_m),
+            ("controller.modes.feature_timeout_s", m.feature_timeout_s),
+        ] {
+            positive(key, &[v])?;
+        }
+        non_negative("controller.modes.contact_debounce_s", &[m.contact_debounce_s])?;
+        non_negative("controller.modes.release_threshold_n", &[m.release_threshold_n])?;
+        non_negative("controller.modes.aligned_dwell_s", &[m.aligned_dwell_s])?;
+        ensure(
+            m.standoff_m > self.arm.l_cee(),
+            "controller.modes.standoff_m",
+            m.standoff_m,
+            "must exceed l_cee (the contact depth of the camera)",
+        )?;
+        ensure(
+            m.release_threshold_n < m.contact_threshold_n,
+            "controller.modes.release_threshold_n",
+            m.release_threshold_n,
+            "must be below controller.modes.contact_threshold_n (hysteresis)",
+        )?;
+        symmetric_range("controller.joints.roll_deg", self.joints.roll_deg)?;
+        symmetric_range("controller.joints.pitch_deg", self.joints.pitch_deg)
     }
 }
 
@@ -507,8 +353,11 @@ mod tests {
         assert!(toml::from_str::<ControllerConfig>("[gains]\nlambda4 = 1.0").is_err());
         let c: ControllerConfig = toml::from_str("[gains]\nm_d = -1.0").expect("parses");
         let err = c.validate().expect_err("negative mass");
-        assert_eq!(err.key, "gains.m_d");
+        assert_eq!(err.key, "controller.gains.m_d");
         let c: ControllerConfig = toml::from_str("[modes]\nstandoff_m = 0.2").expect("parses");
-        assert_eq!(c.validate().expect_err("inside l_cee").key, "modes.standoff_m");
+        assert_eq!(
+            c.validate().expect_err("inside l_cee").key,
+            "controller.modes.standoff_m"
+        );
     }
 }

@@ -17,12 +17,12 @@ use crate::config::{ConfigError, ControllerConfig, YawSource};
 use crate::features::{FeatureError, FeatureSet};
 use crate::filter::{DirtyDerivative, FilterInput, ImpedanceFilter};
 use crate::geometry::{euler_from_rotation, euler_rates};
-use crate::ibvs::{Ibvs, IbvsReference};
+use crate::ibvs::{Ibvs, IbvsOutput, IbvsReference};
 use crate::kinematics::{body_velocity, solve_rates};
-use crate::modes::{ModeInputs, ModeMachine, Rejection, Transition};
+use crate::modes::{ModeInputs, ModeMachine, ModeStep, Rejection, Transition};
 use crate::position::{AttitudeSetpoint, PositionController, PositionInput};
-use aerotouch_proto::{ForceProfile, Mode, ModeCommand, ProfileError, TransitionReason};
-use nalgebra::{UnitQuaternion, Vector2, Vector3};
+use aerotouch_proto::{ForceProfile, Jet, Mode, ModeCommand, ProfileError, TransitionReason};
+use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
 
 /// The vehicle's state estimate (motion capture / EKF), world ENU, body FLU.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -173,6 +173,37 @@ struct Setpoints {
     theta2_d: f64,
 }
 
+/// What one tick derives from its input before deciding anything.
+#[derive(Debug, Clone, Copy)]
+struct Tick {
+    r_ib: Matrix3<f64>,
+    euler: Vector3<f64>,
+    euler_rate: Vector3<f64>,
+    theta: Vector2<f64>,
+    /// The held features, if any, and whether they are recent enough to use.
+    features: Option<FeatureSet>,
+    fresh: bool,
+    force_rate: f64,
+}
+
+impl Tick {
+    /// The optical axis (= tool axis) in the world.
+    fn optical_axis(&self, arm: &crate::kinematics::ArmGeometry) -> Vector3<f64> {
+        let (r_bc, _) = arm.camera_in_body(&self.theta);
+        self.r_ib * r_bc * Vector3::z()
+    }
+}
+
+/// What the servoing step of a tick produced.
+#[derive(Debug, Clone, Copy, Default)]
+struct Servo {
+    v_world: Vector3<f64>,
+    yaw_rate: f64,
+    s_z_d_rate: f64,
+    z_f: Option<f64>,
+    ibvs: Option<IbvsOutput>,
+}
+
 impl ControlLoop {
     /// Validates the configuration and the profile (force range up to the force limit,
     /// Theorem 1's z_f,d > 0 with this λ1, ends flat).
@@ -180,9 +211,9 @@ impl ControlLoop {
         cfg.validate()?;
         profile.validate(0.0, cfg.modes.force_limit_n, cfg.gains.lambda1)?;
         Ok(ControlLoop {
-            modes: ModeMachine::new(cfg.mode_params()),
+            modes: ModeMachine::new(cfg.modes),
             ibvs: Ibvs::new(),
-            position: PositionController::new(cfg.position_gains()),
+            position: PositionController::new(cfg.position),
             force_rate: DirtyDerivative::new(cfg.filter.force_rate_tau_s),
             filter: None,
             features: None,
@@ -215,54 +246,149 @@ impl ControlLoop {
     /// One control tick of `dt` seconds.
     pub fn update(&mut self, input: &LoopInput, dt: f64) -> LoopOutput {
         let cfg = self.cfg;
-        let r_ib = input.state.world_from_body.to_rotation_matrix().into_inner();
-        let euler = euler_from_rotation(&r_ib);
-        let euler_rate = euler_rates(&euler, &input.state.body_rate_radps).unwrap_or_else(Vector3::zeros);
-        let theta = input.joint_angles_rad;
+        let feature_issue = self.ingest(input);
+        let tick = self.derive(input, dt);
         let mut sp = *self.setpoint.get_or_insert(Setpoints {
             p_d: input.state.position_m,
-            yaw_d: euler.z,
-            theta2_d: theta.y,
+            yaw_d: tick.euler.z,
+            theta2_d: tick.theta.y,
         });
+        let step = self.decide(&tick, input, dt);
+        if let Some(t) = step.transition {
+            self.enter(&t, &tick, input, &mut sp);
+        }
+        self.remember_surface(&step, &tick, input, dt);
+        if step.mode == Mode::Retreat && !tick.fresh && self.blind.is_none() {
+            self.blind = Some(BlindRetreat::along(&tick.optical_axis(&cfg.arm)));
+        }
+        let jet = match (step.mode, self.t0_s) {
+            (Mode::Track, Some(t0)) => Some(self.profile.eval(input.time_s - t0)),
+            _ => None,
+        };
+        let servo = self.servo(step.mode, &tick, input, jet, &mut sp, dt);
 
-        // Features of a new frame replace the held ones only when valid.
-        let mut feature_issue = None;
-        if let Some(obs) = &input.frame {
-            match obs.points_px {
-                None => feature_issue = Some(FeatureIssue::NotVisible),
-                Some(px) => match FeatureSet::new(&px.map(|p| cfg.camera.normalize(&p))) {
-                    Ok(fs) => self.features = Some((fs, obs.capture_time_s)),
-                    Err(e) => {
-                        self.frames_invalid += 1;
-                        feature_issue = Some(FeatureIssue::Invalid(e));
-                    }
-                },
+        sp.yaw_d += servo.yaw_rate * dt;
+        let pitch_limits = cfg.joints.pitch_deg.map(f64::to_radians);
+        sp.theta2_d = sp.theta2_d.clamp(pitch_limits[0], pitch_limits[1]);
+        // Integrate the position setpoint, leashed to the vehicle.
+        let v_world = cap_norm(servo.v_world, cfg.position.max_speed_mps);
+        sp.p_d += v_world * dt;
+        let lag = sp.p_d - input.state.position_m;
+        if lag.norm() > cfg.position.max_position_error_m {
+            sp.p_d = input.state.position_m + lag * (cfg.position.max_position_error_m / lag.norm());
+        }
+        let pos = self.position.update(
+            &PositionInput {
+                p_d: sp.p_d,
+                v_d: v_world,
+                a_d: Vector3::zeros(),
+                yaw_d: sp.yaw_d,
+                p: input.state.position_m,
+                v: input.state.velocity_mps,
+                known_force_n: self.known_force(step.mode, input.force_n, &tick),
+            },
+            dt,
+        );
+        self.setpoint = Some(sp);
+        let roll_limits = cfg.joints.roll_deg.map(f64::to_radians);
+        let joint_target = Vector2::new((-tick.euler.x).clamp(roll_limits[0], roll_limits[1]), sp.theta2_d);
+
+        LoopOutput {
+            setpoint: pos.setpoint,
+            joint_target_rad: joint_target,
+            telemetry: Telemetry {
+                time_s: input.time_s,
+                mode: step.mode,
+                transition: step.transition,
+                rejected: step.rejected,
+                t0_s: self.t0_s,
+                force_n: input.force_n,
+                force_rate_nps: tick.force_rate,
+                f_d_n: jet.map_or(0.0, |j| j.value()),
+                f_d_rate_nps: jet.map_or(0.0, |j| j.rate()),
+                z_f: servo.z_f,
+                s_z: tick.features.map(|fs| fs.s_t(self.c_scale).z),
+                s_z_d: self.s_t_des.z,
+                s_z_d_rate: servo.s_z_d_rate,
+                e_s_t: servo.ibvs.map(|o| o.e_s_t),
+                e_s_r: servo.ibvs.map(|o| o.e_s_r),
+                features_fresh: tick.fresh,
+                feature_issue,
+                in_contact: step.in_contact,
+                detached: step.detached,
+                blind_retreat: self.blind.is_some(),
+                ibvs_singular: servo.ibvs.is_some_and(|o| o.singular),
+                tool_pitch_rad: tick.euler.y + tick.theta.y,
+                p_d_m: sp.p_d,
+                v_d_mps: v_world,
+                yaw_d_rad: sp.yaw_d,
+                accel_cmd_mps2: pos.accel_cmd_mps2,
+                disturbance_mps2: pos.disturbance_mps2,
+                c_scale: self.c_scale,
+                frames_invalid: self.frames_invalid,
+                commands_rejected: self.commands_rejected,
+            },
+        }
+    }
+
+    /// A new frame's features replace the held ones only when valid.
+    fn ingest(&mut self, input: &LoopInput) -> Option<FeatureIssue> {
+        let obs = input.frame.as_ref()?;
+        let Some(px) = obs.points_px else {
+            return Some(FeatureIssue::NotVisible);
+        };
+        match FeatureSet::new(&px.map(|p| self.cfg.camera.normalize(&p))) {
+            Ok(fs) => {
+                self.features = Some((fs, obs.capture_time_s));
+                None
+            }
+            Err(e) => {
+                self.frames_invalid += 1;
+                Some(FeatureIssue::Invalid(e))
             }
         }
-        let fresh = self
-            .features
-            .is_some_and(|(_, t)| input.time_s - t <= cfg.modes.feature_timeout_s);
-        let current = self.features.map(|(fs, _)| fs);
-        let force_rate = self.force_rate.update(input.force_n, dt);
+    }
 
-        // Mode machine.
+    fn derive(&mut self, input: &LoopInput, dt: f64) -> Tick {
+        let r_ib = input.state.world_from_body.to_rotation_matrix().into_inner();
+        let euler = euler_from_rotation(&r_ib);
+        Tick {
+            r_ib,
+            euler,
+            euler_rate: euler_rates(&euler, &input.state.body_rate_radps).unwrap_or_else(Vector3::zeros),
+            theta: input.joint_angles_rad,
+            features: self.features.map(|(fs, _)| fs),
+            fresh: self
+                .features
+                .is_some_and(|(_, t)| input.time_s - t <= self.cfg.modes.feature_timeout_s),
+            force_rate: self.force_rate.update(input.force_n, dt),
+        }
+    }
+
+    /// The mode machine's inputs, and its step.
+    fn decide(&mut self, tick: &Tick, input: &LoopInput, dt: f64) -> ModeStep {
+        let cfg = &self.cfg;
         let mode = self.modes.mode();
         let s_r_des = Vector3::from(cfg.target.s_r_desired);
         let aligned = mode == Mode::Align
-            && current.is_some_and(|fs| {
+            && tick.features.is_some_and(|fs| {
                 (s_r_des - fs.s_r).amax() < cfg.modes.aligned_rot_tol_rad
                     && (self.s_t_des - fs.s_t(self.c_scale)).amax() < cfg.modes.aligned_trans_tol_m
             });
-        let s_z_now = current.map(|fs| fs.s_t(self.c_scale).z);
         let retreat_done = mode == Mode::Retreat
             && match self.blind {
                 Some(b) => b.travelled_m >= cfg.modes.blind_retreat_m,
-                None => fresh && s_z_now.is_some_and(|s| s >= cfg.modes.standoff_m - 0.01),
+                None => {
+                    tick.fresh
+                        && tick
+                            .features
+                            .is_some_and(|fs| fs.s_t(self.c_scale).z >= cfg.modes.standoff_m - 0.01)
+                }
             };
         let step = self.modes.update(
             &ModeInputs {
                 command: input.command,
-                features_fresh: fresh,
+                features_fresh: tick.fresh,
                 aligned,
                 force_n: input.force_n,
                 profile_done: self
@@ -277,18 +403,17 @@ impl ControlLoop {
         if step.rejected.is_some() {
             self.commands_rejected += 1;
         }
-        if let Some(t) = step.transition {
-            self.setpoint = Some(sp);
-            self.enter(&t, input, current, fresh, force_rate, &r_ib, &theta);
-            sp = self.setpoint.unwrap_or(sp);
-        }
-        // The tool left the surface (a detachment in track, or a retreat): once that lasts,
-        // the contact reaction is no longer there to compensate.
+        step
+    }
+
+    /// The observer learns the contact reaction as a disturbance while touching; once the
+    /// tool has been off the surface for a while it forgets it.
+    fn remember_surface(&mut self, step: &ModeStep, tick: &Tick, input: &LoopInput, dt: f64) {
         self.surface = match (step.in_contact, self.surface) {
             (true, _) => SurfaceMemory::Touching,
             (false, SurfaceMemory::Touching) => SurfaceMemory::Left { for_s: 0.0 },
             (false, SurfaceMemory::Left { for_s }) if for_s + dt >= FORGET_CONTACT_AFTER_S => {
-                let known = self.known_force(step.mode, input.force_n, &r_ib, &theta);
+                let known = self.known_force(step.mode, input.force_n, tick);
                 self.position
                     .forget_horizontal_disturbance(&input.state.position_m, &known);
                 SurfaceMemory::Clear
@@ -296,55 +421,56 @@ impl ControlLoop {
             (false, SurfaceMemory::Left { for_s }) => SurfaceMemory::Left { for_s: for_s + dt },
             (false, SurfaceMemory::Clear) => SurfaceMemory::Clear,
         };
-        if step.mode == Mode::Retreat && !fresh && self.blind.is_none() {
-            self.blind = Some(self.blind_retreat(&r_ib, &theta));
-        }
+    }
 
-        // The force reference (track only).
-        let jet = match (step.mode, self.t0_s) {
-            (Mode::Track, Some(t0)) => Some(self.profile.eval(input.time_s - t0)),
-            _ => None,
+    /// s_z,d for the mode, IBVS, and eq. 13: the velocity, yaw-rate and θ2 references.
+    fn servo(
+        &mut self,
+        mode: Mode,
+        tick: &Tick,
+        input: &LoopInput,
+        jet: Option<Jet>,
+        sp: &mut Setpoints,
+        dt: f64,
+    ) -> Servo {
+        let cfg = self.cfg;
+        let mut out = Servo {
+            yaw_rate: match cfg.yaw {
+                YawSource::Operator => input.yaw_rate_cmd_radps,
+                YawSource::Ibvs => 0.0,
+            },
+            ..Servo::default()
         };
-
-        // References, IBVS and inverse kinematics.
-        let mut v_world = Vector3::zeros();
-        let mut yaw_rate = match cfg.yaw {
-            YawSource::Operator => input.yaw_rate_cmd_radps,
-            YawSource::Ibvs => 0.0,
-        };
-        let mut s_z_d_rate = 0.0;
-        let mut z_f = None;
-        let mut ibvs_out = None;
-        match (step.mode, self.blind.as_mut(), current) {
+        match (mode, self.blind.as_mut(), tick.features) {
             (Mode::Retreat, Some(b), _) => {
-                v_world = b.direction_world * cfg.modes.retreat_speed_mps;
+                out.v_world = b.direction_world * cfg.modes.retreat_speed_mps;
                 b.travelled_m += cfg.modes.retreat_speed_mps * dt;
                 // Keep the tool's pitch in the world while the vehicle levels out (θ1 = −φ1
                 // does the same for roll): the tip backs off along its axis instead of
                 // scraping over the surface.
-                sp.theta2_d -= euler_rate.y * dt;
+                sp.theta2_d -= tick.euler_rate.y * dt;
             }
-            (Mode::Align | Mode::Approach | Mode::Track | Mode::Retreat, None, Some(fs)) if fresh => {
+            (Mode::Align | Mode::Approach | Mode::Track | Mode::Retreat, None, Some(fs)) if tick.fresh => {
                 let s_z = fs.s_t(self.c_scale).z;
-                let (s_z_d, rate) = match step.mode {
+                let (s_z_d, rate) = match mode {
                     Mode::Approach => (
                         self.s_t_des.z - cfg.modes.approach_speed_mps * dt,
                         -cfg.modes.approach_speed_mps,
                     ),
                     Mode::Track => match (self.filter.as_mut(), jet) {
                         (Some(filter), Some(j)) => {
-                            let out = filter.update(
+                            let f = filter.update(
                                 &FilterInput {
                                     force_n: input.force_n,
-                                    force_rate_est_nps: force_rate,
+                                    force_rate_est_nps: tick.force_rate,
                                     desired_n: j.value(),
                                     desired_rate_nps: j.rate(),
                                     s_z,
                                 },
                                 dt,
                             );
-                            z_f = Some(out.z_f);
-                            (out.s_d, out.s_d_rate)
+                            out.z_f = Some(f.z_f);
+                            (f.s_d, f.s_d_rate)
                         }
                         _ => (self.s_t_des.z, 0.0),
                     },
@@ -355,124 +481,50 @@ impl ControlLoop {
                     _ => (self.s_t_des.z, 0.0),
                 };
                 self.s_t_des.z = s_z_d;
-                s_z_d_rate = rate;
+                out.s_z_d_rate = rate;
                 let reference = IbvsReference {
-                    s_r: s_r_des,
+                    s_r: Vector3::from(cfg.target.s_r_desired),
                     s_r_rate: Vector3::zeros(),
                     s_t: self.s_t_des,
                     s_t_rate: Vector3::new(0.0, 0.0, rate),
                 };
-                let gains = if step.mode == Mode::Track {
+                let gains = if mode == Mode::Track {
                     cfg.ibvs_gains()
                 } else {
                     cfg.free_flight_ibvs_gains()
                 };
-                let out = self.ibvs.update(&fs, self.c_scale, &reference, &gains);
-                let linear = cap_norm(out.linear_mps, cfg.ibvs.max_linear_mps);
-                let angular = cap_norm(out.angular_radps, cfg.ibvs.max_angular_radps);
-                let roll_pitch_rate = Vector2::new(euler_rate.x, euler_rate.y);
-                let (yaw_rate_ik, theta_rate) = solve_rates(&cfg.arm, &euler, &roll_pitch_rate, &theta, &angular)
-                    .unwrap_or((0.0, Vector2::zeros()));
+                let ibvs = self.ibvs.update(&fs, self.c_scale, &reference, &gains);
+                let linear = cap_norm(ibvs.linear_mps, cfg.ibvs.max_linear_mps);
+                let angular = cap_norm(ibvs.angular_radps, cfg.ibvs.max_angular_radps);
+                let roll_pitch_rate = Vector2::new(tick.euler_rate.x, tick.euler_rate.y);
+                let (yaw_rate_ik, theta_rate) =
+                    solve_rates(&cfg.arm, &tick.euler, &roll_pitch_rate, &tick.theta, &angular)
+                        .unwrap_or((0.0, Vector2::zeros()));
                 if cfg.yaw == YawSource::Ibvs {
-                    yaw_rate = yaw_rate_ik;
+                    out.yaw_rate = yaw_rate_ik;
                 }
-                let applied_theta_rate = Vector2::new(-euler_rate.x, theta_rate.y);
-                let applied_euler_rate = Vector3::new(euler_rate.x, euler_rate.y, yaw_rate);
-                v_world = body_velocity(
+                // Sec. VI-B: θ̇1 = −φ̇1 is what the roll compensation applies; θ̇2 from eq. 13.
+                let applied_theta_rate = Vector2::new(-tick.euler_rate.x, theta_rate.y);
+                let applied_euler_rate = Vector3::new(tick.euler_rate.x, tick.euler_rate.y, out.yaw_rate);
+                out.v_world = body_velocity(
                     &cfg.arm,
-                    &r_ib,
-                    &euler,
+                    &tick.r_ib,
+                    &tick.euler,
                     &applied_euler_rate,
-                    &theta,
+                    &tick.theta,
                     &applied_theta_rate,
                     &linear,
                 );
                 sp.theta2_d += theta_rate.y * dt;
-                ibvs_out = Some(out);
+                out.ibvs = Some(ibvs);
             }
             _ => {}
         }
-        sp.yaw_d += yaw_rate * dt;
-        let pitch_limits = cfg.joints.pitch_deg.map(f64::to_radians);
-        sp.theta2_d = sp.theta2_d.clamp(pitch_limits[0], pitch_limits[1]);
-
-        // Integrate the position setpoint, leashed to the vehicle.
-        let v_world = cap_norm(v_world, cfg.position.max_speed_mps);
-        sp.p_d += v_world * dt;
-        let lag = sp.p_d - input.state.position_m;
-        if lag.norm() > cfg.position.max_position_error_m {
-            sp.p_d = input.state.position_m + lag * (cfg.position.max_position_error_m / lag.norm());
-        }
-        // In track the observer compensates the contact reaction (that is what makes the
-        // vehicle a stiff position source at low frequency); in every other mode the
-        // measured reaction is a known force, so a touch is yielded to, not fought.
-        let known_force_n = self.known_force(step.mode, input.force_n, &r_ib, &theta);
-        let pos = self.position.update(
-            &PositionInput {
-                p_d: sp.p_d,
-                v_d: v_world,
-                a_d: Vector3::zeros(),
-                yaw_d: sp.yaw_d,
-                p: input.state.position_m,
-                v: input.state.velocity_mps,
-                known_force_n,
-            },
-            dt,
-        );
-        self.setpoint = Some(sp);
-        let roll_limits = cfg.joints.roll_deg.map(f64::to_radians);
-        let joint_target = Vector2::new((-euler.x).clamp(roll_limits[0], roll_limits[1]), sp.theta2_d);
-
-        LoopOutput {
-            setpoint: pos.setpoint,
-            joint_target_rad: joint_target,
-            telemetry: Telemetry {
-                time_s: input.time_s,
-                mode: step.mode,
-                transition: step.transition,
-                rejected: step.rejected,
-                t0_s: self.t0_s,
-                force_n: input.force_n,
-                force_rate_nps: force_rate,
-                f_d_n: jet.map_or(0.0, |j| j.value()),
-                f_d_rate_nps: jet.map_or(0.0, |j| j.rate()),
-                z_f,
-                s_z: current.map(|fs| fs.s_t(self.c_scale).z),
-                s_z_d: self.s_t_des.z,
-                s_z_d_rate,
-                e_s_t: ibvs_out.map(|o| o.e_s_t),
-                e_s_r: ibvs_out.map(|o| o.e_s_r),
-                features_fresh: fresh,
-                feature_issue,
-                in_contact: step.in_contact,
-                detached: step.detached,
-                blind_retreat: self.blind.is_some(),
-                ibvs_singular: ibvs_out.is_some_and(|o| o.singular),
-                tool_pitch_rad: euler.y + theta.y,
-                p_d_m: sp.p_d,
-                v_d_mps: v_world,
-                yaw_d_rad: sp.yaw_d,
-                accel_cmd_mps2: pos.accel_cmd_mps2,
-                disturbance_mps2: pos.disturbance_mps2,
-                c_scale: self.c_scale,
-                frames_invalid: self.frames_invalid,
-                commands_rejected: self.commands_rejected,
-            },
-        }
+        out
     }
 
     /// Entry actions of a transition.
-    #[allow(clippy::too_many_arguments)]
-    fn enter(
-        &mut self,
-        t: &Transition,
-        input: &LoopInput,
-        current: Option<FeatureSet>,
-        fresh: bool,
-        force_rate: f64,
-        r_ib: &nalgebra::Matrix3<f64>,
-        theta: &Vector2<f64>,
-    ) {
+    fn enter(&mut self, t: &Transition, tick: &Tick, input: &LoopInput, sp: &mut Setpoints) {
         let cfg = self.cfg;
         match t.to {
             Mode::Align => {
@@ -486,7 +538,7 @@ impl ControlLoop {
             Mode::Track => {
                 // t0: latch C so that s_z(t0) = l_cee, re-initialize s_t,d from the new
                 // s_t, start the filter with s_z,d(t0) = s_z(t0).
-                if let Some(fs) = current {
+                if let Some(fs) = tick.features {
                     self.c_scale = fs.scale_for_depth(cfg.arm.l_cee());
                     self.s_t_des = fs.s_t(self.c_scale);
                 }
@@ -496,7 +548,7 @@ impl ControlLoop {
                     cfg.filter_params(),
                     &FilterInput {
                         force_n: input.force_n,
-                        force_rate_est_nps: force_rate,
+                        force_rate_est_nps: tick.force_rate,
                         desired_n: start.value(),
                         desired_rate_nps: start.rate(),
                         s_z: self.s_t_des.z,
@@ -507,18 +559,18 @@ impl ControlLoop {
                 // Start backing off from where the vehicle is, not from a setpoint wound
                 // into the surface, and stop compensating the contact reaction we are
                 // leaving (the observer would otherwise hold the tool on the surface).
-                self.reset_position_setpoint(input);
-                let known = self.known_force(Mode::Retreat, input.force_n, r_ib, theta);
+                sp.p_d = input.state.position_m;
+                let known = self.known_force(Mode::Retreat, input.force_n, tick);
                 self.position
                     .forget_horizontal_disturbance(&input.state.position_m, &known);
                 self.filter = None;
-                if let Some(fs) = current {
+                if let Some(fs) = tick.features {
                     self.s_t_des.z = fs.s_t(self.c_scale).z;
                 }
-                self.blind = (!fresh).then(|| self.blind_retreat(r_ib, theta));
+                self.blind = (!tick.fresh).then(|| BlindRetreat::along(&tick.optical_axis(&cfg.arm)));
             }
             Mode::Hover => {
-                self.reset_position_setpoint(input);
+                sp.p_d = input.state.position_m;
                 self.filter = None;
                 self.blind = None;
             }
@@ -529,33 +581,22 @@ impl ControlLoop {
     }
 
     /// The contact reaction as a known force for the position observer: zero in track
-    /// (where the observer compensates it), the measured reaction along −tool axis
-    /// otherwise.
-    fn known_force(
-        &self,
-        mode: Mode,
-        force_n: f64,
-        r_ib: &nalgebra::Matrix3<f64>,
-        theta: &Vector2<f64>,
-    ) -> Vector3<f64> {
+    /// (where the observer compensates it: that is what makes the vehicle a stiff position
+    /// source at low frequency), the measured reaction along −tool axis in every other
+    /// mode, so a touch is yielded to, not fought.
+    fn known_force(&self, mode: Mode, force_n: f64, tick: &Tick) -> Vector3<f64> {
         if mode == Mode::Track {
             return Vector3::zeros();
         }
-        let (r_bc, _) = self.cfg.arm.camera_in_body(theta);
-        -(r_ib * r_bc * Vector3::z()) * force_n
+        -tick.optical_axis(&self.cfg.arm) * force_n
     }
+}
 
-    fn reset_position_setpoint(&mut self, input: &LoopInput) {
-        if let Some(sp) = self.setpoint.as_mut() {
-            sp.p_d = input.state.position_m;
-        }
-    }
-
+impl BlindRetreat {
     /// Back off along the optical axis as it points now.
-    fn blind_retreat(&self, r_ib: &nalgebra::Matrix3<f64>, theta: &Vector2<f64>) -> BlindRetreat {
-        let (r_bc, _) = self.cfg.arm.camera_in_body(theta);
+    fn along(optical_axis_world: &Vector3<f64>) -> Self {
         BlindRetreat {
-            direction_world: -(r_ib * r_bc * Vector3::z()),
+            direction_world: -optical_axis_world,
             travelled_m: 0.0,
         }
     }

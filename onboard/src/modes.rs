@@ -20,11 +20,22 @@
 //! in every mode that can touch (approach, track) and wins over everything else.
 
 use aerotouch_proto::{Mode, ModeCommand, TransitionReason};
+use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ModeParams {
-    /// Alignment errors must stay below their tolerances this long.
-    pub aligned_dwell_s: f64,
+/// The modes' thresholds and speeds (`[controller.modes]`). The machine uses the
+/// thresholds; the loop uses the speeds and distances of each mode.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModesConfig {
+    /// Camera depth s_z,d to align at and retreat to, m.
+    pub standoff_m: f64,
+    /// ṡ_z,d during approach (REFERENCE: ≤ 5 cm/s), m/s.
+    pub approach_speed_mps: f64,
+    /// Give up the approach this far past the expected contact depth l_cee, m.
+    pub approach_overtravel_m: f64,
+    pub retreat_speed_mps: f64,
+    /// Blind retreat (features lost in contact): back off this far along the optical axis.
+    pub blind_retreat_m: f64,
     /// Contact: measured force above this for `contact_debounce_s`.
     pub contact_threshold_n: f64,
     pub contact_debounce_s: f64,
@@ -34,8 +45,37 @@ pub struct ModeParams {
     pub max_detach_s: f64,
     /// Retreat at once above this measured force.
     pub force_limit_n: f64,
+    /// Aligned: |e_s,r|∞ below this (rad) and |e_s,t|∞ below `aligned_trans_tol_m` ...
+    pub aligned_rot_tol_rad: f64,
+    pub aligned_trans_tol_m: f64,
+    /// ... for this long.
+    pub aligned_dwell_s: f64,
+    /// Features older than this are stale (feature loss), s.
+    pub feature_timeout_s: f64,
     /// Advance align → approach and track → retreat without operator commands.
     pub auto_advance: bool,
+}
+
+impl Default for ModesConfig {
+    fn default() -> Self {
+        ModesConfig {
+            standoff_m: 0.5,
+            approach_speed_mps: 0.05,
+            approach_overtravel_m: 0.1,
+            retreat_speed_mps: 0.05,
+            blind_retreat_m: 0.2,
+            contact_threshold_n: 0.3,
+            contact_debounce_s: 0.015,
+            release_threshold_n: 0.1,
+            max_detach_s: 2.0,
+            force_limit_n: 8.0,
+            aligned_rot_tol_rad: 0.03,
+            aligned_trans_tol_m: 0.02,
+            aligned_dwell_s: 1.0,
+            feature_timeout_s: 0.25,
+            auto_advance: true,
+        }
+    }
 }
 
 /// What the machine looks at each tick.
@@ -89,7 +129,7 @@ pub struct ModeStep {
 
 #[derive(Debug, Clone, Copy)]
 pub struct ModeMachine {
-    params: ModeParams,
+    params: ModesConfig,
     mode: Mode,
     aligned_for_s: f64,
     above_for_s: f64,
@@ -99,7 +139,7 @@ pub struct ModeMachine {
 }
 
 impl ModeMachine {
-    pub fn new(params: ModeParams) -> Self {
+    pub fn new(params: ModesConfig) -> Self {
         ModeMachine {
             params,
             mode: Mode::Hover,
@@ -255,15 +295,10 @@ mod tests {
 
     const DT: f64 = 0.005;
 
-    fn params() -> ModeParams {
-        ModeParams {
-            aligned_dwell_s: 1.0,
-            contact_threshold_n: 0.3,
-            contact_debounce_s: 0.02,
-            release_threshold_n: 0.1,
-            max_detach_s: 2.0,
-            force_limit_n: 8.0,
+    fn params() -> ModesConfig {
+        ModesConfig {
             auto_advance: false,
+            ..ModesConfig::default()
         }
     }
 
@@ -409,7 +444,7 @@ mod tests {
 
     #[test]
     fn auto_advance_runs_the_task_without_commands() {
-        let mut m = ModeMachine::new(ModeParams {
+        let mut m = ModeMachine::new(ModesConfig {
             auto_advance: true,
             ..params()
         });

@@ -14,14 +14,18 @@
 //! along F, heading from the yaw setpoint) and the normalized thrust |F|/T_max.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
 
 pub const GRAVITY_MPS2: f64 = 9.80665;
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The controller's gains and limits (`[controller.position]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct PositionGains {
-    pub kp: Vector3<f64>,
-    pub kv: Vector3<f64>,
-    /// c_ff: the share of ṗ_d fed forward, in [0, 1].
+    /// K_p, K_v per world axis (x, y, z).
+    pub kp: [f64; 3],
+    pub kv: [f64; 3],
+    /// c_ff: the share of ṗ_d fed forward, in [0, 1] (0: track the integrated p_Ib,d only).
     pub velocity_feedforward: f64,
     /// Q filter time constant τ and coefficients (a1, a0).
     pub dob_tau_s: f64,
@@ -29,16 +33,45 @@ pub struct PositionGains {
     pub dob_a0: f64,
     /// τ_a: the nominal model's first-order lag from commanded to actual acceleration, s.
     pub attitude_lag_s: f64,
-    /// Bound on |d̂| per axis, m/s².
+    /// Bound on |d̂| per axis, m/s² (0 disables the observer).
     pub max_disturbance_mps2: f64,
     /// The controller's model of the vehicle.
     pub nominal_mass_kg: f64,
     /// Total thrust at full throttle (normalized thrust 1.0), N.
     pub max_thrust_n: f64,
-    /// Largest tilt of the thrust vector from vertical, rad.
-    pub max_tilt_rad: f64,
+    /// Largest tilt of the thrust vector from vertical, deg.
+    pub max_tilt_deg: f64,
     /// Bound on the horizontal and vertical commanded acceleration, m/s².
     pub max_accel_mps2: f64,
+    /// Bound on the velocity setpoint the loop integrates into p_d, m/s.
+    pub max_speed_mps: f64,
+    /// The loop keeps p_d within this distance of the vehicle (no wind-up when the vehicle
+    /// cannot follow), m.
+    pub max_position_error_m: f64,
+}
+
+impl Default for PositionGains {
+    /// Soft horizontal gains (PX4's defaults are similar: MPC_XY_P ≈ 0.95 with
+    /// MPC_XY_VEL_P_ACC ≈ 1.8): a stiffer position loop destabilizes the force loop with
+    /// the paper's filter gains (docs/results.md, "Sensitivity").
+    fn default() -> Self {
+        PositionGains {
+            kp: [1.2, 1.2, 6.0],
+            kv: [2.2, 2.2, 5.0],
+            velocity_feedforward: 0.0,
+            dob_tau_s: 0.7,
+            dob_a1: 2.0,
+            dob_a0: 1.0,
+            attitude_lag_s: 0.15,
+            max_disturbance_mps2: 4.0,
+            nominal_mass_kg: 2.8,
+            max_thrust_n: 60.0,
+            max_tilt_deg: 25.0,
+            max_accel_mps2: 4.0,
+            max_speed_mps: 0.5,
+            max_position_error_m: 0.3,
+        }
+    }
 }
 
 /// What goes to the flight controller.
@@ -171,7 +204,8 @@ impl PositionController {
             zdot: Vector3::zeros(),
         });
         let d_hat = (q_p.accel(p, &g) - self.q_u.z).map(|d| d.clamp(-g.max_disturbance_mps2, g.max_disturbance_mps2));
-        let u_c = a_d + g.kv.component_mul(&(v_d * g.velocity_feedforward - v)) + g.kp.component_mul(&(p_d - p));
+        let (kp, kv) = (Vector3::from(g.kp), Vector3::from(g.kv));
+        let u_c = a_d + kv.component_mul(&(v_d * g.velocity_feedforward - v)) + kp.component_mul(&(p_d - p));
         let u = limit_accel(&(u_c - d_hat), &g);
         // Advance both Q filters with this tick's inputs (Q[G_a·u]'s output is its z).
         q_p.step(p, &g, dt);
@@ -210,7 +244,7 @@ fn limit_accel(u: &Vector3<f64>, g: &PositionGains) -> Vector3<f64> {
     u.z = u.z.max(-0.8 * GRAVITY_MPS2);
     let vertical = u.z + GRAVITY_MPS2;
     let horizontal = (u.x * u.x + u.y * u.y).sqrt();
-    let max_h = vertical * g.max_tilt_rad.tan();
+    let max_h = vertical * g.max_tilt_deg.to_radians().tan();
     if horizontal > max_h {
         let s = max_h / horizontal;
         u.x *= s;
@@ -225,18 +259,16 @@ mod tests {
 
     fn gains() -> PositionGains {
         PositionGains {
-            kp: Vector3::repeat(4.0),
-            kv: Vector3::repeat(4.0),
+            kp: [4.0; 3],
+            kv: [4.0; 3],
             velocity_feedforward: 1.0,
             dob_tau_s: 0.2,
-            dob_a1: 2.0,
-            dob_a0: 1.0,
             attitude_lag_s: 0.0,
-            max_disturbance_mps2: 5.0,
             nominal_mass_kg: 2.7,
-            max_thrust_n: 60.0,
-            max_tilt_rad: 0.5,
+            max_tilt_deg: 0.5f64.to_degrees(),
             max_accel_mps2: 5.0,
+            max_disturbance_mps2: 5.0,
+            ..PositionGains::default()
         }
     }
 

@@ -7,6 +7,7 @@
 
 pub mod mode;
 pub mod profile;
+pub mod validate;
 
 pub use mode::{Mode, ModeCommand, TransitionReason};
 pub use profile::{ForceProfile, Jet, ProfileError};

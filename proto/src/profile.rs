@@ -176,12 +176,8 @@ pub enum ForceProfile {
 /// Why a profile cannot be flown.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ProfileError {
-    #[error("profile parameter `{name}` = {value} must be {expected}")]
-    BadParameter {
-        name: &'static str,
-        value: f64,
-        expected: &'static str,
-    },
+    #[error(transparent)]
+    BadParameter(#[from] crate::validate::Invalid),
     #[error("profile force {value_n:.3} N at t = {t_s:.3} s is outside [{min_n}, {max_n}] N")]
     OutOfRange {
         t_s: f64,
@@ -275,32 +271,11 @@ impl ForceProfile {
     /// Checks the parameters, the force range over the whole profile, Theorem 1's
     /// condition z_f,d = ḟ_d + λ1·f_d > 0, and that the profile ends flat.
     pub fn validate(&self, min_n: f64, max_n: f64, lambda1: f64) -> Result<(), ProfileError> {
-        let positive = |name: &'static str, value: f64| {
-            if value.is_finite() && value > 0.0 {
-                Ok(())
-            } else {
-                Err(ProfileError::BadParameter {
-                    name,
-                    value,
-                    expected: "finite and > 0",
-                })
-            }
-        };
-        let finite = |name: &'static str, value: f64| {
-            if value.is_finite() {
-                Ok(())
-            } else {
-                Err(ProfileError::BadParameter {
-                    name,
-                    value,
-                    expected: "finite",
-                })
-            }
-        };
+        use crate::validate::{ensure, finite, positive};
         match *self {
             ForceProfile::Constant { force_n, duration_s } => {
-                finite("force_n", force_n)?;
-                positive("duration_s", duration_s)?;
+                finite("profile.force_n", &[force_n])?;
+                positive("profile.duration_s", &[duration_s])?;
             }
             ForceProfile::Ramp {
                 from_n,
@@ -308,10 +283,8 @@ impl ForceProfile {
                 ramp_s,
                 duration_s,
             } => {
-                finite("from_n", from_n)?;
-                finite("to_n", to_n)?;
-                positive("ramp_s", ramp_s)?;
-                positive("duration_s", duration_s)?;
+                finite("profile.from_n/to_n", &[from_n, to_n])?;
+                positive("profile.ramp_s/duration_s", &[ramp_s, duration_s])?;
             }
             ForceProfile::Sine {
                 mean_n,
@@ -319,10 +292,8 @@ impl ForceProfile {
                 period_s,
                 duration_s,
             } => {
-                finite("mean_n", mean_n)?;
-                finite("amplitude_n", amplitude_n)?;
-                positive("period_s", period_s)?;
-                positive("duration_s", duration_s)?;
+                finite("profile.mean_n/amplitude_n", &[mean_n, amplitude_n])?;
+                positive("profile.period_s/duration_s", &[period_s, duration_s])?;
             }
             ForceProfile::Trapezoid {
                 mean_n,
@@ -331,18 +302,17 @@ impl ForceProfile {
                 hold_s,
                 blend_s,
             } => {
-                finite("mean_n", mean_n)?;
-                positive("amplitude_n", amplitude_n)?;
-                positive("period_s", period_s)?;
-                positive("hold_s", hold_s)?;
-                positive("blend_s", blend_s)?;
-                if blend_s > 0.5 * period_s {
-                    return Err(ProfileError::BadParameter {
-                        name: "blend_s",
-                        value: blend_s,
-                        expected: "≤ period_s / 2",
-                    });
-                }
+                finite("profile.mean_n", &[mean_n])?;
+                positive(
+                    "profile.amplitude_n/period_s/hold_s/blend_s",
+                    &[amplitude_n, period_s, hold_s, blend_s],
+                )?;
+                ensure(
+                    blend_s <= 0.5 * period_s,
+                    "profile.blend_s",
+                    blend_s,
+                    "must be ≤ period_s / 2",
+                )?;
             }
         }
         let duration = self.duration_s();
@@ -498,7 +468,7 @@ mod tests {
                 duration_s: 1.0
             }
             .validate(0.0, 10.0, 1.0),
-            Err(ProfileError::BadParameter { .. })
+            Err(ProfileError::BadParameter(_))
         ));
     }
 

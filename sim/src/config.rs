@@ -336,156 +336,127 @@ pub struct Occlusion {
     pub duration_s: f64,
 }
 
-/// A world value that cannot work.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("world.{key} = {value}: {expected}")]
-pub struct WorldConfigError {
-    pub key: String,
-    pub value: String,
-    pub expected: &'static str,
-}
+/// A world value that cannot work (keys are full: `world.camera.rate_hz`).
+pub type WorldConfigError = aerotouch_proto::validate::Invalid;
 
 impl WorldConfig {
     /// Checks every value; rates must divide the physics rate.
     pub fn validate(&self) -> Result<(), WorldConfigError> {
-        let err = |key: &str, value: f64, expected: &'static str| WorldConfigError {
-            key: key.to_string(),
-            value: value.to_string(),
-            expected,
-        };
-        let positive = |key: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(err(key, v, "must be finite and > 0"))
-            }
-        };
-        let non_negative = |key: &str, v: f64| {
-            if v.is_finite() && v >= 0.0 {
-                Ok(())
-            } else {
-                Err(err(key, v, "must be finite and ≥ 0"))
-            }
-        };
-        positive("physics_hz", self.physics_hz)?;
+        use aerotouch_proto::validate::{ensure, finite, non_negative, positive, symmetric_range};
+        positive("world.physics_hz", &[self.physics_hz])?;
         for (key, rate) in [
-            ("flight_controller.rate_hz", self.flight_controller.rate_hz),
-            ("camera.rate_hz", self.camera.rate_hz),
-            ("force_sensor.rate_hz", self.force_sensor.rate_hz),
-            ("estimator.rate_hz", self.estimator.rate_hz),
+            ("world.flight_controller.rate_hz", self.flight_controller.rate_hz),
+            ("world.camera.rate_hz", self.camera.rate_hz),
+            ("world.force_sensor.rate_hz", self.force_sensor.rate_hz),
+            ("world.estimator.rate_hz", self.estimator.rate_hz),
         ] {
-            positive(key, rate)?;
-            self.divisor(rate)
-                .ok_or_else(|| err(key, rate, "must divide world.physics_hz"))?;
+            positive(key, &[rate])?;
+            ensure(self.divisor(rate).is_some(), key, rate, "must divide world.physics_hz")?;
         }
         let v = &self.vehicle;
-        positive("vehicle.mass_kg", v.mass_kg)?;
-        for i in v.inertia_kgm2 {
-            positive("vehicle.inertia_kgm2", i)?;
+        positive("world.vehicle.inertia_kgm2", &v.inertia_kgm2)?;
+        for (key, x) in [
+            ("world.vehicle.mass_kg", v.mass_kg),
+            ("world.vehicle.rotor_arm_m", v.rotor_arm_m),
+            ("world.vehicle.max_thrust_per_rotor_n", v.max_thrust_per_rotor_n),
+            ("world.vehicle.motor_time_constant_s", v.motor_time_constant_s),
+        ] {
+            positive(key, &[x])?;
         }
-        positive("vehicle.rotor_arm_m", v.rotor_arm_m)?;
-        positive("vehicle.max_thrust_per_rotor_n", v.max_thrust_per_rotor_n)?;
-        if 4.0 * v.max_thrust_per_rotor_n <= v.mass_kg * 9.81 * 1.2 {
-            return Err(err(
-                "vehicle.max_thrust_per_rotor_n",
-                v.max_thrust_per_rotor_n,
-                "four rotors must lift at least 1.2 × the weight",
-            ));
+        for (key, x) in [
+            ("world.vehicle.yaw_moment_per_thrust_m", v.yaw_moment_per_thrust_m),
+            ("world.vehicle.drag_nspm", v.drag_nspm),
+            ("world.vehicle.angular_damping_nmsprad", v.angular_damping_nmsprad),
+        ] {
+            non_negative(key, &[x])?;
         }
-        positive("vehicle.motor_time_constant_s", v.motor_time_constant_s)?;
-        non_negative("vehicle.yaw_moment_per_thrust_m", v.yaw_moment_per_thrust_m)?;
-        non_negative("vehicle.drag_nspm", v.drag_nspm)?;
-        non_negative("vehicle.angular_damping_nmsprad", v.angular_damping_nmsprad)?;
+        ensure(
+            4.0 * v.max_thrust_per_rotor_n > v.mass_kg * 9.81 * 1.2,
+            "world.vehicle.max_thrust_per_rotor_n",
+            v.max_thrust_per_rotor_n,
+            "four rotors must lift at least 1.2 × the weight",
+        )?;
         let fc = &self.flight_controller;
-        for (key, g) in [
-            ("flight_controller.attitude_p", fc.attitude_p),
-            ("flight_controller.rate_p", fc.rate_p),
-            ("flight_controller.max_rate_dps", fc.max_rate_dps),
+        positive("world.flight_controller.attitude_p", &fc.attitude_p)?;
+        positive("world.flight_controller.rate_p", &fc.rate_p)?;
+        positive("world.flight_controller.max_rate_dps", &fc.max_rate_dps)?;
+        non_negative("world.flight_controller.rate_i", &fc.rate_i)?;
+        non_negative("world.flight_controller.rate_d", &fc.rate_d)?;
+        for (key, x) in [
+            ("world.flight_controller.rate_i_limit", fc.rate_i_limit),
+            ("world.flight_controller.gyro_noise_radps", fc.gyro_noise_radps),
+            ("world.flight_controller.attitude_noise_rad", fc.attitude_noise_rad),
         ] {
-            for x in g {
-                positive(key, x)?;
-            }
+            non_negative(key, &[x])?;
         }
-        for (key, g) in [
-            ("flight_controller.rate_i", fc.rate_i),
-            ("flight_controller.rate_d", fc.rate_d),
-        ] {
-            for x in g {
-                non_negative(key, x)?;
-            }
-        }
-        non_negative("flight_controller.rate_i_limit", fc.rate_i_limit)?;
-        non_negative("flight_controller.gyro_noise_radps", fc.gyro_noise_radps)?;
-        non_negative("flight_controller.attitude_noise_rad", fc.attitude_noise_rad)?;
-        positive("flight_controller.setpoint_timeout_s", fc.setpoint_timeout_s)?;
+        positive("world.flight_controller.setpoint_timeout_s", &[fc.setpoint_timeout_s])?;
         let a = &self.arm;
-        non_negative("arm.mass_kg", a.mass_kg)?;
-        positive("arm.servo_time_constant_s", a.servo_time_constant_s)?;
-        positive("arm.servo_max_rate_radps", a.servo_max_rate_radps)?;
-        positive("arm.encoder_counts_per_rev", a.encoder_counts_per_rev)?;
-        for (key, [lo, hi]) in [
-            ("arm.roll_limits_deg", a.roll_limits_deg),
-            ("arm.pitch_limits_deg", a.pitch_limits_deg),
+        non_negative("world.arm.mass_kg", &[a.mass_kg])?;
+        for (key, x) in [
+            ("world.arm.servo_time_constant_s", a.servo_time_constant_s),
+            ("world.arm.servo_max_rate_radps", a.servo_max_rate_radps),
+            ("world.arm.encoder_counts_per_rev", a.encoder_counts_per_rev),
         ] {
-            if !(lo < 0.0 && hi > 0.0 && lo.is_finite() && hi.is_finite()) {
-                return Err(err(key, lo, "must be [lo < 0, hi > 0]"));
-            }
+            positive(key, &[x])?;
         }
+        symmetric_range("world.arm.roll_limits_deg", a.roll_limits_deg)?;
+        symmetric_range("world.arm.pitch_limits_deg", a.pitch_limits_deg)?;
         let s = &self.surface;
-        for x in s.point_m {
-            if !x.is_finite() {
-                return Err(err("surface.point_m", x, "must be finite"));
-            }
-        }
-        if !(s.tilt_deg.abs() < 60.0 && s.yaw_deg.abs() < 90.0) {
-            return Err(err(
-                "surface.tilt_deg/yaw_deg",
-                s.tilt_deg,
-                "must be |tilt| < 60 and |yaw| < 90",
-            ));
-        }
-        positive("surface.stiffness_npm", s.stiffness_npm)?;
-        non_negative("surface.damping_nspm", s.damping_nspm)?;
-        non_negative("surface.friction", s.friction)?;
-        positive("surface.friction_slip_mps", s.friction_slip_mps)?;
-        for x in self.board.marker_spacing_m {
-            positive("board.marker_spacing_m", x)?;
-        }
-        positive("board.marker_radius_m", self.board.marker_radius_m)?;
+        finite("world.surface.point_m", &s.point_m)?;
+        ensure(
+            s.tilt_deg.abs() < 60.0,
+            "world.surface.tilt_deg",
+            s.tilt_deg,
+            "must be within ±60",
+        )?;
+        ensure(
+            s.yaw_deg.abs() < 90.0,
+            "world.surface.yaw_deg",
+            s.yaw_deg,
+            "must be within ±90",
+        )?;
+        positive("world.surface.stiffness_npm", &[s.stiffness_npm])?;
+        positive("world.surface.friction_slip_mps", &[s.friction_slip_mps])?;
+        non_negative("world.surface.damping_nspm", &[s.damping_nspm])?;
+        non_negative("world.surface.friction", &[s.friction])?;
+        positive("world.board.marker_spacing_m", &self.board.marker_spacing_m)?;
+        positive("world.board.marker_radius_m", &[self.board.marker_radius_m])?;
         let c = &self.camera;
-        c.intrinsics.validate().map_err(|e| WorldConfigError {
-            key: "camera.intrinsics".into(),
-            value: e,
-            expected: "positive focal lengths, finite centre, |distortion| < 1",
+        c.intrinsics.validate().map_err(|e| {
+            WorldConfigError::new(
+                "world.camera.intrinsics",
+                e,
+                "positive focal lengths, finite centre, |distortion| < 1",
+            )
         })?;
-        non_negative("camera.latency_s", c.latency_s)?;
-        non_negative("camera.pixel_noise_px", c.pixel_noise_px)?;
-        positive("camera.min_depth_m", c.min_depth_m)?;
+        non_negative("world.camera.latency_s", &[c.latency_s])?;
+        non_negative("world.camera.pixel_noise_px", &[c.pixel_noise_px])?;
+        positive("world.camera.min_depth_m", &[c.min_depth_m])?;
         let f = &self.force_sensor;
-        non_negative("force_sensor.noise_n", f.noise_n)?;
-        if !f.bias_n.is_finite() {
-            return Err(err("force_sensor.bias_n", f.bias_n, "must be finite"));
-        }
-        positive("force_sensor.saturation_n", f.saturation_n)?;
+        non_negative("world.force_sensor.noise_n", &[f.noise_n])?;
+        finite("world.force_sensor.bias_n", &[f.bias_n])?;
+        positive("world.force_sensor.saturation_n", &[f.saturation_n])?;
         let e = &self.estimator;
-        non_negative("estimator.position_noise_m", e.position_noise_m)?;
-        non_negative("estimator.velocity_noise_mps", e.velocity_noise_mps)?;
-        non_negative("estimator.attitude_noise_rad", e.attitude_noise_rad)?;
-        non_negative("estimator.rate_noise_radps", e.rate_noise_radps)?;
+        non_negative(
+            "world.estimator noise",
+            &[
+                e.position_noise_m,
+                e.velocity_noise_mps,
+                e.attitude_noise_rad,
+                e.rate_noise_radps,
+            ],
+        )?;
         let i = &self.initial;
-        for x in i.position_m.iter().chain(&i.position_jitter_m) {
-            if !x.is_finite() {
-                return Err(err("initial.position_m", *x, "must be finite"));
-            }
-        }
-        non_negative("initial.yaw_jitter_deg", i.yaw_jitter_deg)?;
+        finite("world.initial.position_m", &i.position_m)?;
+        non_negative("world.initial.position_jitter_m", &i.position_jitter_m)?;
+        finite("world.initial.yaw_deg", &[i.yaw_deg])?;
+        non_negative("world.initial.yaw_jitter_deg", &[i.yaw_jitter_deg])?;
         for d in &self.disturbances {
-            non_negative("disturbances.start_s", d.start_s)?;
-            non_negative("disturbances.duration_s", d.duration_s)?;
+            non_negative("world.disturbances.start_s/duration_s", &[d.start_s, d.duration_s])?;
+            finite("world.disturbances.force_n", &d.force_n)?;
         }
         for o in &self.occlusions {
-            non_negative("occlusions.start_s", o.start_s)?;
-            non_negative("occlusions.duration_s", o.duration_s)?;
+            non_negative("world.occlusions.start_s/duration_s", &[o.start_s, o.duration_s])?;
         }
         Ok(())
     }

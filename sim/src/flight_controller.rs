@@ -106,12 +106,7 @@ mod tests {
     fn hover_vehicle() -> Quadrotor {
         Quadrotor::new(
             VehicleConfig::default(),
-            RigidBodyState {
-                position_m: Vector3::new(0.0, 0.0, 1.0),
-                velocity_mps: Vector3::zeros(),
-                world_from_body: UnitQuaternion::identity(),
-                body_rate_radps: Vector3::zeros(),
-            },
+            RigidBodyState::at_rest(Vector3::new(0.0, 0.0, 1.0), 0.0),
         )
     }
 

@@ -44,6 +44,7 @@ pub fn json_report(set: &ScenarioSet, results: &[RunResult], wall_s: f64) -> Val
         .map(|(r, spec)| {
             json!({
                 "label": r.label,
+                "file_stem": slug(&r.label),
                 "filter": filter_name(r.filter),
                 "offset": offset_name(r.offset),
                 "stiffness": spec.scenario.controller.filter.stiffness,

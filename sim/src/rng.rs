@@ -86,35 +86,16 @@ impl Rng {
 mod tests {
     use super::*;
 
+    fn first(seed: u64, name: &str) -> Vec<u64> {
+        let mut r = Rng::stream(seed, name);
+        (0..5).map(|_| r.next_u64()).collect()
+    }
+
     #[test]
     fn streams_are_reproducible_and_distinct() {
-        let a: Vec<u64> = (0..5)
-            .map({
-                let mut r = Rng::stream(7, "force");
-                move |_| r.next_u64()
-            })
-            .collect();
-        let b: Vec<u64> = (0..5)
-            .map({
-                let mut r = Rng::stream(7, "force");
-                move |_| r.next_u64()
-            })
-            .collect();
-        let c: Vec<u64> = (0..5)
-            .map({
-                let mut r = Rng::stream(7, "camera");
-                move |_| r.next_u64()
-            })
-            .collect();
-        let d: Vec<u64> = (0..5)
-            .map({
-                let mut r = Rng::stream(8, "force");
-                move |_| r.next_u64()
-            })
-            .collect();
-        assert_eq!(a, b);
-        assert_ne!(a, c);
-        assert_ne!(a, d);
+        assert_eq!(first(7, "force"), first(7, "force"));
+        assert_ne!(first(7, "force"), first(7, "camera"));
+        assert_ne!(first(7, "force"), first(8, "force"));
     }
 
     #[test]

@@ -376,7 +376,7 @@ mod tests {
         )
         .expect_err("bad rate");
         let msg = bad_run.to_string();
-        assert!(msg.contains("run `r`") && msg.contains("camera.rate_hz"), "{msg}");
+        assert!(msg.contains("run `r`") && msg.contains("world.camera.rate_hz"), "{msg}");
         let window = parse("[window]\nend_s = 100.0", "x.toml", None).expect_err("window");
         assert!(window.to_string().contains("after the profile"));
         assert!(matches!(load("no-such-scenario", None), Err(ScenarioError::Unknown(_))));

@@ -17,6 +17,18 @@ pub struct RigidBodyState {
     pub body_rate_radps: Vector3<f64>,
 }
 
+impl RigidBodyState {
+    /// Level, still, at `position_m`, heading `yaw_rad`.
+    pub fn at_rest(position_m: Vector3<f64>, yaw_rad: f64) -> Self {
+        RigidBodyState {
+            position_m,
+            velocity_mps: Vector3::zeros(),
+            world_from_body: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw_rad),
+            body_rate_radps: Vector3::zeros(),
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Quadrotor {
     cfg: VehicleConfig,
@@ -118,12 +130,7 @@ mod tests {
     use super::*;
 
     fn at_rest() -> RigidBodyState {
-        RigidBodyState {
-            position_m: Vector3::new(0.0, 0.0, 1.0),
-            velocity_mps: Vector3::zeros(),
-            world_from_body: UnitQuaternion::identity(),
-            body_rate_radps: Vector3::zeros(),
-        }
+        RigidBodyState::at_rest(Vector3::new(0.0, 0.0, 1.0), 0.0)
     }
 
     #[test]

@@ -14,7 +14,7 @@ use crate::sensors::{Camera, Estimator, ForceSensor};
 use crate::vehicle::{Quadrotor, RigidBodyState};
 use aerotouch_onboard::position::{AttitudeSetpoint, GRAVITY_MPS2};
 use aerotouch_onboard::{PointObservation, VehicleState};
-use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{Matrix3, Vector2, Vector3};
 
 /// Ground truth at one instant, for traces and metrics.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -59,12 +59,7 @@ impl World {
         let position =
             Vector3::from(init.position_m) + Vector3::from(init.position_jitter_m).map(|j| jitter.range(-j, j));
         let yaw = (init.yaw_deg + jitter.range(-init.yaw_jitter_deg, init.yaw_jitter_deg)).to_radians();
-        let body = RigidBodyState {
-            position_m: position,
-            velocity_mps: Vector3::zeros(),
-            world_from_body: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
-            body_rate_radps: Vector3::zeros(),
-        };
+        let body = RigidBodyState::at_rest(position, yaw);
         let plane = Plane::new(&cfg.surface);
         let [w, h] = cfg.board.marker_spacing_m;
         // Bottom-left, top-left, top-right, bottom-right as the camera sees them (the
@@ -268,6 +263,7 @@ impl World {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::UnitQuaternion;
 
     /// Under its own flight controller with a level hover setpoint the vehicle stays put.
     #[test]
@@ -327,6 +323,6 @@ mod tests {
         let mut cfg = WorldConfig::default();
         cfg.camera.rate_hz = 30.0;
         let err = World::new(cfg, 1).expect_err("1000/30 is not an integer");
-        assert_eq!(err.key, "camera.rate_hz");
+        assert_eq!(err.key, "world.camera.rate_hz");
     }
 }

@@ -63,23 +63,8 @@ fn run_writes_the_contract_json_traces_and_plots() {
                 assert!(run[key][m].as_f64().is_some_and(f64::is_finite), "{key}.{m} in {run}");
             }
         }
-        // File names: the label with anything but [A-Za-z0-9.-] as `_` (runs of `_` merged).
-        let slug: String = run["label"]
-            .as_str()
-            .expect("label")
-            .chars()
-            .map(|c| {
-                if c.is_ascii_alphanumeric() || c == '.' || c == '-' {
-                    c.to_ascii_lowercase()
-                } else {
-                    '_'
-                }
-            })
-            .collect::<String>()
-            .split('_')
-            .filter(|p| !p.is_empty())
-            .collect::<Vec<_>>()
-            .join("_");
+        // `--out` names each run's files after its `file_stem`.
+        let slug = run["file_stem"].as_str().expect("file_stem");
         let csv = std::fs::read_to_string(out_dir.join(format!("{slug}.csv"))).expect("trace written");
         assert!(csv.starts_with("t_s,t_rel_s,mode,f_d_n,f_meas_n,f_true_n,s_z,s_z_d"));
         assert!(csv.lines().count() > 1000);
