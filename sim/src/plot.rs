@@ -71,6 +71,8 @@ pub struct Figure {
     pub title: String,
     pub x_label: String,
     pub panels: Vec<Panel>,
+    /// Width of the plotting area; the legend column is added to the right as wide as
+    /// its longest label needs.
     pub width: f64,
     pub panel_height: f64,
 }
@@ -150,8 +152,17 @@ fn decimate(points: &[(f64, f64)], x0: f64, x1: f64, buckets: usize) -> Vec<(f64
 
 impl Figure {
     pub fn to_svg(&self) -> String {
-        let (left, right, top, gap, bottom) = (70.0, 170.0, 36.0, 26.0, 44.0);
-        let plot_w = self.width - left - right;
+        let longest = self
+            .panels
+            .iter()
+            .flat_map(|p| p.series.iter().map(|s| s.label.chars().count()))
+            .max()
+            .unwrap_or(0);
+        let (left, top, gap, bottom) = (70.0, 36.0, 26.0, 44.0);
+        // ~6.8 px per character at 12 px sans-serif, plus the legend's line sample.
+        let right = 48.0 + 6.8 * longest as f64;
+        let plot_w = self.width;
+        let total_w = left + plot_w + right;
         let height = top + self.panels.len() as f64 * (self.panel_height + gap) - gap + bottom;
         let finite = |p: &&(f64, f64)| p.0.is_finite() && p.1.is_finite();
         let all_x: Vec<f64> = self
@@ -175,7 +186,7 @@ impl Figure {
         let _ = writeln!(
             svg,
             r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0}" height="{h:.0}" viewBox="0 0 {w:.0} {h:.0}" font-family="sans-serif" font-size="12">"#,
-            w = self.width,
+            w = total_w,
             h = height
         );
         let _ = writeln!(svg, r#"<rect width="100%" height="100%" fill="white"/>"#);

@@ -56,6 +56,7 @@ pub fn json_report(set: &ScenarioSet, results: &[RunResult], wall_s: f64) -> Val
                 "metrics": metrics_json(&r.metrics),
                 "metrics_true": metrics_json(&r.metrics_true),
                 "events": r.events,
+                "counters": r.counters,
                 "sim_s": r.sim_s,
                 "wall_s": r.wall_s,
             })
@@ -231,7 +232,7 @@ pub fn run_figure(scenario: &str, run: &RunResult, tilt_deg: f64) -> Figure {
         title: format!("{scenario}: {} (seed {})", run.label, run.seed),
         x_label: "time from first contact t − t0 [s]".into(),
         panels,
-        width: 900.0,
+        width: 700.0,
         panel_height: 120.0,
     }
 }
@@ -272,7 +273,7 @@ pub fn overlay_figure(scenario: &str, runs: &[RunResult], true_force: bool) -> F
         title: format!("{scenario}: {} runs", runs.len()),
         x_label: "time from first contact t − t0 [s]".into(),
         panels: vec![force, s_z],
-        width: 900.0,
+        width: 700.0,
         panel_height: 200.0,
     }
 }

@@ -78,6 +78,17 @@ impl Outcome {
     }
 }
 
+/// What was counted during the run (bad input is counted, never applied).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct Counters {
+    pub camera_frames: u64,
+    /// Frames in which the camera did not see all four markers.
+    pub frames_without_points: u64,
+    /// Frames whose four points the agent rejected (degenerate, not convex).
+    pub frames_invalid: u64,
+    pub commands_rejected: u64,
+}
+
 #[derive(Debug, Clone)]
 pub struct RunResult {
     pub label: String,
@@ -92,6 +103,7 @@ pub struct RunResult {
     pub metrics_true: Option<Metrics>,
     pub outcome: Outcome,
     pub events: Vec<Event>,
+    pub counters: Counters,
     pub trace: Vec<TraceRow>,
     pub sim_s: f64,
     pub wall_s: f64,
@@ -136,6 +148,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
     let mut t0: Option<f64> = None;
     let mut left_track: Option<(f64, TransitionReason)> = None;
     let mut finished_at: Option<f64> = None;
+    let mut counters = Counters::default();
     let report_every = (total_steps / 100).max(1);
 
     for k in 0..=total_steps {
@@ -165,6 +178,8 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
             }
             world.command(out.setpoint, out.joint_target_rad);
             let tel = &out.telemetry;
+            counters.frames_invalid = tel.frames_invalid;
+            counters.commands_rejected = tel.commands_rejected;
             if let Some(tr) = tel.transition {
                 events.push(Event {
                     t_s: t,
@@ -231,6 +246,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
     }
     progress(1.0);
     let sim_s = world.time_s();
+    (counters.camera_frames, counters.frames_without_points) = world.camera_counters();
     let window_end = t0.map(|t| t + sc.window.end_s);
     let outcome = match window_end {
         None => Outcome::NoContact,
@@ -251,6 +267,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
         metrics_true: truth_acc.finish(),
         outcome,
         events,
+        counters,
         trace,
         sim_s,
         wall_s: started.elapsed().as_secs_f64(),

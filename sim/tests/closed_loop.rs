@@ -232,3 +232,54 @@ fn comparison_runs_complete() {
         }
     }
 }
+
+/// The operator leaves mid-task: a `retreat` command in track backs off, the tool leaves
+/// the surface, the agent hovers and does not come back by itself; an `approach` sent in
+/// hover is refused and counted.
+#[test]
+fn operator_retreat_ends_the_task() {
+    use aerotouch_proto::ModeCommand;
+    use aerotouch_sim::scenario::TimedCommand;
+    let mut s = spec("reproducibility-markers");
+    s.scenario.commands.push(TimedCommand {
+        at_s: 20.0,
+        command: ModeCommand::Retreat,
+    });
+    s.scenario.commands.push(TimedCommand {
+        at_s: 30.0,
+        command: ModeCommand::Approach,
+    });
+    s.scenario.settle_s = 20.0;
+    let r = simulate(&s);
+    let retreat = r.events.iter().find(|e| e.to == Mode::Retreat).expect("retreat");
+    assert_eq!(
+        (retreat.from, retreat.reason),
+        (Mode::Track, TransitionReason::Commanded)
+    );
+    assert!((retreat.t_s - 20.0).abs() < 0.01);
+    assert_eq!(
+        r.events.last().map(|e| (e.to, e.reason)),
+        Some((Mode::Hover, TransitionReason::RetreatDone))
+    );
+    assert!(r
+        .trace
+        .iter()
+        .filter(|row| row.t_s > 23.0)
+        .all(|row| row.f_true_n == 0.0));
+    assert_eq!(
+        r.counters.commands_rejected, 1,
+        "approach from hover needs an align first"
+    );
+    assert!(r
+        .trace
+        .iter()
+        .filter(|row| row.t_s > 30.0)
+        .all(|row| row.mode == Mode::Hover));
+    assert!(matches!(
+        r.outcome,
+        Outcome::Aborted {
+            reason: TransitionReason::Commanded,
+            ..
+        }
+    ));
+}
