@@ -230,7 +230,7 @@ impl ControllerConfig {
 
     /// Checks every value the loop divides by, integrates with, or relies on.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        use aerotouch_proto::validate::{ensure, non_negative, positive, symmetric_range};
+        use aerotouch_proto::validate::{ensure, finite, non_negative, positive, symmetric_range};
         let g = &self.gains;
         for (key, v) in [
             ("controller.gains.m_d", g.m_d),
@@ -251,13 +251,18 @@ impl ControllerConfig {
             ("controller.ibvs.max_linear_mps", self.ibvs.max_linear_mps),
             ("controller.ibvs.max_angular_radps", self.ibvs.max_angular_radps),
             ("controller.target.marker_diagonal_m", self.target.marker_diagonal_m),
-            (
-                "controller.arm (l_cee, tip minus camera along the tool)",
-                self.arm.l_cee(),
-            ),
         ] {
             positive(key, &[v])?;
         }
+        ensure(
+            self.filter.max_step_s >= 1e-4,
+            "controller.filter.max_step_s",
+            self.filter.max_step_s,
+            "must be at least 0.1 ms",
+        )?;
+        finite("controller.target.s_r_desired", &self.target.s_r_desired)?;
+        finite("controller.target.centroid_desired_m", &self.target.centroid_desired_m)?;
+        self.arm.validate("controller.arm")?;
         non_negative("controller.gains.lambda2", &[g.lambda2])?;
         non_negative("controller.gains.lambda3", &[g.lambda3])?;
         positive("controller.ibvs.free_flight_k_t", &self.ibvs.free_flight_k_t)?;
@@ -312,6 +317,7 @@ impl ControllerConfig {
             ("controller.modes.aligned_rot_tol_rad", m.aligned_rot_tol_rad),
             ("controller.modes.aligned_trans_tol_m", m.aligned_trans_tol_m),
             ("controller.modes.feature_timeout_s", m.feature_timeout_s),
+            ("controller.modes.input_timeout_s", m.input_timeout_s),
         ] {
             positive(key, &[v])?;
         }

@@ -105,6 +105,47 @@ pub struct Telemetry {
     pub c_scale: f64,
     pub frames_invalid: u64,
     pub commands_rejected: u64,
+    /// Ticks with a non-finite force, state, time or an unusable dt (substituted, not used).
+    pub inputs_rejected: u64,
+}
+
+impl Telemetry {
+    /// Before the first usable state estimate: nothing is known yet.
+    fn idle(time_s: f64, mode: Mode, c_scale: f64, counters: [u64; 3]) -> Self {
+        Telemetry {
+            time_s,
+            mode,
+            transition: None,
+            rejected: None,
+            t0_s: None,
+            force_n: 0.0,
+            force_rate_nps: 0.0,
+            f_d_n: 0.0,
+            f_d_rate_nps: 0.0,
+            z_f: None,
+            s_z: None,
+            s_z_d: 0.0,
+            s_z_d_rate: 0.0,
+            e_s_t: None,
+            e_s_r: None,
+            features_fresh: false,
+            feature_issue: None,
+            in_contact: false,
+            detached: false,
+            blind_retreat: false,
+            ibvs_singular: false,
+            tool_pitch_rad: 0.0,
+            p_d_m: Vector3::zeros(),
+            v_d_mps: Vector3::zeros(),
+            yaw_d_rad: 0.0,
+            accel_cmd_mps2: Vector3::zeros(),
+            disturbance_mps2: Vector3::zeros(),
+            c_scale,
+            frames_invalid: counters[0],
+            commands_rejected: counters[1],
+            inputs_rejected: counters[2],
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -147,7 +188,15 @@ pub struct ControlLoop {
     frames_invalid: u64,
     commands_rejected: u64,
     surface: SurfaceMemory,
+    /// The last usable state estimate, force sample and time.
+    last_good: Option<(VehicleState, f64, f64)>,
+    /// How long the inputs have been unusable.
+    bad_inputs_for_s: f64,
+    inputs_rejected: u64,
 }
+
+/// The longest tick the loop integrates; a longer `dt` (a stalled caller) is cut to this.
+const MAX_DT_S: f64 = 0.1;
 
 /// Whether the observer may still hold a contact reaction.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -225,6 +274,9 @@ impl ControlLoop {
             frames_invalid: 0,
             commands_rejected: 0,
             surface: SurfaceMemory::Clear,
+            last_good: None,
+            bad_inputs_for_s: 0.0,
+            inputs_rejected: 0,
             profile,
             cfg,
         })
@@ -243,9 +295,71 @@ impl ControlLoop {
         Vector3::new(c[0], c[1], cfg.modes.standoff_m)
     }
 
+    /// Replaces unusable inputs (non-finite force, state or time; a dt that is not finite,
+    /// negative or longer than 0.1 s) by the last usable ones and counts them. `None` until
+    /// the first usable state estimate.
+    fn sanitize(&mut self, input: &LoopInput, dt: f64) -> Option<(LoopInput, f64, bool)> {
+        let dt_ok = dt.is_finite() && (0.0..=MAX_DT_S).contains(&dt);
+        let dt = if dt.is_finite() { dt.clamp(0.0, MAX_DT_S) } else { 0.0 };
+        let s = &input.state;
+        let state_ok = s.position_m.iter().all(|x| x.is_finite())
+            && s.velocity_mps.iter().all(|x| x.is_finite())
+            && s.body_rate_radps.iter().all(|x| x.is_finite())
+            && s.world_from_body.coords.iter().all(|x| x.is_finite())
+            && input.joint_angles_rad.iter().all(|x| x.is_finite());
+        let force_ok = input.force_n.is_finite();
+        let time_ok = input.time_s.is_finite();
+        let all_ok = dt_ok && state_ok && force_ok && time_ok;
+        if !all_ok {
+            self.inputs_rejected += 1;
+        }
+        let last = self.last_good;
+        let mut clean = *input;
+        match (state_ok, last) {
+            (true, _) => {}
+            (false, Some((state, _, _))) => clean.state = state,
+            (false, None) => return None,
+        }
+        if !force_ok {
+            clean.force_n = last.map_or(0.0, |(_, f, _)| f);
+        }
+        if !time_ok {
+            clean.time_s = last.map_or(0.0, |(_, _, t)| t + dt);
+        }
+        if !input.joint_angles_rad.iter().all(|x| x.is_finite()) {
+            clean.joint_angles_rad = Vector2::new(0.0, self.setpoint.map_or(0.0, |sp| sp.theta2_d));
+        }
+        self.last_good = Some((clean.state, clean.force_n, clean.time_s));
+        self.bad_inputs_for_s = if state_ok && force_ok && time_ok {
+            0.0
+        } else {
+            self.bad_inputs_for_s + dt
+        };
+        let fault = self.bad_inputs_for_s > self.cfg.modes.input_timeout_s;
+        Some((clean, dt, fault))
+    }
+
     /// One control tick of `dt` seconds.
-    pub fn update(&mut self, input: &LoopInput, dt: f64) -> LoopOutput {
+    pub fn update(&mut self, raw: &LoopInput, dt: f64) -> LoopOutput {
         let cfg = self.cfg;
+        let Some((clean, dt, sensor_fault)) = self.sanitize(raw, dt) else {
+            // No usable state estimate yet: level, hover thrust, arm at rest.
+            let hover = cfg.position.nominal_mass_kg * crate::position::GRAVITY_MPS2 / cfg.position.max_thrust_n;
+            return LoopOutput {
+                setpoint: AttitudeSetpoint {
+                    world_from_body: UnitQuaternion::identity(),
+                    thrust: hover.clamp(0.0, 1.0),
+                },
+                joint_target_rad: Vector2::zeros(),
+                telemetry: Telemetry::idle(
+                    raw.time_s,
+                    self.modes.mode(),
+                    self.c_scale,
+                    [self.frames_invalid, self.commands_rejected, self.inputs_rejected],
+                ),
+            };
+        };
+        let input = &clean;
         let feature_issue = self.ingest(input);
         let tick = self.derive(input, dt);
         let mut sp = *self.setpoint.get_or_insert(Setpoints {
@@ -253,7 +367,7 @@ impl ControlLoop {
             yaw_d: tick.euler.z,
             theta2_d: tick.theta.y,
         });
-        let step = self.decide(&tick, input, dt);
+        let step = self.decide(&tick, input, sensor_fault, dt);
         if let Some(t) = step.transition {
             self.enter(&t, &tick, input, &mut sp);
         }
@@ -327,6 +441,7 @@ impl ControlLoop {
                 c_scale: self.c_scale,
                 frames_invalid: self.frames_invalid,
                 commands_rejected: self.commands_rejected,
+                inputs_rejected: self.inputs_rejected,
             },
         }
     }
@@ -366,7 +481,7 @@ impl ControlLoop {
     }
 
     /// The mode machine's inputs, and its step.
-    fn decide(&mut self, tick: &Tick, input: &LoopInput, dt: f64) -> ModeStep {
+    fn decide(&mut self, tick: &Tick, input: &LoopInput, sensor_fault: bool, dt: f64) -> ModeStep {
         let cfg = &self.cfg;
         let mode = self.modes.mode();
         let s_r_des = Vector3::from(cfg.target.s_r_desired);
@@ -397,6 +512,7 @@ impl ControlLoop {
                 retreat_done,
                 approach_exhausted: mode == Mode::Approach
                     && self.s_t_des.z < cfg.arm.l_cee() - cfg.modes.approach_overtravel_m,
+                sensor_fault,
             },
             dt,
         );
@@ -608,5 +724,137 @@ fn cap_norm(v: Vector3<f64>, max: f64) -> Vector3<f64> {
         v * (max / n)
     } else {
         v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Four markers (0.14 m square) seen square-on at `depth_m`, as pixels.
+    fn view(cfg: &ControllerConfig, depth_m: f64) -> [Vector2<f64>; 4] {
+        let h = 0.07;
+        [(-h, h), (-h, -h), (h, -h), (h, h)].map(|(x, y)| cfg.camera.project(&Vector2::new(x / depth_m, y / depth_m)))
+    }
+
+    fn hover_state() -> VehicleState {
+        VehicleState {
+            position_m: Vector3::new(0.0, 0.0, 1.5),
+            velocity_mps: Vector3::zeros(),
+            world_from_body: UnitQuaternion::identity(),
+            body_rate_radps: Vector3::zeros(),
+        }
+    }
+
+    fn input(cfg: &ControllerConfig, k: u32, force_n: f64, command: Option<ModeCommand>) -> LoopInput {
+        let t = f64::from(k) * 0.005;
+        LoopInput {
+            time_s: t,
+            state: hover_state(),
+            joint_angles_rad: Vector2::zeros(),
+            force_n,
+            frame: (k % 10 == 0).then_some(PointObservation {
+                capture_time_s: t,
+                points_px: Some(view(cfg, cfg.modes.standoff_m)),
+            }),
+            command,
+            yaw_rate_cmd_radps: 0.0,
+        }
+    }
+
+    /// Drives a loop through align and approach into track (the features never change, so
+    /// it aligns at once; a 1 N force from tick 1000 is the contact).
+    fn in_track() -> (ControlLoop, u32) {
+        let cfg = ControllerConfig::default();
+        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        for k in 0..1200 {
+            let force = if k >= 1000 { 1.0 } else { 0.0 };
+            let out = agent.update(&input(&cfg, k, force, (k == 1).then_some(ModeCommand::Align)), 0.005);
+            if out.telemetry.mode == Mode::Track {
+                return (agent, k + 1);
+            }
+        }
+        panic!("never reached track");
+    }
+
+    fn finite(out: &LoopOutput) -> bool {
+        out.setpoint.world_from_body.coords.iter().all(|x| x.is_finite())
+            && out.setpoint.thrust.is_finite()
+            && out.joint_target_rad.iter().all(|x| x.is_finite())
+            && out.telemetry.p_d_m.iter().all(|x| x.is_finite())
+    }
+
+    /// Given a NaN force for a few ticks, when the loop runs on, then the bad samples are
+    /// counted, never integrated, and the filter keeps working on the next good ones.
+    #[test]
+    fn a_nan_force_is_counted_and_not_used() {
+        let (mut agent, k0) = in_track();
+        let cfg = *agent.config();
+        for k in k0..k0 + 5 {
+            let out = agent.update(&input(&cfg, k, f64::NAN, None), 0.005);
+            assert!(finite(&out), "{out:?}");
+            assert_eq!(out.telemetry.mode, Mode::Track);
+        }
+        let out = agent.update(&input(&cfg, k0 + 5, 1.0, None), 0.005);
+        assert_eq!(out.telemetry.inputs_rejected, 5);
+        assert!(finite(&out) && out.telemetry.s_z_d.is_finite() && out.telemetry.z_f.is_some_and(f64::is_finite));
+    }
+
+    /// Given a force sensor that keeps returning NaN in track, then after the input timeout
+    /// the loop retreats with a sensor fault.
+    #[test]
+    fn a_dead_force_sensor_is_a_fault() {
+        let (mut agent, k0) = in_track();
+        let cfg = *agent.config();
+        let mut fault = None;
+        for k in k0..k0 + 100 {
+            let out = agent.update(&input(&cfg, k, f64::NAN, None), 0.005);
+            if let Some(t) = out.telemetry.transition {
+                fault = Some((k - k0, t));
+                break;
+            }
+        }
+        let (ticks, t) = fault.expect("a transition");
+        assert_eq!(
+            (t.from, t.to, t.reason),
+            (Mode::Track, Mode::Retreat, TransitionReason::SensorFault)
+        );
+        // `ticks` bad samples before this one: the fault comes once they span the timeout.
+        let after_s = f64::from(ticks + 1) * 0.005;
+        assert!(
+            after_s >= cfg.modes.input_timeout_s - 1e-9 && after_s < cfg.modes.input_timeout_s + 0.02,
+            "{after_s}"
+        );
+    }
+
+    /// Before any usable state estimate the loop holds level at hover thrust and does not
+    /// initialize its setpoint from garbage.
+    #[test]
+    fn no_state_estimate_yet_means_a_level_hover_command() {
+        let cfg = ControllerConfig::default();
+        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        let mut bad = input(&cfg, 0, 0.0, None);
+        bad.state.position_m.x = f64::NAN;
+        let out = agent.update(&bad, 0.005);
+        assert_eq!(out.setpoint.world_from_body, UnitQuaternion::identity());
+        assert!((out.setpoint.thrust - 2.8 * crate::position::GRAVITY_MPS2 / 60.0).abs() < 1e-12);
+        assert_eq!(out.telemetry.inputs_rejected, 1);
+        // The first good estimate initializes the setpoint where the vehicle is.
+        let out = agent.update(&input(&cfg, 1, 0.0, None), 0.005);
+        assert_eq!(out.telemetry.p_d_m, hover_state().position_m);
+    }
+
+    /// Unusable time steps are counted and integrate nothing absurd.
+    #[test]
+    fn bad_time_steps_are_cut_and_counted() {
+        let cfg = ControllerConfig::default();
+        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        for (k, dt) in [(0, 0.005), (1, f64::NAN), (2, -1.0), (3, 5.0), (4, f64::INFINITY)] {
+            let out = agent.update(&input(&cfg, k, 0.0, None), dt);
+            assert!(finite(&out));
+        }
+        let out = agent.update(&input(&cfg, 5, 0.0, None), 0.005);
+        assert_eq!(out.telemetry.inputs_rejected, 4);
+        assert!((out.telemetry.p_d_m - hover_state().position_m).norm() < 1e-9);
     }
 }

@@ -28,7 +28,7 @@
 //! - **Lead limit** (ours, not the paper's): s_d is kept within `max_lead_m` of s_z, with
 //!   ṡ_d set to zero at the bound. Without it, a detachment (Theorem 1's case) winds s_d
 //!   arbitrarily far into the surface and the re-contact slams the tool in; with it, the
-//!   IBVS term k1·(s_d − s_z) brings the tool back at k1·max_lead (5 cm/s by default) while
+//!   IBVS term k1·(s_d − s_z) brings the tool back at k1·max_lead (6 cm/s by default) while
 //!   χ and σ keep their memory. In normal tracking |s_d − s_z| stays well inside the bound.
 
 use serde::{Deserialize, Serialize};
@@ -323,9 +323,26 @@ mod tests {
         let total = 4.0;
         let n = (total / dt).round() as usize;
         let mut filter = ImpedanceFilter::start(params, &input(0.0));
-        let (lambda2, lambda3) = params.effective_lambdas();
-        let z_f = |t: f64| input(t).z_f(params.lambda1);
-        let z_f0 = filter.z_f0();
+        // Eq. 11 written out from the paper, independently of the code under test.
+        let (lambda2, lambda3) = match params.variant {
+            FilterVariant::Risate => (params.lambda2, params.lambda3),
+            FilterVariant::Baseline => (0.0, 0.0),
+        };
+        let z_f = |t: f64| {
+            let (f, df) = force(t);
+            let (fd, dfd) = desired(t);
+            (dfd - df) + params.lambda1 * (fd - f)
+        };
+        let z_f0 = match params.offset {
+            OffsetTerm::ZF0 => z_f(0.0),
+            OffsetTerm::None => 0.0,
+        };
+        let (m_d, b_d, k1) = (params.m_d, params.b_d, params.k1);
+        // LHS stiffness term, + c·(s_d − s_z) on the left-hand side.
+        let stiffness_lhs = match params.stiffness {
+            StiffnessSign::Printed => -k1 * (b_d + k1 * m_d),
+            StiffnessSign::Consistent => k1 * (b_d - k1 * m_d),
+        };
         let mut s_d = vec![filter.state().s_d];
         let mut integral = vec![0.0];
         for i in 0..n {
@@ -342,14 +359,13 @@ mod tests {
             }
             integral.push(integral[i] + acc);
         }
-        let ks = params.stiffness_coefficient();
         let mut worst: f64 = 0.0;
         // Skip the first steps, where the discrete start is still settling.
         for i in 10..n - 1 {
             let t = i as f64 * dt;
             let v = (s_d[i + 1] - s_d[i - 1]) / (2.0 * dt);
             let acc = (s_d[i + 1] - 2.0 * s_d[i] + s_d[i - 1]) / (dt * dt);
-            let lhs = params.m_d * acc + params.b_d * v - ks * (s_d[i] - s_z(t));
+            let lhs = m_d * acc + b_d * v + stiffness_lhs * (s_d[i] - s_z(t));
             let rhs = -params.k * (z_f(t) - z_f0) - integral[i];
             worst = worst.max((lhs - rhs).abs());
         }
@@ -361,6 +377,10 @@ mod tests {
     fn filter_satisfies_its_defining_equation() {
         for params in [
             table1(),
+            FilterParams {
+                stiffness: StiffnessSign::Consistent,
+                ..table1()
+            },
             FilterParams {
                 variant: FilterVariant::Baseline,
                 offset: OffsetTerm::None,

@@ -43,6 +43,15 @@ pub fn camera_in_tool_rotation() -> Matrix3<f64> {
 }
 
 impl ArmGeometry {
+    /// Finite coordinates, and the tool tip ahead of the camera along the tool.
+    pub fn validate(&self, key: &str) -> Result<(), aerotouch_proto::validate::Invalid> {
+        use aerotouch_proto::validate::{finite, positive};
+        finite(&format!("{key}.base_in_body_m"), &self.base_in_body_m)?;
+        finite(&format!("{key}.camera_in_tool_m"), &self.camera_in_tool_m)?;
+        finite(&format!("{key}.tip_in_tool_m"), &self.tip_in_tool_m)?;
+        positive(&format!("{key} l_cee (tip x − camera x)"), &[self.l_cee()])
+    }
+
     pub fn p_ba(&self) -> Vector3<f64> {
         Vector3::from(self.base_in_body_m)
     }
@@ -270,6 +279,27 @@ mod tests {
             let tw = camera_twist(&arm, &r_ib, &p.euler, &vel, &euler_rate, &p.theta, &theta_rate);
             assert!((tw.angular_radps - w_des).norm() < 1e-9);
             assert!((tw.linear_mps - v_des).norm() < 1e-9);
+        }
+    }
+
+    /// Eq. 14 with Sec. VI-B's roll compensation: with θ1 = −φ1 the tool axis in the world
+    /// is Rz(φ3)·Ry(φ2 + θ2)·e1, so φ2 + θ2 alone sets the tool's pitch.
+    #[test]
+    fn roll_compensation_leaves_the_tool_pitch_to_phi2_plus_theta2() {
+        let arm = ArmGeometry::default();
+        let mut rng = TestRng::new(24);
+        for _ in 0..500 {
+            let p = random_pose(&mut rng);
+            let theta = Vector2::new(-p.euler.x, p.theta.y);
+            let axis = rotation_from_euler(&p.euler) * arm.tool_rotation(&theta) * Vector3::x();
+            let expect = crate::geometry::rot_z(p.euler.z) * rot_y(p.euler.y + theta.y) * Vector3::x();
+            assert!((axis - expect).norm() < 1e-12, "{axis} vs {expect}");
+            // Without the compensation the roll leaks into the tool axis.
+            let uncompensated =
+                rotation_from_euler(&p.euler) * arm.tool_rotation(&Vector2::new(0.0, theta.y)) * Vector3::x();
+            if p.euler.x.abs() > 0.05 && theta.y.abs() > 0.1 {
+                assert!((uncompensated - expect).norm() > 1e-4);
+            }
         }
     }
 

@@ -11,8 +11,10 @@
 //! | align | hover | `Hold`/`Retreat` command; features lost (`FeatureLoss`) |
 //! | approach | track | contact: force above threshold for the debounce time (t0 latched) |
 //! | approach | hover | `Hold` command; features lost |
+//! | approach | retreat | contact with the features lost |
 //! | approach | retreat | `Retreat` command; past the expected contact depth (`NoContact`) |
-//! | track | retreat | `Retreat`/`Hold` command; profile done (auto-advance); over force; features lost; detached longer than allowed |
+//! | track | retreat | `Retreat`/`Hold` command; profile done (auto-advance); over force; features lost; detached longer than allowed; sensor fault |
+//! | align | hover | sensor fault (force or state estimate unusable for `input_timeout_s`) |
 //! | retreat | hover | stand-off reached; `Hold` once out of contact (refused while touching: `InContact`) |
 //!
 //! In track a short detachment is not a mode change: the filter keeps running and, by
@@ -52,6 +54,8 @@ pub struct ModesConfig {
     pub aligned_dwell_s: f64,
     /// Features older than this are stale (feature loss), s.
     pub feature_timeout_s: f64,
+    /// A force sample or state estimate unusable for longer than this is a sensor fault, s.
+    pub input_timeout_s: f64,
     /// Advance align → approach and track → retreat without operator commands.
     pub auto_advance: bool,
 }
@@ -73,6 +77,7 @@ impl Default for ModesConfig {
             aligned_trans_tol_m: 0.02,
             aligned_dwell_s: 1.0,
             feature_timeout_s: 0.25,
+            input_timeout_s: 0.1,
             auto_advance: true,
         }
     }
@@ -94,6 +99,8 @@ pub struct ModeInputs {
     pub retreat_done: bool,
     /// The approach passed the expected contact depth without touching.
     pub approach_exhausted: bool,
+    /// The force sample or the state estimate has been unusable for too long.
+    pub sensor_fault: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -220,9 +227,16 @@ impl ModeMachine {
             mode: self.mode,
             command,
         };
-        // Safety first: over-force in any mode that may touch.
+        // Safety first: over-force in any mode that may touch, then blind sensors.
         if matches!(self.mode, Approach | Track) && input.force_n > p.force_limit_n {
             return (Some((Retreat, R::OverForce)), None);
+        }
+        if input.sensor_fault {
+            match self.mode {
+                Approach | Track => return (Some((Retreat, R::SensorFault)), None),
+                Align => return (Some((Hover, R::SensorFault)), None),
+                Hover | Retreat => {}
+            }
         }
         match self.mode {
             Hover => match cmd {
@@ -246,6 +260,10 @@ impl ModeMachine {
                 }
             }
             Approach => {
+                // Touching without features: no scale to latch and nothing to servo on.
+                if self.in_contact && !input.features_fresh {
+                    return (Some((Retreat, R::FeatureLoss)), None);
+                }
                 if self.in_contact {
                     return (Some((Track, R::Contact)), None);
                 }
@@ -565,6 +583,49 @@ mod tests {
         // Retreat continues blind (the loop backs off along the last optical axis).
         let mut m = machine_in(Mode::Retreat);
         assert_eq!(run(&mut m, lost, 0.5), None);
+    }
+
+    #[test]
+    fn sensor_faults_stop_what_may_touch() {
+        let fault = ModeInputs {
+            sensor_fault: true,
+            ..ok()
+        };
+        for (mode, to) in [
+            (Mode::Align, Mode::Hover),
+            (Mode::Approach, Mode::Retreat),
+            (Mode::Track, Mode::Retreat),
+        ] {
+            let mut m = machine_in(mode);
+            expect(
+                run(
+                    &mut m,
+                    ModeInputs {
+                        force_n: if mode == Mode::Track { 1.0 } else { 0.0 },
+                        ..fault
+                    },
+                    DT,
+                ),
+                mode,
+                to,
+                TransitionReason::SensorFault,
+            );
+        }
+        let mut m = machine_in(Mode::Hover);
+        assert_eq!(run(&mut m, fault, 0.5), None);
+        // Contact confirmed in the tick the features go stale: retreat, not track.
+        let mut m = machine_in(Mode::Approach);
+        run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 2.0 * DT);
+        let blind_touch = ModeInputs {
+            force_n: 1.0,
+            ..Default::default()
+        };
+        expect(
+            run(&mut m, blind_touch, DT),
+            Mode::Approach,
+            Mode::Retreat,
+            TransitionReason::FeatureLoss,
+        );
     }
 
     #[test]

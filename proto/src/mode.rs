@@ -90,6 +90,8 @@ pub enum TransitionReason {
     RetreatDone,
     /// The approach went past the expected contact depth without touching.
     NoContact,
+    /// The force sample or the state estimate was unusable (not finite) for too long.
+    SensorFault,
 }
 
 impl TransitionReason {
@@ -104,6 +106,7 @@ impl TransitionReason {
             TransitionReason::FeatureLoss => "feature_loss",
             TransitionReason::RetreatDone => "retreat_done",
             TransitionReason::NoContact => "no_contact",
+            TransitionReason::SensorFault => "sensor_fault",
         }
     }
 
@@ -115,6 +118,7 @@ impl TransitionReason {
                 | TransitionReason::ContactLost
                 | TransitionReason::FeatureLoss
                 | TransitionReason::NoContact
+                | TransitionReason::SensorFault
         )
     }
 }

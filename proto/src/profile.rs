@@ -30,6 +30,9 @@ use std::f64::consts::PI;
 /// Number of derivatives carried by a [`Jet`] beyond the value.
 pub const JET_ORDER: usize = 4;
 
+/// The longest profile accepted (validation samples it every millisecond).
+pub const MAX_DURATION_S: f64 = 3600.0;
+
 /// A value and its first four time derivatives: `[f, ḟ, f̈, f⃛, f⁗]`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Jet(pub [f64; JET_ORDER + 1]);
@@ -316,6 +319,12 @@ impl ForceProfile {
             }
         }
         let duration = self.duration_s();
+        ensure(
+            duration <= MAX_DURATION_S,
+            "profile duration",
+            duration,
+            "must be at most 3600 s",
+        )?;
         let end_rate = self.eval(duration - 1e-9).rate();
         if end_rate.abs() > 1e-6 {
             return Err(ProfileError::NotFlatAtEnd { rate: end_rate });

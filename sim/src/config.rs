@@ -391,6 +391,7 @@ impl WorldConfig {
         }
         positive("world.flight_controller.setpoint_timeout_s", &[fc.setpoint_timeout_s])?;
         let a = &self.arm;
+        a.geometry.validate("world.arm.geometry")?;
         non_negative("world.arm.mass_kg", &[a.mass_kg])?;
         for (key, x) in [
             ("world.arm.servo_time_constant_s", a.servo_time_constant_s),

@@ -108,6 +108,7 @@ mod tests {
             VehicleConfig::default(),
             RigidBodyState::at_rest(Vector3::new(0.0, 0.0, 1.0), 0.0),
         )
+        .expect("valid vehicle")
     }
 
     /// A 10° pitch step settles within 0.5 s with < 20 % overshoot: a PX4-like response.

@@ -125,6 +125,15 @@ fn ranking(s: &mut String, runs: &[RunResult]) {
     }
 }
 
+/// The largest true force and the largest f_d of the track phase.
+fn track_peaks(run: &RunResult) -> Option<(f64, f64)> {
+    let track = run.trace.iter().filter(|r| r.mode == aerotouch_proto::Mode::Track);
+    let (f, fd) = track.fold((f64::NEG_INFINITY, f64::NEG_INFINITY), |(f, fd), r| {
+        (f.max(r.f_true_n), fd.max(r.f_d_n))
+    });
+    (f.is_finite() && fd.is_finite()).then_some((f, fd))
+}
+
 fn heading(s: &mut String, title: &str, set: &ScenarioSet) {
     let _ = writeln!(s, "## {title} — `{}`\n\n{}.\n", set.name, set.description);
 }
@@ -267,6 +276,34 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         window_note(&mut md, set);
         run_table(&mut md, rs);
         ranking(&mut md, rs);
+        if name == "comparison-sine" {
+            let mu_true = |label: &str| {
+                rs.iter()
+                    .find(|r| r.label == label)
+                    .and_then(|r| r.metrics_true)
+                    .map_or("–".to_string(), |m| format!("{:.3}", m.mean_abs_error_n))
+            };
+            let peaks = rs
+                .iter()
+                .find(|r| r.label == "risate l3=1e-1")
+                .and_then(track_peaks)
+                .map_or("–".to_string(), |(f, fd)| {
+                    format!("{f:.2} N where f_d peaks at {fd:.2} N")
+                });
+            let _ = writeln!(
+                md,
+                "REFERENCE.md's 1-D check of these gains (velocity-tracking lag 0.1 s, k_e = 100 N/m) predicts \
+                 μ = 0.087 / 0.071 / 0.016 N for λ3 = 0 / 1e-2 / 1e-1; the simulated vehicle gives true-force \
+                 μ = {} / {} / {} N for λ3 = 1e-3 / 1e-2 / 1e-1. It does not follow the filter that closely: its \
+                 position loop is soft (the paper's gains destabilize a stiffer one, see the sensitivity sections), \
+                 and the force overshoots: with λ3 = 1e-1 it peaks at {}. The paper's trend, larger λ3 tracking \
+                 faster, holds: see the λ3 sweep (a test checks it).\n",
+                mu_true("risate l3=1e-3"),
+                mu_true("risate l3=1e-2"),
+                mu_true("risate l3=1e-1"),
+                peaks
+            );
+        }
         plot(&mut files, &mut md, name, true_force);
     }
 

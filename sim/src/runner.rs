@@ -87,6 +87,8 @@ pub struct Counters {
     /// Frames whose four points the agent rejected (degenerate, not convex).
     pub frames_invalid: u64,
     pub commands_rejected: u64,
+    /// Ticks whose force, state or time the agent could not use.
+    pub inputs_rejected: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -180,6 +182,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
             let tel = &out.telemetry;
             counters.frames_invalid = tel.frames_invalid;
             counters.commands_rejected = tel.commands_rejected;
+            counters.inputs_rejected = tel.inputs_rejected;
             if let Some(tr) = tel.transition {
                 events.push(Event {
                     t_s: t,

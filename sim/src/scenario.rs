@@ -6,7 +6,8 @@
 //! `label`, optional `trials` (repeat with consecutive seeds) and `seed_offset`, and any
 //! other keys override the file's own, with the same names: a run table
 //! `[runs.controller.gains] lambda3 = 0.1` changes one gain. Overrides merge table by
-//! table; a table that names a `kind` (the profile) replaces the whole table instead.
+//! table; a table that names another `kind` than the file's (a trapezoid profile instead
+//! of a sine) replaces the whole table instead.
 //! Unknown keys anywhere are errors.
 
 use crate::config::WorldConfig;
@@ -165,12 +166,17 @@ pub fn load(name_or_path: &str, seed: Option<u64>) -> Result<ScenarioSet, Scenar
     Err(ScenarioError::Unknown(name_or_path.to_string()))
 }
 
-/// Merges `over` into `base`: tables merge recursively, except a table with a `kind`
-/// key, which replaces; any other value replaces.
+/// Merges `over` into `base`: tables merge recursively, except that a table naming a
+/// different `kind` than the base's (a sine profile replaced by a trapezoid) replaces it;
+/// any other value replaces.
 fn merge(base: &mut toml::Table, over: &toml::Table) {
     for (k, v) in over {
         match (base.get_mut(k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) if !o.contains_key("kind") => merge(b, o),
+            (Some(toml::Value::Table(b)), toml::Value::Table(o))
+                if o.get("kind").is_none() || o.get("kind") == b.get("kind") =>
+            {
+                merge(b, o)
+            }
             _ => {
                 base.insert(k.clone(), v.clone());
             }
@@ -246,7 +252,14 @@ pub fn parse(text: &str, origin: &str, seed: Option<u64>) -> Result<ScenarioSet,
                 } else {
                     label.clone()
                 },
-                seed: seed + seed_offset + t,
+                seed: seed
+                    .checked_add(seed_offset)
+                    .and_then(|s| s.checked_add(t))
+                    .ok_or_else(|| {
+                        parse_err(format!(
+                            "runs[{i}]: seed {seed} + seed_offset {seed_offset} + trial {t} overflows"
+                        ))
+                    })?,
                 scenario: scenario.clone(),
             });
         }
@@ -263,8 +276,8 @@ pub fn parse(text: &str, origin: &str, seed: Option<u64>) -> Result<ScenarioSet,
 fn validate(s: &Scenario) -> Result<(), String> {
     s.world.validate().map_err(|e| e.to_string())?;
     aerotouch_onboard::ControlLoop::new(s.controller, s.profile.clone()).map_err(|e| e.to_string())?;
-    if !(s.duration_s.is_finite() && s.duration_s > 0.0) {
-        return Err(format!("duration_s = {} must be > 0", s.duration_s));
+    if !(s.duration_s.is_finite() && s.duration_s > 0.0 && s.duration_s <= 3600.0) {
+        return Err(format!("duration_s = {} must be in (0, 3600] s", s.duration_s));
     }
     if !(s.control_hz > 0.0 && s.world.divisor(s.control_hz).is_some()) {
         return Err(format!(
@@ -362,6 +375,23 @@ mod tests {
         assert_eq!(b.controller.gains.lambda2, 0.0);
         assert_eq!(b.controller.gains.lambda3, 0.5, "untouched keys keep the file's value");
         assert!(matches!(b.profile, ForceProfile::Constant { .. }));
+        // Same kind: merge; the unnamed fields keep the file's values.
+        let same = parse(
+            "[profile]\nkind = \"sine\"\nmean_n = 2.0\namplitude_n = 1.0\nperiod_s = 10.0\nduration_s = 30.0\n\
+             [[runs]]\nlabel = \"r\"\n[runs.profile]\nkind = \"sine\"\namplitude_n = 0.5\n",
+            "test",
+            None,
+        )
+        .expect("valid");
+        assert_eq!(
+            same.runs[0].scenario.profile,
+            ForceProfile::Sine {
+                mean_n: 2.0,
+                amplitude_n: 0.5,
+                period_s: 10.0,
+                duration_s: 30.0
+            }
+        );
         assert_eq!(parse(text, "test", Some(7)).expect("valid").runs[0].seed, 7);
     }
 
@@ -380,5 +410,7 @@ mod tests {
         let window = parse("[window]\nend_s = 100.0", "x.toml", None).expect_err("window");
         assert!(window.to_string().contains("after the profile"));
         assert!(matches!(load("no-such-scenario", None), Err(ScenarioError::Unknown(_))));
+        let overflow = parse("[[runs]]\nlabel = \"r\"\ntrials = 2\n", "x.toml", Some(u64::MAX)).expect_err("overflow");
+        assert!(overflow.to_string().contains("overflows"), "{overflow}");
     }
 }

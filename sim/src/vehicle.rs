@@ -45,7 +45,9 @@ pub struct Quadrotor {
 }
 
 impl Quadrotor {
-    pub fn new(cfg: VehicleConfig, state: RigidBodyState) -> Self {
+    /// `None` when the rotor layout cannot produce every wrench (a zero yaw moment or arm,
+    /// or a zero inertia): the world refuses such a vehicle instead of flying a zero mixer.
+    pub fn new(cfg: VehicleConfig, state: RigidBodyState) -> Option<Self> {
         let l = cfg.rotor_arm_m;
         let km = cfg.yaw_moment_per_thrust_m;
         // (angle from the nose, spin reaction sign): diagonal pairs spin alike.
@@ -60,10 +62,11 @@ impl Quadrotor {
             allocation[(2, i)] = -x;
             allocation[(3, i)] = spin * km;
         }
-        let mixer = allocation.try_inverse().unwrap_or_else(Matrix4::zeros);
+        let mixer = allocation.try_inverse()?;
         let inertia = Matrix3::from_diagonal(&Vector3::from(cfg.inertia_kgm2));
+        let inertia_inv = inertia.try_inverse()?;
         let hover = cfg.mass_kg * GRAVITY_MPS2 / 4.0;
-        Quadrotor {
+        Some(Quadrotor {
             cfg,
             state,
             thrust_n: Vector4::repeat(hover),
@@ -71,8 +74,8 @@ impl Quadrotor {
             allocation,
             mixer,
             inertia,
-            inertia_inv: inertia.try_inverse().unwrap_or_else(Matrix3::zeros),
-        }
+            inertia_inv,
+        })
     }
 
     pub fn config(&self) -> &VehicleConfig {
@@ -136,7 +139,7 @@ mod tests {
     #[test]
     fn hover_thrust_holds_the_vehicle() {
         let cfg = VehicleConfig::default();
-        let mut q = Quadrotor::new(cfg, at_rest());
+        let mut q = Quadrotor::new(cfg, at_rest()).expect("valid vehicle");
         let cmd = q.mix(cfg.mass_kg * GRAVITY_MPS2, &Vector3::zeros());
         q.command(cmd);
         for _ in 0..5000 {
@@ -148,13 +151,13 @@ mod tests {
     #[test]
     fn mixer_inverts_the_allocation_and_torques_turn_the_right_way() {
         let cfg = VehicleConfig::default();
-        let q = Quadrotor::new(cfg, at_rest());
+        let q = Quadrotor::new(cfg, at_rest()).expect("valid vehicle");
         let torque = Vector3::new(0.3, -0.2, 0.05);
         let t = q.mix(27.0, &torque);
         let w = q.allocation * t;
         assert!((w - Vector4::new(27.0, 0.3, -0.2, 0.05)).norm() < 1e-9);
         // Positive roll torque spins the vehicle about +x.
-        let mut q = Quadrotor::new(cfg, at_rest());
+        let mut q = Quadrotor::new(cfg, at_rest()).expect("valid vehicle");
         q.command(q.mix(27.0, &Vector3::new(0.2, 0.0, 0.0)));
         for _ in 0..100 {
             q.step(1e-3, &Vector3::zeros(), &Vector3::zeros());
@@ -169,7 +172,7 @@ mod tests {
             drag_nspm: 0.0,
             ..VehicleConfig::default()
         };
-        let mut q = Quadrotor::new(cfg, at_rest());
+        let mut q = Quadrotor::new(cfg, at_rest()).expect("valid vehicle");
         // Rotors stopped (command() does not clip; the mixer would).
         q.command(Vector4::zeros());
         q.thrust_n = Vector4::zeros();

@@ -73,7 +73,13 @@ impl World {
             camera_every: every(cfg.camera.rate_hz),
             force_every: every(cfg.force_sensor.rate_hz),
             estimator_every: every(cfg.estimator.rate_hz),
-            vehicle: Quadrotor::new(cfg.vehicle, body),
+            vehicle: Quadrotor::new(cfg.vehicle, body).ok_or_else(|| {
+                WorldConfigError::new(
+                    "world.vehicle",
+                    "singular rotor allocation",
+                    "the mixer must be invertible",
+                )
+            })?,
             fc: FlightController::new(cfg.flight_controller, seed),
             arm: Arm::new(cfg.arm),
             plane,

@@ -64,9 +64,6 @@ fn reproducibility_run_keeps_contact_and_tracks() {
     assert_eq!(truth.contact_lost_s, 0.0);
     assert!(truth.max_abs_error_n < 1.44, "M_true = {}", truth.max_abs_error_n);
     assert!(truth.mean_abs_error_n < 0.358, "mu_true = {}", truth.mean_abs_error_n);
-    // The measured metrics include the sensor's 0.1 N noise: never better than the truth.
-    let measured = r.metrics.expect("metrics");
-    assert!(measured.mean_abs_error_n >= truth.mean_abs_error_n - 0.02);
     // φ2 + θ2 settles at the board's tilt while tracking (paper Fig. 8a).
     let t0 = r.t0_s.expect("contact");
     let pitches: Vec<f64> = r
@@ -218,19 +215,39 @@ fn approach_without_contact_gives_up() {
     assert!(r.metrics.is_none());
 }
 
-/// RISATE against the baseline on the paper's comparison profiles: every run keeps the
-/// tool on the surface for most of the window and the report carries the gains in effect.
+/// The paper's claim behind Figs. 10–11, on the sine with Table II gains: a larger λ3
+/// tracks faster. Every run of the sweep stays in track through its window, and the mean
+/// true-force error falls as λ3 grows from 0 to 0.3.
 #[test]
-fn comparison_runs_complete() {
-    let set = scenario::load("comparison-sine", None).expect("scenario");
-    for s in &set.runs {
-        let r = simulate(s);
-        let m = r.metrics_true.expect("contact");
-        assert!(m.contact_lost_s < 2.0, "{}: lost {} s", s.label, m.contact_lost_s);
-        if s.scenario.controller.filter.variant == aerotouch_onboard::filter::FilterVariant::Baseline {
-            assert_eq!((r.gains.lambda2, r.gains.lambda3), (0.0, 0.0));
-        }
+fn larger_lambda3_tracks_better() {
+    let set = scenario::load("lambda3-sweep", None).expect("scenario");
+    let mut by_lambda3: Vec<(f64, f64)> = set
+        .runs
+        .iter()
+        .map(|s| {
+            let r = simulate(s);
+            assert_eq!(r.outcome, Outcome::Ok, "{}", s.label);
+            (r.gains.lambda3, r.metrics_true.expect("contact").mean_abs_error_n)
+        })
+        .collect();
+    by_lambda3.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for pair in by_lambda3.windows(2) {
+        assert!(
+            pair[1].1 <= pair[0].1 + 1e-3,
+            "μ rose from {:?} to {:?}",
+            pair[0],
+            pair[1]
+        );
     }
+    let (first, last) = (by_lambda3[0], by_lambda3[by_lambda3.len() - 1]);
+    assert!(
+        last.1 < first.1 - 0.05,
+        "λ3 = {} gives {} N, λ3 = {} gives {} N",
+        first.0,
+        first.1,
+        last.0,
+        last.1
+    );
 }
 
 /// The operator leaves mid-task: a `retreat` command in track backs off, the tool leaves

@@ -165,3 +165,45 @@ fn ground_profile_checks_and_previews() {
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not end flat"));
 }
+
+/// Parallel runs do not change results: `--jobs 1` and `--jobs 2` write the same traces and
+/// the same metrics.
+#[test]
+fn jobs_do_not_change_results() {
+    let dir = TempDir::new("jobs");
+    let run = |jobs: &str| {
+        let d = dir.path().join(format!("j{jobs}"));
+        let json = dir.path().join(format!("j{jobs}.json"));
+        let out = sim(&[
+            "run",
+            "--scenario",
+            "lambda3-sweep",
+            "--quiet",
+            "--jobs",
+            jobs,
+            "--out",
+            d.to_str().expect("utf-8"),
+            "--json",
+            json.to_str().expect("utf-8"),
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).expect("json")).expect("json");
+        let metrics: Vec<String> = report["runs"]
+            .as_array()
+            .expect("runs")
+            .iter()
+            .map(|r| format!("{} {} {}", r["label"], r["metrics"], r["metrics_true"]))
+            .collect();
+        let traces: Vec<Vec<u8>> = report["runs"]
+            .as_array()
+            .expect("runs")
+            .iter()
+            .map(|r| std::fs::read(d.join(format!("{}.csv", r["file_stem"].as_str().expect("stem")))).expect("trace"))
+            .collect();
+        (metrics, traces)
+    };
+    let one = run("1");
+    let two = run("2");
+    assert_eq!(one.0, two.0);
+    assert!(one.1 == two.1, "traces differ between --jobs 1 and --jobs 2");
+}
