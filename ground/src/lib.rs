@@ -19,23 +19,20 @@ pub struct ProfileSummary {
     pub min_z_fd: f64,
 }
 
-/// Samples `profile` every `1/rate_hz` seconds: rows of (t, f, ḟ, f̈, f⃛, f⁗, z_f,d).
-pub fn samples(profile: &ForceProfile, rate_hz: f64, lambda1: f64) -> Vec<[f64; 7]> {
+/// Samples `profile` every `1/rate_hz` seconds, lazily: rows of (t, f, ḟ, f̈, f⃛, f⁗, z_f,d).
+pub fn samples(profile: &ForceProfile, rate_hz: f64, lambda1: f64) -> impl Iterator<Item = [f64; 7]> + '_ {
     let n = (profile.duration_s() * rate_hz).round() as usize;
-    (0..=n)
-        .map(|i| {
-            let t = i as f64 / rate_hz;
-            let j = profile.eval(t).0;
-            [t, j[0], j[1], j[2], j[3], j[4], j[1] + lambda1 * j[0]]
-        })
-        .collect()
+    (0..=n).map(move |i| {
+        let t = i as f64 / rate_hz;
+        let j = profile.eval(t).0;
+        [t, j[0], j[1], j[2], j[3], j[4], j[1] + lambda1 * j[0]]
+    })
 }
 
 /// Checks the profile as the agent would (force range [0, max_force_n], flat end, z_f,d > 0)
 /// and summarizes it.
 pub fn check(profile: &ForceProfile, max_force_n: f64, lambda1: f64) -> Result<ProfileSummary, ProfileError> {
     profile.validate(0.0, max_force_n, lambda1)?;
-    let rows = samples(profile, 1000.0, lambda1);
     let mut s = ProfileSummary {
         duration_s: profile.duration_s(),
         min_n: f64::INFINITY,
@@ -43,7 +40,7 @@ pub fn check(profile: &ForceProfile, max_force_n: f64, lambda1: f64) -> Result<P
         max_abs_derivative: [0.0; 4],
         min_z_fd: f64::INFINITY,
     };
-    for r in &rows {
+    for r in samples(profile, 1000.0, lambda1) {
         s.min_n = s.min_n.min(r[1]);
         s.max_n = s.max_n.max(r[1]);
         for k in 0..4 {
@@ -69,7 +66,7 @@ mod tests {
 
     #[test]
     fn samples_cover_the_profile() {
-        let rows = samples(&ForceProfile::paper_trapezoid(1.0), 10.0, 10.0);
+        let rows: Vec<_> = samples(&ForceProfile::paper_trapezoid(1.0), 10.0, 10.0).collect();
         assert_eq!(rows.len(), 201);
         assert_eq!(rows[0][0], 0.0);
         assert!((rows[200][0] - 20.0).abs() < 1e-12);
@@ -86,5 +83,9 @@ mod tests {
             check(&ForceProfile::paper_sine(30.0), 2.0, 60.0),
             Err(ProfileError::OutOfRange { .. })
         ));
+        for lambda1 in [0.0, -1.0, f64::NAN] {
+            let e = check(&ForceProfile::paper_sine(30.0), 8.0, lambda1).expect_err("bad λ1");
+            assert!(e.to_string().contains("lambda1"), "{e}");
+        }
     }
 }

@@ -141,7 +141,11 @@ fn profile_command(args: &ProfileArgs) -> Result<i32> {
         args.lambda1
     );
     if let Some(path) = &args.csv {
-        anyhow::ensure!(args.rate > 0.0 && args.rate.is_finite(), "--rate must be > 0");
+        anyhow::ensure!(
+            args.rate > 0.0 && args.rate <= 10_000.0,
+            "--rate must be in (0, 10000] Hz, got {}",
+            args.rate
+        );
         let mut out = std::io::BufWriter::new(
             std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
         );

@@ -103,20 +103,25 @@ pub struct Telemetry {
     pub disturbance_mps2: Vector3<f64>,
     /// The s_t scale C in use (provisional before first contact).
     pub c_scale: f64,
+    /// The force sample or the state estimate has been unusable for longer than
+    /// `input_timeout_s`.
+    pub sensor_fault: bool,
+    /// Frames with an invalid point set or an impossible capture time.
     pub frames_invalid: u64,
     pub commands_rejected: u64,
-    /// Ticks with a non-finite force, state, time or an unusable dt (substituted, not used).
+    /// Ticks with any unusable input: a non-finite state, joint, force, time or yaw-rate
+    /// value, or a dt that is not finite, negative or longer than 0.1 s.
     pub inputs_rejected: u64,
 }
 
 impl Telemetry {
-    /// Before the first usable state estimate: nothing is known yet.
-    fn idle(time_s: f64, mode: Mode, c_scale: f64, counters: [u64; 3]) -> Self {
+    /// Without a usable state estimate: nothing but the mode is known.
+    fn idle(time_s: f64, step: Option<&ModeStep>, mode: Mode, c_scale: f64, counters: [u64; 3]) -> Self {
         Telemetry {
             time_s,
             mode,
-            transition: None,
-            rejected: None,
+            transition: step.and_then(|s| s.transition),
+            rejected: step.and_then(|s| s.rejected),
             t0_s: None,
             force_n: 0.0,
             force_rate_nps: 0.0,
@@ -141,6 +146,7 @@ impl Telemetry {
             accel_cmd_mps2: Vector3::zeros(),
             disturbance_mps2: Vector3::zeros(),
             c_scale,
+            sensor_fault: step.is_some(),
             frames_invalid: counters[0],
             commands_rejected: counters[1],
             inputs_rejected: counters[2],
@@ -188,11 +194,43 @@ pub struct ControlLoop {
     frames_invalid: u64,
     commands_rejected: u64,
     surface: SurfaceMemory,
-    /// The last usable state estimate, force sample and time.
-    last_good: Option<(VehicleState, f64, f64)>,
-    /// How long the inputs have been unusable.
-    bad_inputs_for_s: f64,
-    inputs_rejected: u64,
+    guard: InputGuard,
+    /// What the last tick with a usable state commanded (held through a short state
+    /// dropout).
+    last_output: Option<LoopOutput>,
+}
+
+/// The last usable value of each input, and how long the force and the state have been
+/// unusable.
+#[derive(Debug, Clone, Copy, Default)]
+struct InputGuard {
+    state: Option<VehicleState>,
+    state_bad_for_s: f64,
+    /// The state was lost for longer than the timeout: the loop restarts from it.
+    state_lost: bool,
+    force_n: f64,
+    force_bad_for_s: f64,
+    joints_rad: Option<Vector2<f64>>,
+    time_s: Option<f64>,
+    dt_s: f64,
+    rejected: u64,
+}
+
+/// What the guard made of one tick's input.
+// Lives on the stack for one tick; boxing the large variant would allocate every tick.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, Copy)]
+enum Checked {
+    /// Usable (bad parts replaced by their last usable values).
+    Usable {
+        input: LoopInput,
+        dt: f64,
+        force_fault: bool,
+    },
+    /// The state estimate is unusable, but not for longer than the timeout: hold.
+    Hold { time_s: f64 },
+    /// No usable state estimate: never had one, or lost it for longer than the timeout.
+    NoState { time_s: f64, dt: f64, fault: bool },
 }
 
 /// The longest tick the loop integrates; a longer `dt` (a stalled caller) is cut to this.
@@ -274,9 +312,8 @@ impl ControlLoop {
             frames_invalid: 0,
             commands_rejected: 0,
             surface: SurfaceMemory::Clear,
-            last_good: None,
-            bad_inputs_for_s: 0.0,
-            inputs_rejected: 0,
+            guard: InputGuard::default(),
+            last_output: None,
             profile,
             cfg,
         })
@@ -295,70 +332,164 @@ impl ControlLoop {
         Vector3::new(c[0], c[1], cfg.modes.standoff_m)
     }
 
-    /// Replaces unusable inputs (non-finite force, state or time; a dt that is not finite,
-    /// negative or longer than 0.1 s) by the last usable ones and counts them. `None` until
-    /// the first usable state estimate.
-    fn sanitize(&mut self, input: &LoopInput, dt: f64) -> Option<(LoopInput, f64, bool)> {
-        let dt_ok = dt.is_finite() && (0.0..=MAX_DT_S).contains(&dt);
-        let dt = if dt.is_finite() { dt.clamp(0.0, MAX_DT_S) } else { 0.0 };
+    /// Checks every input on its own and replaces an unusable one by its last usable
+    /// value, counting the tick: a non-finite time by the last time + dt; a non-finite dt
+    /// by the last usable dt (a negative one by 0, a longer one by 0.1 s); joints by the
+    /// last good joints; a non-finite yaw-rate command by 0; a force by the last good force
+    /// (by 0 once it has been bad for `input_timeout_s`, which is a fault). A frame with an
+    /// impossible capture time is dropped as invalid.
+    fn check(&mut self, raw: &LoopInput, dt: f64) -> Checked {
+        let timeout = self.cfg.modes.input_timeout_s;
+        let g = &mut self.guard;
+        let mut bad = false;
+        let dt = if dt.is_finite() {
+            bad |= !(0.0..=MAX_DT_S).contains(&dt);
+            dt.clamp(0.0, MAX_DT_S)
+        } else {
+            bad = true;
+            g.dt_s
+        };
+        g.dt_s = dt;
+        let mut input = *raw;
+        if !input.time_s.is_finite() {
+            bad = true;
+            input.time_s = g.time_s.map_or(0.0, |t| t + dt);
+        }
+        g.time_s = Some(input.time_s);
+        if !input.yaw_rate_cmd_radps.is_finite() {
+            bad = true;
+            input.yaw_rate_cmd_radps = 0.0;
+        }
+        if let Some(frame) = input.frame {
+            let t = frame.capture_time_s;
+            if !t.is_finite() || t > input.time_s + 1e-9 {
+                self.frames_invalid += 1;
+                input.frame = None;
+            }
+        }
+        if input.joint_angles_rad.iter().all(|x| x.is_finite()) {
+            g.joints_rad = Some(input.joint_angles_rad);
+        } else {
+            bad = true;
+            input.joint_angles_rad = g.joints_rad.unwrap_or_else(Vector2::zeros);
+        }
+        if input.force_n.is_finite() {
+            g.force_n = input.force_n;
+            g.force_bad_for_s = 0.0;
+        } else {
+            bad = true;
+            g.force_bad_for_s += dt;
+            input.force_n = g.force_n;
+        }
+        let force_fault = g.force_bad_for_s > timeout;
+        if force_fault {
+            input.force_n = 0.0;
+        }
         let s = &input.state;
         let state_ok = s.position_m.iter().all(|x| x.is_finite())
             && s.velocity_mps.iter().all(|x| x.is_finite())
             && s.body_rate_radps.iter().all(|x| x.is_finite())
-            && s.world_from_body.coords.iter().all(|x| x.is_finite())
-            && input.joint_angles_rad.iter().all(|x| x.is_finite());
-        let force_ok = input.force_n.is_finite();
-        let time_ok = input.time_s.is_finite();
-        let all_ok = dt_ok && state_ok && force_ok && time_ok;
-        if !all_ok {
-            self.inputs_rejected += 1;
+            && s.world_from_body
+                .coords
+                .iter()
+                .all(|x| x.is_finite() && x.abs() <= 1.0 + 1e-6);
+        bad |= !state_ok;
+        if bad {
+            g.rejected += 1;
         }
-        let last = self.last_good;
-        let mut clean = *input;
-        match (state_ok, last) {
-            (true, _) => {}
-            (false, Some((state, _, _))) => clean.state = state,
-            (false, None) => return None,
+        if state_ok {
+            g.state = Some(input.state);
+            g.state_bad_for_s = 0.0;
+            return Checked::Usable { input, dt, force_fault };
         }
-        if !force_ok {
-            clean.force_n = last.map_or(0.0, |(_, f, _)| f);
+        g.state_bad_for_s += dt;
+        if g.state.is_none() || g.state_bad_for_s > timeout {
+            g.state = None;
+            let fault = std::mem::replace(&mut g.state_lost, true) || g.state_bad_for_s > timeout;
+            return Checked::NoState {
+                time_s: input.time_s,
+                dt,
+                fault,
+            };
         }
-        if !time_ok {
-            clean.time_s = last.map_or(0.0, |(_, _, t)| t + dt);
+        Checked::Hold { time_s: input.time_s }
+    }
+
+    fn counters(&self) -> [u64; 3] {
+        [self.frames_invalid, self.commands_rejected, self.guard.rejected]
+    }
+
+    /// No usable state estimate: level at hover thrust, arm at rest. After a loss the mode
+    /// machine still runs (a sensor fault ends what may touch) and everything integrated is
+    /// dropped, so the loop starts over where the vehicle is once the estimate returns.
+    fn without_state(&mut self, raw: &LoopInput, time_s: f64, dt: f64, fault: bool) -> LoopOutput {
+        let cfg = self.cfg;
+        let step = fault.then(|| {
+            let step = self.modes.update(
+                &ModeInputs {
+                    command: raw.command,
+                    force_n: self.guard.force_n,
+                    sensor_fault: true,
+                    ..ModeInputs::default()
+                },
+                dt,
+            );
+            if step.rejected.is_some() {
+                self.commands_rejected += 1;
+            }
+            self.setpoint = None;
+            self.filter = None;
+            self.blind = None;
+            self.last_output = None;
+            self.surface = SurfaceMemory::Clear;
+            self.position = PositionController::new(cfg.position);
+            step
+        });
+        let dropped = (!fault && raw.command.is_some()).then_some(Rejection::SensorFault);
+        if dropped.is_some() {
+            self.commands_rejected += 1;
         }
-        if !input.joint_angles_rad.iter().all(|x| x.is_finite()) {
-            clean.joint_angles_rad = Vector2::new(0.0, self.setpoint.map_or(0.0, |sp| sp.theta2_d));
+        let hover = cfg.position.nominal_mass_kg * crate::position::GRAVITY_MPS2 / cfg.position.max_thrust_n;
+        LoopOutput {
+            setpoint: AttitudeSetpoint {
+                world_from_body: UnitQuaternion::identity(),
+                thrust: hover.clamp(0.0, 1.0),
+            },
+            joint_target_rad: Vector2::zeros(),
+            telemetry: Telemetry {
+                rejected: dropped.or(step.and_then(|s| s.rejected)),
+                ..Telemetry::idle(time_s, step.as_ref(), self.modes.mode(), self.c_scale, self.counters())
+            },
         }
-        self.last_good = Some((clean.state, clean.force_n, clean.time_s));
-        self.bad_inputs_for_s = if state_ok && force_ok && time_ok {
-            0.0
-        } else {
-            self.bad_inputs_for_s + dt
-        };
-        let fault = self.bad_inputs_for_s > self.cfg.modes.input_timeout_s;
-        Some((clean, dt, fault))
     }
 
     /// One control tick of `dt` seconds.
     pub fn update(&mut self, raw: &LoopInput, dt: f64) -> LoopOutput {
         let cfg = self.cfg;
-        let Some((clean, dt, sensor_fault)) = self.sanitize(raw, dt) else {
-            // No usable state estimate yet: level, hover thrust, arm at rest.
-            let hover = cfg.position.nominal_mass_kg * crate::position::GRAVITY_MPS2 / cfg.position.max_thrust_n;
-            return LoopOutput {
-                setpoint: AttitudeSetpoint {
-                    world_from_body: UnitQuaternion::identity(),
-                    thrust: hover.clamp(0.0, 1.0),
-                },
-                joint_target_rad: Vector2::zeros(),
-                telemetry: Telemetry::idle(
-                    raw.time_s,
-                    self.modes.mode(),
-                    self.c_scale,
-                    [self.frames_invalid, self.commands_rejected, self.inputs_rejected],
-                ),
-            };
+        let (clean, dt, force_fault) = match self.check(raw, dt) {
+            Checked::Usable { input, dt, force_fault } => (input, dt, force_fault),
+            Checked::NoState { time_s, dt, fault } => return self.without_state(raw, time_s, dt, fault),
+            Checked::Hold { time_s } => {
+                let Some(mut held) = self.last_output else {
+                    return self.without_state(raw, time_s, dt, false);
+                };
+                // A command in a state dropout is not acted on: say so.
+                held.telemetry.transition = None;
+                held.telemetry.rejected = raw.command.map(|_| Rejection::SensorFault);
+                if raw.command.is_some() {
+                    self.commands_rejected += 1;
+                }
+                held.telemetry.time_s = time_s;
+                [
+                    held.telemetry.frames_invalid,
+                    held.telemetry.commands_rejected,
+                    held.telemetry.inputs_rejected,
+                ] = self.counters();
+                return held;
+            }
         };
+        self.guard.state_lost = false;
+        let sensor_fault = force_fault;
         let input = &clean;
         let feature_issue = self.ingest(input);
         let tick = self.derive(input, dt);
@@ -407,7 +538,7 @@ impl ControlLoop {
         let roll_limits = cfg.joints.roll_deg.map(f64::to_radians);
         let joint_target = Vector2::new((-tick.euler.x).clamp(roll_limits[0], roll_limits[1]), sp.theta2_d);
 
-        LoopOutput {
+        let out = LoopOutput {
             setpoint: pos.setpoint,
             joint_target_rad: joint_target,
             telemetry: Telemetry {
@@ -439,11 +570,14 @@ impl ControlLoop {
                 accel_cmd_mps2: pos.accel_cmd_mps2,
                 disturbance_mps2: pos.disturbance_mps2,
                 c_scale: self.c_scale,
+                sensor_fault,
                 frames_invalid: self.frames_invalid,
                 commands_rejected: self.commands_rejected,
-                inputs_rejected: self.inputs_rejected,
+                inputs_rejected: self.guard.rejected,
             },
-        }
+        };
+        self.last_output = Some(out);
+        out
     }
 
     /// A new frame's features replace the held ones only when valid.
@@ -531,7 +665,7 @@ impl ControlLoop {
             (false, SurfaceMemory::Left { for_s }) if for_s + dt >= FORGET_CONTACT_AFTER_S => {
                 let known = self.known_force(step.mode, input.force_n, tick);
                 self.position
-                    .forget_horizontal_disturbance(&input.state.position_m, &known);
+                    .forget_horizontal_disturbance(&input.state.position_m, &input.state.velocity_mps, &known);
                 SurfaceMemory::Clear
             }
             (false, SurfaceMemory::Left { for_s }) => SurfaceMemory::Left { for_s: for_s + dt },
@@ -678,7 +812,7 @@ impl ControlLoop {
                 sp.p_d = input.state.position_m;
                 let known = self.known_force(Mode::Retreat, input.force_n, tick);
                 self.position
-                    .forget_horizontal_disturbance(&input.state.position_m, &known);
+                    .forget_horizontal_disturbance(&input.state.position_m, &input.state.velocity_mps, &known);
                 self.filter = None;
                 if let Some(fs) = tick.features {
                     self.s_t_des.z = fs.s_t(self.c_scale).z;
@@ -856,5 +990,71 @@ mod tests {
         let out = agent.update(&input(&cfg, 5, 0.0, None), 0.005);
         assert_eq!(out.telemetry.inputs_rejected, 4);
         assert!((out.telemetry.p_d_m - hover_state().position_m).norm() < 1e-9);
+    }
+
+    /// Given a state estimate that goes bad in track, then for up to the input timeout the
+    /// last command is held and a command is refused; after it the loop levels at hover
+    /// thrust and retreats with a sensor fault; once the estimate returns it restarts from
+    /// where the vehicle is.
+    #[test]
+    fn a_lost_state_estimate_holds_then_levels_then_restarts() {
+        let (mut agent, k0) = in_track();
+        let cfg = *agent.config();
+        let before = agent.update(&input(&cfg, k0, 1.0, None), 0.005);
+        let mut bad = input(&cfg, k0 + 1, 1.0, Some(ModeCommand::Align));
+        bad.state.velocity_mps.z = f64::NAN;
+        let held = agent.update(&bad, 0.005);
+        assert_eq!(held.setpoint, before.setpoint);
+        assert_eq!(held.joint_target_rad, before.joint_target_rad);
+        assert_eq!(held.telemetry.rejected, Some(Rejection::SensorFault));
+        assert_eq!(held.telemetry.mode, Mode::Track);
+        let mut transition = None;
+        for k in k0 + 2..k0 + 60 {
+            bad.time_s = f64::from(k) * 0.005;
+            bad.command = None;
+            let out = agent.update(&bad, 0.005);
+            transition = transition.or(out.telemetry.transition);
+            if out.telemetry.sensor_fault {
+                assert_eq!(out.setpoint.world_from_body, UnitQuaternion::identity());
+            }
+        }
+        let t = transition.expect("a sensor-fault transition");
+        assert_eq!(
+            (t.from, t.to, t.reason),
+            (Mode::Track, Mode::Retreat, TransitionReason::SensorFault)
+        );
+        let mut moved = hover_state();
+        moved.position_m.x += 0.3;
+        let mut good = input(&cfg, k0 + 60, 0.0, None);
+        good.state = moved;
+        let out = agent.update(&good, 0.005);
+        assert!(!out.telemetry.sensor_fault && finite(&out));
+        assert!(
+            (out.telemetry.p_d_m - moved.position_m).norm() < 0.01,
+            "{:?}",
+            out.telemetry.p_d_m
+        );
+    }
+
+    /// Frames stamped in the future or with a non-finite time are dropped and counted; a
+    /// non-finite yaw-rate command is replaced by zero.
+    #[test]
+    fn impossible_frames_and_yaw_commands_are_rejected() {
+        let cfg = ControllerConfig::default();
+        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        let mut i = input(&cfg, 0, 0.0, None);
+        for t in [f64::NAN, 1.0] {
+            i.frame = Some(PointObservation {
+                capture_time_s: t,
+                points_px: Some(view(&cfg, cfg.modes.standoff_m)),
+            });
+            let out = agent.update(&i, 0.005);
+            assert!(!out.telemetry.features_fresh);
+        }
+        i.frame = None;
+        i.yaw_rate_cmd_radps = f64::INFINITY;
+        let out = agent.update(&i, 0.005);
+        assert!(finite(&out) && out.telemetry.yaw_d_rad.is_finite());
+        assert_eq!((out.telemetry.frames_invalid, out.telemetry.inputs_rejected), (2, 1));
     }
 }

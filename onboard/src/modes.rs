@@ -12,9 +12,10 @@
 //! | approach | track | contact: force above threshold for the debounce time (t0 latched) |
 //! | approach | hover | `Hold` command; features lost |
 //! | approach | retreat | contact with the features lost |
-//! | approach | retreat | `Retreat` command; past the expected contact depth (`NoContact`) |
+//! | approach | retreat | `Retreat` command; past the expected contact depth (`NoContact`); sensor fault |
 //! | track | retreat | `Retreat`/`Hold` command; profile done (auto-advance); over force; features lost; detached longer than allowed; sensor fault |
 //! | align | hover | sensor fault (force or state estimate unusable for `input_timeout_s`) |
+//! | hover, retreat | — | sensor fault: `Align`/`Approach` refused (`SensorFault`) |
 //! | retreat | hover | stand-off reached; `Hold` once out of contact (refused while touching: `InContact`) |
 //!
 //! In track a short detachment is not a mode change: the filter keeps running and, by
@@ -119,6 +120,8 @@ pub enum Rejection {
     NotAligned,
     #[error("in contact: retreat first")]
     InContact,
+    #[error("sensor fault: force or state estimate unusable")]
+    SensorFault,
     #[error("command {command:?} does not apply in mode {mode}")]
     NotApplicable { mode: Mode, command: ModeCommand },
 }
@@ -236,6 +239,10 @@ impl ModeMachine {
                 Approach | Track => return (Some((Retreat, R::SensorFault)), None),
                 Align => return (Some((Hover, R::SensorFault)), None),
                 Hover | Retreat => {}
+            }
+            // Only commands that stop something still apply.
+            if cmd.is_some_and(|c| !matches!(c, C::Hold | C::Retreat)) {
+                return (None, Some(Rejection::SensorFault));
             }
         }
         match self.mode {
@@ -613,6 +620,26 @@ mod tests {
         }
         let mut m = machine_in(Mode::Hover);
         assert_eq!(run(&mut m, fault, 0.5), None);
+        // While the fault lasts nothing new starts; stopping commands still apply.
+        let step = m.update(
+            &ModeInputs {
+                command: Some(ModeCommand::Align),
+                ..fault
+            },
+            DT,
+        );
+        assert_eq!((step.mode, step.rejected), (Mode::Hover, Some(Rejection::SensorFault)));
+        let mut m = machine_in(Mode::Retreat);
+        run(&mut m, ModeInputs { force_n: 0.0, ..fault }, 0.05);
+        let step = m.update(
+            &ModeInputs {
+                command: Some(ModeCommand::Hold),
+                force_n: 0.0,
+                ..fault
+            },
+            DT,
+        );
+        assert_eq!((step.mode, step.rejected), (Mode::Hover, None));
         // Contact confirmed in the tick the features go stale: retreat, not track.
         let mut m = machine_in(Mode::Approach);
         run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 2.0 * DT);

@@ -4,13 +4,15 @@
 //!
 //! Per world axis, with the nominal model p̈ = u:
 //! - u_c = p̈_d + K_v·(ṗ_d − ṗ) + K_p·(p_d − p)
-//! - d̂ = Q[s²·p] − Q[u],  Q(s) = a0 / ((τs)² + a1·τs + a0)
+//! - d̂ = Q[s²·p] − Q[G_a·u + F_k/m_n],  Q(s) = a0 / ((τs)² + a1·τs + a0)
 //! - u = u_c − d̂
 //!
 //! Q[s²·p] is realized without differentiating p: z = Q[p] with
-//! z̈ = (a0/τ²)(p − z) − (a1/τ)·ż, and Q[s²·p] = z̈. Q[u] is fed the acceleration
-//! actually commanded (after the tilt and thrust limits), so saturation does not wind
-//! the observer up. The thrust vector F = m_n·(u + g·e3) gives the attitude (body z
+//! z̈ = (a0/τ²)(p − z) − (a1/τ)·ż, and Q[s²·p] = z̈. The second term is the acceleration
+//! the nominal model expects: the acceleration actually commanded (after the tilt and
+//! thrust limits, so saturation does not wind the observer up) through the attitude loop's
+//! first-order lag G_a(s) = 1/(τ_a·s + 1), plus a known external force F_k (the measured
+//! contact reaction outside track), which is then yielded to rather than compensated. The thrust vector F = m_n·(u + g·e3) gives the attitude (body z
 //! along F, heading from the yaw setpoint) and the normalized thrust |F|/T_max.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -52,8 +54,8 @@ pub struct PositionGains {
 
 impl Default for PositionGains {
     /// Soft horizontal gains (PX4's defaults are similar: MPC_XY_P ≈ 0.95 with
-    /// MPC_XY_VEL_P_ACC ≈ 1.8): a stiffer position loop destabilizes the force loop with
-    /// the paper's filter gains (docs/results.md, "Sensitivity").
+    /// MPC_XY_VEL_P_ACC ≈ 1.8). With the paper's filter gains K_p = 1–2 track; from
+    /// K_p = 3 the tool bounces off the surface (docs/results.md, "Sensitivity").
     fn default() -> Self {
         PositionGains {
             kp: [1.2, 1.2, 6.0],
@@ -166,23 +168,29 @@ impl PositionController {
         &self.gains
     }
 
-    /// Drops the horizontal part of the disturbance estimate (d̂_x = d̂_y = 0 now) and
-    /// keeps the vertical part (weight and thrust-model error). Called when the tool
-    /// leaves the surface: the observer has learnt the contact reaction as a disturbance,
-    /// and compensating a force that is no longer there would throw the vehicle at the
-    /// surface while the estimate decays (~τ).
+    /// Drops the horizontal part of the disturbance estimate (d̂_x = d̂_y = 0 now, and its
+    /// rate too) and keeps the vertical part (weight and thrust-model error). Called when
+    /// the tool leaves the surface: the observer has learnt the contact reaction as a
+    /// disturbance, and compensating a force that is no longer there would throw the
+    /// vehicle at the surface while the estimate decays (~τ). A real horizontal
+    /// disturbance (wind) is forgotten with it and relearnt within ~τ.
     ///
-    /// `known_force_n` is the known force the next updates will pass: the observer's state
-    /// is set as if thrust had produced p̈ − F/m all along, so d̂ stays at zero.
-    pub fn forget_horizontal_disturbance(&mut self, p: &Vector3<f64>, known_force_n: &Vector3<f64>) {
+    /// `p` and `v` are the vehicle's position and velocity now; `known_force_n` is the
+    /// known force the next updates will pass: the observer's state is set as if thrust
+    /// had produced p̈ − F_k/m all along.
+    pub fn forget_horizontal_disturbance(&mut self, p: &Vector3<f64>, v: &Vector3<f64>, known_force_n: &Vector3<f64>) {
         let g = self.gains;
-        if let Some(q_p) = self.q_p.as_ref() {
-            let zddot = q_p.accel(p, &g);
-            for i in 0..2 {
-                self.q_u.z[i] = zddot[i];
-                self.q_u.zdot[i] = 0.0;
-                self.u_lagged[i] = zddot[i] - known_force_n[i] / g.nominal_mass_kg;
-            }
+        let Some(q_p) = self.q_p.as_ref() else {
+            return;
+        };
+        let tau = g.dob_tau_s;
+        let zddot = q_p.accel(p, &g);
+        // d/dt Q[s²·p] = (a0/τ²)(ṗ − ż) − (a1/τ)·z̈
+        let jerk = (v - q_p.zdot) * (g.dob_a0 / (tau * tau)) - zddot * (g.dob_a1 / tau);
+        for i in 0..2 {
+            self.q_u.z[i] = zddot[i];
+            self.q_u.zdot[i] = jerk[i];
+            self.u_lagged[i] = zddot[i] - known_force_n[i] / g.nominal_mass_kg;
         }
     }
 
@@ -321,10 +329,22 @@ mod tests {
             before.x < -0.9 && before.z.abs() > 0.5,
             "learnt push and weight error: {before}"
         );
-        ctl.forget_horizontal_disturbance(&p, &Vector3::zeros());
-        let after = ctl.update(&PositionInput::hold(Vector3::zeros(), p, v, 0.0), dt);
-        assert!(after.disturbance_mps2.x.abs() < 0.05, "{}", after.disturbance_mps2);
-        assert!((after.disturbance_mps2.z - before.z).abs() < 0.05);
+        // The push goes away (the tool left the surface) and the observer forgets it:
+        // the estimate stays near zero instead of decaying from −3/m over ~τ.
+        ctl.forget_horizontal_disturbance(&p, &v, &Vector3::zeros());
+        let mut worst = 0.0_f64;
+        for k in 0..200 {
+            let o = ctl.update(&PositionInput::hold(Vector3::zeros(), p, v, 0.0), dt);
+            if k == 0 {
+                assert!((o.disturbance_mps2.z - before.z).abs() < 0.05, "{}", o.disturbance_mps2);
+            }
+            worst = worst.max(o.disturbance_mps2.x.abs());
+            let f = o.setpoint.world_from_body * Vector3::z() * (o.setpoint.thrust * 60.0);
+            let a = f / (2.7 * 1.1) - Vector3::z() * GRAVITY_MPS2;
+            v += a * dt;
+            p += v * dt;
+        }
+        assert!(worst < 0.1, "d̂_x after forgetting peaked at {worst}");
     }
 
     /// A known (measured) external force is not a disturbance: the observer leaves it to

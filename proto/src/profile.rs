@@ -275,6 +275,8 @@ impl ForceProfile {
     /// condition z_f,d = ḟ_d + λ1·f_d > 0, and that the profile ends flat.
     pub fn validate(&self, min_n: f64, max_n: f64, lambda1: f64) -> Result<(), ProfileError> {
         use crate::validate::{ensure, finite, positive};
+        positive("lambda1", &[lambda1])?;
+        finite("force range", &[min_n, max_n])?;
         match *self {
             ForceProfile::Constant { force_n, duration_s } => {
                 finite("profile.force_n", &[force_n])?;

@@ -130,13 +130,11 @@ pub fn run_set(set: &ScenarioSet, jobs: Option<usize>, quiet: bool) -> Result<Ve
                     Err(e) => format!("error: {e}"),
                 };
                 progress.finished(i, &summary);
-                if let Ok(mut all) = results.lock() {
-                    all[i] = Some(result);
-                }
+                results.lock().unwrap_or_else(std::sync::PoisonError::into_inner)[i] = Some(result);
             });
         }
     });
-    let all = results.into_inner().map_err(|_| anyhow::anyhow!("a run panicked"))?;
+    let all = results.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner);
     all.into_iter()
         .zip(&set.runs)
         .map(|(r, spec)| match r {
@@ -194,6 +192,12 @@ pub fn write_outputs(dir: &Path, set: &ScenarioSet, results: &[RunResult]) -> Re
         let slug = report::slug(&r.label);
         if !used.insert(slug.clone()) {
             bail!("two runs share the file name `{slug}`: give them distinct labels");
+        }
+        if results.len() > 1 && slug == "force" {
+            bail!(
+                "run `{}` would overwrite the overlay plot force.svg: give it another label",
+                r.label
+            );
         }
         let csv_path = dir.join(format!("{slug}.csv"));
         let file = std::fs::File::create(&csv_path).with_context(|| format!("writing {}", csv_path.display()))?;

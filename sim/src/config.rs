@@ -344,6 +344,12 @@ impl WorldConfig {
     pub fn validate(&self) -> Result<(), WorldConfigError> {
         use aerotouch_proto::validate::{ensure, finite, non_negative, positive, symmetric_range};
         positive("world.physics_hz", &[self.physics_hz])?;
+        ensure(
+            self.physics_hz <= 10_000.0,
+            "world.physics_hz",
+            self.physics_hz,
+            "must be at most 10000",
+        )?;
         for (key, rate) in [
             ("world.flight_controller.rate_hz", self.flight_controller.rate_hz),
             ("world.camera.rate_hz", self.camera.rate_hz),
@@ -431,6 +437,12 @@ impl WorldConfig {
             )
         })?;
         non_negative("world.camera.latency_s", &[c.latency_s])?;
+        ensure(
+            c.latency_s <= 1.0,
+            "world.camera.latency_s",
+            c.latency_s,
+            "must be at most 1 s",
+        )?;
         non_negative("world.camera.pixel_noise_px", &[c.pixel_noise_px])?;
         positive("world.camera.min_depth_m", &[c.min_depth_m])?;
         let f = &self.force_sensor;

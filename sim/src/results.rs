@@ -4,9 +4,10 @@
 //! plots regenerate byte for byte; `--check` proves it (CI runs it).
 
 use crate::cli::{run_set, ResultsArgs};
+use crate::config::WorldConfig;
 use crate::metrics::Metrics;
 use crate::report;
-use crate::runner::RunResult;
+use crate::runner::{Outcome, RunResult};
 use crate::scenario::{self, ScenarioSet};
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
@@ -113,16 +114,41 @@ fn group_table(s: &mut String, runs: &[RunResult]) {
     let _ = writeln!(s);
 }
 
-/// One computed sentence: the run with the lowest measured μ, and the baseline's.
+/// Computed sentences: the run with the lowest true μ among those that tracked through
+/// the window (and the baseline's), and which runs did not.
 fn ranking(s: &mut String, runs: &[RunResult]) {
-    let mu = |r: &RunResult| r.metrics.map_or(f64::INFINITY, |m| m.mean_abs_error_n);
-    if let Some(best) = runs.iter().min_by(|a, b| mu(a).total_cmp(&mu(b))) {
-        let _ = write!(s, "Lowest measured μ: `{}` ({:.3} N)", best.label, mu(best));
-        if let Some(base) = runs.iter().find(|r| r.label == "baseline") {
+    let mu = |r: &RunResult| r.metrics_true.map_or(f64::INFINITY, |m| m.mean_abs_error_n);
+    let ok = runs.iter().filter(|r| r.outcome == Outcome::Ok);
+    if let Some(best) = ok.min_by(|a, b| mu(a).total_cmp(&mu(b))) {
+        let _ = write!(
+            s,
+            "Lowest true-force μ among the runs that tracked through the window: `{}` ({:.3} N)",
+            best.label,
+            mu(best)
+        );
+        if let Some(base) = runs.iter().find(|r| r.label == "baseline" && r.label != best.label) {
             let _ = write!(s, "; the baseline (no offset): {:.3} N", mu(base));
         }
-        let _ = writeln!(s, ".\n");
+        let _ = writeln!(s, ".");
     }
+    let failed: Vec<String> = runs
+        .iter()
+        .filter(|r| r.outcome != Outcome::Ok)
+        .map(|r| format!("`{}` ({})", r.label, r.outcome.label()))
+        .collect();
+    if !failed.is_empty() {
+        let _ = writeln!(s, "Did not track through the window: {}.", failed.join(", "));
+    }
+    let _ = writeln!(s);
+}
+
+/// The largest |s_z,d − s_z| in track, m.
+fn depth_swing(run: &RunResult) -> Option<f64> {
+    run.trace
+        .iter()
+        .filter(|r| r.mode == aerotouch_proto::Mode::Track)
+        .filter_map(|r| r.s_z.map(|s_z| (r.s_z_d - s_z).abs()))
+        .reduce(f64::max)
 }
 
 /// The largest true force and the largest f_d of the track phase.
@@ -141,6 +167,76 @@ fn heading(s: &mut String, title: &str, set: &ScenarioSet) {
 fn window_note(s: &mut String, set: &ScenarioSet) {
     let w = &set.runs[0].scenario.window;
     let _ = writeln!(s, "Metric window: t0 + {} s to t0 + {} s.\n", w.start_s, w.end_s);
+}
+
+/// The λ3 sweep beside REFERENCE.md's 1-D check, and the trend, both as computed.
+fn lambda3_notes(md: &mut String, rs: &[RunResult]) {
+    let mu_true = |label: &str| {
+        rs.iter()
+            .find(|r| r.label == label)
+            .and_then(|r| r.metrics_true)
+            .map_or("–".to_string(), |m| format!("{:.3}", m.mean_abs_error_n))
+    };
+    let _ = write!(
+        md,
+        "REFERENCE.md's 1-D check of these gains (velocity-tracking lag 0.1 s, k_e = 100 N/m) predicts \
+         μ = 0.087 / 0.071 / 0.016 N for λ3 = 0 / 1e-2 / 1e-1; the simulated vehicle gives true-force \
+         μ = {} / {} / {} N.",
+        mu_true("l3=0"),
+        mu_true("l3=1e-2"),
+        mu_true("l3=1e-1"),
+    );
+    let mut by_lambda3: Vec<(f64, f64)> = rs
+        .iter()
+        .filter_map(|r| r.metrics_true.map(|m| (r.gains.lambda3, m.mean_abs_error_n)))
+        .collect();
+    by_lambda3.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let monotone = by_lambda3.windows(2).all(|w| w[1].1 <= w[0].1);
+    if let (Some(first), Some(last)) = (by_lambda3.first(), by_lambda3.last()) {
+        let trend = if monotone {
+            "falls with every step of λ3"
+        } else {
+            "does not fall with every step of λ3"
+        };
+        let _ = write!(
+            md,
+            " True-force μ {trend}: {:.3} N at λ3 = {} to {:.3} N at λ3 = {}.",
+            first.1, first.0, last.1, last.0
+        );
+    }
+    if let Some((f, fd)) = rs.iter().find(|r| r.label == "l3=1e-1").and_then(track_peaks) {
+        let verb = if f > fd { "overshoots" } else { "stays below" };
+        let _ = write!(
+            md,
+            " With λ3 = 1e-1 the true force peaks at {f:.2} N: it {verb} f_d's peak of {fd:.2} N."
+        );
+    }
+    let _ = writeln!(md, "\n");
+}
+
+/// What happened around the recontact scenario's gust, from the run's events and trace.
+fn recontact_note(md: &mut String, set: &ScenarioSet, r: &RunResult) {
+    let gust = set.runs[0].scenario.world.disturbances.first();
+    let left_track = r.events.iter().find(|e| e.from == aerotouch_proto::Mode::Track);
+    let off = r.metrics_true.map_or(0.0, |m| m.contact_lost_s);
+    if let Some(g) = gust {
+        let _ = write!(
+            md,
+            "A {:.1} N gust from t = {} s for {} s took the tool off the surface for {off:.2} s of the window. ",
+            nalgebra::Vector3::from(g.force_n).norm(),
+            g.start_s,
+            g.duration_s
+        );
+    }
+    let _ = match left_track {
+        Some(e) => writeln!(
+            md,
+            "The loop left track at t = {:.2} s ({}).\n",
+            e.t_s,
+            e.reason.as_str()
+        ),
+        None => writeln!(md, "The loop never left track.\n"),
+    };
 }
 
 /// Builds every file of the page: path relative to the page's directory → contents.
@@ -171,14 +267,21 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
          Each section names its scenario: `cargo run -p aerotouch-sim -- run --scenario NAME` prints the same numbers \
          as a table (`--json FILE` and `--out DIR` add the JSON report, the CSV traces and per-run plots).\n"
     );
+    let world = WorldConfig::default();
     let _ = writeln!(
         md,
         "**What the numbers are.** M = max |e_f|, μ = mean |e_f|, σ = standard deviation of |e_f| over the window, \
-         e_f = f_d − f, as the paper computes them, on the raw measured force (the simulated sensor has σ = 0.1 N of \
-         noise, sampled at 200 Hz). The *true* columns are the same on the simulator's noise-free contact force; \
+         e_f = f_d − f, as the paper computes them, on the raw measured force (the simulated sensor has σ = {} N of \
+         noise, sampled at {} Hz). The *true* columns are the same on the simulator's noise-free contact force; \
          \"off surface\" is the time the tool was not touching inside the window. The world and the controller are \
-         the defaults of `sim/scenarios/default.toml` (S500-class vehicle under a PX4-like attitude loop, 2-DOF arm, \
-         whiteboard with k_e = 100 N/m, 20 fps camera with 40 ms latency) unless a scenario says otherwise.\n"
+         the defaults of `sim/scenarios/default.toml` ({} kg vehicle under a PX4-like attitude loop, 2-DOF arm, \
+         whiteboard with k_e = {} N/m, {} fps camera with {} ms latency) unless a scenario says otherwise.\n",
+        world.force_sensor.noise_n,
+        world.force_sensor.rate_hz,
+        world.vehicle.mass_kg,
+        world.surface.stiffness_npm,
+        world.camera.rate_hz,
+        world.camera.latency_s * 1e3,
     );
 
     // Reproducibility, beside Table III.
@@ -231,12 +334,14 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
                 "results/reproducibility-best.svg".into(),
                 report::run_figure(&set.name, best, tilt).to_svg(),
             );
+            let swing = depth_swing(best).map_or("–".into(), |m| format!("{:.1} cm", m * 100.0));
             let _ = writeln!(
                 md,
                 "The best trial (`{}`, lowest measured μ) in detail, as the paper's Fig. 8: the force, s_z against \
-                 s_z,d, the feature errors e_s,t and e_s,r, and φ2 + θ2 settling at the board's −6°. s_z,d swings \
-                 far from s_z: the position loop is compliant (see the sensitivity sections), so the filter moves the \
-                 setpoint several centimetres for each newton.\n\n![best trial](results/reproducibility-best.svg)\n",
+                 s_z,d, the feature errors e_s,t and e_s,r, and φ2 + θ2 settling at the board's {tilt}°. In track \
+                 s_z,d is up to {swing} from s_z: the vehicle lags its setpoint (its position loop is soft, see the \
+                 sensitivity sections), so the filter has to move the setpoint that far to press.\n\n\
+                 ![best trial](results/reproducibility-best.svg)\n",
                 best.label
             );
         }
@@ -276,33 +381,8 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         window_note(&mut md, set);
         run_table(&mut md, rs);
         ranking(&mut md, rs);
-        if name == "comparison-sine" {
-            let mu_true = |label: &str| {
-                rs.iter()
-                    .find(|r| r.label == label)
-                    .and_then(|r| r.metrics_true)
-                    .map_or("–".to_string(), |m| format!("{:.3}", m.mean_abs_error_n))
-            };
-            let peaks = rs
-                .iter()
-                .find(|r| r.label == "risate l3=1e-1")
-                .and_then(track_peaks)
-                .map_or("–".to_string(), |(f, fd)| {
-                    format!("{f:.2} N where f_d peaks at {fd:.2} N")
-                });
-            let _ = writeln!(
-                md,
-                "REFERENCE.md's 1-D check of these gains (velocity-tracking lag 0.1 s, k_e = 100 N/m) predicts \
-                 μ = 0.087 / 0.071 / 0.016 N for λ3 = 0 / 1e-2 / 1e-1; the simulated vehicle gives true-force \
-                 μ = {} / {} / {} N for λ3 = 1e-3 / 1e-2 / 1e-1. It does not follow the filter that closely: its \
-                 position loop is soft (the paper's gains destabilize a stiffer one, see the sensitivity sections), \
-                 and the force overshoots: with λ3 = 1e-1 it peaks at {}. The paper's trend, larger λ3 tracking \
-                 faster, holds: see the λ3 sweep (a test checks it).\n",
-                mu_true("risate l3=1e-3"),
-                mu_true("risate l3=1e-2"),
-                mu_true("risate l3=1e-1"),
-                peaks
-            );
+        if name == "lambda3-sweep" {
+            lambda3_notes(&mut md, rs);
         }
         plot(&mut files, &mut md, name, true_force);
     }
@@ -318,6 +398,7 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
                 "results/recontact.svg".into(),
                 report::run_figure(&set.name, r, tilt).to_svg(),
             );
+            recontact_note(&mut md, set, r);
             let _ = writeln!(md, "![recontact](results/recontact.svg)\n");
         }
     }
@@ -330,6 +411,7 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         heading(&mut md, title, set);
         window_note(&mut md, set);
         run_table(&mut md, rs);
+        ranking(&mut md, rs);
         plot(&mut files, &mut md, name, true);
     }
 

@@ -42,6 +42,9 @@ pub const BUILTIN: &[(&str, &str)] = &[
 ];
 
 /// Every key with its default value, commented: the reference for scenario authors.
+/// The most trials one `[[runs]]` entry may expand to.
+pub const MAX_TRIALS: u64 = 1000;
+
 pub const DEFAULT_TOML: &str = include_str!("../scenarios/default.toml");
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -227,8 +230,8 @@ pub fn parse(text: &str, origin: &str, seed: Option<u64>) -> Result<ScenarioSet,
         };
         let trials = int(&mut over, "trials")?.unwrap_or(1);
         let seed_offset = int(&mut over, "seed_offset")?.unwrap_or(0);
-        if trials == 0 {
-            return Err(parse_err(format!("runs[{i}].trials must be ≥ 1")));
+        if !(1..=MAX_TRIALS).contains(&trials) {
+            return Err(parse_err(format!("runs[{i}].trials must be from 1 to {MAX_TRIALS}")));
         }
         let mut merged = base.clone();
         merge(&mut merged, &over);
@@ -412,5 +415,9 @@ mod tests {
         assert!(matches!(load("no-such-scenario", None), Err(ScenarioError::Unknown(_))));
         let overflow = parse("[[runs]]\nlabel = \"r\"\ntrials = 2\n", "x.toml", Some(u64::MAX)).expect_err("overflow");
         assert!(overflow.to_string().contains("overflows"), "{overflow}");
+        let many = parse("[[runs]]\nlabel = \"r\"\ntrials = 1001\n", "x.toml", None).expect_err("too many");
+        assert!(many.to_string().contains("trials must be from 1 to 1000"), "{many}");
+        let late = parse("[world.camera]\nlatency_s = 2.0", "x.toml", None).expect_err("latency");
+        assert!(late.to_string().contains("world.camera.latency_s"), "{late}");
     }
 }
