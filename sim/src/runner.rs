@@ -87,7 +87,7 @@ pub struct Counters {
     /// Frames whose four points the agent rejected (degenerate, not convex).
     pub frames_invalid: u64,
     pub commands_rejected: u64,
-    /// Ticks whose force, state or time the agent could not use.
+    /// Ticks with any input the agent could not use (state, joints, force, time, dt, yaw rate).
     pub inputs_rejected: u64,
 }
 
