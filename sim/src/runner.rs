@@ -84,7 +84,7 @@ pub struct Counters {
     pub camera_frames: u64,
     /// Frames in which the camera did not see all four markers.
     pub frames_without_points: u64,
-    /// Frames whose four points the agent rejected (degenerate, not convex).
+    /// Frames the agent rejected: four points that are degenerate or not convex, or an impossible capture time.
     pub frames_invalid: u64,
     pub commands_rejected: u64,
     /// Ticks with any input the agent could not use (state, joints, force, time, dt, yaw rate).
