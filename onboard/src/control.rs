@@ -342,14 +342,17 @@ impl ControlLoop {
         let timeout = self.cfg.modes.input_timeout_s;
         let g = &mut self.guard;
         let mut bad = false;
-        let dt = if dt.is_finite() {
-            bad |= !(0.0..=MAX_DT_S).contains(&dt);
-            dt.clamp(0.0, MAX_DT_S)
+        let dt = if (0.0..=MAX_DT_S).contains(&dt) {
+            g.dt_s = dt;
+            dt
         } else {
             bad = true;
-            g.dt_s
+            if dt.is_finite() {
+                dt.clamp(0.0, MAX_DT_S)
+            } else {
+                g.dt_s
+            }
         };
-        g.dt_s = dt;
         let mut input = *raw;
         if !input.time_s.is_finite() {
             bad = true;
