@@ -184,6 +184,8 @@ pub struct ControllerConfig {
     pub position: PositionGains,
     pub modes: ModesConfig,
     pub yaw: YawSource,
+    /// The feature extractor's thresholds (the board it looks for is the world's).
+    pub vision: crate::vision::VisionConfig,
 }
 
 /// A configuration value that cannot work (keys are full: `controller.gains.m_d`).
@@ -337,7 +339,8 @@ impl ControllerConfig {
             "must be below controller.modes.contact_threshold_n (hysteresis)",
         )?;
         symmetric_range("controller.joints.roll_deg", self.joints.roll_deg)?;
-        symmetric_range("controller.joints.pitch_deg", self.joints.pitch_deg)
+        symmetric_range("controller.joints.pitch_deg", self.joints.pitch_deg)?;
+        self.vision.validate("controller.vision")
     }
 }
 

@@ -15,9 +15,11 @@ pub mod features;
 pub mod filter;
 pub mod geometry;
 pub mod ibvs;
+pub mod image;
 pub mod kinematics;
 pub mod modes;
 pub mod position;
+pub mod vision;
 
 pub use config::ControllerConfig;
 pub use control::{ControlLoop, LoopInput, LoopOutput, PointObservation, Telemetry, VehicleState};

@@ -6,6 +6,7 @@
 
 use aerotouch_onboard::camera::CameraIntrinsics;
 use aerotouch_onboard::kinematics::ArmGeometry;
+use aerotouch_onboard::vision::board::BoardSpec;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -197,56 +198,69 @@ impl Default for SurfaceConfig {
     }
 }
 
+/// The board and its print: `[world.board]` (the same description the agent is given).
+pub type BoardConfig = BoardSpec;
+
+/// What the simulated camera delivers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum BoardKind {
-    /// Four round markers at the corners of a rectangle (paper Fig. 5a).
-    Markers,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct BoardConfig {
-    pub kind: BoardKind,
-    /// Width and height of the marker rectangle (centre to centre), m.
-    pub marker_spacing_m: [f64; 2],
-    /// Marker radius, m (the whole marker must be in view to count as visible).
-    pub marker_radius_m: f64,
-}
-
-impl Default for BoardConfig {
-    fn default() -> Self {
-        BoardConfig {
-            kind: BoardKind::Markers,
-            marker_spacing_m: [0.14, 0.14],
-            marker_radius_m: 0.012,
-        }
-    }
+pub enum CameraMode {
+    /// Rendered 8-bit frames; the agent's OpenCV extractor finds the points.
+    Pixels,
+    /// The projected feature points with Gaussian noise (no image): the cost of vision
+    /// can be measured against it.
+    Points,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CameraConfig {
+    pub mode: CameraMode,
     /// The true intrinsics.
     pub intrinsics: CameraIntrinsics,
     /// The paper: 752×480 at 20 fps.
     pub rate_hz: f64,
     /// Exposure + transfer + extraction: 30–50 ms (REFERENCE.md).
     pub latency_s: f64,
-    /// Centroid noise per coordinate, px.
+    /// Points mode: noise per point coordinate, px.
     pub pixel_noise_px: f64,
     /// Points closer than this to the camera plane are not imaged, m.
     pub min_depth_m: f64,
+    /// Pixels mode: exposure time, s; the print is averaged over the camera's motion
+    /// during it (motion blur). Frames are stamped at mid-exposure.
+    pub exposure_s: f64,
+    /// Optics blur (Gaussian PSF), σ in px, on top of the pixel's own footprint.
+    pub blur_px: f64,
+    /// The white board's level at the image centre, DN (0–255).
+    pub white_dn: f64,
+    /// Illumination change across the image: relative gain from the centre to the right
+    /// edge (x) and to the bottom edge (y), ×2 (0.2 = 10 % brighter on the right).
+    pub lighting_gradient: [f64; 2],
+    /// Relative fall-off of the light at the image corners.
+    pub vignetting: f64,
+    /// Read noise, DN (σ).
+    pub read_noise_dn: f64,
+    /// Shot noise: variance per DN of signal.
+    pub shot_noise_dn: f64,
 }
 
 impl Default for CameraConfig {
     fn default() -> Self {
         CameraConfig {
+            mode: CameraMode::Pixels,
             intrinsics: CameraIntrinsics::default(),
             rate_hz: 20.0,
             latency_s: 0.04,
             pixel_noise_px: 0.5,
             min_depth_m: 0.05,
+            // An indoor machine-vision exposure; a mild lens blur; MT9V034-like noise.
+            exposure_s: 0.004,
+            blur_px: 0.5,
+            white_dn: 200.0,
+            lighting_gradient: [0.2, -0.1],
+            vignetting: 0.2,
+            read_noise_dn: 2.0,
+            shot_noise_dn: 0.05,
         }
     }
 }
@@ -329,11 +343,38 @@ pub struct Disturbance {
     pub force_n: [f64; 3],
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OcclusionKind {
+    /// Everything is covered (a hand over the lens).
+    #[default]
+    Full,
+    /// A vertical bar of `width_px` crosses the image from left to right during the
+    /// interval (an object passing between camera and board).
+    Bar,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Occlusion {
     pub start_s: f64,
     pub duration_s: f64,
+    #[serde(default)]
+    pub kind: OcclusionKind,
+    /// Bar width, px.
+    #[serde(default = "default_occluder_width")]
+    pub width_px: f64,
+    /// Reflectance of the occluder (relative to the white board).
+    #[serde(default = "default_occluder_albedo")]
+    pub albedo: f64,
+}
+
+fn default_occluder_width() -> f64 {
+    120.0
+}
+
+fn default_occluder_albedo() -> f64 {
+    0.15
 }
 
 /// A world value that cannot work (keys are full: `world.camera.rate_hz`).
@@ -426,8 +467,7 @@ impl WorldConfig {
         positive("world.surface.friction_slip_mps", &[s.friction_slip_mps])?;
         non_negative("world.surface.damping_nspm", &[s.damping_nspm])?;
         non_negative("world.surface.friction", &[s.friction])?;
-        positive("world.board.marker_spacing_m", &self.board.marker_spacing_m)?;
-        positive("world.board.marker_radius_m", &[self.board.marker_radius_m])?;
+        self.board.validate("world.board")?;
         let c = &self.camera;
         c.intrinsics.validate().map_err(|e| {
             WorldConfigError::new(
@@ -444,6 +484,30 @@ impl WorldConfig {
             "must be at most 1 s",
         )?;
         non_negative("world.camera.pixel_noise_px", &[c.pixel_noise_px])?;
+        non_negative("world.camera.exposure_s", &[c.exposure_s])?;
+        ensure(
+            c.exposure_s * c.rate_hz <= 1.0,
+            "world.camera.exposure_s",
+            c.exposure_s,
+            "must fit in one frame period",
+        )?;
+        non_negative(
+            "world.camera noise and blur",
+            &[c.blur_px, c.read_noise_dn, c.shot_noise_dn, c.vignetting],
+        )?;
+        ensure(
+            c.white_dn > 0.0 && c.white_dn <= 255.0,
+            "world.camera.white_dn",
+            c.white_dn,
+            "must be in (0, 255]",
+        )?;
+        finite("world.camera.lighting_gradient", &c.lighting_gradient)?;
+        ensure(
+            c.lighting_gradient[0].abs() + c.lighting_gradient[1].abs() + c.vignetting < 1.5,
+            "world.camera.lighting_gradient",
+            format!("{:?}", c.lighting_gradient),
+            "the light must stay positive across the image (|gx| + |gy| + vignetting < 1.5)",
+        )?;
         positive("world.camera.min_depth_m", &[c.min_depth_m])?;
         let f = &self.force_sensor;
         non_negative("world.force_sensor.noise_n", &[f.noise_n])?;
@@ -470,6 +534,13 @@ impl WorldConfig {
         }
         for o in &self.occlusions {
             non_negative("world.occlusions.start_s/duration_s", &[o.start_s, o.duration_s])?;
+            positive("world.occlusions.width_px", &[o.width_px])?;
+            ensure(
+                (0.0..=1.0).contains(&o.albedo),
+                "world.occlusions.albedo",
+                o.albedo,
+                "must be in [0, 1]",
+            )?;
         }
         Ok(())
     }

@@ -10,6 +10,7 @@ pub mod flight_controller;
 pub mod metrics;
 pub mod plot;
 pub mod progress;
+pub mod render;
 pub mod report;
 pub mod results;
 pub mod rng;

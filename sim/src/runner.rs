@@ -7,11 +7,13 @@
 
 use crate::metrics::{Metrics, MetricsAccumulator};
 use crate::scenario::RunSpec;
+use crate::sensors::{CameraFrame, FrameContent};
 use crate::world::World;
 use aerotouch_onboard::config::Gains;
 use aerotouch_onboard::control::LoopError;
 use aerotouch_onboard::filter::{FilterVariant, OffsetTerm};
-use aerotouch_onboard::{ControlLoop, LoopInput};
+use aerotouch_onboard::vision::{Extraction, Extractor, VisionError};
+use aerotouch_onboard::{ControlLoop, LoopInput, PointObservation};
 use aerotouch_proto::{Mode, TransitionReason};
 use serde::Serialize;
 use std::time::Instant;
@@ -79,11 +81,20 @@ impl Outcome {
 }
 
 /// What was counted during the run (bad input is counted, never applied).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct Counters {
     pub camera_frames: u64,
-    /// Frames in which the camera did not see all four markers.
+    /// Frames in which not all four feature points were in view and uncovered (truth).
     pub frames_without_points: u64,
+    /// Pixels mode: frames the extractor delivered to the agent, found or lost.
+    pub frames_extracted: u64,
+    /// Pixels mode: frames in which the extractor reported feature loss.
+    pub frames_lost: u64,
+    /// Pixels mode: found frames whose worst point is more than 1 px from the truth.
+    pub frames_off_by_1px: u64,
+    /// Pixels mode: mean and largest distance of a found point from the truth, px.
+    pub vision_error_mean_px: Option<f64>,
+    pub vision_error_max_px: Option<f64>,
     /// Frames the agent rejected: four points that are degenerate or not convex, or an impossible capture time.
     pub frames_invalid: u64,
     pub commands_rejected: u64,
@@ -119,6 +130,8 @@ pub enum RunError {
     World(#[from] crate::config::WorldConfigError),
     #[error("controller: {0}")]
     Controller(#[from] LoopError),
+    #[error("vision: {0}")]
+    Vision(#[from] VisionError),
 }
 
 /// Options that do not change the result.
@@ -134,6 +147,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
     let sc = &spec.scenario;
     let mut world = World::new(sc.world.clone(), spec.seed)?;
     let mut agent = ControlLoop::new(sc.controller, sc.profile.clone())?;
+    let mut vision = Vision::new(sc)?;
     let control_every = sc.world.divisor(sc.control_hz).unwrap_or(1);
     let control_dt = 1.0 / sc.control_hz;
     let total_steps = (sc.duration_s * sc.world.physics_hz).round() as u64;
@@ -169,7 +183,10 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
                 state: world.estimate(),
                 joint_angles_rad: world.joint_encoders_rad(),
                 force_n: world.force_reading_n(),
-                frame: world.take_frame(),
+                frame: match world.take_frame() {
+                    Some(frame) => Some(vision.observe(frame, &mut world)?),
+                    None => None,
+                },
                 command,
                 yaw_rate_cmd_radps: 0.0,
             };
@@ -250,6 +267,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
     progress(1.0);
     let sim_s = world.time_s();
     (counters.camera_frames, counters.frames_without_points) = world.camera_counters();
+    vision.report(&mut counters);
     let window_end = t0.map(|t| t + sc.window.end_s);
     let outcome = match window_end {
         None => Outcome::NoContact,
@@ -276,6 +294,100 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
         wall_s: started.elapsed().as_secs_f64(),
         tick_ns,
     })
+}
+
+/// The agent's eyes: in pixels mode the OpenCV extractor on each rendered frame, in
+/// points mode the points as they come; and the error against the truth.
+struct Vision {
+    extractor: Option<Extractor>,
+    extracted: u64,
+    lost: u64,
+    off_by_1px: u64,
+    error_sum: f64,
+    error_n: u64,
+    error_max: f64,
+}
+
+impl Vision {
+    fn new(sc: &crate::scenario::Scenario) -> Result<Self, VisionError> {
+        let extractor = match sc.world.camera.mode {
+            crate::config::CameraMode::Pixels => Some(Extractor::new(
+                sc.controller.vision,
+                sc.world.board,
+                sc.controller.camera,
+            )?),
+            crate::config::CameraMode::Points => None,
+        };
+        Ok(Vision {
+            extractor,
+            extracted: 0,
+            lost: 0,
+            off_by_1px: 0,
+            error_sum: 0.0,
+            error_n: 0,
+            error_max: 0.0,
+        })
+    }
+
+    fn observe(&mut self, frame: CameraFrame, world: &mut World) -> Result<PointObservation, VisionError> {
+        let CameraFrame {
+            capture_time_s,
+            content,
+            truth_px,
+        } = frame;
+        let points_px = match (content, self.extractor.as_mut()) {
+            (FrameContent::Points(points), _) => points,
+            (FrameContent::Image(image), Some(extractor)) => {
+                let result = extractor.extract(&image);
+                world.recycle(image);
+                self.extracted += 1;
+                match result? {
+                    Extraction::Found(d) => {
+                        if let Some(truth) = truth_px {
+                            let worst = d
+                                .points_px
+                                .iter()
+                                .zip(&truth)
+                                .map(|(p, t)| {
+                                    let e = (p - t).norm();
+                                    self.error_sum += e;
+                                    self.error_n += 1;
+                                    e
+                                })
+                                .fold(0.0, f64::max);
+                            self.error_max = self.error_max.max(worst);
+                            if worst > 1.0 {
+                                self.off_by_1px += 1;
+                            }
+                        }
+                        Some(d.points_px)
+                    }
+                    Extraction::Lost(_) => {
+                        self.lost += 1;
+                        None
+                    }
+                }
+            }
+            (FrameContent::Image(image), None) => {
+                world.recycle(image);
+                None
+            }
+        };
+        Ok(PointObservation {
+            capture_time_s,
+            points_px,
+        })
+    }
+
+    fn report(&self, counters: &mut Counters) {
+        counters.frames_extracted = self.extracted;
+        counters.frames_lost = self.lost;
+        counters.frames_off_by_1px = self.off_by_1px;
+        if self.error_n > 0 {
+            counters.vision_error_mean_px = Some(self.error_sum / self.error_n as f64);
+            counters.vision_error_max_px = Some(self.error_max);
+        }
+    }
 }
 
 /// The gains in effect (λ2 = λ3 = 0 for the baseline).

@@ -1,12 +1,15 @@
-//! Sensors: the 1-axis force sensor, the state estimate, and the pinhole camera (which in
-//! this version reports the projected centres of the four markers, with noise,
-//! visibility checks, latency and occlusion).
+//! Sensors: the 1-axis force sensor, the state estimate, and the camera: rendered
+//! frames ([`crate::render`]) or, in points mode, the projected feature points with
+//! noise; both with visibility checks, latency, occlusion and ground truth.
 
-use crate::config::{CameraConfig, EstimatorConfig, ForceSensorConfig};
+use crate::config::{CameraConfig, CameraMode, EstimatorConfig, ForceSensorConfig};
+use crate::render::{BoardFrame, Occluder, Pose, Renderer};
 use crate::rng::Rng;
 use crate::vehicle::RigidBodyState;
-use aerotouch_onboard::{PointObservation, VehicleState};
-use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
+use aerotouch_onboard::image::GrayImage;
+use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
+use aerotouch_onboard::VehicleState;
+use nalgebra::{Rotation3, UnitQuaternion, Vector2, Vector3};
 use std::collections::VecDeque;
 
 /// A compression-only load cell along the tool: noise, bias, saturation at both ends.
@@ -83,7 +86,7 @@ impl Estimator {
     }
 }
 
-/// What the camera does with each marker in one exposure.
+/// What the camera does with each feature point in one exposure.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Visibility {
     Visible(Vector2<f64>),
@@ -92,42 +95,84 @@ pub enum Visibility {
     BackFacing,
 }
 
-/// The pinhole camera with latency. Frames become available `latency_s` after capture;
-/// the queue is bounded (latency × rate + 2 frames) and never grows.
+/// What a frame carries.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameContent {
+    /// Points mode: the four projected points with noise, or `None` when one is hidden.
+    Points(Option<[Vector2<f64>; 4]>),
+    /// Pixels mode: the rendered image.
+    Image(GrayImage),
+}
+
+/// One camera frame and the truth about it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraFrame {
+    /// Mid-exposure time, s.
+    pub capture_time_s: f64,
+    pub content: FrameContent,
+    /// Where the four feature points really were at mid-exposure (distorted pixels), when
+    /// all four were in view and uncovered.
+    pub truth_px: Option<[Vector2<f64>; 4]>,
+}
+
+/// The camera with latency. Frames become available `latency_s` after capture; the
+/// queue is bounded (latency × rate + 2 frames) and never grows; images are recycled.
 #[derive(Debug, Clone)]
 pub struct Camera {
     cfg: CameraConfig,
     rng: Rng,
-    queue: VecDeque<PointObservation>,
+    queue: VecDeque<CameraFrame>,
     capacity: usize,
+    renderer: Option<Renderer>,
+    spare: Vec<GrayImage>,
+    points_m: [Vector3<f64>; 4],
+    normal: Vector3<f64>,
+    /// How far around a feature point must be in view for it to count as visible, m.
+    feature_radius_m: f64,
     pub frames_captured: u64,
     pub frames_without_points: u64,
 }
 
 impl Camera {
-    pub fn new(cfg: CameraConfig, seed: u64) -> Self {
+    pub fn new(cfg: CameraConfig, board: &BoardSpec, frame: BoardFrame, seed: u64) -> opencv::Result<Self> {
         let capacity = (cfg.latency_s * cfg.rate_hz).ceil() as usize + 2;
-        Camera {
+        let renderer = match cfg.mode {
+            CameraMode::Pixels => Some(Renderer::new(&cfg, board, frame, seed)?),
+            CameraMode::Points => None,
+        };
+        let feature_radius_m = match board.kind {
+            BoardKind::Markers => board.marker_radius_m,
+            BoardKind::Grid => 0.5 * board.grid_square_m,
+            BoardKind::Aruco => board.aruco_side_m * std::f64::consts::FRAC_1_SQRT_2,
+        };
+        Ok(Camera {
             cfg,
             rng: Rng::stream(seed, "camera"),
             queue: VecDeque::with_capacity(capacity),
             capacity,
+            renderer,
+            spare: Vec::new(),
+            points_m: board.feature_points_m().map(|p| frame.world_point(p)),
+            normal: frame.normal,
+            feature_radius_m,
             frames_captured: 0,
             frames_without_points: 0,
-        }
+        })
+    }
+
+    /// The feature points in the world.
+    pub fn points_m(&self) -> &[Vector3<f64>; 4] {
+        &self.points_m
     }
 
     /// Where a world point lands in the image, or why it does not.
-    pub fn image_of(
-        &self,
-        world_from_camera: &Matrix3<f64>,
-        camera_position: &Vector3<f64>,
-        point: &Vector3<f64>,
-        radius_m: f64,
-    ) -> Visibility {
-        let pc = world_from_camera.transpose() * (point - camera_position);
+    pub fn image_of(&self, pose: &Pose, point: &Vector3<f64>, radius_m: f64) -> Visibility {
+        let pc = pose.world_from_camera.transpose() * (point - pose.position_m);
         if pc.z < self.cfg.min_depth_m {
             return Visibility::BehindCamera;
+        }
+        if (point - pose.position_m).dot(&self.normal) <= 0.0 {
+            return Visibility::BackFacing;
         }
         let px = self.cfg.intrinsics.project(&Vector2::new(pc.x / pc.z, pc.y / pc.z));
         let radius_px = self.cfg.intrinsics.fx_px * radius_m / pc.z;
@@ -137,59 +182,127 @@ impl Camera {
         Visibility::Visible(px)
     }
 
-    /// An exposure at `time_s`: the four markers (world), the board's inward normal (a
-    /// marker is only seen from the front), and whether something blocks the view.
-    #[allow(clippy::too_many_arguments)]
-    pub fn capture(
-        &mut self,
-        time_s: f64,
-        world_from_camera: &Matrix3<f64>,
-        camera_position: &Vector3<f64>,
-        markers: &[Vector3<f64>; 4],
-        board_normal: &Vector3<f64>,
-        marker_radius_m: f64,
-        occluded: bool,
-    ) {
-        let mut points = [Vector2::zeros(); 4];
-        let mut all = !occluded;
-        for (slot, m) in points.iter_mut().zip(markers) {
-            let front = (m - camera_position).dot(board_normal) > 0.0;
-            match self.image_of(world_from_camera, camera_position, m, marker_radius_m) {
-                Visibility::Visible(px) if front => {
-                    let noise = Vector2::new(
-                        self.rng.gaussian(self.cfg.pixel_noise_px),
-                        self.rng.gaussian(self.cfg.pixel_noise_px),
-                    );
-                    *slot = px + noise;
-                }
-                _ => all = false,
+    /// The four points at `pose` if all are visible and none is covered.
+    fn visible_points(&self, pose: &Pose, occluder: Option<&Occluder>) -> Option<[Vector2<f64>; 4]> {
+        let mut out = [Vector2::zeros(); 4];
+        for (slot, p) in out.iter_mut().zip(&self.points_m) {
+            let Visibility::Visible(px) = self.image_of(pose, p, self.feature_radius_m) else {
+                return None;
+            };
+            let pc = pose.world_from_camera.transpose() * (p - pose.position_m);
+            let radius_px = self.cfg.intrinsics.fx_px * self.feature_radius_m / pc.z;
+            if occluder.is_some_and(|o| o.covers(&px, radius_px)) {
+                return None;
             }
+            *slot = px;
         }
+        Some(out)
+    }
+
+    /// An exposure ending at `time_s` with the camera at `now`; `before` is its pose
+    /// `dt_s` earlier (the camera's motion, for the blur).
+    pub fn capture(&mut self, time_s: f64, now: &Pose, before: &Pose, dt_s: f64, occluder: Option<Occluder>) {
+        let (capture_time_s, content, truth_px) = match self.renderer.is_some() {
+            false => {
+                let truth = self.visible_points(now, occluder.as_ref());
+                let noisy = truth.map(|pts| {
+                    pts.map(|px| {
+                        px + Vector2::new(
+                            self.rng.gaussian(self.cfg.pixel_noise_px),
+                            self.rng.gaussian(self.cfg.pixel_noise_px),
+                        )
+                    })
+                });
+                (time_s, FrameContent::Points(noisy), truth)
+            }
+            true => {
+                let exposure = self.cfg.exposure_s;
+                let at = |tau: f64| extrapolate(now, before, dt_s, tau);
+                // Enough sub-poses that the print moves at most ¼ px between two.
+                let travel = self
+                    .points_m
+                    .iter()
+                    .filter_map(|p| {
+                        let a = self.renderer.as_ref()?.project(&at(-exposure), p)?;
+                        let b = self.renderer.as_ref()?.project(now, p)?;
+                        Some((a - b).norm())
+                    })
+                    .fold(0.0, f64::max);
+                let n = ((travel / 0.25).ceil() as usize).clamp(1, 16);
+                let poses: Vec<Pose> = (0..n)
+                    .map(|k| at(-exposure + exposure * (k as f64 + 0.5) / n as f64))
+                    .collect();
+                let mid = at(-0.5 * exposure);
+                let truth = self.visible_points(&mid, occluder.as_ref());
+                let (w, h) = (self.cfg.intrinsics.width_px, self.cfg.intrinsics.height_px);
+                let mut image = self.spare.pop().unwrap_or_else(|| GrayImage::new(w, h));
+                if let Some(r) = self.renderer.as_mut() {
+                    r.render(&poses, occluder, &mut image);
+                }
+                (time_s - 0.5 * exposure, FrameContent::Image(image), truth)
+            }
+        };
         self.frames_captured += 1;
-        if !all {
+        if truth_px.is_none() {
             self.frames_without_points += 1;
         }
         if self.queue.len() == self.capacity {
-            self.queue.pop_front();
+            if let Some(CameraFrame {
+                content: FrameContent::Image(img),
+                ..
+            }) = self.queue.pop_front()
+            {
+                self.spare.push(img);
+            }
         }
-        self.queue.push_back(PointObservation {
-            capture_time_s: time_s,
-            points_px: all.then_some(points),
+        self.queue.push_back(CameraFrame {
+            capture_time_s,
+            content,
+            truth_px,
         });
     }
 
     /// The newest frame whose latency has elapsed by `time_s` (older ready frames are
     /// dropped, as a driver that always hands out the latest frame does).
-    pub fn take_ready(&mut self, time_s: f64) -> Option<PointObservation> {
-        let mut latest = None;
+    pub fn take_ready(&mut self, time_s: f64) -> Option<CameraFrame> {
+        let mut latest: Option<CameraFrame> = None;
         while let Some(f) = self.queue.front() {
             if f.capture_time_s + self.cfg.latency_s <= time_s + 1e-9 {
+                if let Some(CameraFrame {
+                    content: FrameContent::Image(img),
+                    ..
+                }) = latest.take()
+                {
+                    self.spare.push(img);
+                }
                 latest = self.queue.pop_front();
             } else {
                 break;
             }
         }
         latest
+    }
+
+    /// Gives an image back for reuse (no allocation per frame).
+    pub fn recycle(&mut self, image: GrayImage) {
+        if self.spare.len() < self.capacity {
+            self.spare.push(image);
+        }
+    }
+}
+
+/// The pose `tau` seconds from `now` (τ ≤ 0), at the constant velocity and rate between
+/// `before` and `now`.
+pub fn extrapolate(now: &Pose, before: &Pose, dt_s: f64, tau: f64) -> Pose {
+    if dt_s <= 0.0 || tau == 0.0 {
+        return *now;
+    }
+    let v = (now.position_m - before.position_m) / dt_s;
+    let rel = Rotation3::from_matrix_unchecked(before.world_from_camera.transpose() * now.world_from_camera);
+    let omega = rel.scaled_axis() / dt_s;
+    Pose {
+        world_from_camera: now.world_from_camera * Rotation3::from_scaled_axis(omega * tau).into_inner(),
+        position_m: now.position_m + v * tau,
     }
 }
 
@@ -198,6 +311,7 @@ mod tests {
     use super::*;
     use crate::config::CameraConfig;
     use aerotouch_onboard::camera::CameraIntrinsics;
+    use nalgebra::Matrix3;
 
     #[test]
     fn force_sensor_noise_bias_and_saturation() {
@@ -217,9 +331,20 @@ mod tests {
         assert_eq!(s.sample(-5.0), 0.0);
     }
 
-    fn camera() -> Camera {
+    fn frame() -> BoardFrame {
+        // A board 1 m ahead along world +x; the viewer's right is world −y.
+        BoardFrame {
+            origin_m: Vector3::new(1.0, 0.0, 0.0),
+            right: -Vector3::y(),
+            up: Vector3::z(),
+            normal: Vector3::x(),
+        }
+    }
+
+    fn camera(mode: CameraMode) -> Camera {
         Camera::new(
             CameraConfig {
+                mode,
                 intrinsics: CameraIntrinsics {
                     k1: 0.0,
                     ..CameraIntrinsics::default()
@@ -227,51 +352,100 @@ mod tests {
                 pixel_noise_px: 0.0,
                 ..CameraConfig::default()
             },
+            &BoardSpec {
+                marker_spacing_m: [0.1, 0.1],
+                marker_radius_m: 0.01,
+                ..BoardSpec::default()
+            },
+            frame(),
             1,
         )
+        .expect("camera")
+    }
+
+    /// Camera at the origin looking along world +x (camera z), image x = −world y.
+    fn pose() -> Pose {
+        Pose {
+            world_from_camera: Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0),
+            position_m: Vector3::zeros(),
+        }
     }
 
     #[test]
     fn projection_visibility_and_latency() {
-        let mut cam = camera();
-        // Camera at the origin looking along world +x (camera z), image x = −world y.
-        let r = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        let o = Vector3::zeros();
-        let on_axis = cam.image_of(&r, &o, &Vector3::new(1.0, 0.0, 0.0), 0.01);
+        let mut cam = camera(CameraMode::Points);
+        let o = pose();
+        let on_axis = cam.image_of(&o, &Vector3::new(1.0, 0.0, 0.0), 0.01);
         assert_eq!(on_axis, Visibility::Visible(Vector2::new(376.0, 240.0)));
         // 0.1 m left at 1 m: 46 px left of centre.
-        match cam.image_of(&r, &o, &Vector3::new(1.0, 0.1, 0.0), 0.01) {
+        match cam.image_of(&o, &Vector3::new(1.0, 0.1, 0.0), 0.01) {
             Visibility::Visible(px) => assert!((px.x - (376.0 - 46.0)).abs() < 1e-9),
             other => panic!("{other:?}"),
         }
         assert_eq!(
-            cam.image_of(&r, &o, &Vector3::new(-1.0, 0.0, 0.0), 0.01),
+            cam.image_of(&o, &Vector3::new(-1.0, 0.0, 0.0), 0.01),
             Visibility::BehindCamera
         );
         assert_eq!(
-            cam.image_of(&r, &o, &Vector3::new(1.0, 1.0, 0.0), 0.01),
+            cam.image_of(&o, &Vector3::new(1.0, 1.0, 0.0), 0.01),
             Visibility::OutOfFrame
         );
         // A marker whose disc crosses the border is not counted as visible.
         let edge_y = (376.0 - 2.0) / 460.0;
         assert_eq!(
-            cam.image_of(&r, &o, &Vector3::new(1.0, edge_y, 0.0), 0.02),
+            cam.image_of(&o, &Vector3::new(1.0, edge_y, 0.0), 0.02),
             Visibility::OutOfFrame
         );
+        // From behind the board: not seen.
+        let behind = Pose {
+            position_m: Vector3::new(2.0, 0.0, 0.0),
+            world_from_camera: -o.world_from_camera,
+        };
+        assert_eq!(
+            cam.image_of(&behind, &Vector3::new(1.0, 0.0, 0.0), 0.01),
+            Visibility::BackFacing
+        );
 
-        let markers =
-            [(0.05, -0.05), (0.05, 0.05), (-0.05, 0.05), (-0.05, -0.05)].map(|(y, z)| Vector3::new(1.0, y, z));
-        let normal = Vector3::x();
-        cam.capture(0.0, &r, &o, &markers, &normal, 0.01, false);
-        assert_eq!(cam.take_ready(0.039), None);
+        cam.capture(0.0, &o, &o, 0.001, None);
+        assert!(cam.take_ready(0.039).is_none());
         let f = cam.take_ready(0.040).expect("ready after the latency");
-        assert!(f.points_px.is_some());
-        // From behind the board: not seen. Occluded: not seen.
-        cam.capture(0.05, &r, &o, &markers, &(-normal), 0.01, false);
-        cam.capture(0.10, &r, &o, &markers, &normal, 0.01, true);
+        assert!(matches!(f.content, FrameContent::Points(Some(_))));
+        // A full cover hides everything.
+        cam.capture(0.05, &o, &o, 0.001, Some(Occluder::Full { albedo: 0.1 }));
         let f = cam.take_ready(1.0).expect("ready");
-        assert_eq!(f.capture_time_s, 0.10, "the newest ready frame wins");
-        assert_eq!(f.points_px, None);
-        assert_eq!(cam.frames_without_points, 2);
+        assert_eq!(f.capture_time_s, 0.05, "the newest ready frame wins");
+        assert_eq!(f.content, FrameContent::Points(None));
+        assert_eq!(cam.frames_without_points, 1);
+    }
+
+    #[test]
+    fn pixels_mode_renders_and_stamps_mid_exposure() {
+        let mut cam = camera(CameraMode::Pixels);
+        let o = pose();
+        cam.capture(0.0, &o, &o, 0.001, None);
+        let f = cam.take_ready(1.0).expect("frame");
+        assert!((f.capture_time_s + 0.002).abs() < 1e-12);
+        let truth = f.truth_px.expect("all four in view");
+        let FrameContent::Image(img) = f.content else {
+            panic!("an image")
+        };
+        // The marker centre is dark, the board between the markers white.
+        let c = truth[0];
+        assert!(img.get(c.x.round() as u32, c.y.round() as u32) < 60);
+        assert!(img.get(376, 240) > 150);
+        cam.recycle(img);
+    }
+
+    #[test]
+    fn extrapolation_follows_the_motion() {
+        let now = pose();
+        let before = Pose {
+            position_m: Vector3::new(-0.001, 0.0, 0.0),
+            world_from_camera: now.world_from_camera
+                * Rotation3::from_scaled_axis(Vector3::new(0.0, -0.002, 0.0)).into_inner(),
+        };
+        let back = extrapolate(&now, &before, 0.001, -0.001);
+        assert!((back.position_m - before.position_m).norm() < 1e-12);
+        assert!((back.world_from_camera - before.world_from_camera).norm() < 1e-9);
     }
 }

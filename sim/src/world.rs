@@ -9,11 +9,13 @@ use crate::arm::Arm;
 use crate::config::{WorldConfig, WorldConfigError};
 use crate::contact::{contact, ContactState, Plane};
 use crate::flight_controller::FlightController;
+use crate::render::{BoardFrame, Occluder, Pose};
 use crate::rng::Rng;
-use crate::sensors::{Camera, Estimator, ForceSensor};
+use crate::sensors::{Camera, CameraFrame, Estimator, ForceSensor};
 use crate::vehicle::{Quadrotor, RigidBodyState};
+use aerotouch_onboard::image::GrayImage;
 use aerotouch_onboard::position::{AttitudeSetpoint, GRAVITY_MPS2};
-use aerotouch_onboard::{PointObservation, VehicleState};
+use aerotouch_onboard::VehicleState;
 use nalgebra::{Matrix3, Vector2, Vector3};
 
 /// Ground truth at one instant, for traces and metrics.
@@ -42,10 +44,11 @@ pub struct World {
     fc: FlightController,
     arm: Arm,
     plane: Plane,
-    markers: [Vector3<f64>; 4],
     force_sensor: ForceSensor,
     estimator: Estimator,
     camera: Camera,
+    /// The camera's pose one physics step ago (its motion blurs the exposure).
+    camera_before: Pose,
     contact: ContactState,
     axial_force_n: f64,
 }
@@ -61,11 +64,16 @@ impl World {
         let yaw = (init.yaw_deg + jitter.range(-init.yaw_jitter_deg, init.yaw_jitter_deg)).to_radians();
         let body = RigidBodyState::at_rest(position, yaw);
         let plane = Plane::new(&cfg.surface);
-        let [w, h] = cfg.board.marker_spacing_m;
-        // Bottom-left, top-left, top-right, bottom-right as the camera sees them (the
-        // camera's right is the board's −left).
-        let markers = [(1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0)]
-            .map(|(l, u)| plane.point + plane.left() * (0.5 * w * l) + plane.up() * (0.5 * h * u));
+        // The board as a viewer in front of it sees it: the camera's right is the
+        // board's −left.
+        let board_frame = BoardFrame {
+            origin_m: plane.point,
+            right: -plane.left(),
+            up: plane.up(),
+            normal: plane.normal(),
+        };
+        let camera = Camera::new(cfg.camera, &cfg.board, board_frame, seed)
+            .map_err(|e| WorldConfigError::new("world.board", e, "a board the renderer can draw"))?;
         let mut world = World {
             dt: 1.0 / cfg.physics_hz,
             step_index: 0,
@@ -83,15 +91,19 @@ impl World {
             fc: FlightController::new(cfg.flight_controller, seed),
             arm: Arm::new(cfg.arm),
             plane,
-            markers,
             force_sensor: ForceSensor::new(cfg.force_sensor, seed),
             estimator: Estimator::new(cfg.estimator, seed),
-            camera: Camera::new(cfg.camera, seed),
+            camera,
+            camera_before: Pose {
+                world_from_camera: Matrix3::identity(),
+                position_m: Vector3::zeros(),
+            },
             contact: ContactState::default(),
             axial_force_n: 0.0,
             cfg,
         };
         world.update_contact();
+        world.camera_before = world.camera_pose();
         Ok(world)
     }
 
@@ -115,8 +127,9 @@ impl World {
         &self.plane
     }
 
-    pub fn markers(&self) -> &[Vector3<f64>; 4] {
-        &self.markers
+    /// The board's four feature points in the world.
+    pub fn feature_points(&self) -> &[Vector3<f64>; 4] {
+        self.camera.points_m()
     }
 
     /// World pose of the tool frame and the camera.
@@ -125,10 +138,13 @@ impl World {
             * self.cfg.arm.geometry.tool_rotation(&self.arm.angle_rad())
     }
 
-    pub fn camera_pose(&self) -> (Matrix3<f64>, Vector3<f64>) {
+    pub fn camera_pose(&self) -> Pose {
         let r_ib = self.vehicle.state.world_from_body.to_rotation_matrix().into_inner();
         let (r_bc, p_bc) = self.cfg.arm.geometry.camera_in_body(&self.arm.angle_rad());
-        (r_ib * r_bc, self.vehicle.state.position_m + r_ib * p_bc)
+        Pose {
+            world_from_camera: r_ib * r_bc,
+            position_m: self.vehicle.state.position_m + r_ib * p_bc,
+        }
     }
 
     fn update_contact(&mut self) {
@@ -146,11 +162,19 @@ impl World {
         self.axial_force_n = -self.contact.force_world_n.dot(&tool_axis);
     }
 
-    fn occluded(&self, t: f64) -> bool {
+    /// What covers the camera's view at `t` (the first active occlusion).
+    fn occluder(&self, t: f64) -> Option<Occluder> {
         self.cfg
             .occlusions
             .iter()
-            .any(|o| t >= o.start_s && t < o.start_s + o.duration_s)
+            .find(|o| t >= o.start_s && t < o.start_s + o.duration_s)
+            .map(|o| {
+                Occluder::of(
+                    o,
+                    (t - o.start_s) / o.duration_s.max(1e-9),
+                    self.cfg.camera.intrinsics.width_px,
+                )
+            })
     }
 
     /// Samples every sensor due at the current time.
@@ -164,17 +188,9 @@ impl World {
             self.estimator.sample(&self.vehicle.state);
         }
         if k % self.camera_every == 0 {
-            let (r, p) = self.camera_pose();
-            let occluded = self.occluded(t);
-            self.camera.capture(
-                t,
-                &r,
-                &p,
-                &self.markers,
-                &self.plane.normal(),
-                self.cfg.board.marker_radius_m,
-                occluded,
-            );
+            let now = self.camera_pose();
+            let occluder = self.occluder(t);
+            self.camera.capture(t, &now, &self.camera_before, self.dt, occluder);
         }
     }
 
@@ -197,9 +213,14 @@ impl World {
     }
 
     /// The newest camera frame available now (after its latency), if a new one is.
-    pub fn take_frame(&mut self) -> Option<PointObservation> {
+    pub fn take_frame(&mut self) -> Option<CameraFrame> {
         let t = self.time_s();
         self.camera.take_ready(t)
+    }
+
+    /// Returns a frame's image to the camera for reuse.
+    pub fn recycle(&mut self, image: GrayImage) {
+        self.camera.recycle(image);
     }
 
     pub fn camera_counters(&self) -> (u64, u64) {
@@ -215,7 +236,10 @@ impl World {
     }
 
     pub fn truth(&self) -> Truth {
-        let (r, p) = self.camera_pose();
+        let Pose {
+            world_from_camera: r,
+            position_m: p,
+        } = self.camera_pose();
         let axis = r * Vector3::z();
         let along = axis.dot(&self.plane.normal());
         let depth = if along > 1e-6 {
@@ -236,6 +260,7 @@ impl World {
     /// One physics step.
     pub fn step(&mut self) {
         let t = self.time_s();
+        self.camera_before = self.camera_pose();
         if self.step_index % self.fc_every == 0 {
             let fc_dt = self.dt * self.fc_every as f64;
             self.fc.update(&mut self.vehicle, t, fc_dt);
@@ -305,7 +330,8 @@ mod tests {
             }
             last.expect("frames arrive")
         };
-        assert!(frame.points_px.is_some());
+        assert!(frame.truth_px.is_some());
+        assert!(matches!(frame.content, crate::sensors::FrameContent::Image(_)));
     }
 
     #[test]
