@@ -1,12 +1,24 @@
-//! `aerotouch-sim bench`: the control tick time and the whole-scenario speed.
+//! `aerotouch-sim bench`: the control tick time, the whole-scenario speed, and the
+//! feature extractor's time per frame for each board beside OpenCV's
+//! SimpleBlobDetector on the same frames.
 //!
 //! Figures, not assertions: the machines are shared and noisy, so nothing here fails on
 //! a slow run; it prints what it measured.
 
-use crate::cli::BenchArgs;
+use crate::cli::{BenchArgs, BenchPart};
+use crate::config::CameraConfig;
+use crate::render::{approach_pose, bench_board, Renderer};
 use crate::runner::{self, RunOptions};
 use crate::scenario;
-use anyhow::{Context, Result};
+use aerotouch_onboard::image::GrayImage;
+use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
+use aerotouch_onboard::vision::{Extraction, Extractor, VisionConfig};
+use anyhow::{anyhow, Context, Result};
+use nalgebra::Vector2;
+use opencv::core::{KeyPoint, Mat, Vector};
+use opencv::features2d::{SimpleBlobDetector, SimpleBlobDetector_Params};
+use opencv::prelude::*;
+use std::time::Instant;
 
 fn percentile(sorted: &[u32], p: f64) -> f64 {
     if sorted.is_empty() {
@@ -17,6 +29,16 @@ fn percentile(sorted: &[u32], p: f64) -> f64 {
 }
 
 pub fn bench_command(args: &BenchArgs) -> Result<i32> {
+    if args.only != Some(BenchPart::Vision) {
+        loop_bench(args)?;
+    }
+    if args.only != Some(BenchPart::Loop) {
+        vision_bench(args.frames)?;
+    }
+    Ok(0)
+}
+
+fn loop_bench(args: &BenchArgs) -> Result<()> {
     let set = scenario::load(&args.scenario, None)?;
     let spec = set.runs.first().context("the scenario has no runs")?;
     let mut ticks: Vec<u32> = Vec::new();
@@ -65,5 +87,147 @@ pub fn bench_command(args: &BenchArgs) -> Result<i32> {
         speeds[0],
         speeds[speeds.len() - 1]
     );
-    Ok(0)
+    Ok(())
+}
+
+fn ms(sorted_ns: &[u32], p: f64) -> f64 {
+    percentile(sorted_ns, p) / 1e6
+}
+
+fn elapsed_ns(start: Instant) -> u32 {
+    start.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32
+}
+
+/// Per-point error statistics against the truth: (mean, max) px.
+fn error_stats(errors: &[f64]) -> (f64, f64) {
+    if errors.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    (
+        errors.iter().sum::<f64>() / errors.len() as f64,
+        errors.iter().copied().fold(0.0, f64::max),
+    )
+}
+
+/// Renders `frames` frames of an approach for each board (default camera: noise, blur,
+/// light gradient) and times the extractor on them, tracking and searching the whole
+/// image, on one OpenCV thread; SimpleBlobDetector runs on the marker frames.
+fn vision_bench(frames: usize) -> Result<()> {
+    opencv::core::set_num_threads(1)?;
+    let cfg = CameraConfig::default();
+    let frames = frames.max(10);
+    println!(
+        "vision: {frames} frames of {}×{} per board, an approach from 0.6 to 0.3 m with sway; one thread",
+        cfg.intrinsics.width_px, cfg.intrinsics.height_px
+    );
+    let mut marker_frames = Vec::new();
+    for kind in [BoardKind::Markers, BoardKind::Grid, BoardKind::Aruco] {
+        let board = BoardSpec {
+            kind,
+            ..BoardSpec::default()
+        };
+        let mut renderer = Renderer::new(&cfg, &board, bench_board(), 1)?;
+        let mut render_ns = Vec::with_capacity(frames);
+        let mut shots = Vec::with_capacity(frames);
+        for i in 0..frames {
+            let pose = approach_pose(i, frames);
+            let mut image = GrayImage::new(cfg.intrinsics.width_px, cfg.intrinsics.height_px);
+            let start = Instant::now();
+            renderer.render(&[pose], None, &mut image);
+            render_ns.push(elapsed_ns(start));
+            let truth = board.feature_points_m().map(|q| {
+                renderer
+                    .project(&pose, &bench_board().world_point(q))
+                    .unwrap_or_default()
+            });
+            shots.push((image, truth));
+        }
+        let mut extractor = Extractor::new(VisionConfig::default(), board, cfg.intrinsics)?;
+        // Warm-up: caches, OpenCV's lazy initialisation.
+        for (image, _) in shots.iter().take(5) {
+            extractor.extract(image)?;
+        }
+        extractor.reset();
+        let (mut tracking_ns, mut search_ns, mut errors) = (Vec::new(), Vec::new(), Vec::new());
+        let mut found = 0;
+        for (image, truth) in &shots {
+            let start = Instant::now();
+            let e = extractor.extract(image)?;
+            tracking_ns.push(elapsed_ns(start));
+            if let Extraction::Found(d) = e {
+                found += 1;
+                errors.extend(d.points_px.iter().zip(truth).map(|(p, t)| (p - t).norm()));
+            }
+        }
+        for (image, _) in &shots {
+            extractor.reset();
+            let start = Instant::now();
+            extractor.extract(image)?;
+            search_ns.push(elapsed_ns(start));
+        }
+        for v in [&mut tracking_ns, &mut search_ns, &mut render_ns] {
+            v.sort_unstable();
+        }
+        let (mean, max) = error_stats(&errors);
+        println!(
+            "  {:<8} tracking p50 {:.3} ms, p99 {:.3} ms | whole-image search p50 {:.2} ms, p99 {:.2} ms | \
+             found {found}/{frames}, error mean {mean:.3} px, max {max:.3} px | render p50 {:.1} ms",
+            kind.as_str(),
+            ms(&tracking_ns, 0.5),
+            ms(&tracking_ns, 0.99),
+            ms(&search_ns, 0.5),
+            ms(&search_ns, 0.99),
+            ms(&render_ns, 0.5),
+        );
+        if kind == BoardKind::Markers {
+            marker_frames = shots;
+        }
+    }
+    blob_detector_bench(&marker_frames)
+}
+
+/// OpenCV's SimpleBlobDetector, set up for dark round blobs, on the marker frames.
+fn blob_detector_bench(shots: &[(GrayImage, [Vector2<f64>; 4])]) -> Result<()> {
+    let mut params = SimpleBlobDetector_Params::default()?;
+    params.filter_by_color = true;
+    params.blob_color = 0;
+    params.filter_by_area = true;
+    params.min_area = 12.0;
+    params.max_area = 20_000.0;
+    params.filter_by_circularity = true;
+    params.min_circularity = 0.7;
+    let mut detector = SimpleBlobDetector::create(params)?;
+    let mut times = Vec::with_capacity(shots.len());
+    let mut errors = Vec::new();
+    let mut four = 0;
+    for (image, truth) in shots {
+        let mat = Mat::new_rows_cols_with_data(image.height_px() as i32, image.width_px() as i32, image.pixels())?;
+        let mut keypoints: Vector<KeyPoint> = Vector::new();
+        let start = Instant::now();
+        detector.detect(&mat, &mut keypoints, &Mat::default())?;
+        times.push(elapsed_ns(start));
+        if keypoints.len() == 4 {
+            four += 1;
+            for t in truth {
+                let nearest = keypoints
+                    .iter()
+                    .map(|k| (Vector2::new(f64::from(k.pt().x), f64::from(k.pt().y)) - t).norm())
+                    .fold(f64::INFINITY, f64::min);
+                errors.push(nearest);
+            }
+        }
+    }
+    if times.is_empty() {
+        return Err(anyhow!("no frames for SimpleBlobDetector"));
+    }
+    times.sort_unstable();
+    let (mean, max) = error_stats(&errors);
+    println!(
+        "  SimpleBlobDetector on the marker frames: p50 {:.2} ms, p99 {:.2} ms | four blobs in {four}/{} frames, \
+         error mean {mean:.3} px, max {max:.3} px",
+        ms(&times, 0.5),
+        ms(&times, 0.99),
+        shots.len()
+    );
+    Ok(())
 }

@@ -32,8 +32,36 @@ pub enum Command {
     Defaults,
     /// Regenerate the results page (docs/results.md and its plots) from the built-in scenarios.
     Results(ResultsArgs),
-    /// Time the control tick and the whole-scenario speed.
+    /// Time the control tick, the whole-scenario speed and the feature extractor.
     Bench(BenchArgs),
+    /// Write rendered camera frames (PNG) of an approach to a board, with the true
+    /// feature points, to check the extractor (`aerotouch-onboard features`) on.
+    Render(RenderArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RenderArgs {
+    #[arg(long, value_enum, default_value = "markers")]
+    pub board: RenderBoard,
+    /// How many frames (an approach from 0.6 to 0.3 m with sway).
+    #[arg(long, default_value_t = 40)]
+    pub frames: usize,
+    /// Output directory (frame_NNNN.png and truth.jsonl).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// A bar crosses the view during the middle third of the frames.
+    #[arg(long)]
+    pub occlude: bool,
+    /// Seed of the sensor noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RenderBoard {
+    Markers,
+    Grid,
+    Aruco,
 }
 
 #[derive(Debug, clap::Args)]
@@ -77,6 +105,18 @@ pub struct BenchArgs {
     /// How many times to run the scenario's first run.
     #[arg(long, default_value_t = 5)]
     pub repeat: usize,
+    /// Rendered frames per board for the vision figures.
+    #[arg(long, default_value_t = 300)]
+    pub frames: usize,
+    /// Only one part: the control loop or the vision figures.
+    #[arg(long, value_enum)]
+    pub only: Option<BenchPart>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchPart {
+    Loop,
+    Vision,
 }
 
 pub fn main_with(cli: Cli) -> Result<i32> {
@@ -95,7 +135,71 @@ pub fn main_with(cli: Cli) -> Result<i32> {
         }
         Command::Results(args) => crate::results::results_command(&args),
         Command::Bench(args) => crate::bench::bench_command(&args),
+        Command::Render(args) => render_command(&args),
     }
+}
+
+fn render_command(args: &RenderArgs) -> Result<i32> {
+    use crate::render::{approach_pose, bench_board, Occluder, Renderer};
+    use aerotouch_onboard::image::GrayImage;
+    use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
+    use opencv::core::{Mat, Vector};
+    use std::io::Write;
+    let board = BoardSpec {
+        kind: match args.board {
+            RenderBoard::Markers => BoardKind::Markers,
+            RenderBoard::Grid => BoardKind::Grid,
+            RenderBoard::Aruco => BoardKind::Aruco,
+        },
+        ..BoardSpec::default()
+    };
+    let cfg = crate::config::CameraConfig::default();
+    let mut renderer = Renderer::new(&cfg, &board, bench_board(), args.seed)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let truth_path = args.out.join("truth.jsonl");
+    let mut truth_file = std::io::BufWriter::new(
+        std::fs::File::create(&truth_path).with_context(|| format!("cannot write {}", truth_path.display()))?,
+    );
+    let n = args.frames.max(1);
+    let mut image = GrayImage::new(cfg.intrinsics.width_px, cfg.intrinsics.height_px);
+    for i in 0..n {
+        let pose = approach_pose(i, n);
+        let (third, width) = (n as f64 / 3.0, 120.0);
+        let occluder = (args.occlude && (i as f64) >= third && (i as f64) < 2.0 * third).then(|| {
+            let travel = f64::from(cfg.intrinsics.width_px) + width;
+            let left = -width + travel * (i as f64 - third) / third;
+            Occluder::Bar {
+                left_px: left,
+                right_px: left + width,
+                albedo: 0.15,
+            }
+        });
+        renderer.render(&[pose], occluder, &mut image);
+        let truth = board
+            .feature_points_m()
+            .map(|q| renderer.project(&pose, &bench_board().world_point(q)));
+        let file = format!("frame_{i:04}.png");
+        let mat = Mat::new_rows_cols_with_data(image.height_px() as i32, image.width_px() as i32, image.pixels())?;
+        let path = args.out.join(&file);
+        if !opencv::imgcodecs::imwrite(&path, &mat, &Vector::new())? {
+            bail!("cannot write {}", path.display());
+        }
+        let points: Vec<Option<[f64; 2]>> = truth.iter().map(|p| p.map(|p| [p.x, p.y])).collect();
+        let covered = occluder.is_some_and(|o| truth.iter().flatten().any(|p| o.covers(p, 0.0)));
+        writeln!(
+            truth_file,
+            "{}",
+            serde_json::json!({"file": file, "points_px": points, "occluder_over_a_point": covered})
+        )?;
+    }
+    truth_file.flush()?;
+    eprintln!(
+        "wrote {n} frames of the {} board and {} to {}",
+        board.kind.as_str(),
+        truth_path.file_name().map(|f| f.to_string_lossy()).unwrap_or_default(),
+        args.out.display()
+    );
+    Ok(0)
 }
 
 /// Runs every run of a set, `jobs` at a time, in the set's order.

@@ -24,6 +24,57 @@ pub struct Pose {
     pub position_m: Vector3<f64>,
 }
 
+impl Pose {
+    /// A camera `distance_m` from the board point `target` (board coordinates), its
+    /// axis `tilt_deg` off the board's normal towards azimuth `azimuth_rad` (in the
+    /// board plane, from its right), rolled by `roll_deg` about its axis; image x
+    /// follows the board's right when untilted and unrolled.
+    pub fn look_at(
+        board: &BoardFrame,
+        target: [f64; 2],
+        distance_m: f64,
+        tilt_deg: f64,
+        azimuth_rad: f64,
+        roll_deg: f64,
+    ) -> Pose {
+        let tilt = tilt_deg.to_radians();
+        let z =
+            board.normal * tilt.cos() + (board.right * azimuth_rad.cos() + board.up * azimuth_rad.sin()) * tilt.sin();
+        let x0 = (board.right - z * z.dot(&board.right)).normalize();
+        let x = nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(z), roll_deg.to_radians()) * x0;
+        Pose {
+            world_from_camera: Matrix3::from_columns(&[x, z.cross(&x), z]),
+            position_m: board.world_point(target) - z * distance_m,
+        }
+    }
+}
+
+/// A board seen from −z: its plane is world z = 0, right = x, up = −y, normal = +z (so
+/// camera axes at the untilted pose are world axes). For tests, benchmarks and images.
+pub fn bench_board() -> BoardFrame {
+    BoardFrame {
+        origin_m: Vector3::zeros(),
+        right: Vector3::x(),
+        up: -Vector3::y(),
+        normal: Vector3::z(),
+    }
+}
+
+/// Frame `i` of `n` of an approach from 0.6 m to 0.3 m with a sway in position, tilt
+/// and roll: what the camera sees on the way to contact.
+pub fn approach_pose(i: usize, n: usize) -> Pose {
+    let s = i as f64 / (n.max(2) - 1) as f64;
+    let wave = |cycles: f64| (std::f64::consts::TAU * cycles * s).sin();
+    Pose::look_at(
+        &bench_board(),
+        [0.02 * wave(1.5), 0.015 * wave(2.0)],
+        0.6 - 0.3 * s,
+        6.0 + 4.0 * wave(3.0),
+        0.3,
+        3.0 * wave(2.0),
+    )
+}
+
 /// The board plane in the world: a point (the board's origin) and its axes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BoardFrame {

@@ -22,8 +22,11 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 8] = [
+const SCENARIOS: [&str; 11] = [
     "reproducibility-markers",
+    "reproducibility-grid",
+    "vision-cost",
+    "sensitivity-tilt",
     "filter-variants",
     "comparison-sine",
     "comparison-trapezoid",
@@ -160,6 +163,86 @@ fn track_peaks(run: &RunResult) -> Option<(f64, f64)> {
     (f.is_finite() && fd.is_finite()).then_some((f, fd))
 }
 
+/// Per group: frames extracted, lost, and the extraction error against the truth.
+fn vision_table(s: &mut String, runs: &[RunResult]) {
+    let mut groups: Vec<(String, Vec<&RunResult>)> = Vec::new();
+    for r in runs {
+        let key = r.label.split(" #").next().unwrap_or(&r.label).to_string();
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => v.push(r),
+            None => groups.push((key, vec![r])),
+        }
+    }
+    let _ = writeln!(
+        s,
+        "| variant | frames extracted | frames lost | points off by > 1 px | point error mean [px] | point error max [px] |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    for (key, rs) in &groups {
+        let sum = |f: fn(&RunResult) -> u64| rs.iter().map(|r| f(r)).sum::<u64>();
+        let extracted = sum(|r| r.counters.frames_extracted);
+        if extracted == 0 {
+            let _ = writeln!(s, "| {key} | points mode: no image | | | | |");
+            continue;
+        }
+        let means: Vec<f64> = rs.iter().filter_map(|r| r.counters.vision_error_mean_px).collect();
+        let max = rs
+            .iter()
+            .filter_map(|r| r.counters.vision_error_max_px)
+            .fold(f64::NAN, f64::max);
+        let mean = if means.is_empty() {
+            f64::NAN
+        } else {
+            means.iter().sum::<f64>() / means.len() as f64
+        };
+        let _ = writeln!(
+            s,
+            "| {key} | {extracted} | {} | {} | {mean:.3} | {max:.3} |",
+            sum(|r| r.counters.frames_lost),
+            sum(|r| r.counters.frames_off_by_1px),
+        );
+    }
+    let _ = writeln!(s);
+}
+
+/// What the grid trials did, computed: which tracked, and why the others stopped.
+fn grid_note(s: &mut String, runs: &[RunResult]) {
+    let ok: Vec<&str> = runs
+        .iter()
+        .filter(|r| r.outcome == Outcome::Ok)
+        .map(|r| r.label.as_str())
+        .collect();
+    let failed: Vec<String> = runs
+        .iter()
+        .filter(|r| r.outcome != Outcome::Ok)
+        .map(|r| format!("`{}` ({})", r.label, r.outcome.label()))
+        .collect();
+    let lost: u64 = runs.iter().map(|r| r.counters.frames_lost).sum();
+    let worst = runs
+        .iter()
+        .filter_map(|r| r.counters.vision_error_max_px)
+        .fold(0.0, f64::max);
+    let _ = write!(
+        s,
+        "The grid rows run on rendered pixels (the checkerboard's four outermost inner corners, found by OpenCV): \
+         the extractor lost {lost} frames in all and no reported corner was more than {worst:.2} px from the truth. "
+    );
+    if !failed.is_empty() {
+        let _ = write!(
+            s,
+            "Did not track through the window: {}; tracked: {}. The same happens on the projected points \
+             (`sensitivity-tilt` below): the loop, not the vision, fails on the vertical board.",
+            failed.join(", "),
+            if ok.is_empty() {
+                "none".to_string()
+            } else {
+                ok.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")
+            }
+        );
+    }
+    let _ = writeln!(s, "\n");
+}
+
 fn heading(s: &mut String, title: &str, set: &ScenarioSet) {
     let _ = writeln!(s, "## {title} — `{}`\n\n{}.\n", set.name, set.description);
 }
@@ -270,6 +353,14 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
     let world = WorldConfig::default();
     let _ = writeln!(
         md,
+        "**The camera.** Unless a section says otherwise the loop runs on pixels: the simulator renders each \
+         {}×{} frame and the agent's OpenCV extractor finds the four points (`onboard/src/vision`); \
+         `world.camera.mode = \"points\"` hands over projected points instead, and the vision section below \
+         compares the two.\n",
+        world.camera.intrinsics.width_px, world.camera.intrinsics.height_px
+    );
+    let _ = writeln!(
+        md,
         "**What the numbers are.** M = max |e_f|, μ = mean |e_f|, σ = standard deviation of |e_f| over the window, \
          e_f = f_d − f, as the paper computes them, on the raw measured force (the simulated sensor has σ = {} N of \
          noise, sampled at {} Hz). The *true* columns are the same on the simulator's noise-free contact force; \
@@ -314,10 +405,26 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         for (label, m, mu, sd) in PAPER_TABLE_III.iter().skip(2) {
             let _ = writeln!(md, "| paper, real flight: {label} | {m:.3} | {mu:.3} | {sd:.3} |");
         }
-        let _ = writeln!(
-            md,
-            "| ours: grid pattern | not yet: the `reproducibility-grid` scenario needs the rendered camera | | |\n"
-        );
+        let (_, grid) = &sets["reproducibility-grid"];
+        for r in grid {
+            let _ = writeln!(
+                md,
+                "| ours, measured (true force): grid `{}` | {} ({}) | {} |",
+                r.label,
+                r.metrics.map_or("–".into(), |m| format!("{:.3}", m.max_abs_error_n)),
+                r.metrics_true
+                    .map_or("–".into(), |m| format!("{:.3}", m.max_abs_error_n)),
+                match (r.metrics, r.metrics_true) {
+                    (Some(m), Some(t)) => format!(
+                        "{:.3} ({:.3}) | {:.3} ({:.3})",
+                        m.mean_abs_error_n, t.mean_abs_error_n, m.std_abs_error_n, t.std_abs_error_n
+                    ),
+                    _ => "– | –".into(),
+                }
+            );
+        }
+        let _ = writeln!(md);
+        grid_note(&mut md, grid);
         let _ = writeln!(
             md,
             "Per trial (the trials differ in their seed: take-off jitter and every noise stream):\n"
@@ -345,6 +452,47 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
                 best.label
             );
         }
+    }
+
+    {
+        let (set, rs) = &sets["reproducibility-grid"];
+        heading(&mut md, "Reproducibility on the grid board (paper Fig. 9)", set);
+        window_note(&mut md, set);
+        run_table(&mut md, rs);
+        vision_table(&mut md, rs);
+        plot(&mut files, &mut md, "reproducibility-grid", true);
+    }
+
+    {
+        let (set, rs) = &sets["vision-cost"];
+        heading(&mut md, "Pixels against points: the cost of vision", set);
+        window_note(&mut md, set);
+        let cam = &set.runs[0].scenario.world.camera;
+        let _ = writeln!(
+            md,
+            "In pixels mode every frame is rendered ({}×{}, {} ms exposure with the motion blur it causes, optics \
+             blur σ = {} px, light gradient and vignetting, read noise σ = {} DN and shot noise) and the agent's \
+             OpenCV extractor finds the four points; in points mode the camera hands over the projected points \
+             with σ = {} px of noise. The vision columns compare every point the extractor reported with where the \
+             point really was at mid-exposure. Averages over the five seeds of each group:\n",
+            cam.intrinsics.width_px,
+            cam.intrinsics.height_px,
+            cam.exposure_s * 1e3,
+            cam.blur_px,
+            cam.read_noise_dn,
+            cam.pixel_noise_px,
+        );
+        group_table(&mut md, rs);
+        vision_table(&mut md, rs);
+    }
+
+    {
+        let (set, rs) = &sets["sensitivity-tilt"];
+        heading(&mut md, "Sensitivity: the board's tilt", set);
+        window_note(&mut md, set);
+        group_table(&mut md, rs);
+        ranking(&mut md, rs);
+        plot(&mut files, &mut md, "sensitivity-tilt", true);
     }
 
     {

@@ -22,6 +22,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
         "reproducibility-markers",
         include_str!("../scenarios/reproducibility-markers.toml"),
     ),
+    (
+        "reproducibility-grid",
+        include_str!("../scenarios/reproducibility-grid.toml"),
+    ),
     ("comparison-sine", include_str!("../scenarios/comparison-sine.toml")),
     (
         "comparison-trapezoid",
@@ -39,6 +43,8 @@ pub const BUILTIN: &[(&str, &str)] = &[
         "sensitivity-stiffness",
         include_str!("../scenarios/sensitivity-stiffness.toml"),
     ),
+    ("sensitivity-tilt", include_str!("../scenarios/sensitivity-tilt.toml")),
+    ("vision-cost", include_str!("../scenarios/vision-cost.toml")),
 ];
 
 /// Every key with its default value, commented: the reference for scenario authors.

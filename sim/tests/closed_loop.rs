@@ -104,12 +104,35 @@ fn gust_detaches_and_the_filter_recontacts() {
 }
 
 /// Losing the features in contact: retreat at once (blind, along the optical axis), the
-/// force goes to zero and stays there, the task ends in hover.
+/// force goes to zero and stays there, the task ends in hover. Both ways to lose them:
+/// the view covered, and a bar crossing it (never a wrong point from a covered marker).
 #[test]
 fn feature_loss_in_contact_retreats_blind() {
-    let s = spec("feature-loss");
+    let set = scenario::load("feature-loss", None).expect("feature-loss");
+    assert_eq!(set.runs.len(), 2);
+    for s in &set.runs {
+        feature_loss_retreats(s);
+    }
+}
+
+fn feature_loss_retreats(s: &RunSpec) {
     let occ = s.scenario.world.occlusions[0];
-    let r = simulate(&s);
+    let r = simulate(s);
+    assert_eq!(
+        r.counters.frames_off_by_1px, 0,
+        "{}: a wrong point reached the loop",
+        s.label
+    );
+    assert!(
+        r.counters.vision_error_max_px.is_some_and(|e| e < 0.3),
+        "{:?}",
+        r.counters
+    );
+    assert!(
+        r.counters.frames_lost > 0,
+        "{}: the extractor reported the loss",
+        s.label
+    );
     let loss = r
         .events
         .iter()
@@ -117,10 +140,16 @@ fn feature_loss_in_contact_retreats_blind() {
         .expect("feature loss detected");
     assert_eq!((loss.from, loss.to), (Mode::Track, Mode::Retreat));
     // The last frame before the occlusion was captured ≤ 50 ms before it; the timeout is
-    // 0.25 s: detection within 0.3 s of the occlusion.
+    // 0.25 s: detection within 0.3 s of the occlusion (of its start when it covers
+    // everything; a bar needs part of its crossing to reach the markers).
+    let allowed = match occ.kind {
+        aerotouch_sim::config::OcclusionKind::Full => 0.3,
+        aerotouch_sim::config::OcclusionKind::Bar => occ.duration_s + 0.3,
+    };
     assert!(
-        loss.t_s - occ.start_s < 0.3,
-        "detected after {} s",
+        loss.t_s >= occ.start_s && loss.t_s - occ.start_s < allowed,
+        "{}: detected after {} s",
+        s.label,
         loss.t_s - occ.start_s
     );
     // The force ramps down as the vehicle backs off: off the surface within 2 s and for good.

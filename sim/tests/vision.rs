@@ -7,8 +7,8 @@ use aerotouch_onboard::image::GrayImage;
 use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
 use aerotouch_onboard::vision::{Extraction, Extractor, VisionConfig};
 use aerotouch_sim::config::CameraConfig;
-use aerotouch_sim::render::{BoardFrame, Occluder, Pose, Renderer};
-use nalgebra::{Matrix3, Rotation3, Unit, Vector2, Vector3};
+use aerotouch_sim::render::{bench_board, BoardFrame, Occluder, Pose, Renderer};
+use nalgebra::{Rotation3, Vector2, Vector3};
 
 /// The error bound on every point the extractor reports, px, for every board (the
 /// measured worst cases are in docs/testing.md).
@@ -16,14 +16,8 @@ fn bound_px(_kind: BoardKind) -> f64 {
     0.3
 }
 
-/// Board in the world plane z = 0, seen from −z: right = x, up = −y, normal = +z.
 fn board_frame() -> BoardFrame {
-    BoardFrame {
-        origin_m: Vector3::zeros(),
-        right: Vector3::x(),
-        up: -Vector3::y(),
-        normal: Vector3::z(),
-    }
+    bench_board()
 }
 
 /// A small deterministic generator (the tests must not depend on the sim's streams).
@@ -39,20 +33,15 @@ impl Lcg {
     }
 }
 
-/// A camera `distance` from a target point near the board centre, its axis `tilt_deg`
-/// off the board normal (azimuth `azimuth`), rolled by `roll_deg` about its axis.
 fn look_at(target: Vector3<f64>, distance: f64, tilt_deg: f64, azimuth: f64, roll_deg: f64) -> Pose {
-    let tilt = tilt_deg.to_radians();
-    let dir = Vector3::new(tilt.sin() * azimuth.cos(), tilt.sin() * azimuth.sin(), tilt.cos());
-    let position = target - dir * distance;
-    let z = dir;
-    let x0 = (Vector3::x() - z * z.dot(&Vector3::x())).normalize();
-    let x = Rotation3::from_axis_angle(&Unit::new_normalize(z), roll_deg.to_radians()) * x0;
-    let y = z.cross(&x);
-    Pose {
-        world_from_camera: Matrix3::from_columns(&[x, y, z]),
-        position_m: position,
-    }
+    Pose::look_at(
+        &bench_board(),
+        [target.x, -target.y],
+        distance,
+        tilt_deg,
+        azimuth,
+        roll_deg,
+    )
 }
 
 /// The pose `tau` s later at a constant twist (world linear, camera-frame angular).

@@ -90,7 +90,7 @@ pub(super) fn find_grid(
 ) -> Found<[Candidate; 4]> {
     let squares = board.marker_spacing_m.map(|s| (s / board.grid_square_m).round());
     let (mut points, mut size) = match prev {
-        Some(prev) => (prev.map(|c| c.px), prev.map(|c| c.size_px)),
+        Some(prev) => (prev.map(|c| c.predicted()), prev.map(|c| c.size_px)),
         None => {
             let [nx, ny] = board.grid_squares().map(|n| n as i32);
             let mut corners: Vector<Point2f> = Vector::new();
@@ -111,8 +111,7 @@ pub(super) fn find_grid(
             let extremes = [at(0)?, at(nx - 2)?, at(last_row)?, at(last_row + nx - 2)?];
             let cands = extremes.map(|px| Candidate {
                 px,
-                area_px: 0.0,
-                size_px: 0.0,
+                ..Candidate::default()
             });
             let Some(ordered) = super::markers::in_board_order(k, cands) else {
                 return Ok(Err(LossReason::BadLayout));
@@ -147,8 +146,8 @@ pub(super) fn find_grid(
     }
     Ok(Ok([0, 1, 2, 3].map(|i| Candidate {
         px: points[i],
-        area_px: 0.0,
         size_px: size[i],
+        ..Candidate::default()
     })))
 }
 
@@ -200,14 +199,16 @@ impl Aruco {
         let rect = match prev {
             None => Rect::new(0, 0, w, h),
             Some(prev) => {
-                let reach = prev.iter().map(|c| c.size_px).fold(0.0, f64::max) + cfg.max_jump_px;
+                // Around the predicted markers, grown with the last motion.
                 let (mut x0, mut y0, mut x1, mut y1) =
                     (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
                 for c in prev {
-                    x0 = x0.min(c.px.x - reach);
-                    y0 = y0.min(c.px.y - reach);
-                    x1 = x1.max(c.px.x + reach);
-                    y1 = y1.max(c.px.y + reach);
+                    let reach = 0.75 * c.size_px + 10.0 + 1.5 * c.motion_px.norm();
+                    let p = c.predicted();
+                    x0 = x0.min(p.x - reach);
+                    y0 = y0.min(p.y - reach);
+                    x1 = x1.max(p.x + reach);
+                    y1 = y1.max(p.y + reach);
                 }
                 let (x0, y0) = ((x0.floor() as i32).clamp(0, w - 1), (y0.floor() as i32).clamp(0, h - 1));
                 let (x1, y1) = ((x1.ceil() as i32).clamp(x0 + 1, w), (y1.ceil() as i32).clamp(y0 + 1, h));
@@ -226,11 +227,7 @@ impl Aruco {
             &self.params,
             &mut rejected,
         )?;
-        let mut out = [Candidate {
-            px: Vector2::zeros(),
-            area_px: 0.0,
-            size_px: 0.0,
-        }; 4];
+        let mut out = [Candidate::default(); 4];
         for (id, slot) in out.iter_mut().enumerate() {
             let matches: Vec<usize> = (0..ids.len()).filter(|&i| ids.get(i).ok() == Some(id as i32)).collect();
             let i = match matches.as_slice() {
@@ -264,8 +261,8 @@ impl Aruco {
             };
             *slot = Candidate {
                 px: centre,
-                area_px: 0.0,
                 size_px: side,
+                ..Candidate::default()
             };
         }
         Ok(Ok(out))

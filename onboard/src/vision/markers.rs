@@ -31,8 +31,10 @@ pub(super) fn find(
     if let Some(prev) = prev {
         let mut out = *prev;
         for (slot, p) in out.iter_mut().zip(prev) {
-            let half = 2.5 * p.size_px + cfg.max_jump_px;
-            match blob_around(cfg, mat, image, p.px, half, scratch)? {
+            // A window around the predicted position, grown with the last motion; a
+            // marker that leaves it is found again by the whole-image search.
+            let half = 2.5 * p.size_px + 8.0 + 1.5 * p.motion_px.norm();
+            match blob_around(cfg, mat, image, p.predicted(), half, scratch)? {
                 Ok(c) => *slot = c,
                 Err(reason) => return Ok(Err(reason)),
             }
@@ -228,6 +230,11 @@ fn blob_around(
         let (x, y) = (d.x * cos + d.y * sin, -d.x * sin + d.y * cos);
         ((x / (ew + m)).powi(2) + (y / (eh + m)).powi(2)).sqrt()
     };
+    // ρ² for the three ellipses the pixel loop tests (core, rim, ring).
+    let inv2 = |m: f64| (1.0 / ((ew + m) * (ew + m)), 1.0 / ((eh + m) * (eh + m)));
+    let (core_x, core_y) = inv2(0.0);
+    let (rim_x, rim_y) = inv2(RIM_PX);
+    let (ring_x, ring_y) = inv2(RIM_PX + RING_PX);
     let tolerance = cfg.max_outline_residual_px + 0.05 * minor;
     for p in contour.iter() {
         let p = Vector2::new(f64::from(p.x), f64::from(p.y));
@@ -250,17 +257,23 @@ fn blob_around(
     let (mut ring_sum, mut ring_n, mut core_sum, mut core_n) = (0.0, 0u32, 0.0, 0u32);
     let mut ring_min = f64::INFINITY;
     let mut inside: Vec<(Vector2<f64>, f64)> = Vec::with_capacity(((bx1 - bx0) * (by1 - by0)) as usize);
+    let width = image.width_px() as usize;
+    let pixels = image.pixels();
     for y in by0..=by1 {
+        let dy = y as f64 - c.y;
+        let row = &pixels[y as usize * width..(y as usize + 1) * width];
         for x in bx0..=bx1 {
-            let p = Vector2::new(x as f64, y as f64);
-            let value = f64::from(image.get(x as u32, y as u32));
-            if rho(p, RIM_PX) <= 1.0 {
-                inside.push((p, value));
-                if rho(p, 0.0) <= 0.5 {
+            let dx = x as f64 - c.x;
+            let (ex, ey) = (dx * cos + dy * sin, -dx * sin + dy * cos);
+            let (ex2, ey2) = (ex * ex, ey * ey);
+            let value = f64::from(row[x as usize]);
+            if ex2 * rim_x + ey2 * rim_y <= 1.0 {
+                inside.push((Vector2::new(x as f64, y as f64), value));
+                if ex2 * core_x + ey2 * core_y <= 0.25 {
                     core_sum += value;
                     core_n += 1;
                 }
-            } else if rho(p, reach) <= 1.0 {
+            } else if ex2 * ring_x + ey2 * ring_y <= 1.0 {
                 ring_sum += value;
                 ring_n += 1;
                 ring_min = ring_min.min(value);
@@ -295,6 +308,7 @@ fn blob_around(
         px: Vector2::new(sx / sum, sy / sum),
         area_px: sum,
         size_px: (sum / std::f64::consts::PI).sqrt(),
+        motion_px: Vector2::zeros(),
     }))
 }
 

@@ -213,13 +213,22 @@ impl VisionCounters {
 }
 
 /// One point candidate before the set checks: pixel position and its kind's evidence.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 struct Candidate {
     px: Vector2<f64>,
     /// Markers: dark area, px². Corners: unused.
     area_px: f64,
     /// A size for the next tracking window, px (marker radius, square or marker side).
     size_px: f64,
+    /// Its motion since the frame before, px: the tracker looks there next.
+    motion_px: Vector2<f64>,
+}
+
+impl Candidate {
+    /// Where the point should be in the next frame (constant image velocity).
+    fn predicted(&self) -> Vector2<f64> {
+        self.px + self.motion_px
+    }
 }
 
 /// The feature extractor with its tracking state.
@@ -365,10 +374,13 @@ impl Extractor {
                 return Err(LossReason::Jump);
             }
         }
-        let (points_norm, cands) = match self.board.kind {
+        let (points_norm, mut cands) = match self.board.kind {
             BoardKind::Markers => markers::correct(&self.cfg, &self.board, k, cands, norm)?,
             _ => (norm, cands),
         };
+        for (i, c) in cands.iter_mut().enumerate() {
+            c.motion_px = last.map_or(Vector2::zeros(), |l| c.px - l[i].px);
+        }
         let points_px = points_norm.map(|p| k.project(&p));
         Ok((
             cands,

@@ -1,0 +1,231 @@
+//! `aerotouch-onboard`: the vehicle agent's command line. This version: `features`, the
+//! feature extractor on a directory of images.
+
+use aerotouch_onboard::camera::CameraIntrinsics;
+use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
+use aerotouch_onboard::vision::source::{FrameSource, ImageDir, SourceError};
+use aerotouch_onboard::vision::{Extraction, Extractor, LossReason, VisionConfig};
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
+
+#[derive(Debug, Parser)]
+#[command(name = "aerotouch-onboard", version, about = "The aerotouch vehicle agent")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the feature extractor on every image file in a directory (sorted by name).
+    Features(FeaturesArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct FeaturesArgs {
+    /// The directory of images (PNG, JPEG, BMP, TIFF, PGM).
+    #[arg(long)]
+    images: PathBuf,
+    /// One JSON object per image on stdout instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// The board to look for (overrides the config file's).
+    #[arg(long, value_enum)]
+    board: Option<BoardArg>,
+    /// A TOML file with any of the tables [board], [camera] (intrinsics) and [vision]
+    /// (thresholds), with the keys of a scenario's world.board, world.camera.intrinsics
+    /// and controller.vision.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Treat the files as a video: track from one image to the next (default: search
+    /// every image on its own).
+    #[arg(long)]
+    track: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum BoardArg {
+    Markers,
+    Grid,
+    Aruco,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct FeaturesConfig {
+    board: BoardSpec,
+    camera: Option<CameraIntrinsics>,
+    vision: VisionConfig,
+}
+
+/// The contract line (DESIGN.md): one per image.
+#[derive(Debug, Serialize)]
+struct Line {
+    file: String,
+    points_px: Option<[[f64; 2]; 4]>,
+    reason: Option<String>,
+}
+
+/// Intrinsics for an image of this size when none are configured: the default camera's
+/// field of view, centred, without distortion.
+fn assumed_intrinsics(width_px: u32, height_px: u32) -> CameraIntrinsics {
+    let d = CameraIntrinsics::default();
+    let f = d.fx_px * f64::from(width_px) / f64::from(d.width_px);
+    CameraIntrinsics {
+        width_px,
+        height_px,
+        fx_px: f,
+        fy_px: f,
+        cx_px: 0.5 * f64::from(width_px - 1),
+        cy_px: 0.5 * f64::from(height_px - 1),
+        k1: 0.0,
+        k2: 0.0,
+        p1: 0.0,
+        p2: 0.0,
+    }
+}
+
+fn features(args: &FeaturesArgs) -> Result<i32> {
+    let mut cfg = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            toml::from_str::<FeaturesConfig>(&text).with_context(|| format!("{}", path.display()))?
+        }
+        None => FeaturesConfig::default(),
+    };
+    if let Some(b) = args.board {
+        cfg.board.kind = match b {
+            BoardArg::Markers => BoardKind::Markers,
+            BoardArg::Grid => BoardKind::Grid,
+            BoardArg::Aruco => BoardKind::Aruco,
+        };
+    }
+    cfg.board.validate("board").map_err(|e| anyhow::anyhow!("{e}"))?;
+    cfg.vision.validate("vision").map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut source = ImageDir::open(&args.images, 0.05)?;
+    if source.is_empty() {
+        bail!("no image files in {}", args.images.display());
+    }
+    if !args.json {
+        eprintln!(
+            "{}: looking for the {} board",
+            source.describe(),
+            cfg.board.kind.as_str()
+        );
+    }
+    let mut extractor: Option<(CameraIntrinsics, Extractor)> = None;
+    let (mut found, mut unreadable) = (0usize, 0usize);
+    let mut losses: BTreeMap<&'static str, usize> = BTreeMap::new();
+    let mut index = 0;
+    let mut out = std::io::stdout().lock();
+    loop {
+        index += 1;
+        let line = match source.next_frame() {
+            Ok(None) => break,
+            Err(SourceError::Frame { label, message }) => {
+                unreadable += 1;
+                Line {
+                    file: label,
+                    points_px: None,
+                    reason: Some(format!("unreadable: {message}")),
+                }
+            }
+            Err(e) => return Err(e.into()),
+            Ok(Some(frame)) => {
+                let (w, h) = (frame.image.width_px(), frame.image.height_px());
+                // Configured intrinsics hold for every image (another size is reported);
+                // assumed ones follow the image size.
+                let intrinsics = cfg.camera.unwrap_or_else(|| assumed_intrinsics(w, h));
+                if extractor.as_ref().is_none_or(|(k, _)| *k != intrinsics) {
+                    extractor = Some((intrinsics, Extractor::new(cfg.vision, cfg.board, intrinsics)?));
+                }
+                let (_, ex) = extractor.as_mut().context("extractor")?;
+                if !args.track {
+                    ex.reset();
+                }
+                match ex.extract(&frame.image) {
+                    Ok(Extraction::Found(d)) => {
+                        found += 1;
+                        Line {
+                            file: frame.label,
+                            points_px: Some(d.points_px.map(|p| [p.x, p.y])),
+                            reason: None,
+                        }
+                    }
+                    Ok(Extraction::Lost(reason)) => {
+                        *losses.entry(reason.as_str()).or_default() += 1;
+                        Line {
+                            file: frame.label,
+                            points_px: None,
+                            reason: Some(reason.as_str().to_string()),
+                        }
+                    }
+                    Err(e) => {
+                        unreadable += 1;
+                        Line {
+                            file: frame.label,
+                            points_px: None,
+                            reason: Some(format!("unusable: {e}")),
+                        }
+                    }
+                }
+            }
+        };
+        let text = if args.json {
+            serde_json::to_string(&line)?
+        } else {
+            let result = match (&line.points_px, &line.reason) {
+                (Some(p), _) => p
+                    .iter()
+                    .map(|[x, y]| format!("({x:7.2}, {y:7.2})"))
+                    .collect::<Vec<_>>()
+                    .join(" "),
+                (None, Some(r)) => match LossReason::ALL.iter().find(|l| l.as_str() == r) {
+                    Some(l) => format!("lost: {l}"),
+                    None => r.clone(),
+                },
+                (None, None) => String::new(),
+            };
+            format!("{:>4}  {:<32} {result}", index, line.file)
+        };
+        if let Err(e) = writeln!(out, "{text}") {
+            // A closed pipe (`| head`) ends the listing; anything else is an error.
+            if e.kind() == std::io::ErrorKind::BrokenPipe {
+                return Ok(0);
+            }
+            return Err(e.into());
+        }
+    }
+    if !args.json {
+        let total = source.len();
+        let lost: Vec<String> = losses.iter().map(|(r, n)| format!("{r} {n}")).collect();
+        eprintln!(
+            "{total} images: {found} found, {} lost{}, {unreadable} unreadable",
+            losses.values().sum::<usize>(),
+            if lost.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", lost.join(", "))
+            }
+        );
+    }
+    Ok(0)
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Features(args) => features(args),
+    };
+    match result {
+        Ok(code) => std::process::exit(code),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(2);
+        }
+    }
+}
