@@ -140,9 +140,9 @@ pub fn main_with(cli: Cli) -> Result<i32> {
 }
 
 fn render_command(args: &RenderArgs) -> Result<i32> {
-    use crate::render::{approach_pose, bench_board, Occluder, Renderer};
-    use aerotouch_onboard::image::GrayImage;
+    use crate::render::{approach_pose, bench_board, Occluder, RenderedSource, Renderer};
     use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
+    use aerotouch_onboard::vision::source::FrameSource;
     use opencv::core::{Mat, Vector};
     use std::io::Write;
     let board = BoardSpec {
@@ -154,49 +154,50 @@ fn render_command(args: &RenderArgs) -> Result<i32> {
         ..BoardSpec::default()
     };
     let cfg = crate::config::CameraConfig::default();
-    let mut renderer = Renderer::new(&cfg, &board, bench_board(), args.seed)?;
+    let n = args.frames.max(1);
+    let (occlude, width_px) = (args.occlude, f64::from(cfg.intrinsics.width_px));
+    // A 120 px bar crosses the view during the middle third.
+    let path = move |i: usize| {
+        let third = n as f64 / 3.0;
+        let occluder = (occlude && (i as f64) >= third && (i as f64) < 2.0 * third).then(|| {
+            let left = -120.0 + (width_px + 120.0) * (i as f64 - third) / third;
+            Occluder::Bar {
+                left_px: left,
+                right_px: left + 120.0,
+                albedo: 0.15,
+            }
+        });
+        (approach_pose(i, n), occluder)
+    };
+    let renderer = Renderer::new(&cfg, &board, bench_board(), args.seed)?;
+    let mut source = RenderedSource::new(renderer, board, n, 1.0 / cfg.rate_hz, path);
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let truth_path = args.out.join("truth.jsonl");
     let mut truth_file = std::io::BufWriter::new(
         std::fs::File::create(&truth_path).with_context(|| format!("cannot write {}", truth_path.display()))?,
     );
-    let n = args.frames.max(1);
-    let mut image = GrayImage::new(cfg.intrinsics.width_px, cfg.intrinsics.height_px);
-    for i in 0..n {
-        let pose = approach_pose(i, n);
-        let (third, width) = (n as f64 / 3.0, 120.0);
-        let occluder = (args.occlude && (i as f64) >= third && (i as f64) < 2.0 * third).then(|| {
-            let travel = f64::from(cfg.intrinsics.width_px) + width;
-            let left = -width + travel * (i as f64 - third) / third;
-            Occluder::Bar {
-                left_px: left,
-                right_px: left + width,
-                albedo: 0.15,
-            }
-        });
-        renderer.render(&[pose], occluder, &mut image);
-        let truth = board
-            .feature_points_m()
-            .map(|q| renderer.project(&pose, &bench_board().world_point(q)));
-        let file = format!("frame_{i:04}.png");
+    let mut index = 0;
+    while let Some(frame) = source.next_frame()? {
+        let image = &frame.image;
+        let file = format!("{}.png", frame.label);
         let mat = Mat::new_rows_cols_with_data(image.height_px() as i32, image.width_px() as i32, image.pixels())?;
         let path = args.out.join(&file);
         if !opencv::imgcodecs::imwrite(&path, &mat, &Vector::new())? {
             bail!("cannot write {}", path.display());
         }
+        let (truth, covered) = source.truth(index);
         let points: Vec<Option<[f64; 2]>> = truth.iter().map(|p| p.map(|p| [p.x, p.y])).collect();
-        let covered = occluder.is_some_and(|o| truth.iter().flatten().any(|p| o.covers(p, 0.0)));
         writeln!(
             truth_file,
             "{}",
             serde_json::json!({"file": file, "points_px": points, "occluder_over_a_point": covered})
         )?;
+        index += 1;
     }
     truth_file.flush()?;
     eprintln!(
-        "wrote {n} frames of the {} board and {} to {}",
-        board.kind.as_str(),
-        truth_path.file_name().map(|f| f.to_string_lossy()).unwrap_or_default(),
+        "wrote {index} frames ({}) and truth.jsonl to {}",
+        source.describe(),
         args.out.display()
     );
     Ok(0)
@@ -258,6 +259,19 @@ fn run_command(args: &RunArgs) -> Result<i32> {
     let results = run_set(&set, args.jobs, args.quiet)?;
     let wall_s = started.elapsed().as_secs_f64();
     print!("{}", report::table(&results));
+    let extracted: u64 = results.iter().map(|r| r.counters.frames_extracted).sum();
+    if extracted > 0 {
+        let lost: u64 = results.iter().map(|r| r.counters.frames_lost).sum();
+        let off: u64 = results.iter().map(|r| r.counters.frames_off_by_1px).sum();
+        let worst = results
+            .iter()
+            .filter_map(|r| r.counters.vision_error_max_px)
+            .fold(0.0, f64::max);
+        println!(
+            "vision: {extracted} frames extracted, {lost} lost, {off} with a point more than 1 px off; \
+             worst point {worst:.3} px from the truth"
+        );
+    }
     let sim_s: f64 = results.iter().map(|r| r.sim_s).sum();
     println!(
         "{:.1} s simulated in {:.2} s wall ({:.0}× real time)",

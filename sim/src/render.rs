@@ -15,6 +15,7 @@ use crate::config::{CameraConfig, Occlusion, OcclusionKind};
 use aerotouch_onboard::camera::CameraIntrinsics;
 use aerotouch_onboard::image::GrayImage;
 use aerotouch_onboard::vision::board::{aruco_cells, BoardKind, BoardSpec, ARUCO_CELLS};
+use aerotouch_onboard::vision::source::{Frame, FrameSource, SourceError};
 use nalgebra::{Matrix3, RowVector3, Vector2, Vector3};
 
 /// A camera pose: the camera's axes and position in the world.
@@ -73,6 +74,78 @@ pub fn approach_pose(i: usize, n: usize) -> Pose {
         0.3,
         3.0 * wave(2.0),
     )
+}
+
+/// The renderer behind the agent's camera-source trait: the frames of a pose path (one
+/// pose and occluder per frame), as a camera driver would deliver them.
+pub struct RenderedSource {
+    renderer: Renderer,
+    board: BoardSpec,
+    path: Box<dyn Fn(usize) -> (Pose, Option<Occluder>)>,
+    next: usize,
+    frames: usize,
+    period_s: f64,
+}
+
+impl std::fmt::Debug for RenderedSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "RenderedSource({} frames)", self.frames)
+    }
+}
+
+impl RenderedSource {
+    pub fn new(
+        renderer: Renderer,
+        board: BoardSpec,
+        frames: usize,
+        period_s: f64,
+        path: impl Fn(usize) -> (Pose, Option<Occluder>) + 'static,
+    ) -> Self {
+        RenderedSource {
+            renderer,
+            board,
+            path: Box::new(path),
+            next: 0,
+            frames,
+            period_s,
+        }
+    }
+
+    /// Where the four feature points really are in frame `index` (distorted pixels),
+    /// and whether the occluder is over one of them.
+    pub fn truth(&self, index: usize) -> ([Option<Vector2<f64>>; 4], bool) {
+        let (pose, occluder) = (self.path)(index);
+        let frame = self.renderer.frame;
+        let points = self
+            .board
+            .feature_points_m()
+            .map(|q| self.renderer.project(&pose, &frame.world_point(q)));
+        let covered = occluder.is_some_and(|o| points.iter().flatten().any(|p| o.covers(p, 0.0)));
+        (points, covered)
+    }
+}
+
+impl FrameSource for RenderedSource {
+    fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
+        if self.next >= self.frames {
+            return Ok(None);
+        }
+        let index = self.next;
+        self.next += 1;
+        let (pose, occluder) = (self.path)(index);
+        let k = self.renderer.intrinsics;
+        let mut image = GrayImage::new(k.width_px, k.height_px);
+        self.renderer.render(&[pose], occluder, &mut image);
+        Ok(Some(Frame {
+            capture_time_s: index as f64 * self.period_s,
+            image,
+            label: format!("frame_{index:04}"),
+        }))
+    }
+
+    fn describe(&self) -> String {
+        format!("rendered {:?} board, {} frames", self.board.kind, self.frames)
+    }
 }
 
 /// The board plane in the world: a point (the board's origin) and its axes.

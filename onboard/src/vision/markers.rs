@@ -410,6 +410,11 @@ mod tests {
         }
         let cell = (0.04 / f64::from(steps)).powi(2);
         assert!((n * cell - area).abs() < 1e-3 * area, "{} vs {area}", n * cell);
-        assert!((Vector2::new(sx / n, sy / n) - c).norm() < 1e-3 * (c - projected).norm().max(1e-6) * 50.0);
+        // The sampled centroid is the conic's centre, not the projected centre.
+        let sampled = Vector2::new(sx / n, sy / n);
+        assert!(
+            (sampled - c).norm() < 0.05 * (c - projected).norm(),
+            "{sampled} vs {c} (projected {projected})"
+        );
     }
 }
