@@ -6,7 +6,7 @@
 //! a slow run; it prints what it measured.
 
 use crate::cli::{BenchArgs, BenchPart};
-use crate::config::CameraConfig;
+use crate::config::{CameraConfig, CameraMode};
 use crate::render::{approach_pose, bench_board, Renderer};
 use crate::runner::{self, RunOptions};
 use crate::scenario;
@@ -77,16 +77,32 @@ fn loop_bench(args: &BenchArgs) -> Result<()> {
         percentile(&ticks, 1.0) / 1e3
     );
     println!(
-        "whole scenario (world at {:.0} Hz, flight controller at {:.0} Hz, agent at {:.0} Hz, one thread): \
-         median {:.0} simulated s per wall s over {} runs (min {:.0}, max {:.0})",
+        "whole scenario (world at {:.0} Hz, flight controller at {:.0} Hz, agent at {:.0} Hz, camera in {:?} \
+         mode, one thread): median {:.0} simulated s per wall s over {} runs (min {:.0}, max {:.0})",
         sc.world.physics_hz,
         sc.world.flight_controller.rate_hz,
         sc.control_hz,
+        sc.world.camera.mode,
         median_speed,
         speeds.len(),
         speeds[0],
         speeds[speeds.len() - 1]
     );
+    if sc.world.camera.mode == CameraMode::Pixels {
+        // The same run on projected points: what the rendering and the extraction cost.
+        let mut points = spec.clone();
+        points.scenario.world.camera.mode = CameraMode::Points;
+        let mut speeds = Vec::new();
+        for _ in 0..args.repeat.max(1) {
+            let r = runner::run(&points, RunOptions::default(), &mut |_| {})?;
+            speeds.push(r.sim_s / r.wall_s);
+        }
+        speeds.sort_by(f64::total_cmp);
+        println!(
+            "the same on projected points (no rendering, no extraction): median {:.0} simulated s per wall s",
+            speeds[speeds.len() / 2]
+        );
+    }
     Ok(())
 }
 
@@ -186,16 +202,29 @@ fn vision_bench(frames: usize) -> Result<()> {
     blob_detector_bench(&marker_frames)
 }
 
-/// OpenCV's SimpleBlobDetector, set up for dark round blobs, on the marker frames.
+/// OpenCV's SimpleBlobDetector on the marker frames: with its default parameters, and
+/// set up for dark round blobs.
 fn blob_detector_bench(shots: &[(GrayImage, [Vector2<f64>; 4])]) -> Result<()> {
-    let mut params = SimpleBlobDetector_Params::default()?;
-    params.filter_by_color = true;
-    params.blob_color = 0;
-    params.filter_by_area = true;
-    params.min_area = 12.0;
-    params.max_area = 20_000.0;
-    params.filter_by_circularity = true;
-    params.min_circularity = 0.7;
+    let defaults = SimpleBlobDetector_Params::default()?;
+    let mut tuned = defaults;
+    tuned.filter_by_color = true;
+    tuned.blob_color = 0;
+    tuned.filter_by_area = true;
+    tuned.min_area = 12.0;
+    tuned.max_area = 20_000.0;
+    tuned.filter_by_circularity = true;
+    tuned.min_circularity = 0.7;
+    for (name, params) in [("default parameters", defaults), ("dark round blobs", tuned)] {
+        blob_detector_pass(shots, name, params)?;
+    }
+    Ok(())
+}
+
+fn blob_detector_pass(
+    shots: &[(GrayImage, [Vector2<f64>; 4])],
+    name: &str,
+    params: SimpleBlobDetector_Params,
+) -> Result<()> {
     let mut detector = SimpleBlobDetector::create(params)?;
     let mut times = Vec::with_capacity(shots.len());
     let mut errors = Vec::new();
@@ -223,8 +252,9 @@ fn blob_detector_bench(shots: &[(GrayImage, [Vector2<f64>; 4])]) -> Result<()> {
     times.sort_unstable();
     let (mean, max) = error_stats(&errors);
     println!(
-        "  SimpleBlobDetector on the marker frames: p50 {:.2} ms, p99 {:.2} ms | four blobs in {four}/{} frames, \
-         error mean {mean:.3} px, max {max:.3} px",
+        "  SimpleBlobDetector ({name}, {} thresholds) on the marker frames: p50 {:.2} ms, p99 {:.2} ms | \
+         four blobs in {four}/{} frames, error mean {mean:.3} px, max {max:.3} px",
+        ((params.max_threshold - params.min_threshold) / params.threshold_step).ceil() as u32,
         ms(&times, 0.5),
         ms(&times, 0.99),
         shots.len()
