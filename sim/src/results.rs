@@ -87,8 +87,8 @@ fn run_table(s: &mut String, runs: &[RunResult]) {
     let _ = writeln!(s);
 }
 
-/// Averages per label prefix (the part before ` #`), in order of first appearance.
-fn group_table(s: &mut String, runs: &[RunResult]) {
+/// The runs by label prefix (the part before ` #`), in order of first appearance.
+fn groups(runs: &[RunResult]) -> Vec<(String, Vec<&RunResult>)> {
     let mut groups: Vec<(String, Vec<&RunResult>)> = Vec::new();
     for r in runs {
         let key = r.label.split(" #").next().unwrap_or(&r.label).to_string();
@@ -97,6 +97,12 @@ fn group_table(s: &mut String, runs: &[RunResult]) {
             None => groups.push((key, vec![r])),
         }
     }
+    groups
+}
+
+/// Averages per label prefix (the part before ` #`), in order of first appearance.
+fn group_table(s: &mut String, runs: &[RunResult]) {
+    let groups = groups(runs);
     let _ = writeln!(
         s,
         "| variant | trials | M [N] | μ [N] | σ [N] | M true | μ true | σ true | trials off the surface |"
@@ -165,14 +171,7 @@ fn track_peaks(run: &RunResult) -> Option<(f64, f64)> {
 
 /// Per group: frames extracted, lost, and the extraction error against the truth.
 fn vision_table(s: &mut String, runs: &[RunResult]) {
-    let mut groups: Vec<(String, Vec<&RunResult>)> = Vec::new();
-    for r in runs {
-        let key = r.label.split(" #").next().unwrap_or(&r.label).to_string();
-        match groups.iter_mut().find(|(k, _)| *k == key) {
-            Some((_, v)) => v.push(r),
-            None => groups.push((key, vec![r])),
-        }
-    }
+    let groups = groups(runs);
     let _ = writeln!(
         s,
         "| variant | frames extracted | frames lost | points off by > 1 px | point error mean [px] | point error max [px] |"

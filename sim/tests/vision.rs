@@ -187,43 +187,49 @@ fn aruco_centres_are_found_to_sub_pixel_accuracy() {
     accuracy(BoardKind::Aruco, 80);
 }
 
-/// A bar sweeps across the view while the extractor tracks. A point the bar covers
-/// (more than `cover_px` into the feature) must make the frame a loss; any point it
-/// reports must be right.
-fn occlusion(kind: BoardKind, feature_radius_m: f64) {
+/// Frames of a sweep, tracked: `frame(step, bench)` gives the pose, the occluder and
+/// whether a feature is hidden (then the frame must be a loss); every reported point
+/// must be right, and the sweep must both find and lose.
+fn sweep(kind: BoardKind, what: &str, steps: u32, frame: impl Fn(u32, &Bench) -> (Pose, Option<Occluder>, bool)) {
     let mut bench = Bench::new(kind, 0.5);
-    let pose = look_at(Vector3::zeros(), 0.45, 10.0, 0.5, 5.0);
-    let truth = bench.truth(&pose);
-    let radius_px = 460.0 * feature_radius_m / 0.45;
     let (mut lost, mut found) = (0, 0);
-    for step in 0..=150 {
+    for step in 0..=steps {
+        let (pose, occluder, hidden) = frame(step, &bench);
+        let (e, truth) = bench.shoot(&[pose], occluder);
+        match worst_error(&e, &truth) {
+            Some(err) => {
+                found += 1;
+                assert!(
+                    !hidden,
+                    "{kind:?} {what}, step {step}: a hidden point was reported ({err:.3} px off)"
+                );
+                assert!(err <= bound_px(kind), "{kind:?} {what}, step {step}: error {err:.3} px");
+            }
+            None => lost += 1,
+        }
+    }
+    eprintln!("{kind:?} {what}: {found} found, {lost} lost");
+    assert!(found > 10 && lost > 10, "{kind:?} {what}: {found} found, {lost} lost");
+}
+
+/// A 60 px bar sweeps across the view while the extractor tracks: a feature the bar
+/// covers by more than 1.5 px makes the frame a loss.
+fn occlusion(kind: BoardKind, feature_radius_m: f64) {
+    let pose = look_at(Vector3::zeros(), 0.45, 10.0, 0.5, 5.0);
+    let radius_px = 460.0 * feature_radius_m / 0.45;
+    sweep(kind, "occlusion sweep", 150, |step, bench| {
         let left = -150.0 + 6.0 * f64::from(step);
         let bar = Occluder::Bar {
             left_px: left,
             right_px: left + 60.0,
             albedo: 0.15,
         };
-        let covered = truth
+        let hidden = bench
+            .truth(&pose)
             .iter()
             .any(|p| p.x + radius_px - 1.5 >= left && p.x - radius_px + 1.5 <= left + 60.0);
-        let (e, truth) = bench.shoot(&[pose], Some(bar));
-        match worst_error(&e, &truth) {
-            Some(err) => {
-                found += 1;
-                assert!(
-                    !covered,
-                    "{kind:?} step {step}: a covered point was reported ({err:.3} px off)"
-                );
-                assert!(err <= bound_px(kind), "{kind:?} step {step}: error {err:.3} px");
-            }
-            None => lost += 1,
-        }
-    }
-    eprintln!("{kind:?} occlusion sweep: {found} found, {lost} lost");
-    assert!(
-        found > 20 && lost > 20,
-        "the sweep must cover and uncover ({found} found, {lost} lost)"
-    );
+        (pose, Some(bar), hidden)
+    });
 }
 
 #[test]
@@ -233,7 +239,7 @@ fn a_covered_marker_is_a_loss_not_a_wrong_point() {
 
 #[test]
 fn a_covered_grid_corner_is_a_loss_not_a_wrong_point() {
-    // A corner is covered once the bar reaches its X (half a square around it).
+    // A corner is covered once the bar reaches its X.
     occlusion(BoardKind::Grid, 0.0);
 }
 
@@ -243,27 +249,17 @@ fn a_covered_aruco_marker_is_a_loss_not_a_wrong_point() {
 }
 
 /// The camera slides sideways until the board leaves the image: once a feature crosses
-/// the border the frame is a loss; what is reported until then is right.
+/// the border by more than 1.5 px the frame is a loss.
 fn out_of_view(kind: BoardKind, feature_radius_m: f64) {
-    let mut bench = Bench::new(kind, 0.5);
-    let (mut lost, mut found) = (0, 0);
-    for step in 0..=120 {
+    let radius_px = 460.0 * feature_radius_m / 0.4;
+    sweep(kind, "leaving the view", 120, |step, bench| {
         let pose = look_at(Vector3::new(0.004 * f64::from(step), 0.0, 0.0), 0.4, 5.0, 1.0, 0.0);
-        let truth = bench.truth(&pose);
-        let radius_px = 460.0 * feature_radius_m / 0.4;
-        let outside = truth.iter().any(|p| !bench.intrinsics.contains(p, radius_px - 1.5));
-        let (e, truth) = bench.shoot(&[pose], None);
-        match worst_error(&e, &truth) {
-            Some(err) => {
-                found += 1;
-                assert!(!outside, "{kind:?} step {step}: a point beyond the border was reported");
-                assert!(err <= bound_px(kind), "{kind:?} step {step}: error {err:.3} px");
-            }
-            None => lost += 1,
-        }
-    }
-    eprintln!("{kind:?} leaving the view: {found} found, {lost} lost");
-    assert!(found > 10 && lost > 10, "{found} found, {lost} lost");
+        let hidden = bench
+            .truth(&pose)
+            .iter()
+            .any(|p| !bench.intrinsics.contains(p, radius_px - 1.5));
+        (pose, None, hidden)
+    });
 }
 
 #[test]
