@@ -503,10 +503,16 @@ impl WorldConfig {
         )?;
         finite("world.camera.lighting_gradient", &c.lighting_gradient)?;
         ensure(
-            c.lighting_gradient[0].abs() + c.lighting_gradient[1].abs() + c.vignetting < 1.5,
+            c.lighting_gradient[0].abs() + c.lighting_gradient[1].abs() < 2.0,
             "world.camera.lighting_gradient",
             format!("{:?}", c.lighting_gradient),
-            "the light must stay positive across the image (|gx| + |gy| + vignetting < 1.5)",
+            "the light must stay positive across the image (|gx| + |gy| < 2)",
+        )?;
+        ensure(
+            c.vignetting < 1.0,
+            "world.camera.vignetting",
+            c.vignetting,
+            "must be below 1 (the corners keep some light)",
         )?;
         positive("world.camera.min_depth_m", &[c.min_depth_m])?;
         let f = &self.force_sensor;

@@ -401,6 +401,10 @@ impl Renderer {
                         let mut sum = 0.0;
                         for (hm, &s) in homographies.iter().zip(&sigmas) {
                             let z = hm[2].dot(&m.transpose());
+                            if z <= 0.0 {
+                                sum += 1.0; // the ray misses the board: nothing printed
+                                continue;
+                            }
                             let q = [hm[0].dot(&m.transpose()) / z, hm[1].dot(&m.transpose()) / z];
                             sum += e.albedo(q, s, ink);
                         }
@@ -456,12 +460,16 @@ impl Renderer {
     /// Board metres per pixel near pixel `i` (√|det J| of pixel → board).
     fn scale_at(&self, hm: &[RowVector3<f64>; 3], i: usize, w: usize) -> f64 {
         let at = |j: usize| {
-            let [x, y] = self.rays[j.min(self.rays.len() - 1)];
+            let [x, y] = self.rays[j];
             let m = Vector3::new(x, y, 1.0);
             let z = hm[2].dot(&m.transpose());
             Vector2::new(hm[0].dot(&m.transpose()) / z, hm[1].dot(&m.transpose()) / z)
         };
-        let (q, qu, qv) = (at(i), at(i + 1), at(i + w));
+        // Neighbours to the right and below (left and above at the image's last column/row).
+        let n = self.rays.len();
+        let right = if (i + 1) % w != 0 { i + 1 } else { i.saturating_sub(1) };
+        let below = if i + w < n { i + w } else { i.saturating_sub(w) };
+        let (q, qu, qv) = (at(i), at(right), at(below));
         let (a, b) = (qu - q, qv - q);
         (a.x * b.y - a.y * b.x).abs().sqrt()
     }

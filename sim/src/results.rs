@@ -174,14 +174,15 @@ fn vision_table(s: &mut String, runs: &[RunResult]) {
     let groups = groups(runs);
     let _ = writeln!(
         s,
-        "| variant | frames extracted | frames lost | points off by > 1 px | point error mean [px] | point error max [px] |"
+        "| variant | frames extracted | frames lost | frames found with a point hidden | frames with a point > 1 px off | \
+         point error mean [px] | point error max [px] |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
     for (key, rs) in &groups {
         let sum = |f: fn(&RunResult) -> u64| rs.iter().map(|r| f(r)).sum::<u64>();
         let extracted = sum(|r| r.counters.frames_extracted);
         if extracted == 0 {
-            let _ = writeln!(s, "| {key} | points mode: no image | | | | |");
+            let _ = writeln!(s, "| {key} | points mode: no image | | | | | |");
             continue;
         }
         let means: Vec<f64> = rs.iter().filter_map(|r| r.counters.vision_error_mean_px).collect();
@@ -196,16 +197,18 @@ fn vision_table(s: &mut String, runs: &[RunResult]) {
         };
         let _ = writeln!(
             s,
-            "| {key} | {extracted} | {} | {} | {mean:.3} | {max:.3} |",
+            "| {key} | {extracted} | {} | {} | {} | {mean:.3} | {max:.3} |",
             sum(|r| r.counters.frames_lost),
+            sum(|r| r.counters.frames_found_while_hidden),
             sum(|r| r.counters.frames_off_by_1px),
         );
     }
     let _ = writeln!(s);
 }
 
-/// What the grid trials did, computed: which tracked, and why the others stopped.
-fn grid_note(s: &mut String, runs: &[RunResult]) {
+/// What the grid trials did, computed: which tracked, and why the others stopped, and
+/// whether the vertical board fails on projected points too (`tilt`: the tilt sweep).
+fn grid_note(s: &mut String, runs: &[RunResult], tilt: &[RunResult]) {
     let ok: Vec<&str> = runs
         .iter()
         .filter(|r| r.outcome == Outcome::Ok)
@@ -217,6 +220,7 @@ fn grid_note(s: &mut String, runs: &[RunResult]) {
         .map(|r| format!("`{}` ({})", r.label, r.outcome.label()))
         .collect();
     let lost: u64 = runs.iter().map(|r| r.counters.frames_lost).sum();
+    let hidden: u64 = runs.iter().map(|r| r.counters.frames_found_while_hidden).sum();
     let worst = runs
         .iter()
         .filter_map(|r| r.counters.vision_error_max_px)
@@ -224,13 +228,13 @@ fn grid_note(s: &mut String, runs: &[RunResult]) {
     let _ = write!(
         s,
         "The grid rows run on rendered pixels (the checkerboard's four outermost inner corners, found by OpenCV): \
-         the extractor lost {lost} frames in all and no reported corner was more than {worst:.2} px from the truth. "
+         the extractor lost {lost} frames in all, reported corners in {hidden} frames where one was hidden, and \
+         no reported corner was more than {worst:.2} px from the truth. "
     );
     if !failed.is_empty() {
         let _ = write!(
             s,
-            "Did not track through the window: {}; tracked: {}. The same happens on the projected points \
-             (`sensitivity-tilt` below): the loop, not the vision, fails on the vertical board.",
+            "Did not track through the window: {}; tracked: {}. ",
             failed.join(", "),
             if ok.is_empty() {
                 "none".to_string()
@@ -238,6 +242,21 @@ fn grid_note(s: &mut String, runs: &[RunResult]) {
                 ok.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")
             }
         );
+        let vertical: Vec<&RunResult> = tilt.iter().filter(|r| r.label.starts_with("tilt 0")).collect();
+        let vertical_failed = vertical.iter().filter(|r| r.outcome != Outcome::Ok).count();
+        if !vertical.is_empty() {
+            let _ = write!(
+                s,
+                "On projected points (no image, `sensitivity-tilt` below) {vertical_failed} of {} vertical-board \
+                 trials fail too{}",
+                vertical.len(),
+                if vertical_failed == vertical.len() {
+                    ": the loop, not the vision, fails on the vertical board."
+                } else {
+                    "."
+                }
+            );
+        }
     }
     let _ = writeln!(s, "\n");
 }
@@ -423,7 +442,7 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
             );
         }
         let _ = writeln!(md);
-        grid_note(&mut md, grid);
+        grid_note(&mut md, grid, &sets["sensitivity-tilt"].1);
         let _ = writeln!(
             md,
             "Per trial (the trials differ in their seed: take-off jitter and every noise stream):\n"

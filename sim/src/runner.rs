@@ -92,6 +92,12 @@ pub struct Counters {
     pub frames_lost: u64,
     /// Pixels mode: found frames whose worst point is more than 1 px from the truth.
     pub frames_off_by_1px: u64,
+    /// Pixels mode: frames the extractor found although a feature point was hidden
+    /// (outside the image or under the occluder): points that cannot be right.
+    pub frames_found_while_hidden: u64,
+    /// Pixels mode: frames the extractor could not process (an OpenCV error), counted
+    /// as lost.
+    pub frames_failed: u64,
     /// Pixels mode: mean and largest distance of a found point from the truth, px.
     pub vision_error_mean_px: Option<f64>,
     pub vision_error_max_px: Option<f64>,
@@ -147,6 +153,9 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
     let sc = &spec.scenario;
     let mut world = World::new(sc.world.clone(), spec.seed)?;
     let mut agent = ControlLoop::new(sc.controller, sc.profile.clone())?;
+    // OpenCV on one thread per run: runs go in parallel already, and the result must not
+    // depend on the machine's core count.
+    opencv::core::set_num_threads(1).map_err(VisionError::OpenCv)?;
     let mut vision = Vision::new(sc)?;
     let control_every = sc.world.divisor(sc.control_hz).unwrap_or(1);
     let control_dt = 1.0 / sc.control_hz;
@@ -303,6 +312,8 @@ struct Vision {
     extracted: u64,
     lost: u64,
     off_by_1px: u64,
+    found_while_hidden: u64,
+    failed: u64,
     error_sum: f64,
     error_n: u64,
     error_max: f64,
@@ -323,6 +334,8 @@ impl Vision {
             extracted: 0,
             lost: 0,
             off_by_1px: 0,
+            found_while_hidden: 0,
+            failed: 0,
             error_sum: 0.0,
             error_n: 0,
             error_max: 0.0,
@@ -334,6 +347,8 @@ impl Vision {
             capture_time_s,
             content,
             truth_px,
+            hidden,
+            ..
         } = frame;
         let points_px = match (content, self.extractor.as_mut()) {
             (FrameContent::Points(points), _) => points,
@@ -341,8 +356,21 @@ impl Vision {
                 let result = extractor.extract(&image);
                 world.recycle(image);
                 self.extracted += 1;
-                match result? {
+                let extraction = match result {
+                    Ok(e) => e,
+                    // The frame is lost, the run goes on (sizes are checked up front, so
+                    // this is OpenCV failing on one frame).
+                    Err(VisionError::OpenCv(_)) => {
+                        self.failed += 1;
+                        Extraction::Lost(aerotouch_onboard::vision::LossReason::TooFew)
+                    }
+                    Err(e) => return Err(e),
+                };
+                match extraction {
                     Extraction::Found(d) => {
+                        if hidden {
+                            self.found_while_hidden += 1;
+                        }
                         if let Some(truth) = truth_px {
                             let worst = d
                                 .points_px
@@ -383,6 +411,8 @@ impl Vision {
         counters.frames_extracted = self.extracted;
         counters.frames_lost = self.lost;
         counters.frames_off_by_1px = self.off_by_1px;
+        counters.frames_found_while_hidden = self.found_while_hidden;
+        counters.frames_failed = self.failed;
         if self.error_n > 0 {
             counters.vision_error_mean_px = Some(self.error_sum / self.error_n as f64);
             counters.vision_error_max_px = Some(self.error_max);

@@ -6,8 +6,8 @@
 //! `label`, optional `trials` (repeat with consecutive seeds) and `seed_offset`, and any
 //! other keys override the file's own, with the same names: a run table
 //! `[runs.controller.gains] lambda3 = 0.1` changes one gain. Overrides merge table by
-//! table; a table that names another `kind` than the file's (a trapezoid profile instead
-//! of a sine) replaces the whole table instead.
+//! table; a `[runs.profile]` that names another `kind` than the file's (a trapezoid
+//! instead of a sine) replaces the whole profile instead.
 //! Unknown keys anywhere are errors.
 
 use crate::config::WorldConfig;
@@ -175,14 +175,15 @@ pub fn load(name_or_path: &str, seed: Option<u64>) -> Result<ScenarioSet, Scenar
     Err(ScenarioError::Unknown(name_or_path.to_string()))
 }
 
-/// Merges `over` into `base`: tables merge recursively, except that a table naming a
-/// different `kind` than the base's (a sine profile replaced by a trapezoid) replaces it;
-/// any other value replaces.
+/// Merges `over` into `base`: tables merge recursively, except that a `profile` naming
+/// a different `kind` than the base's (a sine replaced by a trapezoid, whose keys
+/// differ) replaces it; any other value replaces. (A board of another kind merges: its
+/// keys are the same for every kind.)
 fn merge(base: &mut toml::Table, over: &toml::Table) {
     for (k, v) in over {
         match (base.get_mut(k), v) {
             (Some(toml::Value::Table(b)), toml::Value::Table(o))
-                if o.get("kind").is_none() || o.get("kind") == b.get("kind") =>
+                if k != "profile" || o.get("kind").is_none() || o.get("kind") == b.get("kind") =>
             {
                 merge(b, o)
             }
@@ -285,6 +286,14 @@ pub fn parse(text: &str, origin: &str, seed: Option<u64>) -> Result<ScenarioSet,
 fn validate(s: &Scenario) -> Result<(), String> {
     s.world.validate().map_err(|e| e.to_string())?;
     aerotouch_onboard::ControlLoop::new(s.controller, s.profile.clone()).map_err(|e| e.to_string())?;
+    let (world_cam, agent_cam) = (&s.world.camera.intrinsics, &s.controller.camera);
+    if (world_cam.width_px, world_cam.height_px) != (agent_cam.width_px, agent_cam.height_px) {
+        return Err(format!(
+            "controller.camera is {}×{} px but world.camera.intrinsics renders {}×{}: the agent's \
+             calibration must be for the camera's image size",
+            agent_cam.width_px, agent_cam.height_px, world_cam.width_px, world_cam.height_px
+        ));
+    }
     if !(s.duration_s.is_finite() && s.duration_s > 0.0 && s.duration_s <= 3600.0) {
         return Err(format!("duration_s = {} must be in (0, 3600] s", s.duration_s));
     }

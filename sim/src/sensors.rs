@@ -111,8 +111,13 @@ pub struct CameraFrame {
     pub capture_time_s: f64,
     pub content: FrameContent,
     /// Where the four feature points really were at mid-exposure (distorted pixels), when
-    /// all four were in view and uncovered.
+    /// all four were in view and uncovered (with the margin of the print's size).
     pub truth_px: Option<[Vector2<f64>; 4]>,
+    /// Some feature point itself was hidden at mid-exposure: behind the camera, outside
+    /// the image or under the occluder. A frame like this must not yield points.
+    pub hidden: bool,
+    /// When the agent has the frame: exposure end + latency, s.
+    pub ready_s: f64,
 }
 
 /// The camera with latency. Frames become available `latency_s` after capture; the
@@ -182,6 +187,14 @@ impl Camera {
         Visibility::Visible(px)
     }
 
+    /// Whether some feature point itself (its centre) is out of sight at `pose`.
+    fn any_hidden(&self, pose: &Pose, occluder: Option<&Occluder>) -> bool {
+        self.points_m.iter().any(|p| match self.image_of(pose, p, 0.0) {
+            Visibility::Visible(px) => occluder.is_some_and(|o| o.covers(&px, 0.0)),
+            _ => true,
+        })
+    }
+
     /// The four points at `pose` if all are visible and none is covered.
     fn visible_points(&self, pose: &Pose, occluder: Option<&Occluder>) -> Option<[Vector2<f64>; 4]> {
         let mut out = [Vector2::zeros(); 4];
@@ -202,9 +215,10 @@ impl Camera {
     /// An exposure ending at `time_s` with the camera at `now`; `before` is its pose
     /// `dt_s` earlier (the camera's motion, for the blur).
     pub fn capture(&mut self, time_s: f64, now: &Pose, before: &Pose, dt_s: f64, occluder: Option<Occluder>) {
-        let (capture_time_s, content, truth_px) = match self.renderer.is_some() {
+        let (capture_time_s, content, truth_px, hidden) = match self.renderer.is_some() {
             false => {
                 let truth = self.visible_points(now, occluder.as_ref());
+                let hidden = self.any_hidden(now, occluder.as_ref());
                 let noisy = truth.map(|pts| {
                     pts.map(|px| {
                         px + Vector2::new(
@@ -213,7 +227,7 @@ impl Camera {
                         )
                     })
                 });
-                (time_s, FrameContent::Points(noisy), truth)
+                (time_s, FrameContent::Points(noisy), truth, hidden)
             }
             true => {
                 let exposure = self.cfg.exposure_s;
@@ -234,12 +248,13 @@ impl Camera {
                     .collect();
                 let mid = at(-0.5 * exposure);
                 let truth = self.visible_points(&mid, occluder.as_ref());
+                let hidden = self.any_hidden(&mid, occluder.as_ref());
                 let (w, h) = (self.cfg.intrinsics.width_px, self.cfg.intrinsics.height_px);
                 let mut image = self.spare.pop().unwrap_or_else(|| GrayImage::new(w, h));
                 if let Some(r) = self.renderer.as_mut() {
                     r.render(&poses, occluder, &mut image);
                 }
-                (time_s - 0.5 * exposure, FrameContent::Image(image), truth)
+                (time_s - 0.5 * exposure, FrameContent::Image(image), truth, hidden)
             }
         };
         self.frames_captured += 1;
@@ -259,6 +274,9 @@ impl Camera {
             capture_time_s,
             content,
             truth_px,
+            hidden,
+            // The exposure ends at `time_s` (points mode has no exposure).
+            ready_s: time_s + self.cfg.latency_s,
         });
     }
 
@@ -267,7 +285,7 @@ impl Camera {
     pub fn take_ready(&mut self, time_s: f64) -> Option<CameraFrame> {
         let mut latest: Option<CameraFrame> = None;
         while let Some(f) = self.queue.front() {
-            if f.capture_time_s + self.cfg.latency_s <= time_s + 1e-9 {
+            if f.ready_s <= time_s + 1e-9 {
                 if let Some(CameraFrame {
                     content: FrameContent::Image(img),
                     ..
@@ -415,6 +433,7 @@ mod tests {
         let f = cam.take_ready(1.0).expect("ready");
         assert_eq!(f.capture_time_s, 0.05, "the newest ready frame wins");
         assert_eq!(f.content, FrameContent::Points(None));
+        assert!(f.hidden);
         assert_eq!(cam.frames_without_points, 1);
     }
 
@@ -423,8 +442,13 @@ mod tests {
         let mut cam = camera(CameraMode::Pixels);
         let o = pose();
         cam.capture(0.0, &o, &o, 0.001, None);
-        let f = cam.take_ready(1.0).expect("frame");
+        assert!(
+            cam.take_ready(0.0399).is_none(),
+            "latency counts from the exposure's end"
+        );
+        let f = cam.take_ready(0.04).expect("frame");
         assert!((f.capture_time_s + 0.002).abs() < 1e-12);
+        assert!(!f.hidden);
         let truth = f.truth_px.expect("all four in view");
         let FrameContent::Image(img) = f.content else {
             panic!("an image")

@@ -123,6 +123,11 @@ fn feature_loss_retreats(s: &RunSpec) {
         "{}: a wrong point reached the loop",
         s.label
     );
+    assert_eq!(
+        r.counters.frames_found_while_hidden, 0,
+        "{}: points were reported while one was hidden",
+        s.label
+    );
     assert!(
         r.counters.vision_error_max_px.is_some_and(|e| e < 0.3),
         "{:?}",

@@ -13,7 +13,7 @@ use nalgebra::{Rotation3, Vector2, Vector3};
 /// The error bound on every point the extractor reports, px, for every board (the
 /// measured worst cases are in docs/testing.md).
 fn bound_px(_kind: BoardKind) -> f64 {
-    0.3
+    0.25
 }
 
 fn board_frame() -> BoardFrame {
@@ -124,11 +124,11 @@ fn poses(kind: BoardKind, n: usize, seed: u64) -> Vec<(Vec<Pose>, Vec<Pose>, f64
             continue;
         }
         // A camera moving at up to 0.2 m/s and 0.4 rad/s per axis: an exposure of 4 ms
-        // in 8 sub-poses.
+        // in 9 sub-poses, the middle one at mid-exposure (where the truth is taken).
         let v = Vector3::new(rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2));
         let w = Vector3::new(rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4));
         let exposure = |start: f64| {
-            (0..8)
+            (0..9)
                 .map(|k| moved(&pose, &v, &w, start + 0.0005 * k as f64))
                 .collect()
         };

@@ -42,8 +42,8 @@ pub struct BoardSpec {
     pub marker_spacing_m: [f64; 2],
     /// Round markers: radius, m.
     pub marker_radius_m: f64,
-    /// Grid: side of one square, m. The spacing must be a whole number of squares; the
-    /// board has one more square beyond the feature corners on every side.
+    /// Grid: side of one square, m. The spacing must be a whole number of squares (at
+    /// least 2); the board has one more square beyond the feature corners on every side.
     pub grid_square_m: f64,
     /// ArUco: side of one marker including its black border, m.
     pub aruco_side_m: f64,
@@ -112,10 +112,10 @@ impl BoardSpec {
                 for s in self.marker_spacing_m {
                     let n = s / self.grid_square_m;
                     ensure(
-                        (n - n.round()).abs() < 1e-6 && n.round() >= 1.0,
+                        (n - n.round()).abs() < 1e-6 && n.round() >= 2.0,
                         &key("grid_square_m"),
                         self.grid_square_m,
-                        "marker_spacing_m must be a whole number of squares",
+                        "marker_spacing_m must be a whole number (at least 2) of squares",
                     )?;
                 }
             }

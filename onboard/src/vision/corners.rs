@@ -2,6 +2,7 @@
 
 use super::board::{BoardSpec, ARUCO_CELLS, ARUCO_DICTIONARY};
 use super::{Candidate, LossReason, VisionConfig, VisionError};
+use crate::camera::CameraIntrinsics;
 use crate::image::GrayImage;
 use nalgebra::Vector2;
 use opencv::boxed_ref::BoxedRef;
@@ -14,8 +15,10 @@ type Found<T> = Result<Result<T, LossReason>, VisionError>;
 /// Bilinear sample, or `None` outside the image.
 fn sample(image: &GrayImage, p: Vector2<f64>) -> Option<f64> {
     let (x0, y0) = (p.x.floor(), p.y.floor());
-    if x0 < 0.0 || y0 < 0.0 || x0 + 1.0 >= f64::from(image.width_px()) || y0 + 1.0 >= f64::from(image.height_px()) {
-        return None;
+    let inside =
+        x0 >= 0.0 && y0 >= 0.0 && x0 + 1.0 < f64::from(image.width_px()) && y0 + 1.0 < f64::from(image.height_px());
+    if !inside {
+        return None; // also for NaN
     }
     let (fx, fy) = (p.x - x0, p.y - y0);
     let (x, y) = (x0 as u32, y0 as u32);
@@ -191,6 +194,7 @@ impl Aruco {
     pub(super) fn find(
         &mut self,
         cfg: &VisionConfig,
+        k: &CameraIntrinsics,
         mat: &BoxedRef<'_, Mat>,
         image: &GrayImage,
         prev: Option<&[Candidate; 4]>,
@@ -252,15 +256,21 @@ impl Aruco {
             refine(mat, &mut pts, win)?;
             // Blur pulls an L-corner inward; the edges stay put. The corners are where
             // the four outer edges, fitted to sub-pixel edge points, meet.
-            match edge_corners(image, &pts, cell) {
-                Some(refined) if refined.iter().zip(&pts).all(|(a, b)| (a - b).norm() < 0.5 * cell) => pts = refined,
-                _ => return Ok(Err(LossReason::BadShape)),
+            let Some(corners) = edge_corners(image, k, &pts, cell) else {
+                return Ok(Err(LossReason::BadShape));
+            };
+            if corners
+                .iter()
+                .zip(&pts)
+                .any(|(c, p)| (k.project(c) - p).norm() >= 0.5 * cell)
+            {
+                return Ok(Err(LossReason::BadShape));
             }
-            let Some(centre) = diagonal_crossing(&pts) else {
+            let Some(centre) = diagonal_crossing(&corners) else {
                 return Ok(Err(LossReason::BadShape));
             };
             *slot = Candidate {
-                px: centre,
+                px: k.project(&centre),
                 size_px: side,
                 ..Candidate::default()
             };
@@ -269,29 +279,31 @@ impl Aruco {
     }
 }
 
-/// Sub-pixel points on the edge a→b (dark on the side of `inside`, light beyond),
-/// where the grey level crosses halfway between the two, then the line through them
-/// as (point, unit direction).
-fn fit_edge(
+/// Sub-pixel points (pixels) on the edge a→b (dark on the side of `inside`, light
+/// beyond), where the grey level crosses halfway between the two.
+fn edge_points(
     image: &GrayImage,
     a: Vector2<f64>,
     b: Vector2<f64>,
     inside: Vector2<f64>,
     cell: f64,
-) -> Option<(Vector2<f64>, Vector2<f64>)> {
+) -> Option<Vec<Vector2<f64>>> {
     let dir = (b - a).normalize();
     let mut normal = Vector2::new(-dir.y, dir.x);
     if normal.dot(&(inside - a)) > 0.0 {
         normal = -normal; // pointing outward, to the light side
     }
-    let reach = (0.45 * cell).clamp(1.5, 4.0);
-    let steps = (2.0 * reach / 0.25).round() as usize;
+    // From the middle of the black border cell inward to a cell out into the white
+    // margin: both ends on their plateaus even under a few px of blur.
+    let (inner, outer) = (0.5 * cell, cell.max(3.0));
+    const STEP: f64 = 0.25;
+    let steps = ((inner + outer) / STEP).round() as usize;
     let mut points = Vec::new();
     for k in 1..12 {
         let t = 0.15 + 0.7 * f64::from(k) / 12.0;
         let base = a + (b - a) * t;
         let profile: Vec<f64> = (0..=steps)
-            .map(|i| sample(image, base + normal * (-reach + 0.25 * i as f64)))
+            .map(|i| sample(image, base + normal * (-inner + STEP * i as f64)))
             .collect::<Option<_>>()?;
         let (dark, light) = (profile[0], profile[steps]);
         if light - dark < 10.0 {
@@ -300,15 +312,17 @@ fn fit_edge(
         let half = 0.5 * (dark + light);
         if let Some(i) = (0..steps).find(|&i| profile[i] < half && profile[i + 1] >= half) {
             let f = (half - profile[i]) / (profile[i + 1] - profile[i]);
-            points.push(base + normal * (-reach + 0.25 * (i as f64 + f)));
+            points.push(base + normal * (-inner + STEP * (i as f64 + f)));
         }
     }
-    if points.len() < 6 {
-        return None;
-    }
+    (points.len() >= 6).then_some(points)
+}
+
+/// The least-squares line through points, as (point, unit direction).
+fn fit_line(points: &[Vector2<f64>]) -> (Vector2<f64>, Vector2<f64>) {
     let mean = points.iter().fold(Vector2::zeros(), |s, p| s + p) / points.len() as f64;
     let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
-    for p in &points {
+    for p in points {
         let d = p - mean;
         sxx += d.x * d.x;
         sxy += d.x * d.y;
@@ -316,15 +330,26 @@ fn fit_edge(
     }
     // The principal direction of the scatter.
     let angle = 0.5 * (2.0 * sxy).atan2(sxx - syy);
-    Some((mean, Vector2::new(angle.cos(), angle.sin())))
+    (mean, Vector2::new(angle.cos(), angle.sin()))
 }
 
-/// The marker's corners from its four fitted outer edges.
-fn edge_corners(image: &GrayImage, q: &[Vector2<f64>; 4], cell: f64) -> Option<[Vector2<f64>; 4]> {
+/// The marker's corners from its four outer edges, in undistorted normalized
+/// coordinates (where the edges are straight and the diagonals cross at the image of
+/// the centre): edge points found in the image, undistorted, and fitted with lines.
+fn edge_corners(
+    image: &GrayImage,
+    k: &CameraIntrinsics,
+    q: &[Vector2<f64>; 4],
+    cell: f64,
+) -> Option<[Vector2<f64>; 4]> {
     let centre = q.iter().fold(Vector2::zeros(), |s, p| s + p) / 4.0;
     let mut lines = [(Vector2::zeros(), Vector2::zeros()); 4];
     for (j, line) in lines.iter_mut().enumerate() {
-        *line = fit_edge(image, q[j], q[(j + 1) % 4], centre, cell)?;
+        let points: Vec<Vector2<f64>> = edge_points(image, q[j], q[(j + 1) % 4], centre, cell)?
+            .iter()
+            .map(|p| k.normalize(p))
+            .collect();
+        *line = fit_line(&points);
     }
     let meet = |(p, d): (Vector2<f64>, Vector2<f64>), (r, e): (Vector2<f64>, Vector2<f64>)| {
         let denom = d.x * e.y - d.y * e.x;

@@ -347,7 +347,7 @@ impl Extractor {
                     .aruco
                     .as_mut()
                     .ok_or_else(|| VisionError::Config("no ArUco detector".into()))?;
-                aruco.find(&self.cfg, mat, image, prev)
+                aruco.find(&self.cfg, &self.intrinsics, mat, image, prev)
             }
         }
     }

@@ -126,7 +126,12 @@ impl FrameSource for ImageDir {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let mat = imgcodecs::imread(path, imgcodecs::IMREAD_UNCHANGED)?;
+        // OpenCV throws on some corrupt files (a header claiming a huge image): that
+        // file is unreadable, the directory goes on.
+        let mat = imgcodecs::imread(path, imgcodecs::IMREAD_UNCHANGED).map_err(|e| SourceError::Frame {
+            label: label.clone(),
+            message: e.message.clone(),
+        })?;
         if mat.empty() {
             return Err(SourceError::Frame {
                 label,
