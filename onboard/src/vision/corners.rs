@@ -96,19 +96,37 @@ pub(super) fn find_grid(
         Some(prev) => (prev.map(|c| c.predicted()), prev.map(|c| c.size_px)),
         None => {
             let [nx, ny] = board.grid_squares().map(|n| n as i32);
+            let pattern = Size::new(nx - 1, ny - 1);
+            let expected = ((nx - 1) * (ny - 1)) as usize;
             let mut corners: Vector<Point2f> = Vector::new();
-            let found = calib3d::find_chessboard_corners_sb(
-                mat,
-                Size::new(nx - 1, ny - 1),
+            // The search on a half-size image first (about 4× faster; the refinement
+            // below works at full size), then at full size if the grid is too small there.
+            let mut half = Mat::default();
+            imgproc::resize(mat, &mut half, Size::new(0, 0), 0.5, 0.5, imgproc::INTER_AREA)?;
+            let (found, scale) = if calib3d::find_chessboard_corners_sb(
+                &half,
+                pattern,
                 &mut corners,
                 calib3d::CALIB_CB_NORMALIZE_IMAGE,
-            )?;
-            if !found || corners.len() != ((nx - 1) * (ny - 1)) as usize {
+            )? && corners.len() == expected
+            {
+                (true, 2.0)
+            } else {
+                let found =
+                    calib3d::find_chessboard_corners_sb(mat, pattern, &mut corners, calib3d::CALIB_CB_NORMALIZE_IMAGE)?;
+                (found && corners.len() == expected, 1.0)
+            };
+            if !found {
                 return Ok(Err(LossReason::TooFew));
             }
+            // Half-size pixel i covers full-size pixels 2i and 2i + 1: centre 2i + ½.
+            let offset = 0.5 * (scale - 1.0);
             let at = |i: i32| -> opencv::Result<Vector2<f64>> {
                 let p = corners.get(i as usize)?;
-                Ok(Vector2::new(f64::from(p.x), f64::from(p.y)))
+                Ok(Vector2::new(
+                    f64::from(p.x) * scale + offset,
+                    f64::from(p.y) * scale + offset,
+                ))
             };
             let last_row = (ny - 2) * (nx - 1);
             let extremes = [at(0)?, at(nx - 2)?, at(last_row)?, at(last_row + nx - 2)?];
