@@ -1,13 +1,17 @@
 //! aerotouch-proto: what the parts of aerotouch say to each other.
 //!
-//! Pure data and pure functions, no I/O. This scope is the force profiles
-//! (evaluated with derivatives, checked for C⁴ and Theorem 1's condition) and the mode
-//! vocabulary; the Zenoh key expressions and the telemetry messages join them with the
-//! distributed runtime.
+//! Pure data and pure functions, no I/O: the force profiles (evaluated with
+//! derivatives, checked for C⁴ and Theorem 1's condition), the mode vocabulary, the
+//! messages ([`message`]), their encoding on the wire ([`wire`]: JSON in an envelope with
+//! schema version, sender, sequence number and sender time; binary camera frames) and
+//! the Zenoh key expressions ([`keys`]). docs/protocol.md is the written schema.
 
+pub mod keys;
+pub mod message;
 pub mod mode;
 pub mod profile;
 pub mod validate;
+pub mod wire;
 
 pub use mode::{Mode, ModeCommand, TransitionReason};
 pub use profile::{ForceProfile, Jet, ProfileError};

@@ -1,0 +1,165 @@
+//! The Zenoh key expressions, all of them (DESIGN.md: here and nowhere else).
+//!
+//! Everything of one vehicle lives under `aerotouch/<vehicle>/`:
+//!
+//! | key | from → to | payload |
+//! |---|---|---|
+//! | `cmd/force` | ground → onboard | [`crate::wire`] JSON, [`crate::message::ForceCommand`] |
+//! | `cmd/mode` | ground → onboard | JSON, [`crate::message::ModeRequest`] |
+//! | `cmd/params` | ground ⇄ onboard (queryable) | JSON, [`crate::message::ParamRequest`] → [`crate::message::ParamReply`] |
+//! | `telemetry/state` | onboard → ground | JSON, [`crate::message::StateTelemetry`] |
+//! | `telemetry/features` | onboard → ground | JSON, [`crate::message::FeaturesTelemetry`] |
+//! | `telemetry/image` | onboard → ground | binary frame ([`crate::wire::FrameHeader`]) |
+//! | `alive/onboard`, `alive/ground` | liveliness tokens | — |
+//! | `sim/camera` | sim → onboard | binary frame |
+//! | `sim/force` | sim → onboard | JSON, [`crate::message::ForceSample`] |
+//! | `sim/arm/state`, `sim/arm/cmd` | sim ⇄ onboard | JSON, [`crate::message::ArmState`], [`crate::message::ArmCommand`] |
+
+use std::fmt;
+
+/// The root of every key.
+pub const ROOT: &str = "aerotouch";
+
+/// A vehicle name: 1–32 characters of `a–z`, `0–9`, `-` and `_` (no key-expression
+/// wildcards or separators can slip into a key).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct VehicleId(String);
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("vehicle name `{0}` must be 1–32 characters of a–z, 0–9, `-` and `_`")]
+pub struct BadVehicleId(pub String);
+
+impl VehicleId {
+    pub fn new(name: &str) -> Result<Self, BadVehicleId> {
+        let ok = (1..=32).contains(&name.len())
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
+        if ok {
+            Ok(VehicleId(name.to_string()))
+        } else {
+            Err(BadVehicleId(name.to_string()))
+        }
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Display for VehicleId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// The keys of one vehicle.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    vehicle: VehicleId,
+}
+
+impl Keys {
+    pub fn new(vehicle: VehicleId) -> Self {
+        Keys { vehicle }
+    }
+
+    pub fn vehicle(&self) -> &VehicleId {
+        &self.vehicle
+    }
+
+    fn key(&self, tail: &str) -> String {
+        format!("{ROOT}/{}/{tail}", self.vehicle)
+    }
+
+    pub fn cmd_force(&self) -> String {
+        self.key("cmd/force")
+    }
+
+    pub fn cmd_mode(&self) -> String {
+        self.key("cmd/mode")
+    }
+
+    pub fn cmd_params(&self) -> String {
+        self.key("cmd/params")
+    }
+
+    pub fn telemetry_state(&self) -> String {
+        self.key("telemetry/state")
+    }
+
+    pub fn telemetry_features(&self) -> String {
+        self.key("telemetry/features")
+    }
+
+    pub fn telemetry_image(&self) -> String {
+        self.key("telemetry/image")
+    }
+
+    /// Every telemetry key (a subscriber's expression).
+    pub fn telemetry_all(&self) -> String {
+        self.key("telemetry/**")
+    }
+
+    pub fn alive_onboard(&self) -> String {
+        self.key("alive/onboard")
+    }
+
+    pub fn alive_ground(&self) -> String {
+        self.key("alive/ground")
+    }
+
+    pub fn sim_camera(&self) -> String {
+        self.key("sim/camera")
+    }
+
+    pub fn sim_force(&self) -> String {
+        self.key("sim/force")
+    }
+
+    pub fn sim_arm_state(&self) -> String {
+        self.key("sim/arm/state")
+    }
+
+    pub fn sim_arm_cmd(&self) -> String {
+        self.key("sim/arm/cmd")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vehicle_names_cannot_inject_key_syntax() {
+        for bad in ["", "a/b", "*", "**", "a$b", "A", "x y", &"v".repeat(33)] {
+            assert!(VehicleId::new(bad).is_err(), "{bad:?}");
+        }
+        let keys = Keys::new(VehicleId::new("uav-1").expect("valid"));
+        assert_eq!(keys.cmd_force(), "aerotouch/uav-1/cmd/force");
+        assert_eq!(keys.telemetry_all(), "aerotouch/uav-1/telemetry/**");
+        assert_eq!(keys.sim_arm_cmd(), "aerotouch/uav-1/sim/arm/cmd");
+    }
+
+    #[test]
+    fn every_key_is_distinct() {
+        let k = Keys::new(VehicleId::new("v").expect("valid"));
+        let all = [
+            k.cmd_force(),
+            k.cmd_mode(),
+            k.cmd_params(),
+            k.telemetry_state(),
+            k.telemetry_features(),
+            k.telemetry_image(),
+            k.alive_onboard(),
+            k.alive_ground(),
+            k.sim_camera(),
+            k.sim_force(),
+            k.sim_arm_state(),
+            k.sim_arm_cmd(),
+        ];
+        let unique: std::collections::BTreeSet<_> = all.iter().collect();
+        assert_eq!(unique.len(), all.len());
+        assert!(all.iter().all(|key| key.starts_with("aerotouch/v/")));
+    }
+}

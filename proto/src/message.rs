@@ -1,0 +1,226 @@
+//! The message bodies (each goes on the wire in a [`crate::wire::Envelope`]; the keys
+//! are in [`crate::keys`]). Angles in radians, SI units; the names say the unit.
+
+use crate::profile::ForceProfile;
+use crate::validate::{ensure, finite, Invalid};
+use crate::wire::Kind;
+use crate::{Mode, ModeCommand};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// ground → onboard, `cmd/force`: what the force should do.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ForceCommand {
+    /// One sample of a live f_d stream, shaped to C⁴ by the sender: f_d and its first
+    /// four derivatives [N, N/s, N/s², N/s³, N/s⁴]. It holds for `hold_s` after it
+    /// arrives; a stream that stops for longer is a lost stream.
+    Sample { jet: [f64; 5], hold_s: f64 },
+    /// Run a whole profile onboard, from first contact (or from now when in contact).
+    Profile { profile: ForceProfile },
+    /// Ramp the force down and detach.
+    Stop,
+}
+
+impl Kind for ForceCommand {
+    const KIND: &'static str = "force";
+}
+
+/// The bounds the agent holds every force command to.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ForceLimits {
+    /// f_d stays in [0, max_force_n].
+    pub max_force_n: f64,
+    /// λ1 of the filter: z_f,d = ḟ_d + λ1·f_d must stay positive (Theorem 1).
+    pub lambda1: f64,
+    /// The longest a stream sample may hold, s.
+    pub max_hold_s: f64,
+}
+
+impl ForceCommand {
+    /// Checks a command against the agent's bounds (profiles are checked whole).
+    pub fn validate(&self, limits: &ForceLimits) -> Result<(), Invalid> {
+        match self {
+            ForceCommand::Sample { jet, hold_s } => {
+                finite("cmd/force.jet", jet)?;
+                ensure(
+                    (0.0..=limits.max_force_n).contains(&jet[0]),
+                    "cmd/force.jet[0]",
+                    jet[0],
+                    "f_d must be within [0, the force limit]",
+                )?;
+                ensure(
+                    jet[1] + limits.lambda1 * jet[0] > 0.0,
+                    "cmd/force.jet",
+                    format!("{jet:?}"),
+                    "z_f,d = f_d' + lambda1 f_d must be > 0",
+                )?;
+                ensure(
+                    hold_s.is_finite() && *hold_s > 0.0 && *hold_s <= limits.max_hold_s,
+                    "cmd/force.hold_s",
+                    hold_s,
+                    "must be in (0, max_hold_s]",
+                )
+            }
+            ForceCommand::Profile { profile } => profile
+                .validate(0.0, limits.max_force_n, limits.lambda1)
+                .map_err(|e| Invalid::new("cmd/force.profile", e, "a profile the agent can fly")),
+            ForceCommand::Stop => Ok(()),
+        }
+    }
+}
+
+/// ground → onboard, `cmd/mode`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModeRequest {
+    pub command: ModeCommand,
+}
+
+impl Kind for ModeRequest {
+    const KIND: &'static str = "mode";
+}
+
+/// ground → onboard, a query on `cmd/params`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "op", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ParamRequest {
+    /// The named parameters (`controller.gains.lambda3`); none: all of them.
+    Get { names: Vec<String> },
+    /// Set these; each is checked on its own, and either all apply or none.
+    Set { values: BTreeMap<String, f64> },
+}
+
+impl Kind for ParamRequest {
+    const KIND: &'static str = "param_request";
+}
+
+/// onboard → ground, the reply to a [`ParamRequest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParamReply {
+    /// The values now in effect (of the names asked for, or set).
+    pub values: BTreeMap<String, f64>,
+    /// Names refused, with why (unknown, out of range); a set with any refusal applies
+    /// nothing.
+    pub rejected: BTreeMap<String, String>,
+}
+
+impl Kind for ParamReply {
+    const KIND: &'static str = "param_reply";
+}
+
+/// How fresh each link is, seconds since its last message (`None`: never heard).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkHealth {
+    pub flight_controller_age_s: Option<f64>,
+    pub ground_age_s: Option<f64>,
+    pub force_stream_age_s: Option<f64>,
+    pub camera_age_s: Option<f64>,
+}
+
+/// What the agent counted since it started (bad input is counted, never applied).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentCounters {
+    pub frames: u64,
+    pub frames_lost: u64,
+    pub frames_invalid: u64,
+    pub inputs_rejected: u64,
+    pub commands_rejected: u64,
+    /// Messages that failed to decode or validate.
+    pub messages_rejected: u64,
+}
+
+/// onboard → ground, `telemetry/state`, at the telemetry rate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StateTelemetry {
+    /// The agent's loop time, s.
+    pub time_s: f64,
+    pub mode: Mode,
+    /// Measured and desired force along the tool, N.
+    pub force_n: f64,
+    pub f_d_n: f64,
+    /// s_z and s_z,d (depth-like, m); s_z is `None` without features.
+    pub s_z: Option<f64>,
+    pub s_z_d: f64,
+    pub e_s_t: Option<[f64; 3]>,
+    pub e_s_r: Option<[f64; 3]>,
+    /// φ2 + θ2: the tool's pitch, rad.
+    pub tool_pitch_rad: f64,
+    /// The vehicle's state estimate: world ENU position and velocity, attitude (w, x, y, z).
+    pub position_m: [f64; 3],
+    pub velocity_mps: [f64; 3],
+    pub attitude_wxyz: [f64; 4],
+    pub joints_rad: [f64; 2],
+    /// The desired position p_Ib,d and the normalized thrust sent.
+    pub position_setpoint_m: [f64; 3],
+    pub thrust: f64,
+    pub in_contact: bool,
+    pub detached: bool,
+    pub sensor_fault: bool,
+    pub features_fresh: bool,
+    pub link: LinkHealth,
+    pub counters: AgentCounters,
+}
+
+impl Kind for StateTelemetry {
+    const KIND: &'static str = "state";
+}
+
+/// onboard → ground, `telemetry/features`, per camera frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeaturesTelemetry {
+    /// The frame's capture time on the agent's clock, s.
+    pub capture_time_s: f64,
+    /// The four points in eq. 6's order, pixels; `None` on feature loss.
+    pub points_px: Option<[[f64; 2]; 4]>,
+    /// Where the desired features put them, pixels (when known).
+    pub desired_px: Option<[[f64; 2]; 4]>,
+    /// The loss code when there are no points (`too_few`, `at_border`, ...).
+    pub loss: Option<String>,
+}
+
+impl Kind for FeaturesTelemetry {
+    const KIND: &'static str = "features";
+}
+
+/// sim → onboard, `sim/force`: one force-sensor sample.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ForceSample {
+    /// The sensor's sample time, s.
+    pub time_s: f64,
+    pub force_n: f64,
+}
+
+impl Kind for ForceSample {
+    const KIND: &'static str = "force_sample";
+}
+
+/// sim → onboard, `sim/arm/state`: the joint encoders.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmState {
+    pub time_s: f64,
+    pub joints_rad: [f64; 2],
+    pub rates_radps: [f64; 2],
+}
+
+impl Kind for ArmState {
+    const KIND: &'static str = "arm_state";
+}
+
+/// onboard → sim, `sim/arm/cmd`: joint targets.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmCommand {
+    pub joints_rad: [f64; 2],
+}
+
+impl Kind for ArmCommand {
+    const KIND: &'static str = "arm_command";
+}

@@ -1,0 +1,109 @@
+//! docs/protocol.md names every key and every message kind the code has.
+
+use aerotouch_proto::keys::{Keys, VehicleId};
+use aerotouch_proto::message::*;
+use aerotouch_proto::wire::{Kind, FRAME_HEADER_BYTES, SCHEMA_VERSION};
+
+#[test]
+fn the_protocol_page_names_every_key_and_kind() {
+    let doc = include_str!("../../docs/protocol.md");
+    assert!(doc.contains(&format!("schema version {SCHEMA_VERSION}")));
+    assert!(doc.contains(&format!("{FRAME_HEADER_BYTES}-byte")));
+    let k = Keys::new(VehicleId::new("v").expect("valid"));
+    for key in [
+        k.cmd_force(),
+        k.cmd_mode(),
+        k.cmd_params(),
+        k.telemetry_state(),
+        k.telemetry_features(),
+        k.telemetry_image(),
+        k.alive_onboard(),
+        k.alive_ground(),
+        k.sim_camera(),
+        k.sim_force(),
+        k.sim_arm_state(),
+        k.sim_arm_cmd(),
+    ] {
+        let tail = key.trim_start_matches("aerotouch/v/");
+        assert!(
+            doc.contains(&format!("`{tail}`")),
+            "docs/protocol.md does not name `{tail}`"
+        );
+    }
+    for kind in [
+        ForceCommand::KIND,
+        ModeRequest::KIND,
+        ParamRequest::KIND,
+        ParamReply::KIND,
+        StateTelemetry::KIND,
+        FeaturesTelemetry::KIND,
+        ForceSample::KIND,
+        ArmState::KIND,
+        ArmCommand::KIND,
+    ] {
+        assert!(
+            doc.contains(&format!("**`{kind}`**")),
+            "docs/protocol.md does not describe `{kind}`"
+        );
+    }
+}
+
+/// Every field of every body is named on the page (as `name`).
+#[test]
+fn the_protocol_page_names_every_field() {
+    let doc = include_str!("../../docs/protocol.md");
+    let state = StateTelemetry {
+        time_s: 0.0,
+        mode: aerotouch_proto::Mode::Hover,
+        force_n: 0.0,
+        f_d_n: 0.0,
+        s_z: None,
+        s_z_d: 0.0,
+        e_s_t: None,
+        e_s_r: None,
+        tool_pitch_rad: 0.0,
+        position_m: [0.0; 3],
+        velocity_mps: [0.0; 3],
+        attitude_wxyz: [1.0, 0.0, 0.0, 0.0],
+        joints_rad: [0.0; 2],
+        position_setpoint_m: [0.0; 3],
+        thrust: 0.0,
+        in_contact: false,
+        detached: false,
+        sensor_fault: false,
+        features_fresh: false,
+        link: LinkHealth::default(),
+        counters: AgentCounters::default(),
+    };
+    let features = FeaturesTelemetry {
+        capture_time_s: 0.0,
+        points_px: None,
+        desired_px: None,
+        loss: None,
+    };
+    let bodies = [
+        serde_json::to_value(&state).expect("json"),
+        serde_json::to_value(state.link).expect("json"),
+        serde_json::to_value(state.counters).expect("json"),
+        serde_json::to_value(&features).expect("json"),
+        serde_json::to_value(ForceSample {
+            time_s: 0.0,
+            force_n: 0.0,
+        })
+        .expect("json"),
+        serde_json::to_value(ArmState {
+            time_s: 0.0,
+            joints_rad: [0.0; 2],
+            rates_radps: [0.0; 2],
+        })
+        .expect("json"),
+    ];
+    for body in &bodies {
+        for field in body.as_object().expect("object").keys() {
+            assert!(
+                doc.contains(&format!("`{field}`")),
+                "docs/protocol.md does not name `{field}`"
+            );
+        }
+    }
+}
