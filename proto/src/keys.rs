@@ -124,6 +124,24 @@ impl Keys {
     pub fn sim_arm_cmd(&self) -> String {
         self.key("sim/arm/cmd")
     }
+
+    /// Every key above (for checks and docs).
+    pub fn all(&self) -> [String; 12] {
+        [
+            self.cmd_force(),
+            self.cmd_mode(),
+            self.cmd_params(),
+            self.telemetry_state(),
+            self.telemetry_features(),
+            self.telemetry_image(),
+            self.alive_onboard(),
+            self.alive_ground(),
+            self.sim_camera(),
+            self.sim_force(),
+            self.sim_arm_state(),
+            self.sim_arm_cmd(),
+        ]
+    }
 }
 
 #[cfg(test)]
@@ -144,20 +162,7 @@ mod tests {
     #[test]
     fn every_key_is_distinct() {
         let k = Keys::new(VehicleId::new("v").expect("valid"));
-        let all = [
-            k.cmd_force(),
-            k.cmd_mode(),
-            k.cmd_params(),
-            k.telemetry_state(),
-            k.telemetry_features(),
-            k.telemetry_image(),
-            k.alive_onboard(),
-            k.alive_ground(),
-            k.sim_camera(),
-            k.sim_force(),
-            k.sim_arm_state(),
-            k.sim_arm_cmd(),
-        ];
+        let all = k.all();
         let unique: std::collections::BTreeSet<_> = all.iter().collect();
         assert_eq!(unique.len(), all.len());
         assert!(all.iter().all(|key| key.starts_with("aerotouch/v/")));

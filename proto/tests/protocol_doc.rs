@@ -10,20 +10,7 @@ fn the_protocol_page_names_every_key_and_kind() {
     assert!(doc.contains(&format!("schema version {SCHEMA_VERSION}")));
     assert!(doc.contains(&format!("{FRAME_HEADER_BYTES}-byte")));
     let k = Keys::new(VehicleId::new("v").expect("valid"));
-    for key in [
-        k.cmd_force(),
-        k.cmd_mode(),
-        k.cmd_params(),
-        k.telemetry_state(),
-        k.telemetry_features(),
-        k.telemetry_image(),
-        k.alive_onboard(),
-        k.alive_ground(),
-        k.sim_camera(),
-        k.sim_force(),
-        k.sim_arm_state(),
-        k.sim_arm_cmd(),
-    ] {
+    for key in k.all() {
         let tail = key.trim_start_matches("aerotouch/v/");
         assert!(
             doc.contains(&format!("`{tail}`")),
