@@ -11,6 +11,7 @@
 pub mod camera;
 pub mod config;
 pub mod control;
+pub mod fc;
 pub mod features;
 pub mod filter;
 pub mod geometry;
