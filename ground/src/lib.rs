@@ -3,7 +3,10 @@
 //! This version holds the profile side of it: building the force profiles an operator
 //! streams (the paper's sine and smoothed trapezoid, constant, ramp), checking them the way
 //! the agent will (range, C⁴ ends, Theorem 1's z_f,d > 0) and previewing them with their
-//! derivatives. The Zenoh link, the live input devices, Rerun and the web panel build on it.
+//! derivatives; and shaping live operator input to C⁴ ([`shaping`]). The Zenoh link, the
+//! live input devices, Rerun and the web panel build on it.
+
+pub mod shaping;
 
 use aerotouch_proto::{ForceProfile, ProfileError};
 
