@@ -309,8 +309,6 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
 /// points mode the points as they come; and the error against the truth.
 struct Vision {
     extractor: Option<Extractor>,
-    extracted: u64,
-    lost: u64,
     off_by_1px: u64,
     found_while_hidden: u64,
     failed: u64,
@@ -331,8 +329,6 @@ impl Vision {
         };
         Ok(Vision {
             extractor,
-            extracted: 0,
-            lost: 0,
             off_by_1px: 0,
             found_while_hidden: 0,
             failed: 0,
@@ -355,19 +351,16 @@ impl Vision {
             (FrameContent::Image(image), Some(extractor)) => {
                 let result = extractor.extract(&image);
                 world.recycle(image);
-                self.extracted += 1;
-                let extraction = match result {
-                    Ok(e) => e,
+                match result {
                     // The frame is lost, the run goes on (sizes are checked up front, so
                     // this is OpenCV failing on one frame).
                     Err(VisionError::OpenCv(_)) => {
                         self.failed += 1;
-                        Extraction::Lost(aerotouch_onboard::vision::LossReason::TooFew)
+                        None
                     }
                     Err(e) => return Err(e),
-                };
-                match extraction {
-                    Extraction::Found(d) => {
+                    Ok(Extraction::Lost(_)) => None,
+                    Ok(Extraction::Found(d)) => {
                         if hidden {
                             self.found_while_hidden += 1;
                         }
@@ -390,10 +383,6 @@ impl Vision {
                         }
                         Some(d.points_px)
                     }
-                    Extraction::Lost(_) => {
-                        self.lost += 1;
-                        None
-                    }
                 }
             }
             (FrameContent::Image(image), None) => {
@@ -408,8 +397,10 @@ impl Vision {
     }
 
     fn report(&self, counters: &mut Counters) {
-        counters.frames_extracted = self.extracted;
-        counters.frames_lost = self.lost;
+        // Frames and losses as the extractor counted them, plus those OpenCV failed on.
+        let seen = self.extractor.as_ref().map(|e| e.counters());
+        counters.frames_extracted = seen.map_or(0, |c| c.frames) + self.failed;
+        counters.frames_lost = seen.map_or(0, |c| c.lost_total()) + self.failed;
         counters.frames_off_by_1px = self.off_by_1px;
         counters.frames_found_while_hidden = self.found_while_hidden;
         counters.frames_failed = self.failed;
