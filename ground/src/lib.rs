@@ -6,7 +6,12 @@
 //! derivatives; and shaping live operator input to C⁴ ([`shaping`]). The Zenoh link, the
 //! live input devices, Rerun and the web panel build on it.
 
-pub mod shaping;
+pub mod demo;
+pub mod fly;
+pub mod station;
+
+/// Live input shaped to C⁴ (in proto: the agent's ramp-down uses the same shaper).
+pub use aerotouch_proto::shaping;
 
 use aerotouch_proto::{ForceProfile, ProfileError};
 
@@ -54,8 +59,54 @@ pub fn check(profile: &ForceProfile, max_force_n: f64, lambda1: f64) -> Result<P
     Ok(s)
 }
 
+/// Reads a table of force targets: one `t_s,f_n` row per line (a header line and `#`
+/// comments allowed), times strictly increasing from ≥ 0, forces in [0, max].
+pub fn parse_targets(text: &str, max_force_n: f64) -> Result<Vec<(f64, f64)>, String> {
+    let mut rows: Vec<(f64, f64)> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let parts: Vec<&str> = line.split(',').map(str::trim).collect();
+        let parsed = match parts[..] {
+            [t, f] => t.parse::<f64>().ok().zip(f.parse::<f64>().ok()),
+            _ => None,
+        };
+        let Some((t, f)) = parsed else {
+            if rows.is_empty() && i == 0 {
+                continue; // a header
+            }
+            return Err(format!("line {}: `{line}` is not `t_s,f_n`", i + 1));
+        };
+        if !(t.is_finite() && t >= 0.0) || rows.last().is_some_and(|r| t <= r.0) {
+            return Err(format!(
+                "line {}: time {t} must be ≥ 0 and after the previous row",
+                i + 1
+            ));
+        }
+        if !(f.is_finite() && (0.0..=max_force_n).contains(&f)) {
+            return Err(format!("line {}: force {f} N must be in [0, {max_force_n}]", i + 1));
+        }
+        rows.push((t, f));
+    }
+    if rows.is_empty() {
+        return Err("no rows".into());
+    }
+    Ok(rows)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn target_tables_are_checked() {
+        let rows = super::parse_targets("t_s,f_n\n0,1\n# c\n2.5, 3\n", 8.0).expect("valid");
+        assert_eq!(rows, vec![(0.0, 1.0), (2.5, 3.0)]);
+        for bad in ["0,1\n0,2", "0,9", "0,x", "-1,1", "", "0,1,2"] {
+            assert!(super::parse_targets(bad, 8.0).is_err(), "{bad:?}");
+        }
+    }
+
     use super::*;
 
     #[test]

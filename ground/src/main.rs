@@ -1,8 +1,17 @@
-use aerotouch_proto::ForceProfile;
-use anyhow::{Context, Result};
+use aerotouch_ground::demo::{self, Vehicle};
+use aerotouch_ground::fly::{self, FlightRun, FlyOptions, Plan};
+use aerotouch_ground::station::{Source, Station};
+use aerotouch_link::LinkConfig;
+use aerotouch_proto::keys::{Keys, VehicleId};
+use aerotouch_proto::shaping::C4Shaper;
+use aerotouch_proto::{ForceProfile, ModeCommand};
+use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
 
 /// The aerotouch operator station.
 #[derive(Debug, Parser)]
@@ -16,6 +25,197 @@ struct Cli {
 enum Command {
     /// Check a force profile as the agent will and preview it with its derivatives.
     Profile(ProfileArgs),
+    /// Run the whole system here: simulated vehicle, onboard agent and this station as
+    /// separate processes over loopback (Zenoh; MAVLink over UDP). `--headless` flies one
+    /// profile through contact and writes the metrics.
+    Demo(DemoArgs),
+    /// Fly one profile through contact on a vehicle that is already up, and score it.
+    Fly(FlyArgs),
+    /// Connect to a vehicle and command it from the terminal (type `help`).
+    Station(StationArgs),
+}
+
+/// The vehicle and the Zenoh session.
+#[derive(Debug, clap::Args)]
+struct LinkArgs {
+    /// The vehicle's name (keys under aerotouch/<vehicle>/).
+    #[arg(long, default_value = "demo")]
+    vehicle: String,
+    /// The station's Zenoh role (router: the vehicle connects to it).
+    #[arg(long, default_value = "router")]
+    role: aerotouch_link::Role,
+    /// Where the station listens (router or peer).
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    listen: String,
+    /// Endpoints to connect to (client or peer role).
+    #[arg(long)]
+    connect: Vec<String>,
+}
+
+impl LinkArgs {
+    fn open(&self) -> Result<Station> {
+        let keys = Keys::new(VehicleId::new(&self.vehicle)?);
+        let link = LinkConfig {
+            role: self.role,
+            listen: if self.role == aerotouch_link::Role::Client {
+                Vec::new()
+            } else {
+                vec![self.listen.clone()]
+            },
+            connect: self.connect.clone(),
+            lease_ms: aerotouch_link::DEFAULT_LEASE_MS,
+        };
+        Station::open(keys, &link)
+    }
+}
+
+/// Which f_d to stream from first contact.
+#[derive(Debug, clap::Args)]
+struct PlanArgs {
+    /// sine (the paper's f_sine), trapezoid (its smoothed trapezoid), constant, ramp, or csv.
+    #[arg(long, default_value = "sine")]
+    profile: String,
+    /// How long to stream it, s (sine, constant, ramp).
+    #[arg(long, default_value_t = 30.0)]
+    duration: f64,
+    #[arg(long, default_value_t = 2.0)]
+    mean: f64,
+    #[arg(long, default_value_t = 1.0)]
+    amplitude: f64,
+    #[arg(long, default_value_t = 10.0)]
+    period: f64,
+    /// constant: the force, N.
+    #[arg(long, default_value_t = 2.0)]
+    force: f64,
+    /// ramp: from, to (N) over `--ramp` seconds.
+    #[arg(long, default_value_t = 1.0)]
+    from: f64,
+    #[arg(long, default_value_t = 3.0)]
+    to: f64,
+    #[arg(long, default_value_t = 5.0)]
+    ramp: f64,
+    /// csv: a file of `t_s,f_n` rows (targets, shaped to C⁴ with `--tau`).
+    #[arg(long)]
+    csv: Option<PathBuf>,
+    /// The shaper's stage time constant for csv targets, s.
+    #[arg(long, default_value_t = 0.2)]
+    tau: f64,
+    /// The metric window after first contact, "start,end" in seconds (default 5,25 or
+    /// what fits the profile).
+    #[arg(long)]
+    window: Option<String>,
+    /// The agent's force limit and λ1, to check the profile before sending (as it will).
+    #[arg(long, default_value_t = 8.0)]
+    max_force: f64,
+    #[arg(long, default_value_t = 60.0)]
+    lambda1: f64,
+}
+
+impl PlanArgs {
+    fn plan(&self) -> Result<Plan> {
+        let profile = match self.profile.as_str() {
+            "sine" => ForceProfile::Sine {
+                mean_n: self.mean,
+                amplitude_n: self.amplitude,
+                period_s: self.period,
+                duration_s: self.duration,
+            },
+            "trapezoid" => ForceProfile::paper_trapezoid(1.0),
+            "constant" => ForceProfile::Constant {
+                force_n: self.force,
+                duration_s: self.duration,
+            },
+            "ramp" => ForceProfile::Ramp {
+                from_n: self.from,
+                to_n: self.to,
+                ramp_s: self.ramp,
+                duration_s: self.duration,
+            },
+            "csv" => {
+                let path = self.csv.as_ref().context("--profile csv needs --csv FILE")?;
+                let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+                let rows = aerotouch_ground::parse_targets(&text, self.max_force)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                let first = rows.first().map_or(0.0, |r| r.1);
+                let shaper = C4Shaper::new(self.tau, self.lambda1, self.max_force, first)?;
+                return Ok(Plan::Table { rows, shaper });
+            }
+            other => bail!("--profile {other}: one of sine, trapezoid, constant, ramp, csv"),
+        };
+        aerotouch_ground::check(&profile, self.max_force, self.lambda1)
+            .map_err(|e| anyhow::anyhow!("the profile would be refused: {e}"))?;
+        Ok(Plan::Profile(profile))
+    }
+
+    fn window(&self, plan: &Plan) -> Result<(f64, f64)> {
+        match &self.window {
+            Some(w) => {
+                let parts: Vec<f64> = w
+                    .split(',')
+                    .map(|p| p.trim().parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .with_context(|| format!("--window {w}: two numbers, start,end"))?;
+                match parts[..] {
+                    [a, b] if a >= 0.0 && b > a => Ok((a, b)),
+                    _ => bail!("--window {w}: start,end with 0 <= start < end"),
+                }
+            }
+            None => {
+                let d = plan.duration_s();
+                Ok(if d >= 25.0 { (5.0, 25.0) } else { (d * 0.2, d) })
+            }
+        }
+    }
+}
+
+#[derive(Debug, clap::Args)]
+struct DemoArgs {
+    /// Fly one profile through contact unattended, write the metrics, and exit.
+    #[arg(long)]
+    headless: bool,
+    #[command(flatten)]
+    plan: PlanArgs,
+    /// Write the metrics JSON here (headless).
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// The simulated world (a built-in scenario or a scenario file).
+    #[arg(long, default_value = "reproducibility-markers")]
+    scenario: String,
+    /// The agent's configuration file (default: its built-in one).
+    #[arg(long)]
+    agent_config: Option<PathBuf>,
+    #[arg(long, default_value = "demo")]
+    vehicle: String,
+    /// The ground's Zenoh port on 127.0.0.1 (0: any free port).
+    #[arg(long, default_value_t = 7447)]
+    zenoh_port: u16,
+    /// Where the processes' logs go.
+    #[arg(long, default_value = "target/demo-logs")]
+    logs: PathBuf,
+    /// Copy the vehicle processes' output to this terminal.
+    #[arg(long)]
+    verbose: bool,
+}
+
+#[derive(Debug, clap::Args)]
+struct FlyArgs {
+    #[command(flatten)]
+    link: LinkArgs,
+    #[command(flatten)]
+    plan: PlanArgs,
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Seconds to wait for the vehicle to be ready.
+    #[arg(long, default_value_t = 60.0)]
+    ready_timeout: f64,
+}
+
+#[derive(Debug, clap::Args)]
+struct StationArgs {
+    #[command(flatten)]
+    link: LinkArgs,
+    #[command(flatten)]
+    plan: PlanArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -163,10 +363,299 @@ fn profile_command(args: &ProfileArgs) -> Result<i32> {
     Ok(0)
 }
 
+/// The JSON report, with the lockstep runner's keys, plus the live link's figures.
+#[derive(Debug, serde::Serialize)]
+struct Report {
+    scenario: String,
+    seed: u64,
+    sim_s: f64,
+    wall_s: f64,
+    runs: Vec<FlightRun>,
+    /// CPU use of each process during the tracking flight, % of one core.
+    cpu_percent: BTreeMap<String, f64>,
+}
+
+fn fly_options(plan: &PlanArgs, ready_timeout: f64) -> Result<FlyOptions> {
+    let p = plan.plan()?;
+    let window_s = plan.window(&p)?;
+    Ok(FlyOptions {
+        plan: p,
+        window_s,
+        ready_timeout: Duration::from_secs_f64(ready_timeout),
+        contact_timeout: Duration::from_secs(90),
+        progress_every_s: 5.0,
+    })
+}
+
+fn print_run(run: &FlightRun) {
+    let m = |m: &Option<aerotouch_proto::metrics::Metrics>| {
+        m.map_or("-".to_string(), |m| {
+            format!(
+                "M {:.3}  μ {:.3}  σ {:.3}  lost {:.2} s",
+                m.max_abs_error_n, m.mean_abs_error_n, m.std_abs_error_n, m.contact_lost_s
+            )
+        })
+    };
+    println!("outcome: {}", run.outcome);
+    println!("measured force: {}", m(&run.metrics));
+    println!("true force:     {}", m(&run.metrics_true));
+    let l = |v: Option<[f64; 2]>| v.map_or("-".to_string(), |v| format!("{:.2} / {:.2} ms", v[0], v[1]));
+    println!("f_d latency ground → agent p50/p99: {}", l(run.latency.f_d_ms));
+    println!(
+        "camera frame → setpoint p50/p99:    {}",
+        l(run.latency.frame_to_setpoint_ms)
+    );
+    println!(
+        "capture → setpoint p50/p99:         {}",
+        l(run.latency.capture_to_setpoint_ms)
+    );
+}
+
+fn write_report(path: &Option<PathBuf>, report: &Report) -> Result<()> {
+    if let Some(path) = path {
+        let text = serde_json::to_string_pretty(report)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("aerotouch-ground: metrics in {}", path.display());
+    }
+    Ok(())
+}
+
+fn demo_command(args: &DemoArgs) -> Result<i32> {
+    let stop = aerotouch_link::stop_on_signal()?;
+    let plan = args.plan.plan()?;
+    let port = if args.zenoh_port == 0 {
+        demo::free_tcp_port()?
+    } else {
+        args.zenoh_port
+    };
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let started = Instant::now();
+    // The ground first: its router is what the vehicle connects to.
+    let link = LinkArgs {
+        vehicle: args.vehicle.clone(),
+        role: aerotouch_link::Role::Router,
+        listen: listen.clone(),
+        connect: Vec::new(),
+    };
+    let mut station = link
+        .open()
+        .with_context(|| format!("is port {port} in use? try --zenoh-port 0"))?;
+    let ports = demo::VehiclePorts {
+        ground_endpoint: listen.clone(),
+        onboard_port: demo::free_tcp_port()?,
+        mavlink_port: demo::free_udp_port()?,
+    };
+    eprintln!(
+        "aerotouch-ground: ground router on {listen}; starting the agent (router on :{}) and the simulated vehicle (flight controller on udp :{}); logs in {}",
+        ports.onboard_port,
+        ports.mavlink_port,
+        args.logs.display()
+    );
+    let mut vehicle = Vehicle::spawn(
+        &args.vehicle,
+        &args.scenario,
+        &ports,
+        &args.logs,
+        args.verbose,
+        args.agent_config.as_deref(),
+    )?;
+    if !args.headless {
+        let result = interactive(&mut station, &mut vehicle, &args.plan, &stop);
+        vehicle.stop(Duration::from_secs(5));
+        return result.map(|()| 0);
+    }
+    let opts = FlyOptions {
+        plan,
+        window_s: args.plan.window(&args.plan.plan()?)?,
+        ready_timeout: Duration::from_secs(60),
+        contact_timeout: Duration::from_secs(90),
+        progress_every_s: 5.0,
+    };
+    // CPU over the flight, each process.
+    let cpu_before = (vehicle.cpu_s(), demo::cpu_time_s(std::process::id()));
+    let flight_start = Instant::now();
+    let result = fly::fly(&mut station, &opts, &stop, &mut || vehicle.check());
+    let flight_s = flight_start.elapsed().as_secs_f64();
+    let cpu_after = (vehicle.cpu_s(), demo::cpu_time_s(std::process::id()));
+    let run = match result {
+        Ok(run) => run,
+        Err(e) => {
+            vehicle.stop(Duration::from_secs(5));
+            return Err(e);
+        }
+    };
+    let mut cpu_percent = BTreeMap::new();
+    for ((name, before), (_, after)) in cpu_before.0.iter().zip(&cpu_after.0) {
+        cpu_percent.insert(name.to_string(), 100.0 * (after - before) / flight_s);
+    }
+    if let (Some(a), Some(b)) = (cpu_before.1, cpu_after.1) {
+        cpu_percent.insert("ground".into(), 100.0 * (b - a) / flight_s);
+    }
+    vehicle.stop(Duration::from_secs(5));
+    print_run(&run);
+    let cpu: Vec<String> = cpu_percent.iter().map(|(k, v)| format!("{k} {v:.0} %")).collect();
+    println!("CPU (of one core) during the flight: {}", cpu.join(", "));
+    let report = Report {
+        scenario: format!("demo:{}", args.scenario),
+        seed: 1,
+        sim_s: flight_s,
+        wall_s: started.elapsed().as_secs_f64(),
+        runs: vec![run],
+        cpu_percent,
+    };
+    write_report(&args.json, &report)?;
+    Ok(if report.runs[0].outcome == "ok" { 0 } else { 1 })
+}
+
+fn fly_command(args: &FlyArgs) -> Result<i32> {
+    let stop = aerotouch_link::stop_on_signal()?;
+    let opts = fly_options(&args.plan, args.ready_timeout)?;
+    let started = Instant::now();
+    let mut station = args.link.open()?;
+    let run = fly::fly(&mut station, &opts, &stop, &mut || Ok(()))?;
+    print_run(&run);
+    let ok = run.outcome == "ok";
+    write_report(
+        &args.json,
+        &Report {
+            scenario: format!("fly:{}", args.link.vehicle),
+            seed: 0,
+            sim_s: started.elapsed().as_secs_f64(),
+            wall_s: started.elapsed().as_secs_f64(),
+            runs: vec![run],
+            cpu_percent: BTreeMap::new(),
+        },
+    )?;
+    Ok(if ok { 0 } else { 1 })
+}
+
+fn station_command(args: &StationArgs) -> Result<i32> {
+    let stop = aerotouch_link::stop_on_signal()?;
+    let mut station = args.link.open()?;
+    interactive_loop(&mut station, None, &args.plan, &stop)?;
+    Ok(0)
+}
+
+fn interactive(station: &mut Station, vehicle: &mut Vehicle, plan: &PlanArgs, stop: &AtomicBool) -> Result<()> {
+    interactive_loop(station, Some(vehicle), plan, stop)
+}
+
+const HELP: &str = "commands: align | approach | retreat | hold | f <newtons> (live f_d, shaped) | profile (stream --profile from now) | stop (ramp down, detach) | status | quit";
+
+/// The terminal station: a status line every 2 s; commands on stdin (`help`).
+fn interactive_loop(
+    station: &mut Station,
+    mut vehicle: Option<&mut Vehicle>,
+    plan: &PlanArgs,
+    stop: &AtomicBool,
+) -> Result<()> {
+    eprintln!("aerotouch-ground: {HELP}; Ctrl-C quits");
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    std::thread::Builder::new().name("stdin".into()).spawn(move || {
+        for line in std::io::stdin().lines() {
+            let Ok(line) = line else { break };
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    })?;
+    let mut shaper: Option<C4Shaper> = None;
+    let mut last_status = Instant::now();
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(20));
+        if let Some(v) = vehicle.as_deref_mut() {
+            v.check()?;
+        }
+        while let Ok(line) = rx.try_recv() {
+            let words: Vec<&str> = line.split_whitespace().collect();
+            let result: Result<()> = match words.as_slice() {
+                [] => Ok(()),
+                ["align"] => station.mode(ModeCommand::Align),
+                ["approach"] => station.mode(ModeCommand::Approach),
+                ["retreat"] => station.mode(ModeCommand::Retreat),
+                ["hold"] => station.mode(ModeCommand::Hold),
+                ["stop"] => {
+                    shaper = None;
+                    station.stop_force();
+                    Ok(())
+                }
+                ["f", value] => match value.parse::<f64>() {
+                    Ok(f) => {
+                        let now_f = station.latest().map_or(f, |s| s.f_d_n.max(0.0));
+                        let s = shaper.get_or_insert(C4Shaper::new(plan.tau, plan.lambda1, plan.max_force, now_f)?);
+                        if s.set_target(f) {
+                            station.set_source(Source::Shaped(s.clone()));
+                            Ok(())
+                        } else {
+                            Err(anyhow::anyhow!("f_d {f} N: must be in [0, {}] N", plan.max_force))
+                        }
+                    }
+                    Err(_) => Err(anyhow::anyhow!("f <newtons>: `{value}` is not a number")),
+                },
+                ["profile"] => plan.plan().map(|p| {
+                    let start = aerotouch_link::unix_now_s();
+                    station.set_source(match p {
+                        Plan::Profile(profile) => Source::Profile {
+                            profile,
+                            start_s: start,
+                        },
+                        Plan::Table { rows, shaper } => Source::Table {
+                            rows,
+                            start_s: start,
+                            shaper,
+                        },
+                    });
+                }),
+                ["status"] => {
+                    last_status = Instant::now() - Duration::from_secs(10);
+                    Ok(())
+                }
+                ["quit"] | ["exit"] => return Ok(()),
+                _ => {
+                    eprintln!("{HELP}");
+                    Ok(())
+                }
+            };
+            if let Err(e) = result {
+                eprintln!("aerotouch-ground: {e:#}");
+            }
+        }
+        if last_status.elapsed() >= Duration::from_secs(2) {
+            last_status = Instant::now();
+            match station.latest() {
+                Some(s) => eprintln!(
+                    "{:<8} f {:5.2} N  f_d {:5.2} N  s_z {}  contact {}  features {}  fc {}  {}frames {} lost {}  refused {} rejected {}",
+                    s.mode.as_str(),
+                    s.force_n,
+                    s.f_d_n,
+                    s.s_z.map_or("  -  ".into(), |z| format!("{z:.3}")),
+                    if s.in_contact { "yes" } else { "no" },
+                    if s.features_fresh { "ok" } else { "none" },
+                    if s.link.fc_armed && s.link.fc_offboard { "offboard" } else { "not ready" },
+                    s.safing.as_ref().map_or(String::new(), |w| format!("SAFING ({w})  ")),
+                    s.counters.frames,
+                    s.counters.frames_lost,
+                    s.counters.commands_rejected,
+                    s.counters.messages_rejected,
+                ),
+                None => eprintln!(
+                    "no telemetry from vehicle {} yet (agent {})",
+                    station.keys.vehicle(),
+                    if station.onboard_alive() { "connected" } else { "not connected" }
+                ),
+            }
+        }
+    }
+    Ok(())
+}
+
 fn main() {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Profile(args) => profile_command(args),
+        Command::Demo(args) => demo_command(args),
+        Command::Fly(args) => fly_command(args),
+        Command::Station(args) => station_command(args),
     };
     match result {
         Ok(code) => std::process::exit(code),

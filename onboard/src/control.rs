@@ -55,6 +55,10 @@ pub struct LoopInput {
     pub command: Option<ModeCommand>,
     /// The operator's yaw-rate command, rad/s.
     pub yaw_rate_cmd_radps: f64,
+    /// The desired force now, streamed live (the agent's supervisor puts the ground's
+    /// stream here): it replaces the loop's own profile, which then never ends a track.
+    /// `None`: the profile given at construction, from t0.
+    pub force_ref: Option<Jet>,
 }
 
 /// Why the latest frame gave no features.
@@ -211,6 +215,7 @@ struct InputGuard {
     force_n: f64,
     force_bad_for_s: f64,
     joints_rad: Option<Vector2<f64>>,
+    force_ref: Option<Jet>,
     time_s: Option<f64>,
     dt_s: f64,
     rejected: u64,
@@ -370,6 +375,17 @@ impl ControlLoop {
                 input.frame = None;
             }
         }
+        if let Some(jet) = input.force_ref {
+            let limit = self.cfg.modes.force_limit_n;
+            if jet.0.iter().all(|x| x.is_finite()) && (0.0..=limit).contains(&jet.value()) {
+                g.force_ref = Some(jet);
+            } else {
+                // The supervisor checks the stream; this is the last line: a bad sample
+                // is replaced by the last good one.
+                bad = true;
+                input.force_ref = g.force_ref;
+            }
+        }
         if input.joint_angles_rad.iter().all(|x| x.is_finite()) {
             g.joints_rad = Some(input.joint_angles_rad);
         } else {
@@ -510,7 +526,7 @@ impl ControlLoop {
             self.blind = Some(BlindRetreat::along(&tick.optical_axis(&cfg.arm)));
         }
         let jet = match (step.mode, self.t0_s) {
-            (Mode::Track, Some(t0)) => Some(self.profile.eval(input.time_s - t0)),
+            (Mode::Track, Some(t0)) => Some(input.force_ref.unwrap_or_else(|| self.profile.eval(input.time_s - t0))),
             _ => None,
         };
         let servo = self.servo(step.mode, &tick, input, jet, &mut sp, dt);
@@ -643,9 +659,10 @@ impl ControlLoop {
                 features_fresh: tick.fresh,
                 aligned,
                 force_n: input.force_n,
-                profile_done: self
-                    .t0_s
-                    .is_some_and(|t0| input.time_s - t0 >= self.profile.duration_s()),
+                profile_done: input.force_ref.is_none()
+                    && self
+                        .t0_s
+                        .is_some_and(|t0| input.time_s - t0 >= self.profile.duration_s()),
                 retreat_done,
                 approach_exhausted: mode == Mode::Approach
                     && self.s_t_des.z < cfg.arm.l_cee() - cfg.modes.approach_overtravel_m,
@@ -796,7 +813,7 @@ impl ControlLoop {
                     self.s_t_des = fs.s_t(self.c_scale);
                 }
                 self.t0_s = Some(input.time_s);
-                let start = self.profile.eval(0.0);
+                let start = input.force_ref.unwrap_or_else(|| self.profile.eval(0.0));
                 self.filter = Some(ImpedanceFilter::start(
                     cfg.filter_params(),
                     &FilterInput {
@@ -896,6 +913,7 @@ mod tests {
             }),
             command,
             yaw_rate_cmd_radps: 0.0,
+            force_ref: None,
         }
     }
 
@@ -919,6 +937,41 @@ mod tests {
             && out.setpoint.thrust.is_finite()
             && out.joint_target_rad.iter().all(|x| x.is_finite())
             && out.telemetry.p_d_m.iter().all(|x| x.is_finite())
+    }
+
+    /// Given a live reference, the loop flies it instead of its profile (and a profile's end
+    /// does not end the track); a non-finite or out-of-range one is counted and the last
+    /// good one flown.
+    #[test]
+    fn a_live_reference_replaces_the_profile() {
+        let (mut agent, k0) = in_track();
+        let cfg = *agent.config();
+        let live = |f: f64| Some(Jet([f, 0.1, 0.0, 0.0, 0.0]));
+        let mut k = k0;
+        // Past the profile's 30 s: still tracking the live value.
+        for _ in 0..7000 {
+            let mut i = input(&cfg, k, 1.0, None);
+            i.force_ref = live(1.25);
+            let out = agent.update(&i, 0.005);
+            assert_eq!(out.telemetry.mode, Mode::Track, "at tick {k}");
+            assert_eq!((out.telemetry.f_d_n, out.telemetry.f_d_rate_nps), (1.25, 0.1));
+            k += 1;
+        }
+        let mut i = input(&cfg, k, 1.0, None);
+        i.force_ref = live(1.25);
+        let before = agent.update(&i, 0.005).telemetry.inputs_rejected;
+        for bad in [f64::NAN, -0.5, cfg.modes.force_limit_n + 1.0] {
+            k += 1;
+            let mut i = input(&cfg, k, 1.0, None);
+            i.force_ref = live(bad);
+            let out = agent.update(&i, 0.005);
+            assert_eq!(out.telemetry.f_d_n, 1.25, "{bad} replaced by the last good reference");
+        }
+        let mut i = input(&cfg, k + 1, 1.0, None);
+        i.force_ref = live(1.25);
+        let out = agent.update(&i, 0.005);
+        assert_eq!(out.telemetry.inputs_rejected - before, 3);
+        assert_eq!(out.telemetry.mode, Mode::Track);
     }
 
     /// Given a NaN force for a few ticks, when the loop runs on, then the bad samples are

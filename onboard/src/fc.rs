@@ -243,6 +243,95 @@ pub fn local_position_report(time_boot_ms: u32, position_m: &Vector3<f64>, veloc
     })
 }
 
+/// What a flight controller makes of a companion computer's message (the simulator's
+/// side of the link; PX4 does the same).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FcRequest {
+    /// SET_ATTITUDE_TARGET, in our frames; `None` fields were not finite or out of range.
+    Setpoint(Option<AttitudeSetpoint>),
+    Arm(bool),
+    Offboard,
+    /// A COMMAND_LONG the flight controller does not support (answered as unsupported).
+    UnsupportedCommand(MavCmd),
+    /// The companion's HEARTBEAT.
+    Heartbeat,
+    Other,
+}
+
+/// Reads a message addressed to the flight controller `ids.target_*`; `None` when it is
+/// addressed to someone else.
+pub fn request(msg: &MavMessage, ids: &FcIds) -> Option<FcRequest> {
+    let for_us = |sys: u8, comp: u8| sys == ids.target_system && (comp == ids.target_component || comp == 0);
+    Some(match msg {
+        MavMessage::SET_ATTITUDE_TARGET(d) => {
+            if !for_us(d.target_system, d.target_component) {
+                return None;
+            }
+            let [w, x, y, z] = d.q.map(f64::from);
+            let thrust = f64::from(d.thrust);
+            let ok = [w, x, y, z, thrust].iter().all(|v| v.is_finite())
+                && (0.0..=1.0).contains(&thrust)
+                && ((w * w + x * x + y * y + z * z).sqrt() - 1.0).abs() < 1e-3;
+            FcRequest::Setpoint(ok.then(|| {
+                let ned_frd = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+                AttitudeSetpoint {
+                    world_from_body: enu_flu_from_ned_frd(&ned_frd),
+                    thrust,
+                }
+            }))
+        }
+        MavMessage::COMMAND_LONG(c) => {
+            if !for_us(c.target_system, c.target_component) {
+                return None;
+            }
+            match c.command {
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => FcRequest::Arm(c.param1 > 0.5),
+                MavCmd::MAV_CMD_DO_SET_MODE if c.param2 as u32 == PX4_MAIN_MODE_OFFBOARD => FcRequest::Offboard,
+                other => FcRequest::UnsupportedCommand(other),
+            }
+        }
+        MavMessage::HEARTBEAT(h) if h.mavtype == MavType::MAV_TYPE_ONBOARD_CONTROLLER => FcRequest::Heartbeat,
+        _ => FcRequest::Other,
+    })
+}
+
+/// A PX4 quadrotor's HEARTBEAT (the simulator's side): armed flag, PX4's main mode in
+/// bits 16–23 of the custom mode (offboard = 6).
+pub fn autopilot_heartbeat(armed: bool, offboard: bool) -> MavMessage {
+    let mut base_mode = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    if armed {
+        base_mode |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+    }
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: if offboard {
+            PX4_MAIN_MODE_OFFBOARD << 16
+        } else {
+            3 << 16
+        },
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode,
+        system_status: if armed {
+            MavState::MAV_STATE_ACTIVE
+        } else {
+            MavState::MAV_STATE_STANDBY
+        },
+        mavlink_version: 3,
+    })
+}
+
+/// COMMAND_ACK for a command (accepted or not).
+pub fn command_ack(command: MavCmd, accepted: bool) -> MavMessage {
+    MavMessage::COMMAND_ACK(mavlink::dialects::common::COMMAND_ACK_DATA {
+        command,
+        result: if accepted {
+            mavlink::dialects::common::MavResult::MAV_RESULT_ACCEPTED
+        } else {
+            mavlink::dialects::common::MavResult::MAV_RESULT_UNSUPPORTED
+        },
+    })
+}
+
 /// One MAVLink 2 frame.
 pub fn encode(ids: &FcIds, sequence: u8, msg: &MavMessage) -> Vec<u8> {
     let header = MavHeader {
@@ -425,6 +514,42 @@ mod tests {
         );
         // Our own heartbeat (echoed on a shared link) is not the flight controller's.
         assert_eq!(read(&heartbeat()), FcReading::Other);
+    }
+
+    #[test]
+    fn the_flight_controller_side_reads_what_we_send() {
+        let ids = FcIds::default();
+        let sp = setpoint(0.05, -0.1, 0.4, 0.47);
+        let msg = attitude_target(&sp, 5, &ids).expect("finite");
+        let Some(FcRequest::Setpoint(Some(back))) = request(&msg, &ids) else {
+            panic!("not read")
+        };
+        assert!(back.world_from_body.angle_to(&sp.world_from_body) < 1e-6);
+        assert!((back.thrust - 0.47).abs() < 1e-6);
+        assert_eq!(request(&arm(&ids, true), &ids), Some(FcRequest::Arm(true)));
+        assert_eq!(request(&offboard(&ids), &ids), Some(FcRequest::Offboard));
+        assert_eq!(request(&heartbeat(), &ids), Some(FcRequest::Heartbeat));
+        // Someone else's setpoint is not ours.
+        let other = FcIds {
+            target_system: 7,
+            ..ids
+        };
+        assert_eq!(request(&attitude_target(&sp, 5, &other).expect("finite"), &ids), None);
+        // Our heartbeat as PX4 sends it reads back as armed and offboard.
+        assert_eq!(
+            read(&autopilot_heartbeat(true, true)),
+            FcReading::Heartbeat {
+                armed: true,
+                offboard: true
+            }
+        );
+        assert_eq!(
+            read(&autopilot_heartbeat(false, false)),
+            FcReading::Heartbeat {
+                armed: false,
+                offboard: false
+            }
+        );
     }
 
     #[test]

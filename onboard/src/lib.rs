@@ -8,6 +8,7 @@
 //! axis; ZYX Euler angles (roll φ1, pitch φ2, yaw φ3); SI units and radians unless a
 //! name says otherwise (`_deg`).
 
+pub mod agent;
 pub mod camera;
 pub mod config;
 pub mod control;
@@ -20,6 +21,7 @@ pub mod image;
 pub mod kinematics;
 pub mod modes;
 pub mod position;
+pub mod supervisor;
 pub mod vision;
 
 pub use config::ControllerConfig;

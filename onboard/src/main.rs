@@ -1,10 +1,14 @@
-//! `aerotouch-onboard`: the vehicle agent's command line. This version: `features`, the
-//! feature extractor on a directory of images.
+//! `aerotouch-onboard`: the vehicle agent's command line: `run` (the agent), `config`
+//! (its configuration with every default), `features` (the feature extractor on a
+//! directory of images).
 
+use aerotouch_link::LinkConfig;
+use aerotouch_onboard::agent::{AgentConfig, AgentLinks};
 use aerotouch_onboard::camera::CameraIntrinsics;
 use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
 use aerotouch_onboard::vision::source::{FrameSource, ImageDir, SourceError};
 use aerotouch_onboard::vision::{Extraction, Extractor, LossReason, VisionConfig};
+use aerotouch_proto::keys::{Keys, VehicleId};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use serde::{Deserialize, Serialize};
@@ -21,8 +25,86 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run the agent: camera → features → control loop → flight controller, commanded
+    /// from the ground over Zenoh.
+    Run(RunArgs),
+    /// Print the agent's configuration (TOML, every key with its default, or FILE merged).
+    Config {
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Run the feature extractor on every image file in a directory (sorted by name).
     Features(FeaturesArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct RunArgs {
+    /// The vehicle's name: its keys are under aerotouch/<vehicle>/.
+    #[arg(long, default_value = "demo")]
+    vehicle: String,
+    /// The ground station's Zenoh router.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    connect: String,
+    /// The Zenoh role: router (the vehicle's own, which the simulator or the drivers
+    /// connect to), peer or client.
+    #[arg(long, default_value = "router")]
+    role: aerotouch_link::Role,
+    /// Where the vehicle's router listens (router or peer role).
+    #[arg(long, default_value = "tcp/127.0.0.1:7448")]
+    listen: String,
+    /// The flight controller's MAVLink UDP address (PX4 SITL's onboard port is 14580).
+    #[arg(long, default_value = "127.0.0.1:14580")]
+    fc: std::net::SocketAddr,
+    /// The local MAVLink address (port 0: any free port).
+    #[arg(long, default_value = "0.0.0.0:0")]
+    fc_bind: std::net::SocketAddr,
+    /// The agent's configuration (TOML; `aerotouch-onboard config` prints every key).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Seconds between status lines on stderr (0: none).
+    #[arg(long, default_value_t = 5.0)]
+    status_every: f64,
+    /// Stop when standard input closes (how `aerotouch-ground demo` stops its children).
+    #[arg(long)]
+    exit_on_stdin_close: bool,
+}
+
+fn load_config(path: Option<&PathBuf>) -> Result<AgentConfig> {
+    let cfg = match path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            toml::from_str::<AgentConfig>(&text).with_context(|| format!("{}", path.display()))?
+        }
+        None => AgentConfig::default(),
+    };
+    cfg.validate().map_err(|e| anyhow::anyhow!("configuration: {e}"))?;
+    Ok(cfg)
+}
+
+fn run(args: &RunArgs) -> Result<i32> {
+    let cfg = load_config(args.config.as_ref())?;
+    let vehicle = VehicleId::new(&args.vehicle)?;
+    let mut zenoh = LinkConfig::client(&args.connect);
+    zenoh.role = args.role;
+    if args.role != aerotouch_link::Role::Client {
+        zenoh.listen = vec![args.listen.clone()];
+    }
+    let stop = aerotouch_link::stop_on_signal()?;
+    if args.exit_on_stdin_close {
+        aerotouch_link::stop_when_stdin_closes(stop.clone())?;
+    }
+    aerotouch_onboard::agent::run(
+        cfg,
+        AgentLinks {
+            keys: Keys::new(vehicle),
+            zenoh,
+            fc_peer: args.fc,
+            fc_bind: args.fc_bind,
+            status_every_s: args.status_every,
+        },
+        stop,
+    )?;
+    Ok(0)
 }
 
 #[derive(Debug, clap::Args)]
@@ -219,6 +301,11 @@ fn features(args: &FeaturesArgs) -> Result<i32> {
 fn main() {
     let cli = Cli::parse();
     let result = match &cli.command {
+        Command::Run(args) => run(args),
+        Command::Config { config } => load_config(config.as_ref()).and_then(|c| {
+            print!("{}", toml::to_string(&c)?);
+            Ok(0)
+        }),
         Command::Features(args) => features(args),
     };
     match result {

@@ -60,6 +60,7 @@ fn a_control_tick_does_not_allocate() {
             }),
             command: (k == 10).then_some(ModeCommand::Align),
             yaw_rate_cmd_radps: 0.0,
+            force_ref: None,
         };
         let out = agent.update(&input, dt);
         let mode = out.telemetry.mode;

@@ -125,8 +125,18 @@ impl Keys {
         self.key("sim/arm/cmd")
     }
 
+    /// The simulator's ground truth (not a sensor: for scoring and plots only).
+    pub fn sim_truth(&self) -> String {
+        self.key("sim/truth")
+    }
+
+    /// Faults to inject into the simulator (tests and demos of the safe behaviour).
+    pub fn sim_fault(&self) -> String {
+        self.key("sim/fault")
+    }
+
     /// Every key above (for checks and docs).
-    pub fn all(&self) -> [String; 12] {
+    pub fn all(&self) -> [String; 14] {
         [
             self.cmd_force(),
             self.cmd_mode(),
@@ -140,6 +150,8 @@ impl Keys {
             self.sim_force(),
             self.sim_arm_state(),
             self.sim_arm_cmd(),
+            self.sim_truth(),
+            self.sim_fault(),
         ]
     }
 }

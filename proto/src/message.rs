@@ -118,6 +118,9 @@ pub struct LinkHealth {
     pub ground_age_s: Option<f64>,
     pub force_stream_age_s: Option<f64>,
     pub camera_age_s: Option<f64>,
+    /// The flight controller's last heartbeat said armed, and in offboard mode.
+    pub fc_armed: bool,
+    pub fc_offboard: bool,
 }
 
 /// What the agent counted since it started (bad input is counted, never applied).
@@ -150,11 +153,13 @@ pub struct StateTelemetry {
     pub e_s_r: Option<[f64; 3]>,
     /// φ2 + θ2: the tool's pitch, rad.
     pub tool_pitch_rad: f64,
-    /// The vehicle's state estimate: world ENU position and velocity, attitude (w, x, y, z).
-    pub position_m: [f64; 3],
-    pub velocity_mps: [f64; 3],
-    pub attitude_wxyz: [f64; 4],
-    pub joints_rad: [f64; 2],
+    /// The vehicle's state estimate: world ENU position and velocity, attitude (w, x, y,
+    /// z); null while the agent has none that is fresh.
+    pub position_m: Option<[f64; 3]>,
+    pub velocity_mps: Option<[f64; 3]>,
+    pub attitude_wxyz: Option<[f64; 4]>,
+    /// The servos' reading; null while there is none.
+    pub joints_rad: Option<[f64; 2]>,
     /// The desired position p_Ib,d and the normalized thrust sent.
     pub position_setpoint_m: [f64; 3],
     pub thrust: f64,
@@ -164,6 +169,24 @@ pub struct StateTelemetry {
     pub features_fresh: bool,
     pub link: LinkHealth,
     pub counters: AgentCounters,
+    /// The supervisor has taken over (ramping down or latched), and why: `stream_lost`,
+    /// `ground_lost`, `stopped`, `flight_controller_lost`, `profile_done`.
+    pub safing: Option<String>,
+    pub latency: LatencyStats,
+}
+
+/// The agent's latencies over its last few hundred events, each as [p50, p99] in
+/// milliseconds (`null` before the first).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LatencyStats {
+    /// A force command: the ground's stamp to its arrival here (one clock: same host or
+    /// synchronized hosts).
+    pub f_d_ms: Option<[f64; 2]>,
+    /// A camera frame's arrival to the flight-controller setpoint computed from it.
+    pub frame_to_setpoint_ms: Option<[f64; 2]>,
+    /// A camera frame's capture (mid-exposure) to that setpoint.
+    pub capture_to_setpoint_ms: Option<[f64; 2]>,
 }
 
 impl Kind for StateTelemetry {
@@ -223,4 +246,36 @@ pub struct ArmCommand {
 
 impl Kind for ArmCommand {
     const KIND: &'static str = "arm_command";
+}
+
+/// The simulator's ground truth at one instant: what the agent cannot measure, for
+/// scoring (the ground's `metrics_true`) and plots. Never an input to the agent.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimTruth {
+    /// Simulation time on the shared (Unix) clock, s.
+    pub time_s: f64,
+    /// The contact force along the tool axis (what the sensor would read without noise), N.
+    pub axial_force_n: f64,
+    pub in_contact: bool,
+    pub position_m: [f64; 3],
+    pub penetration_m: f64,
+}
+
+impl Kind for SimTruth {
+    const KIND: &'static str = "sim_truth";
+}
+
+/// A fault to inject into the simulator; each field left out keeps its state.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimFault {
+    /// The flight controller stops sending anything (heartbeat, attitude, position).
+    pub fc_silent: Option<bool>,
+    /// The camera stops publishing frames.
+    pub camera_off: Option<bool>,
+}
+
+impl Kind for SimFault {
+    const KIND: &'static str = "sim_fault";
 }

@@ -27,6 +27,8 @@ fn the_protocol_page_names_every_key_and_kind() {
         ForceSample::KIND,
         ArmState::KIND,
         ArmCommand::KIND,
+        SimTruth::KIND,
+        SimFault::KIND,
     ] {
         assert!(
             doc.contains(&format!("**`{kind}`**")),
@@ -49,10 +51,10 @@ fn the_protocol_page_names_every_field() {
         e_s_t: None,
         e_s_r: None,
         tool_pitch_rad: 0.0,
-        position_m: [0.0; 3],
-        velocity_mps: [0.0; 3],
-        attitude_wxyz: [1.0, 0.0, 0.0, 0.0],
-        joints_rad: [0.0; 2],
+        position_m: None,
+        velocity_mps: None,
+        attitude_wxyz: None,
+        joints_rad: None,
         position_setpoint_m: [0.0; 3],
         thrust: 0.0,
         in_contact: false,
@@ -61,6 +63,8 @@ fn the_protocol_page_names_every_field() {
         features_fresh: false,
         link: LinkHealth::default(),
         counters: AgentCounters::default(),
+        safing: None,
+        latency: LatencyStats::default(),
     };
     let features = FeaturesTelemetry {
         capture_time_s: 0.0,
@@ -72,6 +76,16 @@ fn the_protocol_page_names_every_field() {
         serde_json::to_value(&state).expect("json"),
         serde_json::to_value(state.link).expect("json"),
         serde_json::to_value(state.counters).expect("json"),
+        serde_json::to_value(state.latency).expect("json"),
+        serde_json::to_value(SimTruth {
+            time_s: 0.0,
+            axial_force_n: 0.0,
+            in_contact: false,
+            position_m: [0.0; 3],
+            penetration_m: 0.0,
+        })
+        .expect("json"),
+        serde_json::to_value(SimFault::default()).expect("json"),
         serde_json::to_value(&features).expect("json"),
         serde_json::to_value(ForceSample {
             time_s: 0.0,

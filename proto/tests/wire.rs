@@ -80,10 +80,10 @@ fn state(g: &mut Gen) -> StateTelemetry {
         e_s_t: g.bool().then(|| g.arr()),
         e_s_r: g.bool().then(|| g.arr()),
         tool_pitch_rad: g.f64(),
-        position_m: g.arr(),
-        velocity_mps: g.arr(),
-        attitude_wxyz: g.arr(),
-        joints_rad: g.arr(),
+        position_m: g.bool().then(|| g.arr()),
+        velocity_mps: g.bool().then(|| g.arr()),
+        attitude_wxyz: g.bool().then(|| g.arr()),
+        joints_rad: g.bool().then(|| g.arr()),
         position_setpoint_m: g.arr(),
         thrust: g.f64(),
         in_contact: g.bool(),
@@ -95,6 +95,8 @@ fn state(g: &mut Gen) -> StateTelemetry {
             ground_age_s: g.opt(),
             force_stream_age_s: g.opt(),
             camera_age_s: g.opt(),
+            fc_armed: g.bool(),
+            fc_offboard: g.bool(),
         },
         counters: AgentCounters {
             frames: g.next(),
@@ -103,6 +105,12 @@ fn state(g: &mut Gen) -> StateTelemetry {
             inputs_rejected: g.next(),
             commands_rejected: g.next(),
             messages_rejected: g.next(),
+        },
+        safing: g.bool().then(|| g.name()),
+        latency: LatencyStats {
+            f_d_ms: g.bool().then(|| g.arr()),
+            frame_to_setpoint_ms: g.bool().then(|| g.arr()),
+            capture_to_setpoint_ms: g.bool().then(|| g.arr()),
         },
     }
 }
@@ -179,6 +187,24 @@ fn every_message_round_trips() {
             &mut g,
         );
         round_trip(ArmCommand { joints_rad: g.arr() }, &mut g);
+        round_trip(
+            SimTruth {
+                time_s: g.f64(),
+                axial_force_n: g.f64(),
+                in_contact: g.bool(),
+                position_m: g.arr(),
+                penetration_m: g.f64(),
+            },
+            &mut g,
+        );
+        let flag = |g: &mut Gen| g.bool().then(|| g.bool());
+        round_trip(
+            SimFault {
+                fc_silent: flag(&mut g),
+                camera_off: flag(&mut g),
+            },
+            &mut g,
+        );
     }
 }
 

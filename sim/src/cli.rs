@@ -37,6 +37,9 @@ pub enum Command {
     /// Write rendered camera frames (PNG) of an approach to a board, with the true
     /// feature points, to check the extractor (`aerotouch-onboard features`) on.
     Render(RenderArgs),
+    /// Run the world in real time as the vehicle for `aerotouch-onboard run`: a MAVLink
+    /// flight controller on UDP, camera, force sensor and arm over Zenoh.
+    Serve(crate::serve::ServeArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -136,6 +139,7 @@ pub fn main_with(cli: Cli) -> Result<i32> {
         Command::Results(args) => crate::results::results_command(&args),
         Command::Bench(args) => crate::bench::bench_command(&args),
         Command::Render(args) => render_command(&args),
+        Command::Serve(args) => crate::serve::serve_command(&args),
     }
 }
 

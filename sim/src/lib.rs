@@ -7,7 +7,8 @@ pub mod cli;
 pub mod config;
 pub mod contact;
 pub mod flight_controller;
-pub mod metrics;
+/// The tracking metrics live in proto (the ground computes them from live telemetry too).
+pub use aerotouch_proto::metrics;
 pub mod plot;
 pub mod progress;
 pub mod render;
@@ -17,5 +18,6 @@ pub mod rng;
 pub mod runner;
 pub mod scenario;
 pub mod sensors;
+pub mod serve;
 pub mod vehicle;
 pub mod world;

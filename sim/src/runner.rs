@@ -198,6 +198,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
                 },
                 command,
                 yaw_rate_cmd_radps: 0.0,
+                force_ref: None,
             };
             let tick_start = options.time_ticks.then(Instant::now);
             let out = agent.update(&input, control_dt);

@@ -235,6 +235,30 @@ impl World {
         self.arm.set_target(joint_target_rad);
     }
 
+    /// The flight controller's setpoint alone (the real-time server gets it over MAVLink).
+    pub fn command_attitude(&mut self, setpoint: AttitudeSetpoint) {
+        let t = self.time_s();
+        self.fc.set_setpoint(setpoint, t);
+    }
+
+    /// The servos' targets alone.
+    pub fn command_joints(&mut self, joint_target_rad: Vector2<f64>) {
+        self.arm.set_target(joint_target_rad);
+    }
+
+    /// Which sensors [`Self::sense`] sampled at the current step: (force, state estimate).
+    pub fn sampled_now(&self) -> (bool, bool) {
+        let k = self.step_index;
+        (k % self.force_every == 0, k % self.estimator_every == 0)
+    }
+
+    /// Puts the vehicle back at `body` at rest (a vehicle on its stand before the flight
+    /// controller is armed: the arm and the sensors go on, the airframe does not move).
+    pub fn hold_vehicle(&mut self, body: &RigidBodyState) {
+        self.vehicle.state = *body;
+        self.update_contact();
+    }
+
     pub fn truth(&self) -> Truth {
         let Pose {
             world_from_camera: r,

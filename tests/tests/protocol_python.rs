@@ -2,7 +2,7 @@
 //! aerotouch sends: the contract of docs/protocol.md, checked against a real interpreter.
 
 use aerotouch_e2e::{run_with_deadline, TempDir};
-use aerotouch_proto::message::{AgentCounters, FeaturesTelemetry, LinkHealth, StateTelemetry};
+use aerotouch_proto::message::{AgentCounters, FeaturesTelemetry, LatencyStats, LinkHealth, StateTelemetry};
 use aerotouch_proto::wire::{FrameHeader, Sender};
 use aerotouch_proto::Mode;
 use std::process::Command;
@@ -39,10 +39,10 @@ fn python_decodes_messages_and_frames_with_the_standard_library() {
         e_s_t: Some([0.001, -0.002, 0.0]),
         e_s_r: None,
         tool_pitch_rad: -0.1047,
-        position_m: [0.3, 0.0, 1.5],
-        velocity_mps: [0.0; 3],
-        attitude_wxyz: [1.0, 0.0, 0.0, 0.0],
-        joints_rad: [0.0, -0.1],
+        position_m: Some([0.3, 0.0, 1.5]),
+        velocity_mps: Some([0.0; 3]),
+        attitude_wxyz: Some([1.0, 0.0, 0.0, 0.0]),
+        joints_rad: Some([0.0, -0.1]),
         position_setpoint_m: [0.35, 0.0, 1.5],
         thrust: 0.47,
         in_contact: true,
@@ -54,8 +54,12 @@ fn python_decodes_messages_and_frames_with_the_standard_library() {
             ground_age_s: Some(0.25),
             force_stream_age_s: None,
             camera_age_s: Some(0.04),
+            fc_armed: true,
+            fc_offboard: true,
         },
         counters: AgentCounters::default(),
+        safing: None,
+        latency: LatencyStats::default(),
     };
     sender.encode(&state, 1.0); // seq 0
     let state_bytes = sender.encode(&state, 1_765_612_345.25); // seq 1

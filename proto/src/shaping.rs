@@ -12,7 +12,7 @@
 //! targets in [0, max]. The shaper refuses a τ that does not. (At rest at exactly 0 N,
 //! z_f,d = 0: releasing is the agent's `stop`, not a 0 N stream.)
 
-use aerotouch_proto::Jet;
+use crate::Jet;
 
 const STAGES: usize = 5;
 
@@ -61,6 +61,32 @@ impl C4Shaper {
         })
     }
 
+    /// A shaper already moving with `jet` (f and four derivatives), heading for `target_n`:
+    /// the stages are the ones whose differences are that jet, so the signal continues
+    /// the one it takes over with four continuous derivatives (the agent's ramp-down
+    /// starts from the stream it replaces). `None` for a jet or target that is not finite
+    /// or not in [0, max].
+    pub fn continuing(
+        jet: &Jet,
+        target_n: f64,
+        tau_s: f64,
+        lambda1: f64,
+        max_force_n: f64,
+    ) -> Result<Option<Self>, ShaperError> {
+        let mut s = C4Shaper::new(tau_s, lambda1, max_force_n, 0.0)?;
+        let [f, f1, f2, f3, f4] = jet.0;
+        if !jet.0.iter().all(|v| v.is_finite()) || !(0.0..=max_force_n).contains(&f) || !s.set_target(target_n) {
+            return Ok(None);
+        }
+        let t = tau_s;
+        let x4 = f + t * f1;
+        let x3 = t * t * f2 + 2.0 * x4 - f;
+        let x2 = t * t * t * f3 + 3.0 * x3 - 3.0 * x4 + f;
+        let x1 = t * t * t * t * f4 + 4.0 * x2 - 6.0 * x3 + 4.0 * x4 - f;
+        s.x = [x1, x2, x3, x4, f];
+        Ok(Some(s))
+    }
+
     /// Sets the target; a value outside [0, max] or not finite is refused and counted
     /// (the target stays). Returns whether it was taken.
     pub fn set_target(&mut self, target_n: f64) -> bool {
@@ -71,6 +97,10 @@ impl C4Shaper {
             self.rejected += 1;
             false
         }
+    }
+
+    pub fn tau_s(&self) -> f64 {
+        self.tau_s
     }
 
     pub fn target_n(&self) -> f64 {
@@ -174,6 +204,34 @@ mod tests {
         for n in 0..5 {
             assert!((last(&a).0[n] - last(&b).0[n]).abs() < 1e-9 * (1.0 + last(&a).0[n].abs()));
         }
+    }
+
+    #[test]
+    fn continuing_takes_over_a_jet_exactly() {
+        let jet = Jet([2.5, -0.8, 1.7, -3.0, 12.0]);
+        let mut s = C4Shaper::continuing(&jet, 0.3, 0.3, 60.0, 8.0)
+            .expect("valid")
+            .expect("in range");
+        for n in 0..5 {
+            assert!(
+                (s.jet().0[n] - jet.0[n]).abs() < 1e-9 * (1.0 + jet.0[n].abs()),
+                "{n}: {:?}",
+                s.jet()
+            );
+        }
+        // and then goes where it is told
+        for _ in 0..800 {
+            s.step(0.01);
+        }
+        assert!((s.jet().value() - 0.3).abs() < 1e-3, "{:?}", s.jet());
+        assert!(
+            C4Shaper::continuing(&Jet([9.0, 0.0, 0.0, 0.0, 0.0]), 0.3, 0.3, 60.0, 8.0)
+                .expect("valid")
+                .is_none()
+        );
+        assert!(C4Shaper::continuing(&jet, f64::NAN, 0.3, 60.0, 8.0)
+            .expect("valid")
+            .is_none());
     }
 
     #[test]

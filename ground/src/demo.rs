@@ -1,0 +1,231 @@
+//! `aerotouch-ground demo`: the whole system on this machine as separate processes:
+//! the simulated vehicle (`aerotouch-sim serve`), the agent (`aerotouch-onboard run`) and
+//! this ground station, each its own Zenoh session over loopback, the agent talking
+//! MAVLink 2 over UDP to the simulated flight controller.
+//!
+//! Topology, as on a real vehicle: the ground is a Zenoh router (the operator's network);
+//! the agent is a router on the vehicle that connects to it; the simulator (standing in
+//! for the vehicle's hardware) connects to the agent. Losing the ground does not cut the
+//! agent from its camera and sensors.
+
+use anyhow::{bail, Context, Result};
+use std::io::{BufRead, BufReader};
+use std::net::{TcpListener, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A free port on 127.0.0.1 (TCP or UDP), for this run.
+pub fn free_tcp_port() -> Result<u16> {
+    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+pub fn free_udp_port() -> Result<u16> {
+    Ok(UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// Where the vehicle's processes listen.
+#[derive(Debug, Clone)]
+pub struct VehiclePorts {
+    /// The ground's router, which the agent connects to.
+    pub ground_endpoint: String,
+    /// The agent's router on the vehicle, which the simulator connects to.
+    pub onboard_port: u16,
+    /// The simulated flight controller's MAVLink UDP port.
+    pub mavlink_port: u16,
+}
+
+/// One child process, its stdin held open (closing it asks the child to stop) and its
+/// stderr copied, line by line, to ours with a prefix and to a log file.
+#[derive(Debug)]
+struct Proc {
+    name: &'static str,
+    child: Child,
+    stdin: Option<ChildStdin>,
+    log: PathBuf,
+}
+
+/// The simulated vehicle and its agent, as child processes.
+#[derive(Debug)]
+pub struct Vehicle {
+    procs: Vec<Proc>,
+}
+
+/// The binary `name` next to this one (cargo builds them side by side).
+pub fn sibling(name: &str) -> Result<PathBuf> {
+    let me = std::env::current_exe().context("locating this executable")?;
+    let path = me.with_file_name(name);
+    if !path.exists() {
+        bail!(
+            "{} not found next to {} (build the workspace: cargo build --workspace)",
+            name,
+            me.display()
+        );
+    }
+    Ok(path)
+}
+
+impl Vehicle {
+    /// Starts the agent, then the simulator. `echo`: copy their stderr to ours.
+    pub fn spawn(
+        vehicle: &str,
+        scenario: &str,
+        ports: &VehiclePorts,
+        logs: &Path,
+        echo: bool,
+        agent_config: Option<&Path>,
+    ) -> Result<Self> {
+        std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
+        let onboard_listen = format!("tcp/127.0.0.1:{}", ports.onboard_port);
+        let mavlink = format!("127.0.0.1:{}", ports.mavlink_port);
+        let mut onboard = vec![
+            "run".to_string(),
+            "--vehicle".into(),
+            vehicle.into(),
+            "--role".into(),
+            "router".into(),
+            "--listen".into(),
+            onboard_listen.clone(),
+            "--connect".into(),
+            ports.ground_endpoint.clone(),
+            "--fc".into(),
+            mavlink.clone(),
+            "--exit-on-stdin-close".into(),
+        ];
+        if let Some(c) = agent_config {
+            onboard.push("--config".into());
+            onboard.push(c.display().to_string());
+        }
+        let sim = vec![
+            "serve".to_string(),
+            "--scenario".into(),
+            scenario.into(),
+            "--vehicle".into(),
+            vehicle.into(),
+            "--connect".into(),
+            onboard_listen,
+            "--mavlink".into(),
+            mavlink,
+            "--exit-on-stdin-close".into(),
+        ];
+        let mut v = Vehicle { procs: Vec::new() };
+        v.start("onboard", &sibling("aerotouch-onboard")?, &onboard, logs, echo)?;
+        v.start("sim", &sibling("aerotouch-sim")?, &sim, logs, echo)?;
+        Ok(v)
+    }
+
+    fn start(&mut self, name: &'static str, exe: &Path, args: &[String], logs: &Path, echo: bool) -> Result<()> {
+        let log = logs.join(format!("{name}.log"));
+        let mut child = Command::new(exe)
+            .args(args)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("starting {}", exe.display()))?;
+        let stderr = child.stderr.take().context("child stderr")?;
+        let mut file = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+        std::thread::Builder::new().name(format!("{name} log")).spawn(move || {
+            use std::io::Write;
+            for line in BufReader::new(stderr).lines() {
+                let Ok(line) = line else { break };
+                let _ = writeln!(file, "{line}");
+                if echo {
+                    eprintln!("[{name}] {line}");
+                }
+            }
+        })?;
+        self.procs.push(Proc {
+            name,
+            stdin: child.stdin.take(),
+            child,
+            log,
+        });
+        Ok(())
+    }
+
+    /// An error if a process has exited (with the end of its log).
+    pub fn check(&mut self) -> Result<()> {
+        for p in &mut self.procs {
+            if let Some(status) = p.child.try_wait()? {
+                let text = std::fs::read_to_string(&p.log).unwrap_or_default();
+                let tail: Vec<&str> = text.lines().rev().take(8).collect();
+                let tail: Vec<&str> = tail.into_iter().rev().collect();
+                bail!(
+                    "{} exited ({status}); the end of {}:\n{}",
+                    p.name,
+                    p.log.display(),
+                    tail.join("\n")
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// CPU time so far of each process, s (Linux /proc; USER_HZ = 100).
+    pub fn cpu_s(&self) -> Vec<(&'static str, f64)> {
+        self.procs
+            .iter()
+            .filter_map(|p| cpu_time_s(p.child.id()).map(|t| (p.name, t)))
+            .collect()
+    }
+
+    /// Asks every process to stop (stdin closed), waits up to `timeout`, then kills.
+    pub fn stop(&mut self, timeout: Duration) {
+        for p in &mut self.procs {
+            p.stdin.take();
+        }
+        let start = Instant::now();
+        for p in &mut self.procs {
+            loop {
+                match p.child.try_wait() {
+                    Ok(Some(_)) | Err(_) => break,
+                    Ok(None) if start.elapsed() > timeout => {
+                        eprintln!("aerotouch-ground: {} did not stop in time, killing it", p.name);
+                        let _ = p.child.kill();
+                        let _ = p.child.wait();
+                        break;
+                    }
+                    Ok(None) => std::thread::sleep(Duration::from_millis(20)),
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Vehicle {
+    fn drop(&mut self) {
+        self.stop(Duration::from_secs(5));
+    }
+}
+
+/// User + system CPU time of a process, s, from /proc/<pid>/stat.
+pub fn cpu_time_s(pid: u32) -> Option<f64> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name is in parentheses and may hold spaces: count from after it.
+    let rest = &text[text.rfind(')')? + 2..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    // Fields 14 and 15 of the line (utime, stime) are the 12th and 13th after the name.
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn own_cpu_time_is_read() {
+        let before = cpu_time_s(std::process::id()).expect("readable");
+        // Burn a little CPU.
+        let mut x = 0u64;
+        for i in 0..30_000_000u64 {
+            x = x.wrapping_add(i * i);
+        }
+        assert!(x > 0);
+        let after = cpu_time_s(std::process::id()).expect("readable");
+        assert!(after >= before);
+        assert!(free_tcp_port().expect("port") > 0 && free_udp_port().expect("port") > 0);
+    }
+}

@@ -1,0 +1,334 @@
+//! One unattended force-tracking task flown from the ground over the live link: wait for
+//! the vehicle, align (the agent advances to approach and into contact by itself), stream
+//! the profile from first contact, retreat, and score it from the telemetry as the
+//! lockstep runner scores its trace (the paper's M, μ, σ over t0 + start .. t0 + end).
+
+use crate::station::{wait_for, Row, Source, Station};
+use aerotouch_link::unix_now_s;
+use aerotouch_proto::message::{LatencyStats, SimTruth, StateTelemetry};
+use aerotouch_proto::metrics::{Metrics, MetricsAccumulator};
+use aerotouch_proto::shaping::C4Shaper;
+use aerotouch_proto::{ForceProfile, Mode, ModeCommand};
+use anyhow::{bail, Result};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+/// What f_d the flight streams from first contact.
+#[derive(Debug, Clone)]
+pub enum Plan {
+    Profile(ForceProfile),
+    /// Targets over time (a CSV file), shaped to C⁴ on the ground.
+    Table {
+        rows: Vec<(f64, f64)>,
+        shaper: C4Shaper,
+    },
+}
+
+impl Plan {
+    fn start_force(&self) -> f64 {
+        match self {
+            Plan::Profile(p) => p.eval(0.0).value(),
+            Plan::Table { shaper, .. } => shaper.jet().value(),
+        }
+    }
+
+    /// How long to stream: the profile's duration, or the table's last time plus the
+    /// shaper's settling (12 τ).
+    pub fn duration_s(&self) -> f64 {
+        match self {
+            Plan::Profile(p) => p.duration_s(),
+            Plan::Table { rows, shaper } => rows.last().map_or(0.0, |r| r.0) + 12.0 * shaper.tau_s(),
+        }
+    }
+
+    fn source(&self, start_s: f64) -> Source {
+        match self {
+            Plan::Profile(profile) => Source::Profile {
+                profile: profile.clone(),
+                start_s,
+            },
+            Plan::Table { rows, shaper } => Source::Table {
+                rows: rows.clone(),
+                start_s,
+                shaper: shaper.clone(),
+            },
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct FlyOptions {
+    pub plan: Plan,
+    /// The metric window after first contact, s.
+    pub window_s: (f64, f64),
+    /// How long to wait for the vehicle to be ready (features, flight controller armed in
+    /// offboard), and for contact after the align command.
+    pub ready_timeout: Duration,
+    pub contact_timeout: Duration,
+    /// Progress lines on stderr every this many seconds.
+    pub progress_every_s: f64,
+}
+
+/// The JSON run entry, with the keys of the lockstep runner's.
+#[derive(Debug, Clone, Serialize)]
+pub struct FlightRun {
+    pub label: String,
+    pub filter: &'static str,
+    pub gains: BTreeMap<String, f64>,
+    pub metrics: Option<Metrics>,
+    pub metrics_true: Option<Metrics>,
+    pub outcome: String,
+    /// First contact on the shared clock, s.
+    pub t0_s: Option<f64>,
+    /// Telemetry rows in the window, and truth samples paired with them.
+    pub samples: usize,
+    pub truth_samples: usize,
+    /// The agent's last figures.
+    pub latency: LatencyStats,
+    pub counters: aerotouch_proto::message::AgentCounters,
+    pub events: Vec<ModeEvent>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ModeEvent {
+    /// Seconds after the align command.
+    pub t_s: f64,
+    pub mode: Mode,
+}
+
+fn ready(s: &Option<StateTelemetry>) -> bool {
+    s.as_ref()
+        .is_some_and(|s| s.link.fc_armed && s.link.fc_offboard && s.features_fresh && s.position_m.is_some())
+}
+
+/// Flies `opts.profile` once. `stop` (Ctrl-C) ends it early with an error, after a retreat.
+/// `health` is asked often and ends the flight with its error (a vehicle process that
+/// died, in the demo).
+pub fn fly(
+    station: &mut Station,
+    opts: &FlyOptions,
+    stop: &AtomicBool,
+    health: &mut dyn FnMut() -> Result<()>,
+) -> Result<FlightRun> {
+    eprintln!(
+        "aerotouch-ground: waiting for vehicle {} (agent, flight controller in offboard, features)",
+        station.keys.vehicle()
+    );
+    wait_for("the vehicle to be ready", opts.ready_timeout, stop, health, || {
+        station.onboard_alive() && ready(&station.latest())
+    })?;
+    let gains = station
+        .get_params(&[], Duration::from_secs(2))
+        .map(|r| {
+            r.values
+                .into_iter()
+                .filter_map(|(k, v)| k.strip_prefix("controller.gains.").map(|g| (g.to_string(), v)))
+                .collect::<BTreeMap<_, _>>()
+        })
+        .unwrap_or_else(|e| {
+            eprintln!("aerotouch-ground: could not read the agent's gains: {e:#}");
+            BTreeMap::new()
+        });
+    let filter = match (gains.get("lambda2"), gains.get("lambda3")) {
+        (Some(a), Some(b)) if *a == 0.0 && *b == 0.0 => "baseline",
+        _ => "risate",
+    };
+    let start_force = opts.plan.start_force();
+    station.set_source(Source::Hold(start_force));
+    station.record(true);
+    let commanded = unix_now_s();
+    station.mode(ModeCommand::Align)?;
+    eprintln!("aerotouch-ground: align; the agent approaches on its own and tracks from contact");
+    let mut events = Vec::new();
+    let mut last_mode = Mode::Hover;
+    let mut note_mode = |s: &Option<StateTelemetry>, events: &mut Vec<ModeEvent>| {
+        if let Some(s) = s {
+            if s.mode != last_mode {
+                last_mode = s.mode;
+                events.push(ModeEvent {
+                    t_s: unix_now_s() - commanded,
+                    mode: s.mode,
+                });
+                eprintln!("aerotouch-ground: mode {} at {:.2} s", s.mode, unix_now_s() - commanded);
+            }
+        }
+    };
+    let contact = wait_for("contact (mode track)", opts.contact_timeout, stop, health, || {
+        let s = station.latest();
+        note_mode(&s, &mut events);
+        s.is_some_and(|s| s.mode == Mode::Track)
+    });
+    if let Err(e) = contact {
+        let _ = station.mode(ModeCommand::Retreat);
+        station.set_source(Source::Off);
+        return Err(e);
+    }
+    let started = unix_now_s();
+    station.set_source(opts.plan.source(started));
+    let duration = opts.plan.duration_s();
+    eprintln!("aerotouch-ground: in contact; streaming the profile for {duration:.0} s");
+    let mut last_progress = started;
+    let mut left_track: Option<f64> = None;
+    while unix_now_s() - started < duration {
+        std::thread::sleep(Duration::from_millis(20));
+        let s = station.latest();
+        note_mode(&s, &mut events);
+        let now = unix_now_s();
+        if let Some(s) = &s {
+            if s.mode != Mode::Track {
+                left_track = Some(now - started);
+                eprintln!(
+                    "aerotouch-ground: the agent left track ({}) at τ = {:.2} s",
+                    s.mode,
+                    now - started
+                );
+                break;
+            }
+            if now - last_progress >= opts.progress_every_s {
+                last_progress = now;
+                eprintln!(
+                    "aerotouch-ground: τ {:5.1} / {duration:.0} s  f {:5.2} N  f_d {:5.2} N  s_z {}  f_d latency p50/p99 {}",
+                    now - started,
+                    s.force_n,
+                    s.f_d_n,
+                    s.s_z.map_or("-".into(), |z| format!("{z:.3}")),
+                    s.latency.f_d_ms.map_or("-".into(), |l| format!("{:.2}/{:.2} ms", l[0], l[1]))
+                );
+            }
+        }
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            break;
+        }
+        if let Err(e) = health() {
+            station.set_source(Source::Off);
+            return Err(e);
+        }
+    }
+    station.mode(ModeCommand::Retreat)?;
+    station.set_source(Source::Off);
+    let back = wait_for(
+        "the retreat to end in hover",
+        Duration::from_secs(30),
+        &AtomicBool::new(false),
+        health,
+        || {
+            let s = station.latest();
+            note_mode(&s, &mut events);
+            s.is_some_and(|s| s.mode == Mode::Hover)
+        },
+    );
+    station.record(false);
+    if let Err(e) = back {
+        eprintln!("aerotouch-ground: {e:#}");
+    }
+    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+        bail!("interrupted");
+    }
+    let (rows, truth) = station.recorded();
+    let last = station.latest();
+    let t0 = rows.iter().find(|r| r.mode == Mode::Track).map(|r| r.time_s);
+    let (metrics, metrics_true, samples, truth_samples) = match t0 {
+        Some(t0) => score(&rows, &truth, t0, opts.window_s),
+        None => (None, None, 0, 0),
+    };
+    let window_end = opts.window_s.1;
+    let outcome = match (t0, left_track) {
+        (None, _) => "no contact".to_string(),
+        (Some(_), Some(at)) if at < window_end => format!("aborted at {at:.2} s"),
+        (Some(_), _) => "ok".to_string(),
+    };
+    Ok(FlightRun {
+        label: "demo".into(),
+        filter,
+        gains,
+        metrics,
+        metrics_true,
+        outcome,
+        t0_s: t0,
+        samples,
+        truth_samples,
+        latency: last.as_ref().map(|s| s.latency).unwrap_or_default(),
+        counters: last.as_ref().map(|s| s.counters).unwrap_or_default(),
+        events,
+    })
+}
+
+/// The paper's metrics over the window on the telemetry (measured force) and on the
+/// simulator's truth nearest in time to each row (when it published truth).
+pub fn score(
+    rows: &[Row],
+    truth: &[SimTruth],
+    t0: f64,
+    window_s: (f64, f64),
+) -> (Option<Metrics>, Option<Metrics>, usize, usize) {
+    let in_window: Vec<&Row> = rows
+        .iter()
+        .filter(|r| r.time_s >= t0 + window_s.0 - 1e-9 && r.time_s <= t0 + window_s.1 + 1e-9)
+        .collect();
+    if in_window.len() < 2 {
+        return (None, None, in_window.len(), 0);
+    }
+    let dt = (in_window[in_window.len() - 1].time_s - in_window[0].time_s) / (in_window.len() - 1) as f64;
+    let mut measured = MetricsAccumulator::new(dt, in_window.len());
+    let mut true_acc = MetricsAccumulator::new(dt, in_window.len());
+    let mut j = 0;
+    let mut paired = 0;
+    for r in &in_window {
+        measured.push(r.f_d_n, r.force_n, r.mode != Mode::Track || r.detached);
+        while j + 1 < truth.len() && (truth[j + 1].time_s - r.time_s).abs() <= (truth[j].time_s - r.time_s).abs() {
+            j += 1;
+        }
+        // Truth at 100 Hz: the nearest sample is within 5 ms when it is there at all.
+        if let Some(t) = truth.get(j).filter(|t| (t.time_s - r.time_s).abs() <= 0.02) {
+            true_acc.push(r.f_d_n, t.axial_force_n, !t.in_contact);
+            paired += 1;
+        }
+    }
+    let true_metrics = if paired * 10 >= in_window.len() * 9 {
+        true_acc.finish()
+    } else {
+        None
+    };
+    (measured.finish(), true_metrics, in_window.len(), paired)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scoring_takes_the_window_and_pairs_truth_by_time() {
+        let rows: Vec<Row> = (0..3000)
+            .map(|k| {
+                let t = 100.0 + f64::from(k) * 0.01;
+                Row {
+                    time_s: t,
+                    mode: Mode::Track,
+                    f_d_n: 2.0,
+                    force_n: if k % 2 == 0 { 1.5 } else { 2.5 },
+                    detached: false,
+                }
+            })
+            .collect();
+        let truth: Vec<SimTruth> = (0..3000)
+            .map(|k| SimTruth {
+                time_s: 100.003 + f64::from(k) * 0.01,
+                axial_force_n: 2.25,
+                in_contact: true,
+                position_m: [0.0; 3],
+                penetration_m: 0.0,
+            })
+            .collect();
+        let (m, t, n, paired) = score(&rows, &truth, 100.0, (5.0, 25.0));
+        let m = m.expect("metrics");
+        assert!((m.mean_abs_error_n - 0.5).abs() < 1e-12 && (m.max_abs_error_n - 0.5).abs() < 1e-12);
+        assert_eq!(m.contact_lost_s, 0.0);
+        assert!((1999..=2002).contains(&n), "{n}");
+        assert_eq!(paired, n);
+        assert!((t.expect("truth").mean_abs_error_n - 0.25).abs() < 1e-12);
+        // No truth: no true metrics.
+        assert!(score(&rows, &[], 100.0, (5.0, 25.0)).1.is_none());
+    }
+}

@@ -1,0 +1,354 @@
+//! The ground station's link to one vehicle: a Zenoh session (a router by default, the
+//! one the vehicle connects to), the liveliness token the agent watches, mode commands,
+//! the f_d stream (a thread publishing C⁴ samples at a fixed rate from a profile, a CSV
+//! table or live input through the shaper), and the telemetry it records.
+
+use aerotouch_link::zenoh::sample::SampleKind;
+use aerotouch_link::zenoh::Wait;
+use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Outlet, Ticker};
+use aerotouch_proto::keys::Keys;
+use aerotouch_proto::message::{ForceCommand, ModeRequest, ParamReply, ParamRequest, SimTruth, StateTelemetry};
+use aerotouch_proto::shaping::C4Shaper;
+use aerotouch_proto::wire::Sender;
+use aerotouch_proto::{ForceProfile, Jet, ModeCommand};
+use anyhow::{anyhow, Context, Result};
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// The f_d stream's rate and each sample's hold time (the agent's watchdog: no sample for
+/// this long while tracking and it ramps down).
+pub const STREAM_HZ: f64 = 50.0;
+pub const SAMPLE_HOLD_S: f64 = 0.25;
+
+/// Where the streamed f_d comes from.
+#[derive(Debug, Clone)]
+pub enum Source {
+    /// Nothing streamed.
+    Off,
+    /// A constant, with zero derivatives (waiting for contact).
+    Hold(f64),
+    /// A profile from `start_s` (ground clock).
+    Profile { profile: ForceProfile, start_s: f64 },
+    /// Targets (a slider, a key) through the C⁴ shaper.
+    Shaped(C4Shaper),
+    /// A table of (time from `start_s`, target) through the C⁴ shaper: each target holds
+    /// from its time to the next one's.
+    Table {
+        rows: Vec<(f64, f64)>,
+        start_s: f64,
+        shaper: C4Shaper,
+    },
+}
+
+impl Source {
+    /// The jet now (`dt_s` since the last call, for the shaper).
+    fn jet(&mut self, now_s: f64, dt_s: f64) -> Option<Jet> {
+        match self {
+            Source::Off => None,
+            Source::Hold(f) => Some(Jet::constant(*f)),
+            Source::Profile { profile, start_s } => Some(profile.eval((now_s - *start_s).max(0.0))),
+            Source::Shaped(s) => Some(s.step(dt_s)),
+            Source::Table { rows, start_s, shaper } => {
+                let tau = now_s - *start_s;
+                if let Some(&(_, f)) = rows.iter().rev().find(|(t, _)| *t <= tau) {
+                    shaper.set_target(f);
+                }
+                Some(shaper.step(dt_s))
+            }
+        }
+    }
+}
+
+/// One telemetry row kept for scoring.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Row {
+    pub time_s: f64,
+    pub mode: aerotouch_proto::Mode,
+    pub f_d_n: f64,
+    pub force_n: f64,
+    pub detached: bool,
+}
+
+#[derive(Debug, Default)]
+struct Telemetry {
+    latest: Option<StateTelemetry>,
+    received: u64,
+    rows: Vec<Row>,
+    truth: Vec<SimTruth>,
+    recording: bool,
+}
+
+pub struct Station {
+    pub keys: Keys,
+    session: aerotouch_link::zenoh::Session,
+    mode_out: Outlet,
+    telemetry: Arc<Mutex<Telemetry>>,
+    onboard_alive: Arc<AtomicBool>,
+    /// Telemetry messages that did not decode.
+    pub rejected: Arc<AtomicU64>,
+    source: Arc<Mutex<Source>>,
+    stop_stream: Arc<AtomicBool>,
+    streamer: Option<std::thread::JoinHandle<()>>,
+    /// One-shot force commands (stop, profile) for the stream thread to send in order.
+    oneshot: Arc<Mutex<Vec<ForceCommand>>>,
+    _token: aerotouch_link::zenoh::liveliness::LivelinessToken,
+    _subs: Vec<aerotouch_link::zenoh::pubsub::Subscriber<()>>,
+}
+
+impl std::fmt::Debug for Station {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Station")
+            .field("vehicle", self.keys.vehicle())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Station {
+    pub fn open(keys: Keys, link: &LinkConfig) -> Result<Self> {
+        let session = link.open()?;
+        let telemetry = Arc::new(Mutex::new(Telemetry::default()));
+        let rejected = Arc::new(AtomicU64::new(0));
+        let onboard_alive = Arc::new(AtomicBool::new(false));
+        let mut subs = Vec::new();
+        {
+            let (t, r) = (telemetry.clone(), rejected.clone());
+            subs.push(
+                session
+                    .declare_subscriber(keys.telemetry_state())
+                    .callback(move |s| match decode_sample::<StateTelemetry>(&s) {
+                        Ok(env) => {
+                            if let Ok(mut g) = t.lock() {
+                                let b = env.body;
+                                g.received += 1;
+                                if g.recording {
+                                    g.rows.push(Row {
+                                        time_s: b.time_s,
+                                        mode: b.mode,
+                                        f_d_n: b.f_d_n,
+                                        force_n: b.force_n,
+                                        detached: b.detached,
+                                    });
+                                }
+                                g.latest = Some(b);
+                            }
+                        }
+                        Err(e) => {
+                            if r.fetch_add(1, Ordering::Relaxed) < 5 {
+                                eprintln!("aerotouch-ground: rejected telemetry: {e}");
+                            }
+                        }
+                    })
+                    .wait()
+                    .map_err(|e| anyhow!(e))?,
+            );
+        }
+        {
+            let (t, r) = (telemetry.clone(), rejected.clone());
+            subs.push(
+                session
+                    .declare_subscriber(keys.sim_truth())
+                    .callback(move |s| match decode_sample::<SimTruth>(&s) {
+                        Ok(env) => {
+                            if let Ok(mut g) = t.lock() {
+                                if g.recording {
+                                    g.truth.push(env.body);
+                                }
+                            }
+                        }
+                        Err(_) => {
+                            r.fetch_add(1, Ordering::Relaxed);
+                        }
+                    })
+                    .wait()
+                    .map_err(|e| anyhow!(e))?,
+            );
+        }
+        {
+            let alive = onboard_alive.clone();
+            subs.push(
+                session
+                    .liveliness()
+                    .declare_subscriber(keys.alive_onboard())
+                    .history(true)
+                    .callback(move |s| {
+                        let up = s.kind() == SampleKind::Put;
+                        if alive.swap(up, Ordering::Relaxed) != up {
+                            eprintln!(
+                                "aerotouch-ground: vehicle agent {}",
+                                if up { "connected" } else { "gone" }
+                            );
+                        }
+                    })
+                    .wait()
+                    .map_err(|e| anyhow!(e))?,
+            );
+        }
+        let token = session
+            .liveliness()
+            .declare_token(keys.alive_ground())
+            .wait()
+            .map_err(|e| anyhow!(e))?;
+        let mode_out = Outlet::new(&session, &keys.cmd_mode(), "ground", true)?;
+        let force_out = Outlet::new(&session, &keys.cmd_force(), "ground", true)?;
+        let source = Arc::new(Mutex::new(Source::Off));
+        let stop_stream = Arc::new(AtomicBool::new(false));
+        let oneshot = Arc::new(Mutex::new(Vec::new()));
+        let streamer = {
+            let (source, stop, oneshot) = (source.clone(), stop_stream.clone(), oneshot.clone());
+            std::thread::Builder::new()
+                .name("f_d stream".into())
+                .spawn(move || stream_loop(force_out, &source, &oneshot, &stop))?
+        };
+        Ok(Station {
+            keys,
+            session,
+            mode_out,
+            telemetry,
+            onboard_alive,
+            rejected,
+            source,
+            stop_stream,
+            streamer: Some(streamer),
+            oneshot,
+            _token: token,
+            _subs: subs,
+        })
+    }
+
+    pub fn onboard_alive(&self) -> bool {
+        self.onboard_alive.load(Ordering::Relaxed)
+    }
+
+    pub fn latest(&self) -> Option<StateTelemetry> {
+        self.telemetry.lock().ok().and_then(|g| g.latest.clone())
+    }
+
+    pub fn telemetry_received(&self) -> u64 {
+        self.telemetry.lock().map_or(0, |g| g.received)
+    }
+
+    pub fn mode(&mut self, command: ModeCommand) -> Result<()> {
+        self.mode_out.put(&ModeRequest { command })
+    }
+
+    pub fn set_source(&self, source: Source) {
+        if let Ok(mut g) = self.source.lock() {
+            *g = source;
+        }
+    }
+
+    /// Stops streaming and asks the agent to ramp down and detach.
+    pub fn stop_force(&self) {
+        self.set_source(Source::Off);
+        if let Ok(mut g) = self.oneshot.lock() {
+            g.push(ForceCommand::Stop);
+        }
+    }
+
+    /// Starts (or stops) keeping telemetry rows and truth for scoring.
+    pub fn record(&self, on: bool) {
+        if let Ok(mut g) = self.telemetry.lock() {
+            g.recording = on;
+        }
+    }
+
+    /// The rows and truth recorded so far.
+    pub fn recorded(&self) -> (Vec<Row>, Vec<SimTruth>) {
+        self.telemetry
+            .lock()
+            .map(|g| (g.rows.clone(), g.truth.clone()))
+            .unwrap_or_default()
+    }
+
+    /// Reads parameters from the agent (`cmd/params` queryable).
+    pub fn get_params(&self, names: &[String], timeout: Duration) -> Result<ParamReply> {
+        self.params(&ParamRequest::Get { names: names.to_vec() }, timeout)
+    }
+
+    pub fn set_params(&self, values: BTreeMap<String, f64>, timeout: Duration) -> Result<ParamReply> {
+        self.params(&ParamRequest::Set { values }, timeout)
+    }
+
+    fn params(&self, request: &ParamRequest, timeout: Duration) -> Result<ParamReply> {
+        let bytes = Sender::new("ground").encode(request, unix_now_s());
+        let replies = self
+            .session
+            .get(self.keys.cmd_params())
+            .payload(bytes)
+            .timeout(timeout)
+            .wait()
+            .map_err(|e| anyhow!(e))?;
+        let reply = replies
+            .recv_timeout(timeout)
+            .map_err(|e| anyhow!(e))?
+            .context("no answer from the agent's parameter queryable")?;
+        let sample = reply
+            .result()
+            .map_err(|e| anyhow!("the agent answered with an error: {e:?}"))?;
+        Ok(decode_sample::<ParamReply>(sample)?.body)
+    }
+
+    pub fn session(&self) -> &aerotouch_link::zenoh::Session {
+        &self.session
+    }
+}
+
+impl Drop for Station {
+    fn drop(&mut self) {
+        self.stop_stream.store(true, Ordering::Relaxed);
+        if let Some(s) = self.streamer.take() {
+            let _ = s.join();
+        }
+    }
+}
+
+fn stream_loop(mut out: Outlet, source: &Mutex<Source>, oneshot: &Mutex<Vec<ForceCommand>>, stop: &AtomicBool) {
+    let mut ticker = Ticker::new(STREAM_HZ);
+    let mut last = unix_now_s();
+    while !stop.load(Ordering::Relaxed) {
+        ticker.wait();
+        let now = unix_now_s();
+        let pending: Vec<ForceCommand> = oneshot.lock().map(|mut g| std::mem::take(&mut *g)).unwrap_or_default();
+        for cmd in pending {
+            if let Err(e) = out.put(&cmd) {
+                eprintln!("aerotouch-ground: {e:#}");
+            }
+        }
+        let jet = source.lock().ok().and_then(|mut s| s.jet(now, now - last));
+        last = now;
+        if let Some(jet) = jet {
+            let cmd = ForceCommand::Sample {
+                jet: jet.0,
+                hold_s: SAMPLE_HOLD_S,
+            };
+            if let Err(e) = out.put(&cmd) {
+                eprintln!("aerotouch-ground: {e:#}");
+            }
+        }
+    }
+}
+
+/// Waits until `done` holds (polling every 10 ms), up to `timeout`; `what` names it in the
+/// error; `health` failing ends the wait with its error.
+pub fn wait_for(
+    what: &str,
+    timeout: Duration,
+    stop: &AtomicBool,
+    health: &mut dyn FnMut() -> Result<()>,
+    mut done: impl FnMut() -> bool,
+) -> Result<()> {
+    let start = std::time::Instant::now();
+    while !done() {
+        health()?;
+        if stop.load(Ordering::Relaxed) {
+            anyhow::bail!("interrupted while waiting for {what}");
+        }
+        if start.elapsed() > timeout {
+            anyhow::bail!("timed out after {:.0} s waiting for {what}", timeout.as_secs_f64());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Ok(())
+}

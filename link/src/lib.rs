@@ -1,0 +1,252 @@
+//! The Zenoh side of every aerotouch process: how a session is configured (router, peer or
+//! client; endpoints; no multicast scouting; a short lease so a frozen peer is noticed),
+//! typed publishing of [`aerotouch_proto::wire`] envelopes, and the clock all processes
+//! stamp with. Blocking API (`zenoh::Wait`): each process runs plain threads.
+
+use aerotouch_proto::wire::{self, DecodeError, Envelope, Kind, Sender};
+use anyhow::{anyhow, Context, Result};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use zenoh::Wait;
+
+pub use zenoh;
+
+/// Seconds since the Unix epoch: the time base of every stamp on the wire (one host, or
+/// hosts kept in step by NTP/PTP).
+pub fn unix_now_s() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// A flag set by SIGINT or SIGTERM (Ctrl-C, or a parent stopping us): the process's
+/// loops watch it and end cleanly. A second signal ends the process at once.
+pub fn stop_on_signal() -> Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+    })
+    .context("installing the SIGINT/SIGTERM handler")?;
+    Ok(stop)
+}
+
+/// Sets `stop` when standard input reaches its end: a parent process (the demo) stops its
+/// children by closing their stdin, with no signal needed.
+pub fn stop_when_stdin_closes(stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<()> {
+    std::thread::Builder::new()
+        .name("stdin watch".into())
+        .spawn(move || {
+            use std::io::Read;
+            let mut sink = [0u8; 256];
+            let mut stdin = std::io::stdin();
+            while matches!(stdin.read(&mut sink), Ok(n) if n > 0) {}
+            stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        })
+        .context("starting the stdin watch")?;
+    Ok(())
+}
+
+/// How a process joins the Zenoh network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// Routes for the others (the ground station by default).
+    Router,
+    Peer,
+    /// Talks only through the router it connects to.
+    Client,
+}
+
+impl std::str::FromStr for Role {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "router" => Ok(Role::Router),
+            "peer" => Ok(Role::Peer),
+            "client" => Ok(Role::Client),
+            _ => Err(format!("`{s}`: the Zenoh role is router, peer or client")),
+        }
+    }
+}
+
+/// A session's configuration.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LinkConfig {
+    pub role: Role,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+    /// The link lease: a peer silent this long is gone (its liveliness tokens with it).
+    pub lease_ms: u64,
+}
+
+/// The lease every aerotouch session announces: a frozen peer is declared gone within a
+/// second (Zenoh's default is 10 s). Keep-alives go out four times per lease.
+pub const DEFAULT_LEASE_MS: u64 = 1000;
+
+impl LinkConfig {
+    pub fn client(connect: &str) -> Self {
+        LinkConfig {
+            role: Role::Client,
+            listen: Vec::new(),
+            connect: vec![connect.to_string()],
+            lease_ms: DEFAULT_LEASE_MS,
+        }
+    }
+
+    pub fn router(listen: &str) -> Self {
+        LinkConfig {
+            role: Role::Router,
+            listen: vec![listen.to_string()],
+            connect: Vec::new(),
+            lease_ms: DEFAULT_LEASE_MS,
+        }
+    }
+
+    fn zenoh_config(&self) -> Result<zenoh::Config> {
+        let mut c = zenoh::Config::default();
+        let role = match self.role {
+            Role::Router => "router",
+            Role::Peer => "peer",
+            Role::Client => "client",
+        };
+        let mut set = |key: &str, value: String| {
+            c.insert_json5(key, &value)
+                .map_err(|e| anyhow!("zenoh config {key} = {value}: {e}"))
+        };
+        set("mode", format!("{role:?}"))?;
+        set("listen/endpoints", json_list(&self.listen))?;
+        set("connect/endpoints", json_list(&self.connect))?;
+        // Only the endpoints given: no multicast or gossip discovery on the vehicle's
+        // network (and none between parallel tests on one host).
+        set("scouting/multicast/enabled", "false".into())?;
+        set("scouting/gossip/enabled", "false".into())?;
+        set("transport/link/tx/lease", self.lease_ms.to_string())?;
+        set("transport/link/tx/keep_alive", "4".into())?;
+        // Keep trying the endpoints (the other side may start later, or restart): for
+        // ever, every second at most, without giving up the process.
+        set("connect/timeout_ms", "-1".into())?;
+        set("connect/exit_on_failure", "false".into())?;
+        set(
+            "connect/retry",
+            r#"{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}"#.into(),
+        )?;
+        Ok(c)
+    }
+
+    /// Opens the session.
+    pub fn open(&self) -> Result<zenoh::Session> {
+        let config = self.zenoh_config()?;
+        zenoh::open(config).wait().map_err(|e| anyhow!(e)).with_context(|| {
+            format!(
+                "opening a Zenoh {:?} session (listen {:?}, connect {:?})",
+                self.role, self.listen, self.connect
+            )
+        })
+    }
+}
+
+/// A JSON array of strings (endpoints have no quotes or backslashes to escape).
+fn json_list(items: &[String]) -> String {
+    let quoted: Vec<String> = items.iter().map(|s| format!("{s:?}")).collect();
+    format!("[{}]", quoted.join(","))
+}
+
+/// A publisher of one message kind on one key, with its own sequence numbers.
+pub struct Outlet {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    sender: Sender,
+    key: String,
+}
+
+impl std::fmt::Debug for Outlet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Outlet").field("key", &self.key).finish_non_exhaustive()
+    }
+}
+
+impl Outlet {
+    /// `express`: send at once rather than batch (the control-path messages).
+    pub fn new(session: &zenoh::Session, key: &str, sender: &str, express: bool) -> Result<Self> {
+        let publisher = session
+            .declare_publisher(key.to_string())
+            .express(express)
+            .wait()
+            .map_err(|e| anyhow!(e))
+            .with_context(|| format!("declaring a publisher on {key}"))?;
+        Ok(Outlet {
+            publisher,
+            sender: Sender::new(sender),
+            key: key.to_string(),
+        })
+    }
+
+    /// Publishes `body` stamped now. A failed put is returned, not retried.
+    pub fn put<T: Serialize + Kind>(&mut self, body: &T) -> Result<()> {
+        let bytes = self.sender.encode(body, unix_now_s());
+        self.put_bytes(bytes)
+    }
+
+    /// Publishes raw bytes (binary frames).
+    pub fn put_bytes(&self, bytes: Vec<u8>) -> Result<()> {
+        self.publisher
+            .put(bytes)
+            .wait()
+            .map_err(|e| anyhow!(e))
+            .with_context(|| format!("publishing on {}", self.key))
+    }
+
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+}
+
+/// Decodes a sample's payload as an envelope of `T`.
+pub fn decode_sample<T: DeserializeOwned + Kind>(sample: &zenoh::sample::Sample) -> Result<Envelope<T>, DecodeError> {
+    let bytes = sample.payload().to_bytes();
+    wire::decode::<T>(&bytes)
+}
+
+/// Sleeps until `deadline` (no-op when past), for fixed-rate loops.
+pub fn sleep_until(deadline: std::time::Instant) {
+    let now = std::time::Instant::now();
+    if deadline > now {
+        std::thread::sleep(deadline - now);
+    }
+}
+
+/// A fixed-rate ticker that does not drift and, after a stall, skips rather than bursts.
+#[derive(Debug)]
+pub struct Ticker {
+    period: Duration,
+    next: std::time::Instant,
+    /// Periods skipped because the caller was late by more than one.
+    pub skipped: u64,
+}
+
+impl Ticker {
+    pub fn new(rate_hz: f64) -> Self {
+        let period = Duration::from_secs_f64(1.0 / rate_hz);
+        Ticker {
+            period,
+            next: std::time::Instant::now() + period,
+            skipped: 0,
+        }
+    }
+
+    /// Waits for the next tick.
+    pub fn wait(&mut self) {
+        sleep_until(self.next);
+        self.next += self.period;
+        let now = std::time::Instant::now();
+        while self.next + self.period < now {
+            self.next += self.period;
+            self.skipped += 1;
+        }
+    }
+}

@@ -1,0 +1,707 @@
+//! The real-time agent: the pure loop ([`crate::ControlLoop`]) and the supervisor
+//! ([`crate::supervisor`]) wired to the devices, the flight controller (MAVLink 2 over
+//! UDP) and the ground (Zenoh). Threads:
+//!
+//! - camera: waits for frames, runs the extractor, hands the newest observation to the
+//!   loop and publishes `telemetry/features` (and a throttled `telemetry/image`);
+//! - MAVLink reader (in [`mavlink_udp`]); Zenoh's own threads run the subscriptions;
+//! - control: a fixed-rate tick: drain the commands, read the devices, supervise, one loop
+//!   update, send the setpoint and the joint targets, publish `telemetry/state`.
+
+pub mod devices;
+pub mod mavlink_udp;
+pub mod params;
+pub mod stats;
+
+use crate::control::{ControlLoop, LoopInput, LoopOutput, PointObservation, VehicleState};
+use crate::fc::{FcIds, FcStatus};
+use crate::supervisor::{Links, Supervisor, SupervisorConfig};
+use crate::vision::board::BoardSpec;
+use crate::vision::source::FrameSource;
+use crate::vision::{Extraction, Extractor};
+use crate::ControllerConfig;
+use aerotouch_link::zenoh::sample::SampleKind;
+use aerotouch_link::zenoh::Wait;
+use aerotouch_link::{unix_now_s, LinkConfig, Outlet, Ticker};
+use aerotouch_proto::keys::Keys;
+use aerotouch_proto::message::{
+    AgentCounters, FeaturesTelemetry, ForceCommand, LatencyStats, LinkHealth, ModeRequest, ParamReply, ParamRequest,
+    StateTelemetry,
+};
+use aerotouch_proto::wire::{decode, FrameHeader, SeqTracker};
+use aerotouch_proto::{ForceProfile, Mode};
+use anyhow::{anyhow, Context, Result};
+use devices::{ForceSensor, Rejects, Servos, Stamped};
+use mavlink_udp::FlightController;
+use nalgebra::{Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+use stats::LatencyWindow;
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// Everything the agent is configured with (`aerotouch-onboard config` prints it).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AgentConfig {
+    pub agent: RuntimeConfig,
+    pub controller: ControllerConfig,
+    /// The board the camera looks for.
+    pub board: BoardSpec,
+    pub supervisor: SupervisorConfig,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeConfig {
+    /// The control tick, Hz (the setpoint rate to the flight controller).
+    pub control_hz: f64,
+    /// `telemetry/state` rate, Hz.
+    pub telemetry_hz: f64,
+    /// `telemetry/image` rate, Hz (0: none).
+    pub image_hz: f64,
+    /// A flight-controller reading (attitude, position) older than this is not used.
+    pub state_timeout_s: f64,
+    /// No flight-controller HEARTBEAT for this long: lost (PX4 sends at 1 Hz).
+    pub heartbeat_timeout_s: f64,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        RuntimeConfig {
+            control_hz: 200.0,
+            telemetry_hz: 100.0,
+            image_hz: 2.0,
+            state_timeout_s: 0.05,
+            heartbeat_timeout_s: 1.5,
+        }
+    }
+}
+
+impl AgentConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        self.controller.validate().map_err(|e| e.to_string())?;
+        self.board.validate("board").map_err(|e| e.to_string())?;
+        let a = &self.agent;
+        let s = &self.supervisor;
+        let checks = [
+            (
+                "agent.control_hz",
+                a.control_hz,
+                a.control_hz >= 50.0 && a.control_hz <= 1000.0,
+                "in [50, 1000] (PX4 needs ≥ 50 Hz in offboard)",
+            ),
+            (
+                "agent.telemetry_hz",
+                a.telemetry_hz,
+                a.telemetry_hz > 0.0 && a.telemetry_hz <= a.control_hz,
+                "in (0, control_hz]",
+            ),
+            (
+                "agent.image_hz",
+                a.image_hz,
+                (0.0..=30.0).contains(&a.image_hz),
+                "in [0, 30]",
+            ),
+            (
+                "agent.state_timeout_s",
+                a.state_timeout_s,
+                a.state_timeout_s > 0.0 && a.state_timeout_s <= 1.0,
+                "in (0, 1]",
+            ),
+            (
+                "agent.heartbeat_timeout_s",
+                a.heartbeat_timeout_s,
+                a.heartbeat_timeout_s >= 0.5,
+                "≥ 0.5",
+            ),
+            (
+                "supervisor.max_hold_s",
+                s.max_hold_s,
+                s.max_hold_s > 0.0 && s.max_hold_s <= 2.0,
+                "in (0, 2]",
+            ),
+            (
+                "supervisor.max_command_rate_hz",
+                s.max_command_rate_hz,
+                s.max_command_rate_hz > 0.0,
+                "> 0",
+            ),
+            ("supervisor.max_jump_n", s.max_jump_n, s.max_jump_n > 0.0, "> 0"),
+            (
+                "supervisor.standby_force_n",
+                s.standby_force_n,
+                s.standby_force_n > 0.0 && s.standby_force_n <= self.controller.modes.force_limit_n,
+                "in (0, the force limit]",
+            ),
+            (
+                "supervisor.release_force_n",
+                s.release_force_n,
+                s.release_force_n > 0.0 && s.release_force_n <= s.standby_force_n,
+                "in (0, standby_force_n]",
+            ),
+            (
+                "supervisor.ramp_tau_s",
+                s.ramp_tau_s,
+                s.ramp_tau_s * self.controller.gains.lambda1 > 1.0 && s.ramp_tau_s <= 2.0,
+                "in (1/lambda1, 2]",
+            ),
+        ];
+        for (name, value, ok, want) in checks {
+            if !(ok && value.is_finite()) {
+                return Err(format!("{name} = {value}: must be {want}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Where the agent connects.
+#[derive(Debug, Clone)]
+pub struct AgentLinks {
+    pub keys: Keys,
+    pub zenoh: LinkConfig,
+    /// The flight controller's MAVLink UDP address, and the local address to bind.
+    pub fc_peer: SocketAddr,
+    pub fc_bind: SocketAddr,
+    /// Print a status line every this many seconds (0: never).
+    pub status_every_s: f64,
+}
+
+/// What the camera thread hands the control thread.
+#[derive(Debug, Clone, Copy)]
+struct Observation {
+    obs: PointObservation,
+    arrived_s: f64,
+}
+
+/// Messages from Zenoh callbacks to the control thread.
+enum Inbound {
+    Force(ForceCommand, f64, bool),
+    Mode(ModeRequest),
+}
+
+/// The agent's counters shared with Zenoh callbacks.
+#[derive(Debug, Default)]
+struct Shared {
+    messages_rejected: AtomicU64,
+    ground_alive: AtomicBool,
+    frames: AtomicU64,
+    frames_lost: AtomicU64,
+}
+
+/// Runs the agent until `stop` is set. Errors only for what prevents starting.
+pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result<()> {
+    cfg.validate().map_err(|e| anyhow!("configuration: {e}"))?;
+    let keys = links.keys.clone();
+    let session = links.zenoh.open()?;
+    let shared = Arc::new(Shared::default());
+    let rejects = Arc::new(Rejects::default());
+    let (tx, rx) = mpsc::channel::<(Inbound, f64)>();
+
+    // Commands: decoded in the callback, sequence-checked, counted when bad.
+    let _force_sub = {
+        let (tx, shared) = (tx.clone(), shared.clone());
+        let tracking: Mutex<(SeqTracker, Option<String>)> = Mutex::new((SeqTracker::default(), None));
+        session
+            .declare_subscriber(keys.cmd_force())
+            .callback(move |sample| {
+                let now = unix_now_s();
+                match aerotouch_link::decode_sample::<ForceCommand>(&sample) {
+                    Ok(env) => {
+                        let Ok(mut guard) = tracking.lock() else { return };
+                        let (seq, sender) = &mut *guard;
+                        let new_sender = sender.as_deref() != Some(env.sender.as_str());
+                        if new_sender {
+                            *seq = SeqTracker::default();
+                            *sender = Some(env.sender.clone());
+                        }
+                        let before = seq.stats().restarts;
+                        if seq.accept(env.seq) {
+                            let restarted = new_sender || seq.stats().restarts > before;
+                            let _ = tx.send((Inbound::Force(env.body, env.stamp_s, restarted), now));
+                        }
+                    }
+                    Err(e) => reject(&shared, "cmd/force", &e),
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!(e))?
+    };
+    let _mode_sub = {
+        let (tx, shared) = (tx.clone(), shared.clone());
+        session
+            .declare_subscriber(keys.cmd_mode())
+            .callback(
+                move |sample| match aerotouch_link::decode_sample::<ModeRequest>(&sample) {
+                    Ok(env) => {
+                        let _ = tx.send((Inbound::Mode(env.body), unix_now_s()));
+                    }
+                    Err(e) => reject(&shared, "cmd/mode", &e),
+                },
+            )
+            .wait()
+            .map_err(|e| anyhow!(e))?
+    };
+    let params = session
+        .declare_queryable(keys.cmd_params())
+        .wait()
+        .map_err(|e| anyhow!(e))?;
+    let _ground_sub = {
+        let shared = shared.clone();
+        session
+            .liveliness()
+            .declare_subscriber(keys.alive_ground())
+            .history(true)
+            .callback(move |sample| {
+                let alive = sample.kind() == SampleKind::Put;
+                shared.ground_alive.store(alive, Ordering::Relaxed);
+                eprintln!("aerotouch-onboard: ground {}", if alive { "connected" } else { "gone" });
+            })
+            .wait()
+            .map_err(|e| anyhow!(e))?
+    };
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive_onboard())
+        .wait()
+        .map_err(|e| anyhow!(e))?;
+
+    let mut force_sensor = devices::SimForceSensor::new(&session, &keys.sim_force(), &rejects)?;
+    let mut servos = devices::SimServos::new(&session, &keys.sim_arm_state(), &keys.sim_arm_cmd(), &rejects)?;
+    let mut fc = mavlink_udp::MavlinkUdp::open(
+        links.fc_bind,
+        links.fc_peer,
+        FcIds::default(),
+        cfg.agent.heartbeat_timeout_s,
+    )?;
+
+    // The camera thread.
+    let latest: Arc<Mutex<Option<Observation>>> = Arc::new(Mutex::new(None));
+    let camera = {
+        let camera = devices::ZenohCamera::new(&session, &keys.sim_camera(), Duration::from_millis(250), &rejects)?;
+        let features = Outlet::new(&session, &keys.telemetry_features(), "onboard", false)?;
+        let image = Outlet::new(&session, &keys.telemetry_image(), "onboard", false)?;
+        let extractor = Extractor::new(cfg.controller.vision, cfg.board, cfg.controller.camera)
+            .context("the feature extractor's configuration")?;
+        let (latest, shared, stop) = (latest.clone(), shared.clone(), stop.clone());
+        let image_every_s = if cfg.agent.image_hz > 0.0 {
+            1.0 / cfg.agent.image_hz
+        } else {
+            f64::INFINITY
+        };
+        std::thread::Builder::new().name("camera".into()).spawn(move || {
+            camera_loop(
+                camera,
+                extractor,
+                features,
+                image,
+                image_every_s,
+                &latest,
+                &shared,
+                &stop,
+            );
+        })?
+    };
+
+    let mut state_out = Outlet::new(&session, &keys.telemetry_state(), "onboard", false)?;
+    let mut agent_cfg = cfg;
+    let mut control = new_loop(&agent_cfg)?;
+    let mut supervisor = Supervisor::new(
+        agent_cfg.supervisor,
+        agent_cfg.controller.modes.force_limit_n,
+        agent_cfg.controller.gains.lambda1,
+    );
+    let mut ticker = Ticker::new(agent_cfg.agent.control_hz);
+    let telemetry_every = (agent_cfg.agent.control_hz / agent_cfg.agent.telemetry_hz)
+        .round()
+        .max(1.0) as u64;
+    let mut f_d_latency = LatencyWindow::new(500);
+    let mut frame_latency = LatencyWindow::new(500);
+    let mut capture_latency = LatencyWindow::new(500);
+    let mut last: Option<LoopOutput> = None;
+    let mut last_now = unix_now_s();
+    let mut last_ground_msg_s: Option<f64> = None;
+    let mut last_force_cmd_s: Option<f64> = None;
+    let mut last_frame_s: Option<f64> = None;
+    let mut tick: u64 = 0;
+    let mut last_status = unix_now_s();
+    let started = unix_now_s();
+    eprintln!(
+        "aerotouch-onboard: vehicle {} up; flight controller {} (MAVLink 2/UDP), control {} Hz",
+        keys.vehicle(),
+        links.fc_peer,
+        agent_cfg.agent.control_hz
+    );
+
+    while !stop.load(Ordering::Relaxed) {
+        ticker.wait();
+        let now = unix_now_s();
+        let dt = (now - last_now).max(0.0);
+        last_now = now;
+        let fc_status = fc.status(now);
+        let link_state = Links {
+            ground_alive: shared.ground_alive.load(Ordering::Relaxed),
+            flight_controller: fc_status,
+        };
+        let mode = last.as_ref().map_or(Mode::Hover, |o| o.telemetry.mode);
+        let t0 = last.as_ref().and_then(|o| o.telemetry.t0_s);
+        // Commands in arrival order.
+        while let Ok((msg, recv_s)) = rx.try_recv() {
+            last_ground_msg_s = Some(recv_s);
+            let result = match &msg {
+                Inbound::Force(cmd, stamp_s, restarted) => {
+                    f_d_latency.push_s(recv_s - stamp_s);
+                    last_force_cmd_s = Some(recv_s);
+                    supervisor.force_command(cmd, *stamp_s, recv_s, *restarted)
+                }
+                Inbound::Mode(req) => supervisor.mode_command(req.command, &link_state),
+            };
+            if let Err(e) = result {
+                let n = supervisor.commands_refused;
+                if n <= 5 || n % 500 == 0 {
+                    eprintln!("aerotouch-onboard: refused command #{n}: {e}");
+                }
+            }
+        }
+        // The supervisor sees the loop's mode as of the last tick.
+        let decision = supervisor.tick(now, mode, t0, &link_state);
+        if let Some(why) = decision.tripped {
+            eprintln!("aerotouch-onboard: supervisor took over at {now:.3}: {}", why.as_str());
+        }
+        let observation = latest.lock().ok().and_then(|mut g| g.take());
+        if let Some(o) = &observation {
+            last_frame_s = Some(o.arrived_s);
+        }
+        let view = fc.view();
+        let timeout = agent_cfg.agent.state_timeout_s;
+        let fresh = |t: f64| now - t <= timeout;
+        let state = match (view.attitude, view.position) {
+            (Some((ta, q, w)), Some((tp, p, v))) if fresh(ta) && fresh(tp) => VehicleState {
+                position_m: p,
+                velocity_mps: v,
+                world_from_body: q,
+                body_rate_radps: w,
+            },
+            // Unknown or stale: the loop holds, then levels (its own input rules).
+            _ => VehicleState {
+                position_m: Vector3::repeat(f64::NAN),
+                velocity_mps: Vector3::zeros(),
+                world_from_body: nalgebra::UnitQuaternion::identity(),
+                body_rate_radps: Vector3::zeros(),
+            },
+        };
+        let have_state = state.position_m.iter().all(|v| v.is_finite());
+        let force = force_sensor.latest();
+        let joints = servos.joints();
+        let stale = |s: Option<f64>| s.is_none_or(|t| now - t > 0.1);
+        let input = LoopInput {
+            time_s: now,
+            state,
+            joint_angles_rad: match joints {
+                Some(Stamped { time_s, value }) if !stale(Some(time_s)) => value,
+                _ => Vector2::repeat(f64::NAN),
+            },
+            force_n: match force {
+                Some(Stamped { time_s, value }) if !stale(Some(time_s)) => value,
+                _ => f64::NAN,
+            },
+            frame: observation.map(|o| o.obs),
+            command: decision.command,
+            yaw_rate_cmd_radps: 0.0,
+            force_ref: Some(decision.force_ref),
+        };
+        let out = control.update(&input, dt);
+        if let Err(e) = fc.send_setpoint(&out.setpoint, now) {
+            eprintln!("aerotouch-onboard: {e:#}");
+        }
+        if let Err(e) = servos.command(&out.joint_target_rad) {
+            eprintln!("aerotouch-onboard: {e:#}");
+        }
+        if let Some(o) = &observation {
+            let sent = unix_now_s();
+            frame_latency.push_s(sent - o.arrived_s);
+            capture_latency.push_s(sent - o.obs.capture_time_s);
+        }
+        if let Some(tr) = out.telemetry.transition {
+            eprintln!(
+                "aerotouch-onboard: {} → {} ({}) at {:.3}",
+                tr.from,
+                tr.to,
+                tr.reason.as_str(),
+                now - started
+            );
+        }
+        // Parameter queries, answered between ticks.
+        while let Ok(Some(query)) = params.try_recv() {
+            let reply = answer_params(
+                &query,
+                &mut agent_cfg,
+                out.telemetry.mode,
+                &mut control,
+                &mut supervisor,
+            );
+            let bytes = aerotouch_proto::wire::encode("onboard", tick, unix_now_s(), &reply);
+            if let Err(e) = query.reply(keys.cmd_params(), bytes).wait() {
+                eprintln!("aerotouch-onboard: parameter reply: {e}");
+            }
+        }
+        if tick % telemetry_every == 0 || out.telemetry.transition.is_some() || decision.tripped.is_some() {
+            let age = |t: Option<f64>| t.map(|t| now - t);
+            let tel = &out.telemetry;
+            let body = StateTelemetry {
+                time_s: now,
+                mode: tel.mode,
+                force_n: tel.force_n,
+                f_d_n: tel.f_d_n,
+                s_z: tel.s_z,
+                s_z_d: tel.s_z_d,
+                e_s_t: tel.e_s_t.map(Into::into),
+                e_s_r: tel.e_s_r.map(Into::into),
+                tool_pitch_rad: tel.tool_pitch_rad,
+                position_m: have_state.then(|| input.state.position_m.into()),
+                velocity_mps: have_state.then(|| input.state.velocity_mps.into()),
+                attitude_wxyz: have_state.then(|| {
+                    let q = input.state.world_from_body;
+                    [q.w, q.i, q.j, q.k]
+                }),
+                joints_rad: input
+                    .joint_angles_rad
+                    .iter()
+                    .all(|v| v.is_finite())
+                    .then(|| input.joint_angles_rad.into()),
+                position_setpoint_m: tel.p_d_m.into(),
+                thrust: out.setpoint.thrust,
+                in_contact: tel.in_contact,
+                detached: tel.detached,
+                sensor_fault: tel.sensor_fault,
+                features_fresh: tel.features_fresh,
+                link: LinkHealth {
+                    flight_controller_age_s: age(view.last_heartbeat_s),
+                    ground_age_s: age(last_ground_msg_s),
+                    force_stream_age_s: age(last_force_cmd_s),
+                    camera_age_s: age(last_frame_s),
+                    fc_armed: view.armed,
+                    fc_offboard: view.offboard,
+                },
+                counters: AgentCounters {
+                    frames: shared.frames.load(Ordering::Relaxed),
+                    frames_lost: shared.frames_lost.load(Ordering::Relaxed),
+                    frames_invalid: tel.frames_invalid,
+                    inputs_rejected: tel.inputs_rejected,
+                    commands_rejected: tel.commands_rejected + supervisor.commands_refused,
+                    messages_rejected: shared.messages_rejected.load(Ordering::Relaxed)
+                        + rejects.count()
+                        + view.rejected,
+                },
+                safing: decision.safing.map(|t| t.as_str().to_string()),
+                latency: LatencyStats {
+                    f_d_ms: f_d_latency.p50_p99(),
+                    frame_to_setpoint_ms: frame_latency.p50_p99(),
+                    capture_to_setpoint_ms: capture_latency.p50_p99(),
+                },
+            };
+            // Every value is finite or null by construction except what the devices
+            // sent: a NaN would be `null` in JSON, which the ground treats as missing.
+            if let Err(e) = state_out.put(&body) {
+                eprintln!("aerotouch-onboard: {e:#}");
+            }
+        }
+        if links.status_every_s > 0.0 && now - last_status >= links.status_every_s {
+            last_status = now;
+            let fc_text = match fc_status {
+                FcStatus::Waiting => "waiting".to_string(),
+                FcStatus::Alive { .. } => format!(
+                    "ok{}{}",
+                    if view.armed { " armed" } else { "" },
+                    if view.offboard { " offboard" } else { "" }
+                ),
+                FcStatus::Lost { age_s } => format!("LOST {age_s:.1} s"),
+            };
+            eprintln!(
+                "aerotouch-onboard: {} f {:.2} N f_d {:.2} N | fc {} | ground {} | frames {} lost {} | refused {} rejected {}",
+                out.telemetry.mode,
+                out.telemetry.force_n,
+                out.telemetry.f_d_n,
+                fc_text,
+                if link_state.ground_alive { "ok" } else { "none" },
+                shared.frames.load(Ordering::Relaxed),
+                shared.frames_lost.load(Ordering::Relaxed),
+                supervisor.commands_refused + out.telemetry.commands_rejected,
+                shared.messages_rejected.load(Ordering::Relaxed) + rejects.count(),
+            );
+        }
+        last = Some(out);
+        tick += 1;
+    }
+    let _ = camera.join();
+    eprintln!("aerotouch-onboard: stopped after {:.1} s", unix_now_s() - started);
+    Ok(())
+}
+
+fn reject(shared: &Shared, key: &str, e: &dyn std::fmt::Display) {
+    let n = shared.messages_rejected.fetch_add(1, Ordering::Relaxed) + 1;
+    if n <= 5 || n % 1000 == 0 {
+        eprintln!("aerotouch-onboard: rejected {key} message #{n}: {e}");
+    }
+}
+
+/// The loop for a configuration. The agent flies the supervisor's reference
+/// (`LoopInput::force_ref`); the loop's own profile is only the placeholder it is built with.
+fn new_loop(cfg: &AgentConfig) -> Result<ControlLoop> {
+    let placeholder = ForceProfile::Constant {
+        force_n: cfg.supervisor.standby_force_n,
+        duration_s: 1.0,
+    };
+    ControlLoop::new(cfg.controller, placeholder).map_err(|e| anyhow!("controller: {e}"))
+}
+
+fn answer_params(
+    query: &aerotouch_link::zenoh::query::Query,
+    cfg: &mut AgentConfig,
+    mode: Mode,
+    control: &mut ControlLoop,
+    supervisor: &mut Supervisor,
+) -> ParamReply {
+    let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let mut rejected = BTreeMap::new();
+    let request = match decode::<ParamRequest>(&bytes) {
+        Ok(env) => env.body,
+        Err(e) => {
+            rejected.insert("*".to_string(), e.to_string());
+            return ParamReply {
+                values: BTreeMap::new(),
+                rejected,
+            };
+        }
+    };
+    let all = params::flatten(cfg);
+    match request {
+        ParamRequest::Get { names } => {
+            let values = if names.is_empty() {
+                all
+            } else {
+                names
+                    .iter()
+                    .filter_map(|n| match all.get(n) {
+                        Some(v) => Some((n.clone(), *v)),
+                        None => {
+                            rejected.insert(n.clone(), "no such parameter".into());
+                            None
+                        }
+                    })
+                    .collect()
+            };
+            ParamReply { values, rejected }
+        }
+        ParamRequest::Set { values } => {
+            if mode != Mode::Hover {
+                for name in values.keys() {
+                    rejected.insert(name.clone(), format!("parameters change only in hover (now {mode})"));
+                }
+                return ParamReply {
+                    values: BTreeMap::new(),
+                    rejected,
+                };
+            }
+            match params::apply(cfg, &values) {
+                Ok(new) => match new_loop(&new) {
+                    Ok(l) => {
+                        // In hover nothing is integrated that matters: start afresh.
+                        *control = l;
+                        *supervisor = Supervisor::new(
+                            new.supervisor,
+                            new.controller.modes.force_limit_n,
+                            new.controller.gains.lambda1,
+                        );
+                        *cfg = new;
+                        let now = params::flatten(cfg);
+                        ParamReply {
+                            values: values
+                                .keys()
+                                .filter_map(|k| now.get(k).map(|v| (k.clone(), *v)))
+                                .collect(),
+                            rejected,
+                        }
+                    }
+                    Err(e) => {
+                        rejected.insert("*".into(), e.to_string());
+                        ParamReply {
+                            values: BTreeMap::new(),
+                            rejected,
+                        }
+                    }
+                },
+                Err(why) => ParamReply {
+                    values: BTreeMap::new(),
+                    rejected: why,
+                },
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn camera_loop(
+    mut camera: devices::ZenohCamera,
+    mut extractor: Extractor,
+    mut features: Outlet,
+    image: Outlet,
+    image_every_s: f64,
+    latest: &Mutex<Option<Observation>>,
+    shared: &Shared,
+    stop: &AtomicBool,
+) {
+    // One OpenCV thread: the control thread has the other core.
+    let _ = opencv::core::set_num_threads(1);
+    let mut last_image_s = f64::NEG_INFINITY;
+    let mut image_seq = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        let frame = match camera.next_frame() {
+            Ok(Some(f)) => f,
+            Ok(None) => break,
+            // No frame within the timeout: the loop's feature timeout handles it.
+            Err(_) => continue,
+        };
+        let arrived_s = unix_now_s();
+        shared.frames.fetch_add(1, Ordering::Relaxed);
+        let (points, loss) = match extractor.extract(&frame.image) {
+            Ok(Extraction::Found(d)) => (Some(d.points_px), None),
+            Ok(Extraction::Lost(reason)) => (None, Some(reason.as_str().to_string())),
+            Err(e) => (None, Some(format!("opencv: {e}"))),
+        };
+        if points.is_none() {
+            shared.frames_lost.fetch_add(1, Ordering::Relaxed);
+        }
+        if let Ok(mut g) = latest.lock() {
+            *g = Some(Observation {
+                obs: PointObservation {
+                    capture_time_s: frame.capture_time_s,
+                    points_px: points,
+                },
+                arrived_s,
+            });
+        }
+        let _ = features.put(&FeaturesTelemetry {
+            capture_time_s: frame.capture_time_s,
+            points_px: points.map(|p| p.map(|v| [v.x, v.y])),
+            desired_px: None,
+            loss,
+        });
+        if arrived_s - last_image_s >= image_every_s {
+            last_image_s = arrived_s;
+            let header = FrameHeader {
+                width_px: frame.image.width_px(),
+                height_px: frame.image.height_px(),
+                seq: image_seq,
+                stamp_s: arrived_s,
+                capture_time_s: frame.capture_time_s,
+            };
+            image_seq += 1;
+            let _ = image.put_bytes(header.encode(frame.image.pixels()));
+        }
+    }
+}

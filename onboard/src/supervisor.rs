@@ -1,0 +1,639 @@
+//! The agent's safety supervisor: what stands between the ground's commands and the
+//! control loop. Pure (time is given), so it runs the same in the agent and in tests.
+//!
+//! - Every force command is checked before it can matter: the message's own bounds and
+//!   Theorem 1's z_f,d = ḟ_d + λ1·f_d > 0 ([`ForceCommand::validate`]), a rate limit, and,
+//!   while tracking, continuity: a sample must continue the reference being flown (its value
+//!   within `max_jump_n` of where the last one's jet predicts it), so only a C⁴-shaped
+//!   stream gets through. A refused command is counted and changes nothing.
+//! - A streamed sample is good for its `hold_s` (the agent evaluates its jet forward, up to
+//!   that age, on a clock fitted to the ground's stamps); past it the stream is lost.
+//! - On a lost stream, a lost ground (liveliness), or the operator's `stop`, while
+//!   tracking: ramp the reference down from where it is (the C⁴ shaper, continuing its
+//!   jet) to `release_force_n`, then command a retreat (detach). Outside track a lost ground
+//!   means hold. A lost flight controller means hold at once (a retreat in contact).
+//!   After any of these the supervisor is latched: force commands are ignored and nothing
+//!   resumes until the operator sends a new mode command.
+
+use crate::fc::FcStatus;
+use aerotouch_proto::message::{ForceCommand, ForceLimits};
+use aerotouch_proto::shaping::C4Shaper;
+use aerotouch_proto::{ForceProfile, Jet, Mode, ModeCommand};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorConfig {
+    /// The longest a streamed sample may be held (the ground's `hold_s` is capped by it).
+    pub max_hold_s: f64,
+    /// Force commands faster than this are refused.
+    pub max_command_rate_hz: f64,
+    /// In track, a sample's value may differ this much from the reference's prediction.
+    pub max_jump_n: f64,
+    /// The reference before any stream or profile has come (and in hover, align, approach).
+    pub standby_force_n: f64,
+    /// The ramp-down ends here, then the agent detaches.
+    pub release_force_n: f64,
+    /// The ramp-down shaper's stage time constant (five stages: about 5τ to get there).
+    pub ramp_tau_s: f64,
+}
+
+impl Default for SupervisorConfig {
+    fn default() -> Self {
+        SupervisorConfig {
+            max_hold_s: 0.5,
+            max_command_rate_hz: 250.0,
+            max_jump_n: 0.1,
+            standby_force_n: 1.0,
+            release_force_n: 0.3,
+            ramp_tau_s: 0.3,
+        }
+    }
+}
+
+/// Where the force reference comes from.
+#[derive(Debug, Clone, PartialEq)]
+enum Source {
+    /// Nothing yet: the standby force.
+    Standby,
+    /// Streamed samples; `at_s` is the newest one's time on our clock.
+    Stream { jet: Jet, at_s: f64, hold_s: f64 },
+    /// A whole profile, flown from t0 (the loop's track start).
+    Profile { profile: ForceProfile },
+    /// Ramping down to the release force; then a retreat.
+    RampDown { shaper: C4Shaper, last_s: f64, why: Trip },
+    /// Ramped down (or tripped outside track): waiting for the operator's next mode command.
+    Latched { why: Trip },
+}
+
+/// What made the supervisor take over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trip {
+    /// No new sample within its hold time.
+    StreamLost,
+    /// The ground's liveliness token went away.
+    GroundLost,
+    /// The operator's `stop`.
+    Stopped,
+    /// The flight controller's heartbeat stopped.
+    FlightControllerLost,
+    /// A profile ran to its end.
+    ProfileDone,
+}
+
+impl Trip {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Trip::StreamLost => "stream_lost",
+            Trip::GroundLost => "ground_lost",
+            Trip::Stopped => "stopped",
+            Trip::FlightControllerLost => "flight_controller_lost",
+            Trip::ProfileDone => "profile_done",
+        }
+    }
+}
+
+/// Why a command was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Refusal {
+    #[error("{0}")]
+    Invalid(String),
+    #[error("commands faster than {0} Hz")]
+    TooFast(f64),
+    #[error("f_d {got:.3} N is {jump:.3} N from the reference {want:.3} N being tracked: shape the stream (C4)")]
+    Jump { got: f64, want: f64, jump: f64 },
+    #[error("latched after {0}: send a mode command first")]
+    Latched(&'static str),
+    #[error("the flight controller is lost")]
+    NoFlightController,
+}
+
+/// The links as the agent sees them this tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Links {
+    /// The ground's liveliness token is present.
+    pub ground_alive: bool,
+    pub flight_controller: FcStatus,
+}
+
+/// One tick's decision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    /// The desired force for the loop (always set: the agent never flies its own profile).
+    pub force_ref: Jet,
+    /// A mode command for the loop (the operator's, passed on, or the supervisor's own).
+    pub command: Option<ModeCommand>,
+    /// Set on the tick the supervisor took over.
+    pub tripped: Option<Trip>,
+    /// Ramping down or latched.
+    pub safing: Option<Trip>,
+    /// Age of the newest streamed sample, s.
+    pub stream_age_s: Option<f64>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Supervisor {
+    cfg: SupervisorConfig,
+    limits: ForceLimits,
+    source: Source,
+    /// ground stamp → our clock: the smallest (receive − stamp) seen in this stream.
+    offset_s: Option<f64>,
+    /// Token bucket of the command rate: tokens and when it was last filled.
+    bucket: (f64, Option<f64>),
+    pending_mode: Option<ModeCommand>,
+    /// The reference of the last tick (continuity is checked against it).
+    last_ref: Jet,
+    last_mode: Mode,
+    t0_s: Option<f64>,
+    fc_was_alive: bool,
+    pub commands_refused: u64,
+}
+
+impl Supervisor {
+    pub fn new(cfg: SupervisorConfig, force_limit_n: f64, lambda1: f64) -> Self {
+        Supervisor {
+            limits: ForceLimits {
+                max_force_n: force_limit_n,
+                lambda1,
+                max_hold_s: cfg.max_hold_s,
+            },
+            source: Source::Standby,
+            offset_s: None,
+            bucket: (0.0, None),
+            pending_mode: None,
+            last_ref: Jet::constant(cfg.standby_force_n),
+            last_mode: Mode::Hover,
+            t0_s: None,
+            fc_was_alive: false,
+            commands_refused: 0,
+            cfg,
+        }
+    }
+
+    pub fn limits(&self) -> ForceLimits {
+        self.limits
+    }
+
+    fn refuse(&mut self, r: Refusal) -> Result<(), Refusal> {
+        self.commands_refused += 1;
+        Err(r)
+    }
+
+    /// A force command, sent at `stamp_s` on the ground's clock and received at `now_s` on
+    /// ours. `restarted`: the sender's sequence restarted (a new stream: refit the clock).
+    pub fn force_command(
+        &mut self,
+        cmd: &ForceCommand,
+        stamp_s: f64,
+        now_s: f64,
+        restarted: bool,
+    ) -> Result<(), Refusal> {
+        if let Source::Latched { why } | Source::RampDown { why, .. } = &self.source {
+            let why = why.as_str();
+            return self.refuse(Refusal::Latched(why));
+        }
+        if let Err(e) = cmd.validate(&self.limits) {
+            return self.refuse(Refusal::Invalid(e.to_string()));
+        }
+        // On average no more than the rate, with bursts of a tenth of a second's worth
+        // (network jitter bunches a steady stream).
+        let rate = self.cfg.max_command_rate_hz;
+        let burst = (rate * 0.1).max(2.0);
+        let (tokens, filled) = self.bucket;
+        let tokens = filled.map_or(burst, |t| (tokens + (now_s - t).max(0.0) * rate).min(burst));
+        if tokens < 1.0 {
+            self.bucket = (tokens, Some(now_s));
+            return self.refuse(Refusal::TooFast(rate));
+        }
+        self.bucket = (tokens - 1.0, Some(now_s));
+        match cmd {
+            ForceCommand::Sample { jet, hold_s } => {
+                if restarted || self.offset_s.is_none() || !matches!(self.source, Source::Stream { .. }) {
+                    self.offset_s = None;
+                }
+                let lag = now_s - stamp_s;
+                let offset = self.offset_s.map_or(lag, |o: f64| o.min(lag));
+                let at_s = (stamp_s + offset).min(now_s);
+                let jet = Jet(*jet);
+                if self.last_mode == Mode::Track {
+                    let want = self.reference_at(at_s).value();
+                    let jump = (jet.value() - want).abs();
+                    if jump > self.cfg.max_jump_n {
+                        return self.refuse(Refusal::Jump {
+                            got: jet.value(),
+                            want,
+                            jump,
+                        });
+                    }
+                }
+                self.offset_s = Some(offset);
+                self.source = Source::Stream {
+                    jet,
+                    at_s,
+                    hold_s: hold_s.min(self.cfg.max_hold_s),
+                };
+            }
+            ForceCommand::Profile { profile } => {
+                if self.last_mode == Mode::Track {
+                    let start = profile.eval(0.0).value();
+                    let want = self.last_ref.value();
+                    if (start - want).abs() > self.cfg.max_jump_n {
+                        return self.refuse(Refusal::Jump {
+                            got: start,
+                            want,
+                            jump: (start - want).abs(),
+                        });
+                    }
+                    // In track already: the profile starts now.
+                    self.t0_s = Some(now_s);
+                }
+                self.source = Source::Profile {
+                    profile: profile.clone(),
+                };
+            }
+            ForceCommand::Stop => {
+                self.trip(Trip::Stopped, now_s);
+            }
+        }
+        Ok(())
+    }
+
+    /// An operator's mode command. Clears a latch (the operator has seen what happened).
+    pub fn mode_command(&mut self, cmd: ModeCommand, links: &Links) -> Result<(), Refusal> {
+        let wants_flight = matches!(cmd, ModeCommand::Align | ModeCommand::Approach);
+        if wants_flight && matches!(links.flight_controller, FcStatus::Lost { .. } | FcStatus::Waiting) {
+            return self.refuse(Refusal::NoFlightController);
+        }
+        if matches!(self.source, Source::Latched { .. }) {
+            self.source = Source::Standby;
+            self.last_ref = Jet::constant(self.cfg.standby_force_n);
+        }
+        self.pending_mode = Some(cmd);
+        Ok(())
+    }
+
+    /// Takes over: ramp down in track, latch (and hold) elsewhere.
+    fn trip(&mut self, why: Trip, now_s: f64) -> Option<ModeCommand> {
+        let in_track = self.last_mode == Mode::Track;
+        if in_track && why != Trip::FlightControllerLost {
+            let shaper = C4Shaper::continuing(
+                &self.last_ref,
+                self.cfg.release_force_n.min(self.last_ref.value()),
+                self.cfg.ramp_tau_s,
+                self.limits.lambda1,
+                self.limits.max_force_n,
+            )
+            .ok()
+            .flatten();
+            if let Some(shaper) = shaper {
+                self.source = Source::RampDown {
+                    shaper,
+                    last_s: now_s,
+                    why,
+                };
+                return None;
+            }
+        }
+        self.source = Source::Latched { why };
+        match (why, self.last_mode) {
+            (_, Mode::Hover) => None,
+            (Trip::ProfileDone, _) => Some(ModeCommand::Retreat),
+            // Hold: in contact the mode machine makes it a retreat.
+            _ => Some(ModeCommand::Hold),
+        }
+    }
+
+    /// The reference at `t_s` from the current source (no state change).
+    fn reference_at(&self, t_s: f64) -> Jet {
+        match &self.source {
+            Source::Standby => Jet::constant(self.cfg.standby_force_n),
+            Source::Stream { jet, at_s, .. } => taylor(jet, (t_s - at_s).max(0.0)),
+            Source::Profile { profile } => match self.t0_s {
+                Some(t0) => profile.eval((t_s - t0).max(0.0)),
+                None => profile.eval(0.0),
+            },
+            Source::RampDown { shaper, .. } => shaper.jet(),
+            Source::Latched { .. } => Jet::constant(self.cfg.release_force_n.min(self.last_ref.value())),
+        }
+    }
+
+    /// One tick: `mode` and `t0_s` are the loop's, from its last output.
+    pub fn tick(&mut self, now_s: f64, mode: Mode, t0_s: Option<f64>, links: &Links) -> Decision {
+        let entered_track = mode == Mode::Track && self.last_mode != Mode::Track;
+        self.last_mode = mode;
+        if mode == Mode::Track {
+            if entered_track || self.t0_s.is_none() {
+                self.t0_s = t0_s.or(Some(now_s));
+            }
+        } else {
+            self.t0_s = None;
+        }
+        let mut command = self.pending_mode.take();
+        let mut tripped = None;
+        let fc_alive = matches!(links.flight_controller, FcStatus::Alive { .. });
+        let fc_lost = self.fc_was_alive && !fc_alive;
+        self.fc_was_alive = fc_alive;
+        let latched = matches!(self.source, Source::Latched { .. } | Source::RampDown { .. });
+        let trip_now = if fc_lost {
+            Some(Trip::FlightControllerLost)
+        } else if latched {
+            None
+        } else if !links.ground_alive && mode != Mode::Hover {
+            Some(Trip::GroundLost)
+        } else {
+            match &self.source {
+                Source::Stream { at_s, hold_s, .. } if now_s - at_s > *hold_s && mode == Mode::Track => {
+                    Some(Trip::StreamLost)
+                }
+                Source::Profile { profile } if mode == Mode::Track => self
+                    .t0_s
+                    .filter(|t0| now_s - t0 >= profile.duration_s())
+                    .map(|_| Trip::ProfileDone),
+                _ => None,
+            }
+        };
+        if let Some(why) = trip_now {
+            tripped = Some(why);
+            if let Some(c) = self.trip(why, now_s) {
+                command = Some(c);
+            }
+        }
+        // The ramp-down advances and ends in a retreat.
+        if let Source::RampDown { shaper, last_s, why } = &mut self.source {
+            let dt = now_s - *last_s;
+            *last_s = now_s;
+            let jet = shaper.step(dt.max(0.0));
+            let why = *why;
+            if mode != Mode::Track {
+                self.source = Source::Latched { why };
+            } else if (jet.value() - shaper.target_n()).abs() < 0.01 && jet.rate().abs() < 0.05 {
+                self.source = Source::Latched { why };
+                command = Some(ModeCommand::Retreat);
+            }
+        }
+        let force_ref = clamp(self.reference_at(now_s), self.limits.max_force_n);
+        self.last_ref = force_ref;
+        let safing = match &self.source {
+            Source::RampDown { why, .. } | Source::Latched { why } => Some(*why),
+            _ => None,
+        };
+        Decision {
+            force_ref,
+            command,
+            tripped,
+            safing,
+            stream_age_s: match &self.source {
+                Source::Stream { at_s, .. } => Some(now_s - at_s),
+                _ => None,
+            },
+        }
+    }
+}
+
+/// The jet evaluated `h` seconds on (its own Taylor polynomial, to the fourth order).
+pub fn taylor(jet: &Jet, h: f64) -> Jet {
+    let d = &jet.0;
+    let mut out = [0.0; 5];
+    for (n, slot) in out.iter_mut().enumerate() {
+        let mut term = 1.0;
+        let mut sum = 0.0;
+        for (k, dk) in d.iter().enumerate().skip(n) {
+            sum += dk * term;
+            term *= h / (k - n + 1) as f64;
+        }
+        *slot = sum;
+    }
+    Jet(out)
+}
+
+/// The value kept in [0, max] (the loop refuses anything else).
+fn clamp(jet: Jet, max: f64) -> Jet {
+    let mut j = jet;
+    j.0[0] = j.0[0].clamp(0.0, max);
+    j
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LIMIT: f64 = 8.0;
+    const LAMBDA1: f64 = 60.0;
+
+    fn links() -> Links {
+        Links {
+            ground_alive: true,
+            flight_controller: FcStatus::Alive { age_s: 0.1 },
+        }
+    }
+
+    fn sample(f: f64, rate: f64) -> ForceCommand {
+        ForceCommand::Sample {
+            jet: [f, rate, 0.0, 0.0, 0.0],
+            hold_s: 0.2,
+        }
+    }
+
+    #[test]
+    fn taylor_is_exact_on_a_quartic() {
+        // f = 1 + 2t + 3t² + 4t³ + 5t⁴ at 0, evaluated at h.
+        let jet = Jet([1.0, 2.0, 6.0, 24.0, 120.0]);
+        let h = 0.37;
+        let f = |t: f64| 1.0 + 2.0 * t + 3.0 * t * t + 4.0 * t.powi(3) + 5.0 * t.powi(4);
+        let df = |t: f64| 2.0 + 6.0 * t + 12.0 * t * t + 20.0 * t.powi(3);
+        let j = taylor(&jet, h);
+        assert!((j.0[0] - f(h)).abs() < 1e-12 && (j.0[1] - df(h)).abs() < 1e-12);
+        assert!((j.0[4] - 120.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_stream_is_flown_and_its_loss_ramps_down_then_detaches() {
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        let l = links();
+        // 50 Hz samples of a slow ramp, 2 ms late; the loop is in track from t = 1 s.
+        let mut t = 0.0;
+        let mut detached_at = None;
+        let mut min_z = f64::INFINITY;
+        let mut last: Option<Jet> = None;
+        let mut max_step = 0.0_f64;
+        for k in 0..2000 {
+            t = f64::from(k) * 0.005;
+            if k % 4 == 0 && t < 3.0 {
+                let f = 1.0 + 0.5 * t;
+                s.force_command(&sample(f, 0.5), t, t + 0.002, k == 0)
+                    .expect("a good sample");
+            }
+            let mode = if t >= 1.0 && detached_at.is_none() {
+                Mode::Track
+            } else {
+                Mode::Retreat
+            };
+            let d = s.tick(t, mode, Some(1.0), &l);
+            if mode == Mode::Track {
+                min_z = min_z.min(d.force_ref.rate() + LAMBDA1 * d.force_ref.value());
+                if let Some(p) = last {
+                    max_step = max_step.max((d.force_ref.value() - p.value()).abs());
+                }
+                last = Some(d.force_ref);
+            }
+            if t < 3.0 {
+                assert!(
+                    (d.force_ref.value() - (1.0 + 0.5 * t)).abs() < 0.01,
+                    "{t}: {:?}",
+                    d.force_ref
+                );
+                assert_eq!(d.command, None);
+            }
+            if d.command == Some(ModeCommand::Retreat) {
+                detached_at = Some(t);
+                assert_eq!(d.safing, Some(Trip::StreamLost));
+            }
+        }
+        // Lost 0.2 s after the last sample at 2.992 s, then a C⁴ ramp from 2.5 N to 0.3 N.
+        let at = detached_at.expect("detached");
+        assert!(at > 3.3 && at < 8.0, "detached at {at}");
+        assert!(min_z > 0.0, "z_f,d {min_z}");
+        assert!(max_step < 0.02, "reference step {max_step}");
+        // Latched: samples are refused until a mode command.
+        assert!(matches!(
+            s.force_command(&sample(1.0, 0.0), t, t, false),
+            Err(Refusal::Latched(_))
+        ));
+        s.mode_command(ModeCommand::Align, &l).expect("accepted");
+        s.force_command(&sample(1.0, 0.0), t + 0.1, t + 0.1, false)
+            .expect("accepted again");
+    }
+
+    #[test]
+    fn bad_commands_are_refused_counted_and_change_nothing() {
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        let l = links();
+        s.force_command(&sample(1.0, 0.0), 0.0, 0.0, true).expect("ok");
+        let d = s.tick(0.01, Mode::Track, Some(0.0), &l);
+        assert!((d.force_ref.value() - 1.0).abs() < 1e-9);
+        let bad = [
+            sample(LIMIT + 1.0, 0.0),
+            sample(f64::NAN, 0.0),
+            sample(1.0, -70.0), // z_f,d < 0
+            ForceCommand::Sample {
+                jet: [1.0, 0.0, 0.0, 0.0, 0.0],
+                hold_s: 5.0,
+            },
+            sample(2.0, 0.0), // a 1 N jump in track
+        ];
+        for (k, cmd) in bad.iter().enumerate() {
+            let t = 0.1 + k as f64 * 0.1;
+            assert!(s.force_command(cmd, t, t, false).is_err(), "{cmd:?}");
+        }
+        assert_eq!(s.commands_refused, bad.len() as u64);
+        let d = s.tick(0.1, Mode::Track, Some(0.0), &l);
+        assert!((d.force_ref.value() - 1.0).abs() < 1e-9);
+        // Too fast: a burst of 25 passes (jitter), a flood does not.
+        let refused_before = s.commands_refused;
+        let flood: Vec<bool> = (0..100)
+            .map(|k| {
+                let t = 0.6 + f64::from(k) * 1e-5;
+                s.force_command(&sample(1.0, 0.0), t, t, false).is_ok()
+            })
+            .collect();
+        let passed = flood.iter().filter(|ok| **ok).count();
+        assert!((25..=27).contains(&passed), "{passed} of a flood passed");
+        assert_eq!(s.commands_refused - refused_before, 100 - passed as u64);
+    }
+
+    #[test]
+    fn ground_loss_ramps_down_in_track_and_holds_elsewhere() {
+        let l = links();
+        let lost = Links {
+            ground_alive: false,
+            ..l
+        };
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        let d = s.tick(0.0, Mode::Align, None, &lost);
+        assert_eq!(
+            (d.tripped, d.command),
+            (Some(Trip::GroundLost), Some(ModeCommand::Hold))
+        );
+
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        s.force_command(&sample(2.0, 0.0), 0.0, 0.0, true).expect("ok");
+        s.tick(0.0, Mode::Track, Some(0.0), &l);
+        let d = s.tick(0.005, Mode::Track, Some(0.0), &lost);
+        assert_eq!((d.tripped, d.command), (Some(Trip::GroundLost), None));
+        let mut t = 0.005;
+        let mut prev = d.force_ref.value();
+        let end = loop {
+            t += 0.005;
+            let d = s.tick(t, Mode::Track, Some(0.0), &lost);
+            assert!(d.force_ref.value() <= prev + 1e-9, "ramps down");
+            prev = d.force_ref.value();
+            if d.command.is_some() {
+                break (t, d.command);
+            }
+            assert!(t < 10.0);
+        };
+        assert_eq!(end.1, Some(ModeCommand::Retreat));
+        assert!((prev - 0.3).abs() < 0.02);
+        // The ground coming back does not resume anything.
+        let d = s.tick(t + 1.0, Mode::Hover, None, &l);
+        assert_eq!(d.command, None);
+        assert_eq!(d.safing, Some(Trip::GroundLost));
+    }
+
+    #[test]
+    fn a_lost_flight_controller_holds_at_once_and_blocks_flight_commands() {
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        s.force_command(&sample(2.0, 0.0), 0.0, 0.0, true).expect("ok");
+        s.tick(0.0, Mode::Track, Some(0.0), &links());
+        let lost = Links {
+            ground_alive: true,
+            flight_controller: FcStatus::Lost { age_s: 3.1 },
+        };
+        let d = s.tick(0.005, Mode::Track, Some(0.0), &lost);
+        assert_eq!(
+            (d.tripped, d.command),
+            (Some(Trip::FlightControllerLost), Some(ModeCommand::Hold))
+        );
+        assert_eq!(
+            s.mode_command(ModeCommand::Approach, &lost),
+            Err(Refusal::NoFlightController)
+        );
+        assert_eq!(s.commands_refused, 1);
+    }
+
+    #[test]
+    fn a_profile_is_flown_from_t0_and_ends_in_a_retreat() {
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        let profile = ForceProfile::Constant {
+            force_n: 1.5,
+            duration_s: 2.0,
+        };
+        s.force_command(&ForceCommand::Profile { profile }, 0.0, 0.0, true)
+            .expect("ok");
+        let d = s.tick(0.5, Mode::Approach, None, &links());
+        assert!((d.force_ref.value() - 1.5).abs() < 1e-9);
+        let mut retreat = None;
+        let mut tripped = None;
+        for k in 0..2000 {
+            let t = 1.0 + f64::from(k) * 0.005;
+            let d = s.tick(t, Mode::Track, Some(1.0), &links());
+            if d.tripped.is_some() {
+                tripped = Some((t, d.tripped));
+            }
+            if t < 3.0 - 1e-9 {
+                assert!((d.force_ref.value() - 1.5).abs() < 1e-9);
+            }
+            if d.command == Some(ModeCommand::Retreat) {
+                retreat = Some((t, d.force_ref.value()));
+                break;
+            }
+        }
+        // At the profile's end the force is ramped down from 1.5 N, then the tool detaches.
+        let (t_trip, why) = tripped.expect("tripped");
+        assert_eq!(why, Some(Trip::ProfileDone));
+        assert!((t_trip - 3.0).abs() < 0.01, "{t_trip}");
+        let (at, f) = retreat.expect("retreats");
+        assert!(at > 3.5 && at < 8.0 && (f - 0.3).abs() < 0.02, "{at} {f}");
+    }
+}

@@ -1,0 +1,363 @@
+//! `aerotouch-sim serve`: the simulated vehicle in real time, as its own process, for the
+//! agent to fly as it would fly the real one.
+//!
+//! - a flight controller on MAVLink 2 over UDP, the way PX4 SITL offers one to a companion
+//!   computer: it answers the address it hears from, streams HEARTBEAT (1 Hz), ATTITUDE and
+//!   LOCAL_POSITION_NED (the state estimate, at configurable rates), takes
+//!   SET_ATTITUDE_TARGET, arming and offboard mode (COMMAND_LONG, acknowledged). Until it is
+//!   armed in offboard mode the airframe stays where it starts (on its stand), while the
+//!   arm and every sensor run;
+//! - over Zenoh: camera frames (`sim/camera`, binary), force samples (`sim/force`), the
+//!   arm's joints (`sim/arm/state`) and its targets (`sim/arm/cmd`), ground truth for
+//!   scoring (`sim/truth`), and fault injection (`sim/fault`).
+//!
+//! Physics runs in steps of the world's `physics_hz`, caught up to the wall clock between
+//! network polls; every stamp is the shared Unix clock (`start + simulated time`).
+
+use crate::scenario;
+use crate::world::World;
+use aerotouch_link::zenoh::Wait;
+use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Outlet};
+use aerotouch_onboard::fc::{self, FcIds, FcRequest};
+use aerotouch_proto::keys::{Keys, VehicleId};
+use aerotouch_proto::message::{ArmCommand, ArmState, ForceSample, SimFault, SimTruth};
+use aerotouch_proto::wire::FrameHeader;
+use anyhow::{anyhow, bail, Context, Result};
+use mavlink::dialects::common::MavMessage;
+use nalgebra::Vector2;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// The world: a built-in scenario or a scenario file (its `world` table and seed).
+    #[arg(long, default_value = "reproducibility-markers")]
+    pub scenario: String,
+    /// Which of the scenario's runs (its label; default the first).
+    #[arg(long)]
+    pub run: Option<String>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// The vehicle's name (keys under aerotouch/<vehicle>/).
+    #[arg(long, default_value = "demo")]
+    pub vehicle: String,
+    /// The Zenoh router to connect to (the agent's, on the vehicle).
+    #[arg(long, default_value = "tcp/127.0.0.1:7448")]
+    pub connect: String,
+    #[arg(long, default_value = "client")]
+    pub role: aerotouch_link::Role,
+    /// Where the flight controller listens for its companion computer (MAVLink 2, UDP).
+    #[arg(long, default_value = "127.0.0.1:14580")]
+    pub mavlink: SocketAddr,
+    /// ATTITUDE rate, Hz.
+    #[arg(long, default_value_t = 200.0)]
+    pub attitude_hz: f64,
+    /// LOCAL_POSITION_NED rate, Hz.
+    #[arg(long, default_value_t = 200.0)]
+    pub position_hz: f64,
+    /// `sim/truth` rate, Hz.
+    #[arg(long, default_value_t = 100.0)]
+    pub truth_hz: f64,
+    /// Seconds between status lines on stderr (0: none).
+    #[arg(long, default_value_t = 5.0)]
+    pub status_every: f64,
+    /// Stop when standard input closes (how `aerotouch-ground demo` stops its children).
+    #[arg(long)]
+    pub exit_on_stdin_close: bool,
+}
+
+/// The flight controller's state as the companion sees it.
+#[derive(Debug, Default)]
+struct FcSide {
+    peer: Option<SocketAddr>,
+    armed: bool,
+    offboard: bool,
+    last_setpoint: Option<Instant>,
+    sequence: u8,
+    setpoints: u64,
+    rejected: u64,
+}
+
+pub fn serve_command(args: &ServeArgs) -> Result<i32> {
+    let set = scenario::load(&args.scenario, args.seed)?;
+    let spec = match &args.run {
+        Some(label) => set
+            .runs
+            .iter()
+            .find(|r| &r.label == label)
+            .with_context(|| format!("scenario {} has no run `{label}`", set.name))?,
+        None => set.runs.first().context("the scenario has no runs")?,
+    };
+    let world_cfg = spec.scenario.world.clone();
+    if world_cfg.camera.mode != crate::config::CameraMode::Pixels {
+        bail!("serve renders camera frames: the scenario's world.camera.mode must be \"pixels\"");
+    }
+    let every = |name: &str, rate: f64| -> Result<u64> {
+        if !(rate.is_finite() && rate > 0.0 && rate <= world_cfg.physics_hz) {
+            bail!("--{name} {rate}: must be in (0, physics_hz = {}]", world_cfg.physics_hz);
+        }
+        Ok(((world_cfg.physics_hz / rate).round() as u64).max(1))
+    };
+    let attitude_every = every("attitude-hz", args.attitude_hz)?;
+    let position_every = every("position-hz", args.position_hz)?;
+    let truth_every = every("truth-hz", args.truth_hz)?;
+    let heartbeat_every = every("heartbeat", 1.0)?;
+    let mut world = World::new(world_cfg, spec.seed)?;
+    opencv::core::set_num_threads(1)?;
+
+    let keys = Keys::new(VehicleId::new(&args.vehicle)?);
+    let mut link = LinkConfig::client(&args.connect);
+    link.role = args.role;
+    let session = link.open()?;
+    let stop = aerotouch_link::stop_on_signal()?;
+    if args.exit_on_stdin_close {
+        aerotouch_link::stop_when_stdin_closes(stop.clone())?;
+    }
+    let camera_out = Outlet::new(&session, &keys.sim_camera(), "sim", false)?;
+    let mut force_out = Outlet::new(&session, &keys.sim_force(), "sim", true)?;
+    let mut arm_out = Outlet::new(&session, &keys.sim_arm_state(), "sim", true)?;
+    let mut truth_out = Outlet::new(&session, &keys.sim_truth(), "sim", false)?;
+    let arm_cmd: Arc<Mutex<Option<Vector2<f64>>>> = Arc::new(Mutex::new(None));
+    let faults: Arc<Mutex<SimFault>> = Arc::new(Mutex::new(SimFault::default()));
+    let rejected_zenoh = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let _arm_sub = {
+        let (slot, rejected) = (arm_cmd.clone(), rejected_zenoh.clone());
+        session
+            .declare_subscriber(keys.sim_arm_cmd())
+            .callback(move |s| match decode_sample::<ArmCommand>(&s) {
+                Ok(env) if env.body.joints_rad.iter().all(|v| v.is_finite()) => {
+                    if let Ok(mut g) = slot.lock() {
+                        *g = Some(Vector2::from(env.body.joints_rad));
+                    }
+                }
+                _ => {
+                    rejected.fetch_add(1, Ordering::Relaxed);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!(e))?
+    };
+    let _fault_sub = {
+        let (slot, rejected) = (faults.clone(), rejected_zenoh.clone());
+        session
+            .declare_subscriber(keys.sim_fault())
+            .callback(move |s| match decode_sample::<SimFault>(&s) {
+                Ok(env) => {
+                    if let Ok(mut g) = slot.lock() {
+                        let f = env.body;
+                        g.fc_silent = f.fc_silent.or(g.fc_silent);
+                        g.camera_off = f.camera_off.or(g.camera_off);
+                        eprintln!("aerotouch-sim: fault injected: {f:?}");
+                    }
+                }
+                Err(e) => {
+                    rejected.fetch_add(1, Ordering::Relaxed);
+                    eprintln!("aerotouch-sim: rejected sim/fault message: {e}");
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!(e))?
+    };
+
+    let socket = UdpSocket::bind(args.mavlink).with_context(|| format!("binding the MAVLink port {}", args.mavlink))?;
+    socket.set_nonblocking(true)?;
+    // The flight controller is system 1, component 1 (PX4); it talks to component 191.
+    let fc_ids = FcIds {
+        system: 1,
+        component: 1,
+        target_system: 1,
+        target_component: 1,
+    };
+    let mut side = FcSide::default();
+    let on_stand = world.truth().body;
+    let mut flying = false;
+    let started = Instant::now();
+    let epoch = unix_now_s();
+    let mut last_status = Instant::now();
+    let mut last_joints: Option<(f64, Vector2<f64>)> = None;
+    let mut frame_seq = 0u64;
+    let mut max_lag_s: f64 = 0.0;
+    eprintln!(
+        "aerotouch-sim: serving {} (run {}, seed {}) as vehicle {}; flight controller on udp {}",
+        set.name,
+        spec.label,
+        spec.seed,
+        keys.vehicle(),
+        args.mavlink
+    );
+    let mut buf = [0u8; 512];
+    while !stop.load(Ordering::Relaxed) {
+        let fault = faults.lock().map(|g| *g).unwrap_or_default();
+        let silent = fault.fc_silent == Some(true);
+        // MAVLink in.
+        loop {
+            let (n, from) = match socket.recv_from(&mut buf) {
+                Ok(x) => x,
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                Err(e) => {
+                    eprintln!("aerotouch-sim: MAVLink socket: {e}");
+                    break;
+                }
+            };
+            if silent {
+                continue;
+            }
+            let Ok((_, msg)) = fc::decode(&buf[..n]) else {
+                side.rejected += 1;
+                continue;
+            };
+            if side.peer != Some(from) {
+                eprintln!("aerotouch-sim: companion computer at {from}");
+                side.peer = Some(from);
+            }
+            let reply = match fc::request(&msg, &fc_ids) {
+                None | Some(FcRequest::Other) | Some(FcRequest::Heartbeat) => None,
+                Some(FcRequest::Setpoint(Some(sp))) => {
+                    world.command_attitude(sp);
+                    side.last_setpoint = Some(Instant::now());
+                    side.setpoints += 1;
+                    None
+                }
+                Some(FcRequest::Setpoint(None)) => {
+                    side.rejected += 1;
+                    None
+                }
+                Some(FcRequest::Arm(arm)) => {
+                    side.armed = arm;
+                    eprintln!("aerotouch-sim: {}", if arm { "armed" } else { "disarmed" });
+                    Some(fc::command_ack(
+                        mavlink::dialects::common::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                        true,
+                    ))
+                }
+                Some(FcRequest::Offboard) => {
+                    // As PX4: offboard only with setpoints streaming.
+                    let streaming = side
+                        .last_setpoint
+                        .is_some_and(|t| t.elapsed() < Duration::from_millis(500));
+                    if streaming && !side.offboard {
+                        eprintln!("aerotouch-sim: offboard mode");
+                    }
+                    side.offboard |= streaming;
+                    Some(fc::command_ack(
+                        mavlink::dialects::common::MavCmd::MAV_CMD_DO_SET_MODE,
+                        streaming,
+                    ))
+                }
+                Some(FcRequest::UnsupportedCommand(c)) => Some(fc::command_ack(c, false)),
+            };
+            if let Some(r) = reply {
+                send(&socket, &mut side, &fc_ids, &r);
+            }
+        }
+        if let Some(j) = arm_cmd.lock().ok().and_then(|mut g| g.take()) {
+            world.command_joints(j);
+        }
+        if !flying && side.armed && side.offboard {
+            flying = true;
+            eprintln!("aerotouch-sim: flying at {:.2} s", world.time_s());
+        }
+        // Physics up to the wall clock.
+        let target = started.elapsed().as_secs_f64();
+        max_lag_s = max_lag_s.max(target - world.time_s());
+        while world.time_s() < target {
+            world.sense();
+            let k = world.step_index();
+            let t = world.time_s();
+            let stamp = epoch + t;
+            let (force_due, _) = world.sampled_now();
+            if force_due {
+                let _ = force_out.put(&ForceSample {
+                    time_s: stamp,
+                    force_n: world.force_reading_n(),
+                });
+                let joints = world.joint_encoders_rad();
+                let rates = last_joints.map_or(Vector2::zeros(), |(t0, j0)| (joints - j0) / (t - t0).max(1e-6));
+                last_joints = Some((t, joints));
+                let _ = arm_out.put(&ArmState {
+                    time_s: stamp,
+                    joints_rad: joints.into(),
+                    rates_radps: rates.into(),
+                });
+            }
+            if k % truth_every == 0 {
+                let truth = world.truth();
+                let _ = truth_out.put(&SimTruth {
+                    time_s: stamp,
+                    axial_force_n: truth.axial_force_n,
+                    in_contact: truth.contact.normal_force_n > 0.0,
+                    position_m: truth.body.position_m.into(),
+                    penetration_m: truth.contact.penetration_m,
+                });
+            }
+            if !silent && side.peer.is_some() {
+                let ms = (t * 1e3) as u32;
+                let est = world.estimate();
+                if k % heartbeat_every == 0 {
+                    let m = fc::autopilot_heartbeat(side.armed, side.offboard);
+                    send(&socket, &mut side, &fc_ids, &m);
+                }
+                if k % attitude_every == 0 {
+                    let m = fc::attitude_report(ms, &est.world_from_body, &est.body_rate_radps);
+                    send(&socket, &mut side, &fc_ids, &m);
+                }
+                if k % position_every == 0 {
+                    let m = fc::local_position_report(ms, &est.position_m, &est.velocity_mps);
+                    send(&socket, &mut side, &fc_ids, &m);
+                }
+            }
+            if let Some(frame) = world.take_frame() {
+                if let crate::sensors::FrameContent::Image(image) = frame.content {
+                    if fault.camera_off != Some(true) {
+                        let header = FrameHeader {
+                            width_px: image.width_px(),
+                            height_px: image.height_px(),
+                            seq: frame_seq,
+                            stamp_s: unix_now_s(),
+                            capture_time_s: epoch + frame.capture_time_s,
+                        };
+                        frame_seq += 1;
+                        let _ = camera_out.put_bytes(header.encode(image.pixels()));
+                    }
+                    world.recycle(image);
+                }
+            }
+            world.step();
+            if !flying {
+                world.hold_vehicle(&on_stand);
+            }
+        }
+        if args.status_every > 0.0 && last_status.elapsed().as_secs_f64() >= args.status_every {
+            last_status = Instant::now();
+            let truth = world.truth();
+            eprintln!(
+                "aerotouch-sim: t {:.1} s | {} | setpoints {} | force {:.2} N | frames {} | behind by up to {:.1} ms | rejected {}",
+                world.time_s(),
+                match (side.peer.is_some(), flying) {
+                    (false, _) => "no companion yet",
+                    (true, false) => "on the stand",
+                    (true, true) => "flying",
+                },
+                side.setpoints,
+                truth.axial_force_n,
+                frame_seq,
+                max_lag_s * 1e3,
+                side.rejected + rejected_zenoh.load(Ordering::Relaxed),
+            );
+            max_lag_s = 0.0;
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    eprintln!("aerotouch-sim: stopped at {:.1} s", world.time_s());
+    Ok(0)
+}
+
+fn send(socket: &UdpSocket, side: &mut FcSide, ids: &FcIds, msg: &MavMessage) {
+    let Some(peer) = side.peer else { return };
+    let bytes = fc::encode(ids, side.sequence, msg);
+    side.sequence = side.sequence.wrapping_add(1);
+    // A full socket buffer drops a stream message, as a serial link would.
+    let _ = socket.send_to(&bytes, peer);
+}
