@@ -559,7 +559,6 @@ fn interactive_loop(
             }
         }
     })?;
-    let mut shaper: Option<C4Shaper> = None;
     let mut last_status = Instant::now();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(20));
@@ -575,19 +574,16 @@ fn interactive_loop(
                 ["retreat"] => station.mode(ModeCommand::Retreat),
                 ["hold"] => station.mode(ModeCommand::Hold),
                 ["stop"] => {
-                    shaper = None;
                     station.stop_force();
                     Ok(())
                 }
                 ["f", value] => match value.parse::<f64>() {
                     Ok(f) => {
-                        let now_f = station.latest().map_or(f, |s| s.f_d_n.max(0.0));
-                        let s = shaper.get_or_insert(C4Shaper::new(plan.tau, plan.lambda1, plan.max_force, now_f)?);
-                        if s.set_target(f) {
-                            station.set_source(Source::Shaped(s.clone()));
-                            Ok(())
-                        } else {
-                            Err(anyhow::anyhow!("f_d {f} N: must be in [0, {}] N", plan.max_force))
+                        let from = station.latest().map_or(f, |s| s.f_d_n.max(0.0));
+                        match station.live_target(f, plan.tau, plan.lambda1, plan.max_force, from) {
+                            Ok(true) => Ok(()),
+                            Ok(false) => Err(anyhow::anyhow!("f_d {f} N: must be in [0, {}] N", plan.max_force)),
+                            Err(e) => Err(e),
                         }
                     }
                     Err(_) => Err(anyhow::anyhow!("f <newtons>: `{value}` is not a number")),

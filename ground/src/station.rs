@@ -89,6 +89,8 @@ pub struct Station {
     /// Telemetry messages that did not decode.
     pub rejected: Arc<AtomicU64>,
     source: Arc<Mutex<Source>>,
+    /// The jet the stream sent last.
+    last_jet: Arc<Mutex<Option<Jet>>>,
     stop_stream: Arc<AtomicBool>,
     streamer: Option<std::thread::JoinHandle<()>>,
     /// One-shot force commands (stop, profile) for the stream thread to send in order.
@@ -195,11 +197,13 @@ impl Station {
         let source = Arc::new(Mutex::new(Source::Off));
         let stop_stream = Arc::new(AtomicBool::new(false));
         let oneshot = Arc::new(Mutex::new(Vec::new()));
+        let last_jet = Arc::new(Mutex::new(None));
         let streamer = {
-            let (source, stop, oneshot) = (source.clone(), stop_stream.clone(), oneshot.clone());
+            let (source, stop, oneshot, last) =
+                (source.clone(), stop_stream.clone(), oneshot.clone(), last_jet.clone());
             std::thread::Builder::new()
                 .name("f_d stream".into())
-                .spawn(move || stream_loop(force_out, &source, &oneshot, &stop))?
+                .spawn(move || stream_loop(force_out, &source, &oneshot, &last, &stop))?
         };
         Ok(Station {
             keys,
@@ -209,6 +213,7 @@ impl Station {
             onboard_alive,
             rejected,
             source,
+            last_jet,
             stop_stream,
             streamer: Some(streamer),
             oneshot,
@@ -236,6 +241,30 @@ impl Station {
     pub fn set_source(&self, source: Source) {
         if let Ok(mut g) = self.source.lock() {
             *g = source;
+        }
+    }
+
+    /// A live target (a key, a slider): the stream moves to it through the C⁴ shaper,
+    /// continuing from the jet it is streaming now (or from `from_n` at rest when it streams
+    /// nothing), so the agent sees one smooth signal. False if refused (out of range).
+    pub fn live_target(&self, target_n: f64, tau_s: f64, lambda1: f64, max_force_n: f64, from_n: f64) -> Result<bool> {
+        let mut src = self.source.lock().map_err(|_| anyhow!("stream state poisoned"))?;
+        if let Source::Shaped(s) = &mut *src {
+            return Ok(s.set_target(target_n));
+        }
+        let now = self
+            .last_jet
+            .lock()
+            .ok()
+            .and_then(|j| *j)
+            .filter(|_| !matches!(*src, Source::Off));
+        let start = now.unwrap_or(Jet::constant(from_n.clamp(0.0, max_force_n)));
+        match C4Shaper::continuing(&start, target_n, tau_s, lambda1, max_force_n)? {
+            Some(s) => {
+                *src = Source::Shaped(s);
+                Ok(true)
+            }
+            None => Ok(false),
         }
     }
 
@@ -304,7 +333,13 @@ impl Drop for Station {
     }
 }
 
-fn stream_loop(mut out: Outlet, source: &Mutex<Source>, oneshot: &Mutex<Vec<ForceCommand>>, stop: &AtomicBool) {
+fn stream_loop(
+    mut out: Outlet,
+    source: &Mutex<Source>,
+    oneshot: &Mutex<Vec<ForceCommand>>,
+    last_jet: &Mutex<Option<Jet>>,
+    stop: &AtomicBool,
+) {
     let mut ticker = Ticker::new(STREAM_HZ);
     let mut last = unix_now_s();
     while !stop.load(Ordering::Relaxed) {
@@ -318,6 +353,9 @@ fn stream_loop(mut out: Outlet, source: &Mutex<Source>, oneshot: &Mutex<Vec<Forc
         }
         let jet = source.lock().ok().and_then(|mut s| s.jet(now, now - last));
         last = now;
+        if let Ok(mut l) = last_jet.lock() {
+            *l = jet;
+        }
         if let Some(jet) = jet {
             let cmd = ForceCommand::Sample {
                 jet: jet.0,

@@ -239,6 +239,34 @@ impl Ticker {
         }
     }
 
+    /// Waits for the next tick, or less: returns `true` as soon as `wake` delivers (an
+    /// event to act on at once, such as a camera frame; the schedule is kept), `false` on
+    /// the tick.
+    pub fn wait_or<T>(&mut self, wake: &std::sync::mpsc::Receiver<T>) -> bool {
+        loop {
+            let now = std::time::Instant::now();
+            if now >= self.next {
+                self.advance(now);
+                return false;
+            }
+            match wake.recv_timeout(self.next - now) {
+                Ok(_) => return true,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    sleep_until(self.next);
+                }
+            }
+        }
+    }
+
+    fn advance(&mut self, now: std::time::Instant) {
+        self.next += self.period;
+        while self.next + self.period < now {
+            self.next += self.period;
+            self.skipped += 1;
+        }
+    }
+
     /// Waits for the next tick.
     pub fn wait(&mut self) {
         sleep_until(self.next);

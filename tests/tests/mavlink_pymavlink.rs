@@ -140,3 +140,128 @@ fn pymavlink_and_the_agent_understand_each_other() {
         other => panic!("{other:?}"),
     }
 }
+
+/// pymavlink as the flight controller, listening on UDP as PX4 does: what the running
+/// agent sends over a real socket (rates, ids, well-formed setpoints, the offboard request).
+const FC_SIDE: &str = r#"
+import json, math, os, sys, time
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mav
+conn = mavutil.mavlink_connection("udpin:127.0.0.1:" + sys.argv[1], source_system=1, source_component=1)
+seen = {"heartbeat": [], "setpoint": [], "commands": [], "ids": set(), "targets": set(), "masks": set(),
+        "q_err": 0.0, "thrust": [], "senders": set()}
+start = None
+last_hb = 0.0
+while True:
+    m = conn.recv_match(blocking=True, timeout=0.1)
+    now = time.time()
+    if start is not None and now - start > float(sys.argv[2]):
+        break
+    if start is None and now - float(sys.argv[3]) > 30:
+        print(json.dumps({"error": "nothing received in 30 s"}))
+        sys.exit(1)
+    if m is not None and m.get_type() != "BAD_DATA":
+        if start is None:
+            start = now
+        seen["senders"].add((m.get_srcSystem(), m.get_srcComponent()))
+        t = m.get_type()
+        if t == "HEARTBEAT":
+            seen["heartbeat"].append(now)
+            seen["ids"].add(m.type)
+        elif t == "SET_ATTITUDE_TARGET":
+            seen["setpoint"].append(now)
+            seen["targets"].add((m.target_system, m.target_component))
+            seen["masks"].add(m.type_mask)
+            seen["q_err"] = max(seen["q_err"], abs(math.sqrt(sum(v * v for v in m.q)) - 1.0))
+            seen["thrust"].append(m.thrust)
+        elif t == "COMMAND_LONG":
+            seen["commands"].append([m.command, m.param1, m.param2, m.target_system, m.target_component])
+    # Answer as a disarmed PX4 in another mode, twice a second, once we know the peer.
+    if start is not None and now - last_hb > 0.5:
+        last_hb = now
+        conn.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+                                mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3 << 16, mav.MAV_STATE_STANDBY)
+span = lambda ts: (ts[-1] - ts[0]) if len(ts) > 1 else 0.0
+print(json.dumps({
+    "heartbeats": len(seen["heartbeat"]), "heartbeat_span_s": span(seen["heartbeat"]),
+    "setpoints": len(seen["setpoint"]), "setpoint_span_s": span(seen["setpoint"]),
+    "max_setpoint_gap_s": max((b - a for a, b in zip(seen["setpoint"], seen["setpoint"][1:])), default=None),
+    "types": sorted(seen["ids"]), "targets": sorted(seen["targets"]), "masks": sorted(seen["masks"]),
+    "q_err": seen["q_err"], "thrust_min": min(seen["thrust"]), "thrust_max": max(seen["thrust"]),
+    "commands": seen["commands"], "senders": sorted(seen["senders"]),
+    "receive_errors": conn.mav.total_receive_errors,
+}))
+"#;
+
+#[test]
+fn the_running_agent_streams_well_formed_mavlink_to_a_pymavlink_flight_controller() {
+    let port = aerotouch_e2e::free_udp_port();
+    let listen = format!("tcp/127.0.0.1:{}", aerotouch_e2e::free_tcp_port());
+    let ground = format!("tcp/127.0.0.1:{}", aerotouch_e2e::free_tcp_port());
+    let started = aerotouch_link::unix_now_s();
+    let mut fc_side = Command::new("python3");
+    fc_side
+        .arg("-c")
+        .arg(FC_SIDE)
+        .arg(port.to_string())
+        .arg("5")
+        .arg(started.to_string());
+    // The listener first: it must be bound before the agent's first frame.
+    let fc = std::thread::spawn(move || run_with_deadline(&mut fc_side, Duration::from_secs(60)));
+    std::thread::sleep(Duration::from_millis(500));
+    let args: Vec<String> = [
+        "run",
+        "--vehicle",
+        "e2e-mavlink",
+        "--listen",
+        &listen,
+        "--connect",
+        &ground,
+        "--fc",
+        &format!("127.0.0.1:{port}"),
+        "--status-every",
+        "0",
+        "--exit-on-stdin-close",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let mut agent = aerotouch_e2e::Proc::spawn("onboard", &aerotouch_e2e::binary("aerotouch-onboard"), &args);
+    let out = fc.join().expect("fc thread");
+    agent.stop();
+    assert!(
+        out.status.success(),
+        "{}\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+        agent.log()
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    eprintln!("{r}");
+    let rate = r["setpoints"].as_f64().expect("n") / r["setpoint_span_s"].as_f64().expect("span");
+    assert!(rate >= 50.0, "SET_ATTITUDE_TARGET at {rate:.0} Hz: {r}");
+    // HEARTBEAT at 1 Hz: 4 to 6 in 5 s.
+    let hb = r["heartbeats"].as_u64().expect("n");
+    assert!((4..=6).contains(&hb), "{hb} heartbeats in 5 s: {r}");
+    assert_eq!(r["types"], serde_json::json!([18]), "MAV_TYPE_ONBOARD_CONTROLLER");
+    assert_eq!(r["senders"], serde_json::json!([[1, 191]]));
+    assert_eq!(r["targets"], serde_json::json!([[1, 1]]));
+    assert_eq!(r["masks"], serde_json::json!([7]));
+    assert!(r["q_err"].as_f64().expect("q") < 1e-6, "{r}");
+    let (lo, hi) = (
+        r["thrust_min"].as_f64().expect("t"),
+        r["thrust_max"].as_f64().expect("t"),
+    );
+    assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi), "{r}");
+    assert_eq!(r["receive_errors"], 0, "{r}");
+    // Heard a flight controller not in offboard: it asks for offboard (MAV_CMD_DO_SET_MODE,
+    // PX4 main mode 6) once setpoints have streamed for a second.
+    let commands = r["commands"].as_array().expect("commands");
+    assert!(
+        commands
+            .iter()
+            .any(|c| c[0] == 176 && c[2] == 6.0 && c[3] == 1 && c[4] == 1),
+        "{r}"
+    );
+}

@@ -5,8 +5,10 @@
 //! - camera: waits for frames, runs the extractor, hands the newest observation to the
 //!   loop and publishes `telemetry/features` (and a throttled `telemetry/image`);
 //! - MAVLink reader (in [`mavlink_udp`]); Zenoh's own threads run the subscriptions;
-//! - control: a fixed-rate tick: drain the commands, read the devices, supervise, one loop
-//!   update, send the setpoint and the joint targets, publish `telemetry/state`.
+//! - control: a tick at the fixed rate, and at once when a camera frame's features are in
+//!   (so a frame reaches the flight controller without waiting for the next tick): drain
+//!   the commands, read the devices, supervise, one loop update, send the setpoint and the
+//!   joint targets, publish `telemetry/state`.
 
 pub mod devices;
 pub mod mavlink_udp;
@@ -279,8 +281,10 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         cfg.agent.heartbeat_timeout_s,
     )?;
 
-    // The camera thread.
+    // The camera thread; a new observation wakes the control thread at once (the loop is
+    // driven by the frames, with the fixed-rate tick in between).
     let latest: Arc<Mutex<Option<Observation>>> = Arc::new(Mutex::new(None));
+    let (wake_tx, wake_rx) = mpsc::sync_channel::<()>(1);
     let camera = {
         let camera = devices::ZenohCamera::new(&session, &keys.sim_camera(), Duration::from_millis(250), &rejects)?;
         let features = Outlet::new(&session, &keys.telemetry_features(), "onboard", false)?;
@@ -301,6 +305,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                 image,
                 image_every_s,
                 &latest,
+                &wake_tx,
                 &shared,
                 &stop,
             );
@@ -316,9 +321,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         agent_cfg.controller.gains.lambda1,
     );
     let mut ticker = Ticker::new(agent_cfg.agent.control_hz);
-    let telemetry_every = (agent_cfg.agent.control_hz / agent_cfg.agent.telemetry_hz)
-        .round()
-        .max(1.0) as u64;
+    let telemetry_period_s = 1.0 / agent_cfg.agent.telemetry_hz;
+    let mut last_telemetry_s = f64::NEG_INFINITY;
     let mut f_d_latency = LatencyWindow::new(500);
     let mut frame_latency = LatencyWindow::new(500);
     let mut capture_latency = LatencyWindow::new(500);
@@ -338,7 +342,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
     );
 
     while !stop.load(Ordering::Relaxed) {
-        ticker.wait();
+        ticker.wait_or(&wake_rx);
         let now = unix_now_s();
         let dt = (now - last_now).max(0.0);
         last_now = now;
@@ -449,7 +453,9 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                 eprintln!("aerotouch-onboard: parameter reply: {e}");
             }
         }
-        if tick % telemetry_every == 0 || out.telemetry.transition.is_some() || decision.tripped.is_some() {
+        let telemetry_due = now - last_telemetry_s >= telemetry_period_s - 1e-4;
+        if telemetry_due || out.telemetry.transition.is_some() || decision.tripped.is_some() {
+            last_telemetry_s = now;
             let age = |t: Option<f64>| t.map(|t| now - t);
             let tel = &out.telemetry;
             let body = StateTelemetry {
@@ -652,6 +658,7 @@ fn camera_loop(
     image: Outlet,
     image_every_s: f64,
     latest: &Mutex<Option<Observation>>,
+    wake: &mpsc::SyncSender<()>,
     shared: &Shared,
     stop: &AtomicBool,
 ) {
@@ -685,6 +692,8 @@ fn camera_loop(
                 arrived_s,
             });
         }
+        // Full: a wake-up is already pending.
+        let _ = wake.try_send(());
         let _ = features.put(&FeaturesTelemetry {
             capture_time_s: frame.capture_time_s,
             points_px: points.map(|p| p.map(|v| [v.x, v.y])),

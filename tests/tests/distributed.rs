@@ -1,0 +1,482 @@
+//! The distributed system as separate OS processes on loopback: `aerotouch-sim serve`
+//! (the vehicle's hardware and its flight controller on MAVLink/UDP), `aerotouch-onboard
+//! run` (the agent, the vehicle's Zenoh router) and `aerotouch-ground` (the operator's
+//! router), plus a raw Zenoh client of the test's own that watches the agent's telemetry
+//! and plays the attacker. Free ports for every run; a deadline on every wait.
+//!
+//! These run one at a time (a lock): each is a real-time system sharing two cores.
+
+use aerotouch_e2e::{binary, free_tcp_port, free_udp_port, Proc};
+use aerotouch_link::zenoh::Wait;
+use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Role};
+use aerotouch_proto::keys::{Keys, VehicleId};
+use aerotouch_proto::message::{ParamReply, ParamRequest, SimFault, StateTelemetry};
+use aerotouch_proto::wire::Sender;
+use aerotouch_proto::Mode;
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn serial() -> MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The vehicle: agent and simulator, and where the ground must listen.
+struct Vehicle {
+    keys: Keys,
+    ground: String,
+    onboard_endpoint: String,
+    onboard: Proc,
+    sim: Proc,
+}
+
+impl Vehicle {
+    fn start(name: &str) -> Vehicle {
+        let ground = format!("tcp/127.0.0.1:{}", free_tcp_port());
+        let onboard_endpoint = format!("tcp/127.0.0.1:{}", free_tcp_port());
+        let mavlink = format!("127.0.0.1:{}", free_udp_port());
+        let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+        let onboard = Proc::spawn(
+            "onboard",
+            &binary("aerotouch-onboard"),
+            &s(&[
+                "run",
+                "--vehicle",
+                name,
+                "--listen",
+                &onboard_endpoint,
+                "--connect",
+                &ground,
+                "--fc",
+                &mavlink,
+                "--status-every",
+                "2",
+                "--exit-on-stdin-close",
+            ]),
+        );
+        let sim = Proc::spawn(
+            "sim",
+            &binary("aerotouch-sim"),
+            &s(&[
+                "serve",
+                "--vehicle",
+                name,
+                "--connect",
+                &onboard_endpoint,
+                "--mavlink",
+                &mavlink,
+                "--status-every",
+                "2",
+                "--exit-on-stdin-close",
+            ]),
+        );
+        Vehicle {
+            keys: Keys::new(VehicleId::new(name).expect("name")),
+            ground,
+            onboard_endpoint,
+            onboard,
+            sim,
+        }
+    }
+
+    fn logs(&self) -> String {
+        format!(
+            "--- onboard ---\n{}\n--- sim ---\n{}",
+            self.onboard.log(),
+            self.sim.log()
+        )
+    }
+
+    /// `aerotouch-ground <command> ...` on this vehicle, listening where the agent connects.
+    fn ground(&self, command: &str, args: &[&str]) -> Proc {
+        let mut all = vec![
+            command,
+            "--vehicle",
+            self.keys.vehicle().as_str(),
+            "--listen",
+            &self.ground,
+        ];
+        all.extend_from_slice(args);
+        let args: Vec<String> = all.iter().map(|x| x.to_string()).collect();
+        Proc::spawn("ground", &binary("aerotouch-ground"), &args)
+    }
+}
+
+impl Drop for Vehicle {
+    fn drop(&mut self) {
+        self.sim.stop();
+        self.onboard.stop();
+    }
+}
+
+/// The test's own Zenoh client on the vehicle's router: records the agent's telemetry.
+struct Watcher {
+    session: aerotouch_link::zenoh::Session,
+    rows: Arc<Mutex<Vec<(f64, StateTelemetry)>>>,
+    _sub: aerotouch_link::zenoh::pubsub::Subscriber<()>,
+}
+
+impl Watcher {
+    fn new(v: &Vehicle) -> Watcher {
+        let session = LinkConfig {
+            role: Role::Client,
+            listen: Vec::new(),
+            connect: vec![v.onboard_endpoint.clone()],
+            lease_ms: 1000,
+        }
+        .open()
+        .expect("test client session");
+        let rows = Arc::new(Mutex::new(Vec::new()));
+        let r = rows.clone();
+        let sub = session
+            .declare_subscriber(v.keys.telemetry_state())
+            .callback(move |s| {
+                if let Ok(env) = decode_sample::<StateTelemetry>(&s) {
+                    if let Ok(mut g) = r.lock() {
+                        g.push((unix_now_s(), env.body));
+                    }
+                }
+            })
+            .wait()
+            .expect("subscribe");
+        Watcher {
+            session,
+            rows,
+            _sub: sub,
+        }
+    }
+
+    fn latest(&self) -> Option<StateTelemetry> {
+        self.rows.lock().ok().and_then(|g| g.last().map(|r| r.1.clone()))
+    }
+
+    fn since(&self, t: f64) -> Vec<(f64, StateTelemetry)> {
+        self.rows
+            .lock()
+            .map(|g| g.iter().filter(|r| r.0 >= t).cloned().collect())
+            .unwrap_or_default()
+    }
+
+    /// Waits for a telemetry message that satisfies `pred`; returns when it arrived.
+    fn wait_for(&self, what: &str, timeout: Duration, v: &Vehicle, pred: impl Fn(&StateTelemetry) -> bool) -> f64 {
+        let start = Instant::now();
+        let from = unix_now_s() - 0.001;
+        loop {
+            if let Some((t, _)) = self.since(from).into_iter().find(|(_, s)| pred(s)) {
+                return t;
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "timed out after {timeout:?} waiting for {what}; last telemetry {:?}\n{}",
+                self.latest(),
+                v.logs()
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    fn publisher(&self, key: &str) -> aerotouch_link::zenoh::pubsub::Publisher<'static> {
+        self.session
+            .declare_publisher(key.to_string())
+            .wait()
+            .expect("publisher")
+    }
+}
+
+fn ready(s: &StateTelemetry) -> bool {
+    s.link.fc_armed && s.link.fc_offboard && s.features_fresh && s.position_m.is_some()
+}
+
+/// Sine through contact, as a user flies it: the ground's `fly` writes the metrics.
+#[test]
+fn a_sine_is_tracked_through_contact_across_processes() {
+    let _one = serial();
+    let v = Vehicle::start("e2e-sine");
+    let dir = aerotouch_e2e::TempDir::new("e2e-sine");
+    let json = dir.path().join("fly.json");
+    let mut ground = v.ground(
+        "fly",
+        &[
+            "--profile",
+            "sine",
+            "--duration",
+            "20",
+            "--json",
+            json.to_str().expect("utf-8 path"),
+        ],
+    );
+    let status = ground.wait(Duration::from_secs(150));
+    let log = ground.log();
+    assert!(status.success(), "ground failed: {status}\n{log}\n{}", v.logs());
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parses");
+    let run = &report["runs"][0];
+    assert_eq!(run["outcome"], "ok", "{run}");
+    let m = &run["metrics"];
+    let t = &run["metrics_true"];
+    eprintln!("measured {m}\ntrue {t}\nlatency {}", run["latency"]);
+    // The lockstep runner's figures for this world are M ≈ 0.77, μ ≈ 0.24 N (measured);
+    // a real-time run over sockets must stay in that class.
+    assert!(m["mean_abs_error_n"].as_f64().expect("μ") < 0.45, "{m}");
+    assert!(m["max_abs_error_n"].as_f64().expect("M") < 1.5, "{m}");
+    assert!(t["mean_abs_error_n"].as_f64().expect("true μ") < 0.45, "{t}");
+    assert_eq!(m["contact_lost_s"].as_f64(), Some(0.0), "{m}");
+    assert!(run["samples"].as_u64().expect("samples") > 1500, "{run}");
+    // Nothing was rejected on a clean run.
+    assert_eq!(run["counters"]["messages_rejected"], 0, "{run}");
+}
+
+/// Kill the ground mid-contact: the agent notices, ramps the force down, detaches and
+/// hovers, and stays there; a new ground connects and commands it again.
+#[test]
+fn losing_the_ground_ramps_down_detaches_and_waits_for_a_new_command() {
+    let _one = serial();
+    let v = Vehicle::start("e2e-ground-loss");
+    let w = Watcher::new(&v);
+    let mut ground = v.ground("fly", &["--profile", "sine", "--duration", "60"]);
+    let in_track = w.wait_for("track", Duration::from_secs(90), &v, |s| s.mode == Mode::Track);
+    std::thread::sleep(Duration::from_secs(3));
+    let killed = unix_now_s();
+    ground.kill();
+    let noticed = w.wait_for("the agent to notice", Duration::from_secs(5), &v, |s| {
+        s.safing.as_deref() == Some("ground_lost")
+    });
+    let hover = w.wait_for("hover after the retreat", Duration::from_secs(30), &v, |s| {
+        s.mode == Mode::Hover
+    });
+    let rows = w.since(killed);
+    // While still tracking after the loss, f_d is ramped down to the release force with
+    // its derivatives continuous: a reference rising when the ground died rises on a little
+    // (ḟ·τ), then only falls.
+    let ramp: Vec<f64> = rows
+        .iter()
+        .filter(|(t, s)| *t >= noticed && s.mode == Mode::Track)
+        .map(|(_, s)| s.f_d_n)
+        .collect();
+    assert!(ramp.len() > 20, "a ramp, not a jump: {} rows", ramp.len());
+    let peak = ramp
+        .iter()
+        .copied()
+        .enumerate()
+        .fold((0, f64::MIN), |a, (i, f)| if f > a.1 { (i, f) } else { a });
+    assert!(peak.1 <= ramp[0] + 0.4, "f_d rose from {} to {} N", ramp[0], peak.1);
+    assert!(
+        ramp[peak.0..].windows(2).all(|p| p[1] <= p[0] + 1e-6),
+        "f_d rose again during the ramp-down: {ramp:?}"
+    );
+    let last = *ramp.last().expect("rows");
+    assert!((0.25..=0.4).contains(&last), "ramped down to {last} N");
+    let left = rows.iter().find(|(_, s)| s.mode == Mode::Retreat).expect("a retreat");
+    eprintln!(
+        "ground killed {:.1} s into track; loss noticed after {:.0} ms; ramp-down {:.2} s; hover {:.1} s after the kill",
+        killed - in_track,
+        (noticed - killed) * 1e3,
+        left.0 - noticed,
+        hover - killed
+    );
+    assert!(noticed - killed < 1.5, "noticed after {:.2} s", noticed - killed);
+    // It does not resume on its own.
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(
+        w.since(hover).iter().all(|(_, s)| s.mode == Mode::Hover),
+        "it moved without a command"
+    );
+    // A new ground reconnects and is obeyed.
+    let mut station = v.ground("station", &[]);
+    let start = Instant::now();
+    while !v.onboard.log().matches("ground connected").count().ge(&2) {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "the agent never saw the new ground\n{}",
+            v.logs()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(
+        w.since(hover).iter().all(|(_, s)| s.mode == Mode::Hover),
+        "it moved when the ground came back"
+    );
+    station.send_line("align");
+    w.wait_for("align from the new ground", Duration::from_secs(10), &v, |s| {
+        s.mode == Mode::Align
+    });
+    w.wait_for("the latch cleared", Duration::from_secs(5), &v, |s| s.safing.is_none());
+    station.send_line("quit");
+    station.wait(Duration::from_secs(10));
+}
+
+/// The flight controller goes silent mid-contact: the agent leaves the surface, says why,
+/// and refuses to fly again until it is back.
+#[test]
+fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
+    let _one = serial();
+    let v = Vehicle::start("e2e-fc-loss");
+    let w = Watcher::new(&v);
+    let _ground = v.ground("fly", &["--profile", "sine", "--duration", "60"]);
+    w.wait_for("track", Duration::from_secs(90), &v, |s| s.mode == Mode::Track);
+    std::thread::sleep(Duration::from_secs(2));
+    let fault = w.publisher(&v.keys.sim_fault());
+    let mut sender = Sender::new("test");
+    let silenced = unix_now_s();
+    fault
+        .put(sender.encode(
+            &SimFault {
+                fc_silent: Some(true),
+                camera_off: None,
+            },
+            unix_now_s(),
+        ))
+        .wait()
+        .expect("put");
+    let left = w.wait_for("leaving track", Duration::from_secs(5), &v, |s| s.mode != Mode::Track);
+    let lost = w.wait_for("flight controller lost", Duration::from_secs(5), &v, |s| {
+        s.safing.as_deref() == Some("flight_controller_lost")
+    });
+    eprintln!(
+        "flight controller silenced: track left after {:.0} ms (stale state), heartbeat loss declared after {:.0} ms",
+        (left - silenced) * 1e3,
+        (lost - silenced) * 1e3
+    );
+    assert!(left - silenced < 0.5, "left track after {:.2} s", left - silenced);
+    assert!(lost - silenced < 3.0);
+    let after = w.since(left);
+    assert!(
+        after.iter().all(|(_, s)| s.mode != Mode::Track),
+        "tracked on without a flight controller"
+    );
+    // Align is refused while it is lost.
+    let before = w.latest().expect("telemetry").counters.commands_rejected;
+    let mode = w.publisher(&v.keys.cmd_mode());
+    let mut ground = Sender::new("test-ground");
+    mode.put(ground.encode(
+        &aerotouch_proto::message::ModeRequest {
+            command: aerotouch_proto::ModeCommand::Align,
+        },
+        unix_now_s(),
+    ))
+    .wait()
+    .expect("put");
+    w.wait_for("the align refused", Duration::from_secs(3), &v, |s| {
+        s.counters.commands_rejected > before
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(w
+        .latest()
+        .is_some_and(|s| s.mode != Mode::Align && s.mode != Mode::Track));
+}
+
+/// Garbage and out-of-range commands from a raw Zenoh client: each rejected and counted,
+/// nothing applied, the agent unharmed.
+#[test]
+fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
+    let _one = serial();
+    let v = Vehicle::start("e2e-bad-input");
+    let w = Watcher::new(&v);
+    w.wait_for("the vehicle ready", Duration::from_secs(60), &v, ready);
+    let before = w.latest().expect("telemetry");
+    let force = w.publisher(&v.keys.cmd_force());
+    let mode = w.publisher(&v.keys.cmd_mode());
+    let put = |p: &aerotouch_link::zenoh::pubsub::Publisher<'static>, bytes: Vec<u8>| {
+        p.put(bytes).wait().expect("put");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let now = unix_now_s();
+    let envelope = |kind: &str, body: &str, schema: u32| {
+        format!(r#"{{"schema":{schema},"kind":"{kind}","sender":"attacker","seq":1,"stamp_s":{now},"body":{body}}}"#)
+            .into_bytes()
+    };
+    // Malformed: each a decode error (counted as messages_rejected).
+    let malformed: Vec<(&aerotouch_link::zenoh::pubsub::Publisher<'static>, Vec<u8>)> = vec![
+        (&force, b"not json".to_vec()),
+        (&force, vec![0xff, 0x00, 0x13]),
+        (
+            &force,
+            envelope("force", r#"{"type":"sample","jet":[1,0,0,0,0],"hold_s":0.2}"#, 2),
+        ),
+        (&force, envelope("mode", r#"{"command":"align"}"#, 1)),
+        (
+            &force,
+            envelope("force", r#"{"type":"sample","jet":[null,0,0,0,0],"hold_s":0.2}"#, 1),
+        ),
+        (
+            &force,
+            envelope("force", r#"{"type":"sample","jet":[1,0,0,0,0],"hold_s":0.2,"x":1}"#, 1),
+        ),
+        (&force, vec![b' '; 100 * 1024]),
+        (&mode, envelope("mode", r#"{"command":"fly_away"}"#, 1)),
+        (&mode, b"{}".to_vec()),
+    ];
+    for (p, bytes) in &malformed {
+        put(p, bytes.clone());
+    }
+    // Well-formed but refused by the supervisor (counted as commands_rejected).
+    let mut s = Sender::new("attacker-2");
+    let refused = [
+        r#"{"type":"sample","jet":[100.0,0,0,0,0],"hold_s":0.2}"#,
+        r#"{"type":"sample","jet":[1.0,-100.0,0,0,0],"hold_s":0.2}"#,
+        r#"{"type":"sample","jet":[1.0,0,0,0,0],"hold_s":30.0}"#,
+        r#"{"type":"profile","profile":{"kind":"constant","force_n":50.0,"duration_s":5.0}}"#,
+    ];
+    for body in refused {
+        let cmd: aerotouch_proto::message::ForceCommand = serde_json::from_str(body).expect("a force command");
+        put(&force, s.encode(&cmd, unix_now_s()));
+    }
+    let n_malformed = malformed.len() as u64;
+    let n_refused = refused.len() as u64;
+    w.wait_for("the counters", Duration::from_secs(5), &v, |s| {
+        s.counters.messages_rejected >= before.counters.messages_rejected + n_malformed
+            && s.counters.commands_rejected >= before.counters.commands_rejected + n_refused
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    let after = w.latest().expect("telemetry");
+    assert_eq!(
+        after.counters.messages_rejected - before.counters.messages_rejected,
+        n_malformed,
+        "{after:?}"
+    );
+    assert_eq!(
+        after.counters.commands_rejected - before.counters.commands_rejected,
+        n_refused,
+        "{after:?}"
+    );
+    // Nothing applied: still hovering, no stream taken.
+    assert_eq!(after.mode, Mode::Hover);
+    assert!(
+        v.onboard.log().contains("rejected cmd/force message"),
+        "{}",
+        v.onboard.log()
+    );
+    // Parameters: a bad set is refused with its reason, a get answers.
+    let query = |req: &ParamRequest| -> ParamReply {
+        let replies = w
+            .session
+            .get(v.keys.cmd_params())
+            .payload(Sender::new("test").encode(req, unix_now_s()))
+            .timeout(Duration::from_secs(3))
+            .wait()
+            .expect("get");
+        let reply = replies
+            .recv_timeout(Duration::from_secs(3))
+            .expect("recv")
+            .expect("a reply");
+        decode_sample::<ParamReply>(reply.result().expect("ok"))
+            .expect("decodes")
+            .body
+    };
+    let bad = query(&ParamRequest::Set {
+        values: BTreeMap::from([("controller.gains.m_d".to_string(), -1.0), ("nope".to_string(), 1.0)]),
+    });
+    assert!(bad.values.is_empty() && bad.rejected.contains_key("nope"), "{bad:?}");
+    let got = query(&ParamRequest::Get {
+        names: vec!["controller.gains.m_d".into()],
+    });
+    assert_eq!(got.values.get("controller.gains.m_d"), Some(&2.0), "{got:?}");
+    // Still alive and well.
+    let t = unix_now_s();
+    w.wait_for("telemetry after all that", Duration::from_secs(2), &v, |_| {
+        unix_now_s() > t
+    });
+}
