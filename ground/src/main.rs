@@ -78,12 +78,9 @@ struct PlanArgs {
     /// How long to stream it, s (sine, constant, ramp).
     #[arg(long, default_value_t = 30.0)]
     duration: f64,
-    #[arg(long, default_value_t = 2.0)]
-    mean: f64,
-    #[arg(long, default_value_t = 1.0)]
-    amplitude: f64,
-    #[arg(long, default_value_t = 10.0)]
-    period: f64,
+    /// sine: mean − amplitude·cos(2π t / period).
+    #[command(flatten)]
+    wave: Wave,
     /// constant: the force, N.
     #[arg(long, default_value_t = 2.0)]
     force: f64,
@@ -115,9 +112,9 @@ impl PlanArgs {
     fn plan(&self) -> Result<Plan> {
         let profile = match self.profile.as_str() {
             "sine" => ForceProfile::Sine {
-                mean_n: self.mean,
-                amplitude_n: self.amplitude,
-                period_s: self.period,
+                mean_n: self.wave.mean,
+                amplitude_n: self.wave.amplitude,
+                period_s: self.wave.period,
                 duration_s: self.duration,
             },
             "trapezoid" => ForceProfile::paper_trapezoid(1.0),

@@ -207,9 +207,9 @@ fn the_running_agent_streams_well_formed_mavlink_to_a_pymavlink_flight_controlle
         .arg(port.to_string())
         .arg("5")
         .arg(started.to_string());
-    // The listener first: it must be bound before the agent's first frame.
+    // The listener counts from the first frame it hears; frames the agent sends before it
+    // is bound are lost as on any UDP link, and the stream goes on.
     let fc = std::thread::spawn(move || run_with_deadline(&mut fc_side, Duration::from_secs(60)));
-    std::thread::sleep(Duration::from_millis(500));
     let args: Vec<String> = [
         "run",
         "--vehicle",
