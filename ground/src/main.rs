@@ -419,7 +419,7 @@ fn write_report(path: &Option<PathBuf>, report: &Report) -> Result<()> {
 
 fn demo_command(args: &DemoArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
-    let plan = args.plan.plan()?;
+    let opts = fly_options(&args.plan, 60.0)?;
     let port = if args.zenoh_port == 0 {
         demo::free_tcp_port()?
     } else {
@@ -457,17 +457,10 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
         args.agent_config.as_deref(),
     )?;
     if !args.headless {
-        let result = interactive(&mut station, &mut vehicle, &args.plan, &stop);
+        let result = interactive_loop(&mut station, Some(&mut vehicle), &args.plan, &stop);
         vehicle.stop(Duration::from_secs(5));
         return result.map(|()| 0);
     }
-    let opts = FlyOptions {
-        plan,
-        window_s: args.plan.window(&args.plan.plan()?)?,
-        ready_timeout: Duration::from_secs(60),
-        contact_timeout: Duration::from_secs(90),
-        progress_every_s: 5.0,
-    };
     // CPU over the flight, each process.
     let cpu_before = (vehicle.cpu_s(), demo::cpu_time_s(std::process::id()));
     let flight_start = Instant::now();
@@ -531,10 +524,6 @@ fn station_command(args: &StationArgs) -> Result<i32> {
     let mut station = args.link.open()?;
     interactive_loop(&mut station, None, &args.plan, &stop)?;
     Ok(0)
-}
-
-fn interactive(station: &mut Station, vehicle: &mut Vehicle, plan: &PlanArgs, stop: &AtomicBool) -> Result<()> {
-    interactive_loop(station, Some(vehicle), plan, stop)
 }
 
 const HELP: &str = "commands: align | approach | retreat | hold | f <newtons> (live f_d, shaped) | profile (stream --profile from now) | stop (ramp down, detach) | status | quit";

@@ -308,7 +308,9 @@ impl Supervisor {
     fn reference_at(&self, t_s: f64) -> Jet {
         match &self.source {
             Source::Standby => Jet::constant(self.cfg.standby_force_n),
-            Source::Stream { jet, at_s, .. } => taylor(jet, (t_s - at_s).max(0.0)),
+            // Forward by the sample's age, never past its hold: a stale sample is held,
+            // not extrapolated.
+            Source::Stream { jet, at_s, hold_s } => taylor(jet, (t_s - at_s).clamp(0.0, *hold_s)),
             Source::Profile { profile } => match self.t0_s {
                 Some(t0) => profile.eval((t_s - t0).max(0.0)),
                 None => profile.eval(0.0),
@@ -503,6 +505,23 @@ mod tests {
         s.mode_command(ModeCommand::Align, &l).expect("accepted");
         s.force_command(&sample(1.0, 0.0), t + 0.1, t + 0.1, false)
             .expect("accepted again");
+    }
+
+    #[test]
+    fn a_stale_sample_is_held_not_extrapolated() {
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        // A rising sample, then silence while still approaching.
+        s.force_command(&sample(1.0, 0.5), 0.0, 0.0, true).expect("ok");
+        let d = s.tick(10.0, Mode::Approach, None, &links());
+        assert!(
+            (d.force_ref.value() - (1.0 + 0.5 * 0.2)).abs() < 1e-9,
+            "{:?}",
+            d.force_ref
+        );
+        // Contact long after: the stream is lost, the ramp starts from the held value.
+        let d = s.tick(10.005, Mode::Track, Some(10.005), &links());
+        assert_eq!(d.tripped, Some(Trip::StreamLost));
+        assert!(d.force_ref.value() <= 1.1 + 1e-6, "{:?}", d.force_ref);
     }
 
     #[test]

@@ -65,7 +65,8 @@ pub struct RuntimeConfig {
     pub telemetry_hz: f64,
     /// `telemetry/image` rate, Hz (0: none).
     pub image_hz: f64,
-    /// A flight-controller reading (attitude, position) older than this is not used.
+    /// A reading (attitude, position, force, joints) older than this is not used: the loop
+    /// sees it as missing and applies its own input rules.
     pub state_timeout_s: f64,
     /// No flight-controller HEARTBEAT for this long: lost (PX4 sends at 1 Hz).
     pub heartbeat_timeout_s: f64,
@@ -401,7 +402,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         let have_state = state.position_m.iter().all(|v| v.is_finite());
         let force = force_sensor.latest();
         let joints = servos.joints();
-        let stale = |s: Option<f64>| s.is_none_or(|t| now - t > 0.1);
+        // A device reading older than the state timeout is not used either.
+        let stale = |s: Option<f64>| s.is_none_or(|t| now - t > timeout);
         let input = LoopInput {
             time_s: now,
             state,
