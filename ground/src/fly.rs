@@ -43,7 +43,8 @@ impl Plan {
         }
     }
 
-    fn source(&self, start_s: f64) -> Source {
+    /// The stream of this plan started at `start_s` (ground clock).
+    pub fn source(&self, start_s: f64) -> Source {
         match self {
             Plan::Profile(profile) => Source::Profile {
                 profile: profile.clone(),
@@ -98,9 +99,12 @@ pub struct ModeEvent {
     pub mode: Mode,
 }
 
+/// The agent sees the board and has the flight controller's heartbeat and state (it asks
+/// for offboard mode and arming itself once told to align).
 fn ready(s: &Option<StateTelemetry>) -> bool {
-    s.as_ref()
-        .is_some_and(|s| s.link.fc_armed && s.link.fc_offboard && s.features_fresh && s.position_m.is_some())
+    s.as_ref().is_some_and(|s| {
+        s.features_fresh && s.position_m.is_some() && s.link.flight_controller_age_s.is_some_and(|a| a < 1.5)
+    })
 }
 
 /// Flies `opts.profile` once. `stop` (Ctrl-C) ends it early with an error, after a retreat.
@@ -113,7 +117,7 @@ pub fn fly(
     health: &mut dyn FnMut() -> Result<()>,
 ) -> Result<FlightRun> {
     eprintln!(
-        "aerotouch-ground: waiting for vehicle {} (agent, flight controller in offboard, features)",
+        "aerotouch-ground: waiting for vehicle {} (agent, flight controller, features)",
         station.keys.vehicle()
     );
     wait_for("the vehicle to be ready", opts.ready_timeout, stop, health, || {

@@ -1,6 +1,6 @@
 use aerotouch_ground::demo::{self, Vehicle};
 use aerotouch_ground::fly::{self, FlightRun, FlyOptions, Plan};
-use aerotouch_ground::station::{Source, Station};
+use aerotouch_ground::station::Station;
 use aerotouch_link::LinkConfig;
 use aerotouch_proto::keys::{Keys, VehicleId};
 use aerotouch_proto::shaping::C4Shaper;
@@ -574,20 +574,9 @@ fn interactive_loop(
                     }
                     Err(_) => Err(anyhow::anyhow!("f <newtons>: `{value}` is not a number")),
                 },
-                ["profile"] => plan.plan().map(|p| {
-                    let start = aerotouch_link::unix_now_s();
-                    station.set_source(match p {
-                        Plan::Profile(profile) => Source::Profile {
-                            profile,
-                            start_s: start,
-                        },
-                        Plan::Table { rows, shaper } => Source::Table {
-                            rows,
-                            start_s: start,
-                            shaper,
-                        },
-                    });
-                }),
+                ["profile"] => plan
+                    .plan()
+                    .map(|p| station.set_source(p.source(aerotouch_link::unix_now_s()))),
                 ["status"] => {
                     last_status = Instant::now() - Duration::from_secs(10);
                     Ok(())

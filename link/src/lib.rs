@@ -270,11 +270,6 @@ impl Ticker {
     /// Waits for the next tick.
     pub fn wait(&mut self) {
         sleep_until(self.next);
-        self.next += self.period;
-        let now = std::time::Instant::now();
-        while self.next + self.period < now {
-            self.next += self.period;
-            self.skipped += 1;
-        }
+        self.advance(std::time::Instant::now());
     }
 }

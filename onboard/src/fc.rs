@@ -372,7 +372,8 @@ pub enum FcStatus {
 }
 
 impl FcMonitor {
-    /// PX4 sends HEARTBEAT at 1 Hz; three missed ones are a lost link.
+    /// PX4 sends HEARTBEAT at 1 Hz; no heartbeat for `timeout_s` is a lost link (the
+    /// agent uses 1.5 s: a second one missed).
     pub fn new(timeout_s: f64) -> Self {
         FcMonitor {
             timeout_s,

@@ -2,18 +2,26 @@
 //! control loop. Pure (time is given), so it runs the same in the agent and in tests.
 //!
 //! - Every force command is checked before it can matter: the message's own bounds and
-//!   Theorem 1's z_f,d = ḟ_d + λ1·f_d > 0 ([`ForceCommand::validate`]), a rate limit, and,
-//!   while tracking, continuity: a sample must continue the reference being flown (its value
-//!   within `max_jump_n` of where the last one's jet predicts it), so only a C⁴-shaped
-//!   stream gets through. A refused command is counted and changes nothing.
-//! - A streamed sample is good for its `hold_s` (the agent evaluates its jet forward, up to
-//!   that age, on a clock fitted to the ground's stamps); past it the stream is lost.
-//! - On a lost stream, a lost ground (liveliness), or the operator's `stop`, while
-//!   tracking: ramp the reference down from where it is (the C⁴ shaper, continuing its
-//!   jet) to `release_force_n`, then command a retreat (detach). Outside track a lost ground
-//!   means hold. A lost flight controller means hold at once (a retreat in contact).
-//!   After any of these the supervisor is latched: force commands are ignored and nothing
-//!   resumes until the operator sends a new mode command.
+//!   Theorem 1's z_f,d = ḟ_d + λ1·f_d > 0 ([`ForceCommand::validate`]), bounds on each
+//!   derivative, a rate limit (`stop` is never rate-limited), and, while tracking,
+//!   continuity: a sample's value and rate must continue the reference being flown (within
+//!   `max_jump_n` and `max_rate_jump_nps` of where the last one's jet predicts them). A
+//!   refused command is counted and changes nothing.
+//! - A streamed sample is good for its `hold_s`: the agent evaluates its jet forward by
+//!   the sample's age on a clock fitted to the ground's stamps, never past the hold (a
+//!   stale sample is held, not extrapolated); past it, in track, the stream is lost.
+//! - `align` and `approach` need the flight controller armed in offboard mode: until it is,
+//!   the command waits and the agent asks for it ([`Decision::request_flight`]); not ready
+//!   within `arm_timeout_s` and the command is refused. The agent never asks on its own.
+//! - On a lost stream, a lost ground (liveliness), the operator's `stop`, or a profile's
+//!   end, while tracking: ramp the reference down from where it is (the C⁴ shaper,
+//!   continuing its jet) to `release_force_n`, then command a retreat (detach). Outside
+//!   track these mean hold. A lost flight controller, or one that leaves offboard mode or
+//!   disarms (a pilot taking over), means hold at once (a retreat in contact).
+//!   After any of these the supervisor is latched: force commands are refused, a track is
+//!   ended, and nothing resumes until the operator sends a new mode command.
+//! - What the loop gets is checked last: the value within [0, the force limit] and
+//!   z_f,d > 0, or the value alone, held.
 
 use crate::fc::FcStatus;
 use aerotouch_proto::message::{ForceCommand, ForceLimits};
@@ -26,16 +34,23 @@ use serde::{Deserialize, Serialize};
 pub struct SupervisorConfig {
     /// The longest a streamed sample may be held (the ground's `hold_s` is capped by it).
     pub max_hold_s: f64,
-    /// Force commands faster than this are refused.
+    /// Force commands faster than this on average are refused (bursts of a tenth of a
+    /// second's worth pass: jitter bunches a steady stream).
     pub max_command_rate_hz: f64,
-    /// In track, a sample's value may differ this much from the reference's prediction.
+    /// Largest |ḟ|, |f̈|, |f⃛|, |f⁗| of a sample (N/s, N/s², N/s³, N/s⁴).
+    pub max_derivatives: [f64; 4],
+    /// In track, a sample's value may differ this much from the reference's prediction…
     pub max_jump_n: f64,
+    /// …and its rate this much.
+    pub max_rate_jump_nps: f64,
     /// The reference before any stream or profile has come (and in hover, align, approach).
     pub standby_force_n: f64,
     /// The ramp-down ends here, then the agent detaches.
     pub release_force_n: f64,
     /// The ramp-down shaper's stage time constant (five stages: about 5τ to get there).
     pub ramp_tau_s: f64,
+    /// How long `align`/`approach` wait for the flight controller to be armed in offboard.
+    pub arm_timeout_s: f64,
 }
 
 impl Default for SupervisorConfig {
@@ -43,10 +58,13 @@ impl Default for SupervisorConfig {
         SupervisorConfig {
             max_hold_s: 0.5,
             max_command_rate_hz: 250.0,
+            max_derivatives: [20.0, 400.0, 8000.0, 160_000.0],
             max_jump_n: 0.1,
+            max_rate_jump_nps: 2.0,
             standby_force_n: 1.0,
             release_force_n: 0.3,
             ramp_tau_s: 0.3,
+            arm_timeout_s: 5.0,
         }
     }
 }
@@ -66,6 +84,18 @@ enum Source {
     Latched { why: Trip },
 }
 
+impl Source {
+    fn name(&self) -> &'static str {
+        match self {
+            Source::Standby => "standby",
+            Source::Stream { .. } => "stream",
+            Source::Profile { .. } => "profile",
+            Source::RampDown { .. } => "ramp_down",
+            Source::Latched { .. } => "latched",
+        }
+    }
+}
+
 /// What made the supervisor take over.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -78,6 +108,8 @@ pub enum Trip {
     Stopped,
     /// The flight controller's heartbeat stopped.
     FlightControllerLost,
+    /// The flight controller left offboard mode or disarmed (a pilot took over).
+    FlightControllerLeftOffboard,
     /// A profile ran to its end.
     ProfileDone,
 }
@@ -89,6 +121,7 @@ impl Trip {
             Trip::GroundLost => "ground_lost",
             Trip::Stopped => "stopped",
             Trip::FlightControllerLost => "flight_controller_lost",
+            Trip::FlightControllerLeftOffboard => "flight_controller_left_offboard",
             Trip::ProfileDone => "profile_done",
         }
     }
@@ -101,12 +134,21 @@ pub enum Refusal {
     Invalid(String),
     #[error("commands faster than {0} Hz")]
     TooFast(f64),
-    #[error("f_d {got:.3} N is {jump:.3} N from the reference {want:.3} N being tracked: shape the stream (C4)")]
-    Jump { got: f64, want: f64, jump: f64 },
+    #[error("d{order}f/dt{order} = {value} is over the bound {bound}")]
+    TooSteep { order: usize, value: f64, bound: f64 },
+    #[error("f_d {got:.3} N, {rate:.3} N/s does not continue the reference {want:.3} N, {want_rate:.3} N/s being tracked: shape the stream (C4)")]
+    Jump {
+        got: f64,
+        rate: f64,
+        want: f64,
+        want_rate: f64,
+    },
     #[error("latched after {0}: send a mode command first")]
     Latched(&'static str),
     #[error("the flight controller is lost")]
     NoFlightController,
+    #[error("the flight controller was not armed in offboard mode within {0} s")]
+    NotArmed(f64),
 }
 
 /// The links as the agent sees them this tick.
@@ -115,38 +157,54 @@ pub struct Links {
     /// The ground's liveliness token is present.
     pub ground_alive: bool,
     pub flight_controller: FcStatus,
+    /// The flight controller's last heartbeat says armed and in offboard mode.
+    pub fc_ready: bool,
 }
 
 /// One tick's decision.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Decision {
     /// The desired force for the loop (always set: the agent never flies its own profile).
     pub force_ref: Jet,
     /// A mode command for the loop (the operator's, passed on, or the supervisor's own).
     pub command: Option<ModeCommand>,
+    /// Ask the flight controller for offboard mode and arming (a flight command waits).
+    pub request_flight: bool,
     /// Set on the tick the supervisor took over.
     pub tripped: Option<Trip>,
-    /// Ramping down or latched.
+    /// Set on the tick a waiting command was given up.
+    pub refused: Option<Refusal>,
+    /// Ramping down or latched, and why.
     pub safing: Option<Trip>,
+    /// Where the reference comes from: standby, stream, profile, ramp_down, latched.
+    pub source: &'static str,
     /// Age of the newest streamed sample, s.
     pub stream_age_s: Option<f64>,
 }
+
+/// How many recent samples the stamp → clock offset is the smallest lag of (5 s at 50 Hz).
+const OFFSET_WINDOW: usize = 250;
 
 #[derive(Debug, Clone)]
 pub struct Supervisor {
     cfg: SupervisorConfig,
     limits: ForceLimits,
     source: Source,
-    /// ground stamp → our clock: the smallest (receive − stamp) seen in this stream.
-    offset_s: Option<f64>,
+    /// The lags (receive − stamp) of the stream's recent samples; their smallest maps the
+    /// ground's stamps onto our clock (the least-delayed sample), forgetting old ones.
+    lags: Vec<f64>,
+    next_lag: usize,
     /// Token bucket of the command rate: tokens and when it was last filled.
     bucket: (f64, Option<f64>),
-    pending_mode: Option<ModeCommand>,
+    /// An operator's mode command for the next tick; a flight command may wait (until the
+    /// deadline) for the flight controller to be ready.
+    pending: Option<(ModeCommand, Option<f64>)>,
     /// The reference of the last tick (continuity is checked against it).
     last_ref: Jet,
     last_mode: Mode,
     t0_s: Option<f64>,
     fc_was_alive: bool,
+    fc_was_ready: bool,
     pub commands_refused: u64,
 }
 
@@ -159,16 +217,28 @@ impl Supervisor {
                 max_hold_s: cfg.max_hold_s,
             },
             source: Source::Standby,
-            offset_s: None,
+            lags: Vec::with_capacity(OFFSET_WINDOW),
+            next_lag: 0,
             bucket: (0.0, None),
-            pending_mode: None,
+            pending: None,
             last_ref: Jet::constant(cfg.standby_force_n),
             last_mode: Mode::Hover,
             t0_s: None,
             fc_was_alive: false,
+            fc_was_ready: false,
             commands_refused: 0,
             cfg,
         }
+    }
+
+    /// New limits and settings, keeping the state (a latch stays latched, counters count on).
+    pub fn reconfigure(&mut self, cfg: SupervisorConfig, force_limit_n: f64, lambda1: f64) {
+        self.cfg = cfg;
+        self.limits = ForceLimits {
+            max_force_n: force_limit_n,
+            lambda1,
+            max_hold_s: cfg.max_hold_s,
+        };
     }
 
     pub fn limits(&self) -> ForceLimits {
@@ -178,6 +248,27 @@ impl Supervisor {
     fn refuse(&mut self, r: Refusal) -> Result<(), Refusal> {
         self.commands_refused += 1;
         Err(r)
+    }
+
+    /// The stamp → clock offset if a sample with `lag` were kept: the smallest lag of the
+    /// window with it in place of the oldest.
+    fn offset_with(&self, lag: f64) -> f64 {
+        let replaced = (self.lags.len() == OFFSET_WINDOW).then_some(self.next_lag);
+        self.lags
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| Some(*i) != replaced)
+            .map(|(_, l)| *l)
+            .fold(lag, f64::min)
+    }
+
+    fn keep_lag(&mut self, lag: f64) {
+        if self.lags.len() < OFFSET_WINDOW {
+            self.lags.push(lag);
+        } else {
+            self.lags[self.next_lag] = lag;
+        }
+        self.next_lag = (self.next_lag + 1) % OFFSET_WINDOW;
     }
 
     /// A force command, sent at `stamp_s` on the ground's clock and received at `now_s` on
@@ -193,11 +284,16 @@ impl Supervisor {
             let why = why.as_str();
             return self.refuse(Refusal::Latched(why));
         }
+        if let ForceCommand::Stop = cmd {
+            // Never rate-limited, never refused: the operator's release.
+            if let Some(c) = self.trip(Trip::Stopped, now_s) {
+                self.pending = Some((c, None));
+            }
+            return Ok(());
+        }
         if let Err(e) = cmd.validate(&self.limits) {
             return self.refuse(Refusal::Invalid(e.to_string()));
         }
-        // On average no more than the rate, with bursts of a tenth of a second's worth
-        // (network jitter bunches a steady stream).
         let rate = self.cfg.max_command_rate_hz;
         let burst = (rate * 0.1).max(2.0);
         let (tokens, filled) = self.bucket;
@@ -209,25 +305,36 @@ impl Supervisor {
         self.bucket = (tokens - 1.0, Some(now_s));
         match cmd {
             ForceCommand::Sample { jet, hold_s } => {
-                if restarted || self.offset_s.is_none() || !matches!(self.source, Source::Stream { .. }) {
-                    self.offset_s = None;
-                }
-                let lag = now_s - stamp_s;
-                let offset = self.offset_s.map_or(lag, |o: f64| o.min(lag));
-                let at_s = (stamp_s + offset).min(now_s);
                 let jet = Jet(*jet);
-                if self.last_mode == Mode::Track {
-                    let want = self.reference_at(at_s).value();
-                    let jump = (jet.value() - want).abs();
-                    if jump > self.cfg.max_jump_n {
-                        return self.refuse(Refusal::Jump {
-                            got: jet.value(),
-                            want,
-                            jump,
+                for (k, (d, bound)) in jet.0[1..].iter().zip(self.cfg.max_derivatives).enumerate() {
+                    if d.abs() > bound {
+                        return self.refuse(Refusal::TooSteep {
+                            order: k + 1,
+                            value: *d,
+                            bound,
                         });
                     }
                 }
-                self.offset_s = Some(offset);
+                if restarted || !matches!(self.source, Source::Stream { .. }) {
+                    self.lags.clear();
+                    self.next_lag = 0;
+                }
+                let lag = now_s - stamp_s;
+                let at_s = (stamp_s + self.offset_with(lag)).min(now_s);
+                if self.last_mode == Mode::Track {
+                    let want = self.reference_at(at_s);
+                    if (jet.value() - want.value()).abs() > self.cfg.max_jump_n
+                        || (jet.rate() - want.rate()).abs() > self.cfg.max_rate_jump_nps
+                    {
+                        return self.refuse(Refusal::Jump {
+                            got: jet.value(),
+                            rate: jet.rate(),
+                            want: want.value(),
+                            want_rate: want.rate(),
+                        });
+                    }
+                }
+                self.keep_lag(lag);
                 self.source = Source::Stream {
                     jet,
                     at_s,
@@ -236,13 +343,16 @@ impl Supervisor {
             }
             ForceCommand::Profile { profile } => {
                 if self.last_mode == Mode::Track {
-                    let start = profile.eval(0.0).value();
-                    let want = self.last_ref.value();
-                    if (start - want).abs() > self.cfg.max_jump_n {
+                    let start = profile.eval(0.0);
+                    let want = self.last_ref;
+                    if (start.value() - want.value()).abs() > self.cfg.max_jump_n
+                        || (start.rate() - want.rate()).abs() > self.cfg.max_rate_jump_nps
+                    {
                         return self.refuse(Refusal::Jump {
-                            got: start,
-                            want,
-                            jump: (start - want).abs(),
+                            got: start.value(),
+                            rate: start.rate(),
+                            want: want.value(),
+                            want_rate: want.rate(),
                         });
                     }
                     // In track already: the profile starts now.
@@ -252,15 +362,15 @@ impl Supervisor {
                     profile: profile.clone(),
                 };
             }
-            ForceCommand::Stop => {
-                self.trip(Trip::Stopped, now_s);
-            }
+            ForceCommand::Stop => {}
         }
         Ok(())
     }
 
-    /// An operator's mode command. Clears a latch (the operator has seen what happened).
-    pub fn mode_command(&mut self, cmd: ModeCommand, links: &Links) -> Result<(), Refusal> {
+    /// An operator's mode command, acted on at the next tick. Clears a latch (the operator
+    /// has seen what happened). `align` and `approach` wait for the flight controller to
+    /// be armed in offboard mode, for at most `arm_timeout_s` from `now_s`.
+    pub fn mode_command(&mut self, cmd: ModeCommand, links: &Links, now_s: f64) -> Result<(), Refusal> {
         let wants_flight = matches!(cmd, ModeCommand::Align | ModeCommand::Approach);
         if wants_flight && matches!(links.flight_controller, FcStatus::Lost { .. } | FcStatus::Waiting) {
             return self.refuse(Refusal::NoFlightController);
@@ -269,14 +379,16 @@ impl Supervisor {
             self.source = Source::Standby;
             self.last_ref = Jet::constant(self.cfg.standby_force_n);
         }
-        self.pending_mode = Some(cmd);
+        let wait = (wants_flight && !links.fc_ready).then_some(now_s + self.cfg.arm_timeout_s);
+        self.pending = Some((cmd, wait));
         Ok(())
     }
 
     /// Takes over: ramp down in track, latch (and hold) elsewhere.
     fn trip(&mut self, why: Trip, now_s: f64) -> Option<ModeCommand> {
         let in_track = self.last_mode == Mode::Track;
-        if in_track && why != Trip::FlightControllerLost {
+        let at_once = matches!(why, Trip::FlightControllerLost | Trip::FlightControllerLeftOffboard);
+        if in_track && !at_once {
             let shaper = C4Shaper::continuing(
                 &self.last_ref,
                 self.cfg.release_force_n.min(self.last_ref.value()),
@@ -296,9 +408,8 @@ impl Supervisor {
             }
         }
         self.source = Source::Latched { why };
-        match (why, self.last_mode) {
-            (_, Mode::Hover) => None,
-            (Trip::ProfileDone, _) => Some(ModeCommand::Retreat),
+        match self.last_mode {
+            Mode::Hover => None,
             // Hold: in contact the mode machine makes it a retreat.
             _ => Some(ModeCommand::Hold),
         }
@@ -331,14 +442,35 @@ impl Supervisor {
         } else {
             self.t0_s = None;
         }
-        let mut command = self.pending_mode.take();
+        // The operator's command, once the flight controller is ready for it.
+        let mut command = None;
+        let mut request_flight = false;
+        let mut refused = None;
+        if let Some((cmd, wait)) = self.pending {
+            match wait {
+                Some(_) if links.fc_ready => command = Some(cmd),
+                Some(deadline) if now_s > deadline => {
+                    self.commands_refused += 1;
+                    refused = Some(Refusal::NotArmed(self.cfg.arm_timeout_s));
+                }
+                Some(_) => request_flight = true,
+                None => command = Some(cmd),
+            }
+            if !request_flight {
+                self.pending = None;
+            }
+        }
         let mut tripped = None;
         let fc_alive = matches!(links.flight_controller, FcStatus::Alive { .. });
         let fc_lost = self.fc_was_alive && !fc_alive;
+        let left_offboard = fc_alive && self.fc_was_ready && !links.fc_ready && mode != Mode::Hover;
         self.fc_was_alive = fc_alive;
+        self.fc_was_ready = fc_alive && links.fc_ready;
         let latched = matches!(self.source, Source::Latched { .. } | Source::RampDown { .. });
         let trip_now = if fc_lost {
             Some(Trip::FlightControllerLost)
+        } else if left_offboard {
+            Some(Trip::FlightControllerLeftOffboard)
         } else if latched {
             None
         } else if !links.ground_alive && mode != Mode::Hover {
@@ -357,9 +489,10 @@ impl Supervisor {
         };
         if let Some(why) = trip_now {
             tripped = Some(why);
-            if let Some(c) = self.trip(why, now_s) {
-                command = Some(c);
-            }
+            // A trip overrides whatever the operator asked this tick.
+            self.pending = None;
+            request_flight = false;
+            command = self.trip(why, now_s);
         }
         // The ramp-down advances and ends in a retreat.
         if let Source::RampDown { shaper, last_s, why } = &mut self.source {
@@ -373,8 +506,11 @@ impl Supervisor {
                 self.source = Source::Latched { why };
                 command = Some(ModeCommand::Retreat);
             }
+        } else if matches!(self.source, Source::Latched { .. }) && mode == Mode::Track && command.is_none() {
+            // Latched (a stop or a loss outside track) and yet in contact: end the track.
+            command = Some(ModeCommand::Retreat);
         }
-        let force_ref = clamp(self.reference_at(now_s), self.limits.max_force_n);
+        let force_ref = checked(self.reference_at(now_s), self.limits.max_force_n, self.limits.lambda1);
         self.last_ref = force_ref;
         let safing = match &self.source {
             Source::RampDown { why, .. } | Source::Latched { why } => Some(*why),
@@ -383,8 +519,11 @@ impl Supervisor {
         Decision {
             force_ref,
             command,
+            request_flight,
             tripped,
+            refused,
             safing,
+            source: self.source.name(),
             stream_age_s: match &self.source {
                 Source::Stream { at_s, .. } => Some(now_s - at_s),
                 _ => None,
@@ -409,11 +548,20 @@ pub fn taylor(jet: &Jet, h: f64) -> Jet {
     Jet(out)
 }
 
-/// The value kept in [0, max] (the loop refuses anything else).
-fn clamp(jet: Jet, max: f64) -> Jet {
-    let mut j = jet;
-    j.0[0] = j.0[0].clamp(0.0, max);
-    j
+/// The reference as the loop may fly it: finite, in [0, max], with z_f,d > 0; otherwise
+/// its value alone (clamped), held with zero derivatives.
+fn checked(jet: Jet, max: f64, lambda1: f64) -> Jet {
+    let finite = jet.0.iter().all(|v| v.is_finite());
+    let in_range = (0.0..=max).contains(&jet.value());
+    if finite && in_range && jet.rate() + lambda1 * jet.value() > 0.0 {
+        return jet;
+    }
+    let v = if jet.value().is_finite() {
+        jet.value().clamp(0.0, max)
+    } else {
+        0.0
+    };
+    Jet::constant(v)
 }
 
 #[cfg(test)]
@@ -427,6 +575,7 @@ mod tests {
         Links {
             ground_alive: true,
             flight_controller: FcStatus::Alive { age_s: 0.1 },
+            fc_ready: true,
         }
     }
 
@@ -502,9 +651,104 @@ mod tests {
             s.force_command(&sample(1.0, 0.0), t, t, false),
             Err(Refusal::Latched(_))
         ));
-        s.mode_command(ModeCommand::Align, &l).expect("accepted");
+        s.mode_command(ModeCommand::Align, &l, t).expect("accepted");
         s.force_command(&sample(1.0, 0.0), t + 0.1, t + 0.1, false)
             .expect("accepted again");
+    }
+
+    #[test]
+    fn a_stop_outside_track_holds_and_a_latched_track_is_ended() {
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        s.tick(0.0, Mode::Approach, None, &links());
+        s.force_command(&ForceCommand::Stop, 0.0, 0.001, true)
+            .expect("stop is always taken");
+        let d = s.tick(0.005, Mode::Approach, None, &links());
+        assert_eq!((d.command, d.safing), (Some(ModeCommand::Hold), Some(Trip::Stopped)));
+        // Contact all the same (the hold came a tick late): the track is ended at once.
+        let d = s.tick(0.01, Mode::Track, Some(0.01), &links());
+        assert_eq!(d.command, Some(ModeCommand::Retreat));
+        assert_eq!(d.source, "latched");
+    }
+
+    #[test]
+    fn steep_or_discontinuous_samples_are_refused_and_stop_is_not_rate_limited() {
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        // A value in range with a huge rate: z_f,d > 0, but steeper than any shaped stream.
+        let steep = ForceCommand::Sample {
+            jet: [1.0, 1e6, 0.0, 0.0, 0.0],
+            hold_s: 0.2,
+        };
+        assert!(matches!(
+            s.force_command(&steep, 0.0, 0.0, true),
+            Err(Refusal::TooSteep { order: 1, .. })
+        ));
+        s.force_command(&sample(1.0, 0.0), 0.0, 0.0, true).expect("ok");
+        s.tick(0.005, Mode::Track, Some(0.0), &links());
+        // In contact, the rate must continue too.
+        assert!(matches!(
+            s.force_command(&sample(1.0, 5.0), 0.01, 0.01, false),
+            Err(Refusal::Jump { .. })
+        ));
+        // A flood uses up the bucket; stop still gets through.
+        for k in 0..200 {
+            let t = 0.02 + f64::from(k) * 1e-5;
+            let _ = s.force_command(&sample(1.0, 0.0), t, t, false);
+        }
+        s.force_command(&ForceCommand::Stop, 0.03, 0.03, false)
+            .expect("stop is never rate-limited");
+        let d = s.tick(0.035, Mode::Track, Some(0.0), &links());
+        assert_eq!(d.safing, Some(Trip::Stopped));
+        assert_eq!(d.source, "ramp_down");
+    }
+
+    #[test]
+    fn flight_commands_wait_for_offboard_and_a_pilot_taking_over_is_a_trip() {
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        let not_ready = Links {
+            fc_ready: false,
+            ..links()
+        };
+        s.tick(0.0, Mode::Hover, None, &not_ready);
+        s.mode_command(ModeCommand::Align, &not_ready, 0.0).expect("accepted");
+        // Waiting: the agent asks for offboard and arming, the loop gets nothing yet.
+        for k in 1..100 {
+            let d = s.tick(f64::from(k) * 0.01, Mode::Hover, None, &not_ready);
+            assert!(d.request_flight && d.command.is_none());
+        }
+        let d = s.tick(1.0, Mode::Hover, None, &links());
+        assert_eq!((d.command, d.request_flight), (Some(ModeCommand::Align), false));
+        // The pilot switches out of offboard during the align: hold, latched.
+        s.tick(1.1, Mode::Align, None, &links());
+        let d = s.tick(1.2, Mode::Align, None, &not_ready);
+        assert_eq!(d.tripped, Some(Trip::FlightControllerLeftOffboard));
+        assert_eq!(d.command, Some(ModeCommand::Hold));
+        // Never ready: the waiting command is given up after the timeout, and counted.
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        s.mode_command(ModeCommand::Approach, &not_ready, 0.0)
+            .expect("accepted");
+        let refused: Vec<_> = (1..700)
+            .filter_map(|k| s.tick(f64::from(k) * 0.01, Mode::Hover, None, &not_ready).refused)
+            .collect();
+        assert_eq!(refused, vec![Refusal::NotArmed(5.0)]);
+        assert_eq!(s.commands_refused, 1);
+    }
+
+    #[test]
+    fn the_reference_handed_to_the_loop_is_checked() {
+        assert_eq!(
+            checked(Jet([0.5, -100.0, 0.0, 0.0, 0.0]), LIMIT, LAMBDA1),
+            Jet::constant(0.5)
+        );
+        assert_eq!(
+            checked(Jet([9.0, 0.0, 0.0, 0.0, 0.0]), LIMIT, LAMBDA1),
+            Jet::constant(LIMIT)
+        );
+        assert_eq!(
+            checked(Jet([f64::NAN, 0.0, 0.0, 0.0, 0.0]), LIMIT, LAMBDA1),
+            Jet::constant(0.0)
+        );
+        let fine = Jet([2.0, 0.5, 0.1, 0.0, 0.0]);
+        assert_eq!(checked(fine, LIMIT, LAMBDA1), fine);
     }
 
     #[test]
@@ -608,6 +852,7 @@ mod tests {
         let lost = Links {
             ground_alive: true,
             flight_controller: FcStatus::Lost { age_s: 3.1 },
+            fc_ready: false,
         };
         let d = s.tick(0.005, Mode::Track, Some(0.0), &lost);
         assert_eq!(
@@ -615,7 +860,7 @@ mod tests {
             (Some(Trip::FlightControllerLost), Some(ModeCommand::Hold))
         );
         assert_eq!(
-            s.mode_command(ModeCommand::Approach, &lost),
+            s.mode_command(ModeCommand::Approach, &lost, 0.01),
             Err(Refusal::NoFlightController)
         );
         assert_eq!(s.commands_refused, 1);

@@ -170,8 +170,12 @@ pub struct StateTelemetry {
     pub link: LinkHealth,
     pub counters: AgentCounters,
     /// The supervisor has taken over (ramping down or latched), and why: `stream_lost`,
-    /// `ground_lost`, `stopped`, `flight_controller_lost`, `profile_done`.
+    /// `ground_lost`, `stopped`, `flight_controller_lost`, `flight_controller_left_offboard`,
+    /// `profile_done`.
     pub safing: Option<String>,
+    /// Where the agent's f_d comes from: `standby`, `stream`, `profile`, `ramp_down`,
+    /// `latched`.
+    pub f_d_source: String,
     pub latency: LatencyStats,
 }
 

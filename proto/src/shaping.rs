@@ -64,7 +64,10 @@ impl C4Shaper {
     /// A shaper already moving with `jet` (f and four derivatives), heading for `target_n`:
     /// the stages are the ones whose differences are that jet, so the signal continues
     /// the one it takes over with four continuous derivatives (the agent's ramp-down
-    /// starts from the stream it replaces). `None` for a jet or target that is not finite
+    /// starts from the stream it replaces), as long as those stages lie in [0, max]; a
+    /// stage outside is clamped into it, so the stages stay in range and, as for a shaper
+    /// at rest, the signal stays in [0, max] with z_f,d > 0 when τ > 1/λ1 (the jet is then
+    /// not continued exactly). `None` for a jet or target that is not finite
     /// or not in [0, max].
     pub fn continuing(
         jet: &Jet,
@@ -83,7 +86,9 @@ impl C4Shaper {
         let x3 = t * t * f2 + 2.0 * x4 - f;
         let x2 = t * t * t * f3 + 3.0 * x3 - 3.0 * x4 + f;
         let x1 = t * t * t * t * f4 + 4.0 * x2 - 6.0 * x3 + 4.0 * x4 - f;
-        s.x = [x1, x2, x3, x4, f];
+        // A steep jet can ask for stages outside [0, max] (a fast fall continued would
+        // undershoot 0): those are clamped, giving up exactness for the guarantee below.
+        s.x = [x1, x2, x3, x4, f].map(|x| x.clamp(0.0, max_force_n));
         Ok(Some(s))
     }
 

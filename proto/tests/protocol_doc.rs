@@ -64,6 +64,7 @@ fn the_protocol_page_names_every_field() {
         link: LinkHealth::default(),
         counters: AgentCounters::default(),
         safing: None,
+        f_d_source: "standby".into(),
         latency: LatencyStats::default(),
     };
     let features = FeaturesTelemetry {

@@ -107,6 +107,7 @@ fn state(g: &mut Gen) -> StateTelemetry {
             messages_rejected: g.next(),
         },
         safing: g.bool().then(|| g.name()),
+        f_d_source: g.name(),
         latency: LatencyStats {
             f_d_ms: g.bool().then(|| g.arr()),
             frame_to_setpoint_ms: g.bool().then(|| g.arr()),

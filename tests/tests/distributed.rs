@@ -186,7 +186,7 @@ impl Watcher {
 }
 
 fn ready(s: &StateTelemetry) -> bool {
-    s.link.fc_armed && s.link.fc_offboard && s.features_fresh && s.position_m.is_some()
+    s.features_fresh && s.position_m.is_some() && s.link.flight_controller_age_s.is_some()
 }
 
 /// Sine through contact, as a user flies it: the ground's `fly` writes the metrics.
@@ -362,6 +362,11 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     w.wait_for("the align refused", Duration::from_secs(3), &v, |s| {
         s.counters.commands_rejected > before
     });
+    assert!(
+        v.onboard.log().contains("the flight controller is lost"),
+        "refused for another reason:\n{}",
+        v.onboard.log()
+    );
     std::thread::sleep(Duration::from_millis(500));
     assert!(w
         .latest()
@@ -442,8 +447,27 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
         n_refused,
         "{after:?}"
     );
-    // Nothing applied: still hovering, no stream taken.
-    assert_eq!(after.mode, Mode::Hover);
+    // Nothing applied: still hovering, no stream taken, the flight controller left alone.
+    assert_eq!(
+        (after.mode, after.f_d_source.as_str()),
+        (Mode::Hover, "standby"),
+        "{after:?}"
+    );
+    assert!(!after.link.fc_armed, "armed without an operator's command");
+    // (A good sample is taken: the check above can tell.)
+    put(
+        &force,
+        s.encode(
+            &aerotouch_proto::message::ForceCommand::Sample {
+                jet: [1.0, 0.0, 0.0, 0.0, 0.0],
+                hold_s: 0.2,
+            },
+            unix_now_s(),
+        ),
+    );
+    w.wait_for("the good sample taken", Duration::from_secs(3), &v, |s| {
+        s.f_d_source == "stream"
+    });
     assert!(
         v.onboard.log().contains("rejected cmd/force message"),
         "{}",

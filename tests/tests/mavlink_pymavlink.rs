@@ -142,7 +142,7 @@ fn pymavlink_and_the_agent_understand_each_other() {
 }
 
 /// pymavlink as the flight controller, listening on UDP as PX4 does: what the running
-/// agent sends over a real socket (rates, ids, well-formed setpoints, the offboard request).
+/// agent sends over a real socket (rates, ids, well-formed setpoints, no mode change of its own).
 const FC_SIDE: &str = r#"
 import json, math, os, sys, time
 os.environ["MAVLINK20"] = "1"
@@ -255,13 +255,7 @@ fn the_running_agent_streams_well_formed_mavlink_to_a_pymavlink_flight_controlle
     );
     assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi), "{r}");
     assert_eq!(r["receive_errors"], 0, "{r}");
-    // Heard a flight controller not in offboard: it asks for offboard (MAV_CMD_DO_SET_MODE,
-    // PX4 main mode 6) once setpoints have streamed for a second.
-    let commands = r["commands"].as_array().expect("commands");
-    assert!(
-        commands
-            .iter()
-            .any(|c| c[0] == 176 && c[2] == 6.0 && c[3] == 1 && c[4] == 1),
-        "{r}"
-    );
+    // Heard a flight controller that is not in offboard mode, and no operator asked to fly:
+    // it neither switches modes nor arms (a pilot in another mode is not overridden).
+    assert_eq!(r["commands"], serde_json::json!([]), "{r}");
 }

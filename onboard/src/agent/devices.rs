@@ -47,9 +47,9 @@ impl Rejects {
         self.0.load(Ordering::Relaxed)
     }
 
-    fn add(&self, what: &str, e: &dyn std::fmt::Display) {
+    /// Counts one, and logs the first few in full, then every thousandth.
+    pub fn add(&self, what: &str, e: &dyn std::fmt::Display) {
         let n = self.0.fetch_add(1, Ordering::Relaxed);
-        // The first few in full, then every thousandth: a flood must not flood the log.
         if n < 5 || n % 1000 == 0 {
             eprintln!("aerotouch-onboard: rejected {what} message #{}: {e}", n + 1);
         }

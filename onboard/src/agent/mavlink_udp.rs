@@ -1,9 +1,12 @@
 //! The flight-controller link: MAVLink 2 over UDP, as a companion computer talks to PX4
 //! (or to `aerotouch-sim serve`). We send first (PX4's `udpin` end answers the address it
-//! hears from): HEARTBEAT at 1 Hz, SET_ATTITUDE_TARGET every control tick, and, once the
-//! flight controller is heard and setpoints have streamed for a second, offboard mode and
-//! arming (COMMAND_LONG, once a second until its heartbeat says so). A reader thread
-//! turns what comes back into the latest attitude, position and heartbeat.
+//! hears from): HEARTBEAT at 1 Hz and SET_ATTITUDE_TARGET every control tick. Offboard mode
+//! and arming (COMMAND_LONG, once a second until its heartbeat says so, and only once
+//! setpoints have streamed for a second, as PX4 requires) are asked for only while the
+//! agent is told to ([`FlightController::request_flight`]: an operator's flight command
+//! waiting), never on its own: a pilot who switches out of offboard or disarms is not
+//! overridden. A reader thread turns what comes back from the flight controller (its
+//! system and component only) into the latest attitude, position and heartbeat.
 
 use crate::fc::{self, FcIds, FcMonitor, FcReading, FcStatus};
 use crate::position::AttitudeSetpoint;
@@ -33,8 +36,11 @@ pub trait FlightController: Send {
     /// What it last reported.
     fn view(&self) -> FcView;
     fn status(&self, now_s: f64) -> FcStatus;
-    /// One control tick's output; also keeps the heartbeat and the arming going.
+    /// One control tick's output; also keeps the heartbeat going and, while asked to, the
+    /// offboard and arming requests.
     fn send_setpoint(&mut self, setpoint: &AttitudeSetpoint, now_s: f64) -> Result<()>;
+    /// Whether to ask for offboard mode and arming.
+    fn request_flight(&mut self, on: bool);
 }
 
 #[derive(Debug)]
@@ -51,6 +57,7 @@ pub struct MavlinkUdp {
     last_heartbeat_sent: Option<Instant>,
     last_request_sent: Option<Instant>,
     streaming_since: Option<Instant>,
+    requesting: bool,
     /// Setpoints sent, and those not sent because they were not finite or in range.
     pub setpoints_sent: u64,
     pub setpoints_refused: u64,
@@ -67,10 +74,10 @@ impl MavlinkUdp {
         let reader = {
             let socket = socket.try_clone()?;
             let (shared, stop) = (shared.clone(), stop.clone());
-            let fc_system = ids.target_system;
+            let fc = (ids.target_system, ids.target_component);
             std::thread::Builder::new()
                 .name("mavlink-rx".into())
-                .spawn(move || read_loop(&socket, peer, fc_system, &shared, &stop))?
+                .spawn(move || read_loop(&socket, peer, fc, &shared, &stop))?
         };
         Ok(MavlinkUdp {
             socket,
@@ -85,6 +92,7 @@ impl MavlinkUdp {
             last_heartbeat_sent: None,
             last_request_sent: None,
             streaming_since: None,
+            requesting: false,
             setpoints_sent: 0,
             setpoints_refused: 0,
         })
@@ -104,7 +112,7 @@ impl MavlinkUdp {
     }
 }
 
-fn read_loop(socket: &UdpSocket, peer: SocketAddr, fc_system: u8, shared: &Mutex<FcView>, stop: &AtomicBool) {
+fn read_loop(socket: &UdpSocket, peer: SocketAddr, fc: (u8, u8), shared: &Mutex<FcView>, stop: &AtomicBool) {
     let mut buf = [0u8; 512];
     while !stop.load(Ordering::Relaxed) {
         let Ok((n, from)) = socket.recv_from(&mut buf) else {
@@ -121,7 +129,8 @@ fn read_loop(socket: &UdpSocket, peer: SocketAddr, fc_system: u8, shared: &Mutex
             v.rejected += 1;
             continue;
         };
-        if header.system_id != u32::from(fc_system) {
+        // The flight controller itself, not a gimbal or a camera on the same system.
+        if (header.system_id, header.component_id) != (u32::from(fc.0), fc.1) {
             continue;
         }
         v.received += 1;
@@ -182,7 +191,7 @@ impl FlightController for MavlinkUdp {
         let alive = matches!(self.status(now_s), FcStatus::Alive { .. });
         let streamed = self.streaming_since.is_some_and(|t| now - t >= Duration::from_secs(1));
         let due = self.last_request_sent.is_none_or(|t| now - t >= Duration::from_secs(1));
-        if alive && streamed && due && !(v.offboard && v.armed) {
+        if self.requesting && alive && streamed && due && !(v.offboard && v.armed) {
             self.last_request_sent = Some(now);
             if !v.offboard {
                 self.send(&fc::offboard(&self.ids))?;
@@ -191,6 +200,10 @@ impl FlightController for MavlinkUdp {
             }
         }
         Ok(())
+    }
+
+    fn request_flight(&mut self, on: bool) {
+        self.requesting = on;
     }
 }
 

@@ -19,7 +19,7 @@ use crate::control::{ControlLoop, LoopInput, LoopOutput, PointObservation, Vehic
 use crate::fc::{FcIds, FcStatus};
 use crate::supervisor::{Links, Supervisor, SupervisorConfig};
 use crate::vision::board::BoardSpec;
-use crate::vision::source::FrameSource;
+use crate::vision::source::{FrameSource, SourceError};
 use crate::vision::{Extraction, Extractor};
 use crate::ControllerConfig;
 use aerotouch_link::zenoh::sample::SampleKind;
@@ -181,6 +181,9 @@ struct Observation {
     arrived_s: f64,
 }
 
+/// Commands waiting for the control thread, at most (more are dropped and counted).
+const COMMAND_QUEUE: usize = 64;
+
 /// Messages from Zenoh callbacks to the control thread.
 enum Inbound {
     Force(ForceCommand, f64, bool),
@@ -190,7 +193,8 @@ enum Inbound {
 /// The agent's counters shared with Zenoh callbacks.
 #[derive(Debug, Default)]
 struct Shared {
-    messages_rejected: AtomicU64,
+    /// Messages that did not decode, or did not fit in the command queue.
+    rejects: Rejects,
     ground_alive: AtomicBool,
     frames: AtomicU64,
     frames_lost: AtomicU64,
@@ -203,7 +207,9 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
     let session = links.zenoh.open()?;
     let shared = Arc::new(Shared::default());
     let rejects = Arc::new(Rejects::default());
-    let (tx, rx) = mpsc::channel::<(Inbound, f64)>();
+    // Bounded: a flood of commands is dropped (and counted) in the callback, never queued
+    // in front of the control thread.
+    let (tx, rx) = mpsc::sync_channel::<(Inbound, f64)>(COMMAND_QUEUE);
 
     // Commands: decoded in the callback, sequence-checked, counted when bad.
     let _force_sub = {
@@ -225,10 +231,15 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                         let before = seq.stats().restarts;
                         if seq.accept(env.seq) {
                             let restarted = new_sender || seq.stats().restarts > before;
-                            let _ = tx.send((Inbound::Force(env.body, env.stamp_s, restarted), now));
+                            if tx
+                                .try_send((Inbound::Force(env.body, env.stamp_s, restarted), now))
+                                .is_err()
+                            {
+                                shared.rejects.add("cmd/force (queue full)", &"dropped");
+                            }
                         }
                     }
-                    Err(e) => reject(&shared, "cmd/force", &e),
+                    Err(e) => shared.rejects.add("cmd/force", &e),
                 }
             })
             .wait()
@@ -241,9 +252,11 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             .callback(
                 move |sample| match aerotouch_link::decode_sample::<ModeRequest>(&sample) {
                     Ok(env) => {
-                        let _ = tx.send((Inbound::Mode(env.body), unix_now_s()));
+                        if tx.try_send((Inbound::Mode(env.body), unix_now_s())).is_err() {
+                            shared.rejects.add("cmd/mode (queue full)", &"dropped");
+                        }
                     }
-                    Err(e) => reject(&shared, "cmd/mode", &e),
+                    Err(e) => shared.rejects.add("cmd/mode", &e),
                 },
             )
             .wait()
@@ -348,9 +361,11 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         let dt = (now - last_now).max(0.0);
         last_now = now;
         let fc_status = fc.status(now);
+        let view = fc.view();
         let link_state = Links {
             ground_alive: shared.ground_alive.load(Ordering::Relaxed),
             flight_controller: fc_status,
+            fc_ready: view.armed && view.offboard,
         };
         let mode = last.as_ref().map_or(Mode::Hover, |o| o.telemetry.mode);
         let t0 = last.as_ref().and_then(|o| o.telemetry.t0_s);
@@ -363,7 +378,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                     last_force_cmd_s = Some(recv_s);
                     supervisor.force_command(cmd, *stamp_s, recv_s, *restarted)
                 }
-                Inbound::Mode(req) => supervisor.mode_command(req.command, &link_state),
+                Inbound::Mode(req) => supervisor.mode_command(req.command, &link_state, recv_s),
             };
             if let Err(e) = result {
                 let n = supervisor.commands_refused;
@@ -377,13 +392,18 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         if let Some(why) = decision.tripped {
             eprintln!("aerotouch-onboard: supervisor took over at {now:.3}: {}", why.as_str());
         }
+        if let Some(why) = &decision.refused {
+            eprintln!("aerotouch-onboard: refused the waiting command: {why}");
+        }
+        fc.request_flight(decision.request_flight);
         let observation = latest.lock().ok().and_then(|mut g| g.take());
         if let Some(o) = &observation {
             last_frame_s = Some(o.arrived_s);
         }
-        let view = fc.view();
         let timeout = agent_cfg.agent.state_timeout_s;
-        let fresh = |t: f64| now - t <= timeout;
+        // Arrival times (attitude, position) and device stamps: too old, or stamped more
+        // than the timeout ahead of our clock (a sender whose clock is off), is not used.
+        let fresh = |t: f64| (now - t).abs() <= timeout;
         let state = match (view.attitude, view.position) {
             (Some((ta, q, w)), Some((tp, p, v))) if fresh(ta) && fresh(tp) => VehicleState {
                 position_m: p,
@@ -403,7 +423,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         let force = force_sensor.latest();
         let joints = servos.joints();
         // A device reading older than the state timeout is not used either.
-        let stale = |s: Option<f64>| s.is_none_or(|t| now - t > timeout);
+        let stale = |s: Option<f64>| s.is_none_or(|t| !fresh(t));
         let input = LoopInput {
             time_s: now,
             state,
@@ -442,7 +462,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             );
         }
         // Parameter queries, answered between ticks.
-        while let Ok(Some(query)) = params.try_recv() {
+        // One per tick: a flood of queries cannot delay the setpoints.
+        if let Ok(Some(query)) = params.try_recv() {
             let reply = answer_params(
                 &query,
                 &mut agent_cfg,
@@ -501,19 +522,18 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                     frames_invalid: tel.frames_invalid,
                     inputs_rejected: tel.inputs_rejected,
                     commands_rejected: tel.commands_rejected + supervisor.commands_refused,
-                    messages_rejected: shared.messages_rejected.load(Ordering::Relaxed)
-                        + rejects.count()
-                        + view.rejected,
+                    messages_rejected: shared.rejects.count() + rejects.count() + view.rejected,
                 },
                 safing: decision.safing.map(|t| t.as_str().to_string()),
+                f_d_source: decision.source.to_string(),
                 latency: LatencyStats {
                     f_d_ms: f_d_latency.p50_p99(),
                     frame_to_setpoint_ms: frame_latency.p50_p99(),
                     capture_to_setpoint_ms: capture_latency.p50_p99(),
                 },
             };
-            // Every value is finite or null by construction except what the devices
-            // sent: a NaN would be `null` in JSON, which the ground treats as missing.
+            // The state and joints are null when unusable; the loop's outputs are finite
+            // (its input rules replace what is not).
             if let Err(e) = state_out.put(&body) {
                 eprintln!("aerotouch-onboard: {e:#}");
             }
@@ -539,7 +559,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                 shared.frames.load(Ordering::Relaxed),
                 shared.frames_lost.load(Ordering::Relaxed),
                 supervisor.commands_refused + out.telemetry.commands_rejected,
-                shared.messages_rejected.load(Ordering::Relaxed) + rejects.count(),
+                shared.rejects.count() + rejects.count(),
             );
         }
         last = Some(out);
@@ -548,13 +568,6 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
     let _ = camera.join();
     eprintln!("aerotouch-onboard: stopped after {:.1} s", unix_now_s() - started);
     Ok(())
-}
-
-fn reject(shared: &Shared, key: &str, e: &dyn std::fmt::Display) {
-    let n = shared.messages_rejected.fetch_add(1, Ordering::Relaxed) + 1;
-    if n <= 5 || n % 1000 == 0 {
-        eprintln!("aerotouch-onboard: rejected {key} message #{n}: {e}");
-    }
 }
 
 /// The loop for a configuration. The agent flies the supervisor's reference
@@ -615,12 +628,32 @@ fn answer_params(
                     rejected,
                 };
             }
+            let fixed: Vec<&String> = values
+                .keys()
+                .filter(|k| {
+                    !(k.starts_with("controller.gains.")
+                        || k.starts_with("controller.filter.")
+                        || k.starts_with("controller.ibvs.")
+                        || k.starts_with("controller.position.")
+                        || k.starts_with("controller.modes.")
+                        || k.starts_with("supervisor."))
+                })
+                .collect();
+            if !fixed.is_empty() {
+                for name in fixed {
+                    rejected.insert(name.clone(), "fixed while the agent runs (rates, camera, board, vision, arm): restart it with the new configuration".into());
+                }
+                return ParamReply {
+                    values: BTreeMap::new(),
+                    rejected,
+                };
+            }
             match params::apply(cfg, &values) {
                 Ok(new) => match new_loop(&new) {
                     Ok(l) => {
                         // In hover nothing is integrated that matters: start afresh.
                         *control = l;
-                        *supervisor = Supervisor::new(
+                        supervisor.reconfigure(
                             new.supervisor,
                             new.controller.modes.force_limit_n,
                             new.controller.gains.lambda1,
@@ -673,7 +706,13 @@ fn camera_loop(
             Ok(Some(f)) => f,
             Ok(None) => break,
             // No frame within the timeout: the loop's feature timeout handles it.
-            Err(_) => continue,
+            Err(SourceError::Frame { .. }) => continue,
+            // The subscription itself failed: say so, and do not spin.
+            Err(e) => {
+                eprintln!("aerotouch-onboard: camera: {e}");
+                std::thread::sleep(Duration::from_millis(200));
+                continue;
+            }
         };
         let arrived_s = unix_now_s();
         shared.frames.fetch_add(1, Ordering::Relaxed);
