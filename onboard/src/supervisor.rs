@@ -250,6 +250,22 @@ impl Supervisor {
         Err(r)
     }
 
+    /// In contact, a new reference must continue the one being flown: its value and rate
+    /// within the jump bounds of `want`'s (refused and counted otherwise).
+    fn continues(&mut self, got: &Jet, want: &Jet) -> Result<(), Refusal> {
+        if (got.value() - want.value()).abs() > self.cfg.max_jump_n
+            || (got.rate() - want.rate()).abs() > self.cfg.max_rate_jump_nps
+        {
+            return self.refuse(Refusal::Jump {
+                got: got.value(),
+                rate: got.rate(),
+                want: want.value(),
+                want_rate: want.rate(),
+            });
+        }
+        Ok(())
+    }
+
     /// The stamp → clock offset if a sample with `lag` were kept: the smallest lag of the
     /// window with it in place of the oldest.
     fn offset_with(&self, lag: f64) -> f64 {
@@ -323,16 +339,7 @@ impl Supervisor {
                 let at_s = (stamp_s + self.offset_with(lag)).min(now_s);
                 if self.last_mode == Mode::Track {
                     let want = self.reference_at(at_s);
-                    if (jet.value() - want.value()).abs() > self.cfg.max_jump_n
-                        || (jet.rate() - want.rate()).abs() > self.cfg.max_rate_jump_nps
-                    {
-                        return self.refuse(Refusal::Jump {
-                            got: jet.value(),
-                            rate: jet.rate(),
-                            want: want.value(),
-                            want_rate: want.rate(),
-                        });
-                    }
+                    self.continues(&jet, &want)?;
                 }
                 self.keep_lag(lag);
                 self.source = Source::Stream {
@@ -343,18 +350,8 @@ impl Supervisor {
             }
             ForceCommand::Profile { profile } => {
                 if self.last_mode == Mode::Track {
-                    let start = profile.eval(0.0);
                     let want = self.last_ref;
-                    if (start.value() - want.value()).abs() > self.cfg.max_jump_n
-                        || (start.rate() - want.rate()).abs() > self.cfg.max_rate_jump_nps
-                    {
-                        return self.refuse(Refusal::Jump {
-                            got: start.value(),
-                            rate: start.rate(),
-                            want: want.value(),
-                            want_rate: want.rate(),
-                        });
-                    }
+                    self.continues(&profile.eval(0.0), &want)?;
                     // In track already: the profile starts now.
                     self.t0_s = Some(now_s);
                 }

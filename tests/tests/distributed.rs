@@ -222,7 +222,10 @@ fn a_sine_is_tracked_through_contact_across_processes() {
     assert!(m["mean_abs_error_n"].as_f64().expect("μ") < 0.45, "{m}");
     assert!(m["max_abs_error_n"].as_f64().expect("M") < 1.5, "{m}");
     assert!(t["mean_abs_error_n"].as_f64().expect("true μ") < 0.45, "{t}");
-    assert_eq!(m["contact_lost_s"].as_f64(), Some(0.0), "{m}");
+    // The tool never left the surface; the agent may believe itself detached for a moment
+    // in a force dip (a CI run measured 0.34 s of 20: real time is not deterministic).
+    assert_eq!(t["contact_lost_s"].as_f64(), Some(0.0), "{t}");
+    assert!(m["contact_lost_s"].as_f64().expect("lost") < 1.0, "{m}");
     assert!(run["samples"].as_u64().expect("samples") > 1500, "{run}");
     // Nothing was rejected on a clean run.
     assert_eq!(run["counters"]["messages_rejected"], 0, "{run}");
