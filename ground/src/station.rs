@@ -12,7 +12,6 @@ use aerotouch_proto::shaping::C4Shaper;
 use aerotouch_proto::wire::Sender;
 use aerotouch_proto::{ForceProfile, Jet, ModeCommand};
 use anyhow::{anyhow, Context, Result};
-use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -230,10 +229,6 @@ impl Station {
         self.telemetry.lock().ok().and_then(|g| g.latest.clone())
     }
 
-    pub fn telemetry_received(&self) -> u64 {
-        self.telemetry.lock().map_or(0, |g| g.received)
-    }
-
     pub fn mode(&mut self, command: ModeCommand) -> Result<()> {
         self.mode_out.put(&ModeRequest { command })
     }
@@ -296,10 +291,6 @@ impl Station {
         self.params(&ParamRequest::Get { names: names.to_vec() }, timeout)
     }
 
-    pub fn set_params(&self, values: BTreeMap<String, f64>, timeout: Duration) -> Result<ParamReply> {
-        self.params(&ParamRequest::Set { values }, timeout)
-    }
-
     fn params(&self, request: &ParamRequest, timeout: Duration) -> Result<ParamReply> {
         let bytes = Sender::new("ground").encode(request, unix_now_s());
         let replies = self
@@ -317,10 +308,6 @@ impl Station {
             .result()
             .map_err(|e| anyhow!("the agent answered with an error: {e:?}"))?;
         Ok(decode_sample::<ParamReply>(sample)?.body)
-    }
-
-    pub fn session(&self) -> &aerotouch_link::zenoh::Session {
-        &self.session
     }
 }
 

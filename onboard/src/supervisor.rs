@@ -178,8 +178,6 @@ pub struct Decision {
     pub safing: Option<Trip>,
     /// Where the reference comes from: standby, stream, profile, ramp_down, latched.
     pub source: &'static str,
-    /// Age of the newest streamed sample, s.
-    pub stream_age_s: Option<f64>,
 }
 
 /// How many recent samples the stamp → clock offset is the smallest lag of (5 s at 50 Hz).
@@ -239,10 +237,6 @@ impl Supervisor {
             lambda1,
             max_hold_s: cfg.max_hold_s,
         };
-    }
-
-    pub fn limits(&self) -> ForceLimits {
-        self.limits
     }
 
     fn refuse(&mut self, r: Refusal) -> Result<(), Refusal> {
@@ -521,10 +515,6 @@ impl Supervisor {
             refused,
             safing,
             source: self.source.name(),
-            stream_age_s: match &self.source {
-                Source::Stream { at_s, .. } => Some(now_s - at_s),
-                _ => None,
-            },
         }
     }
 }

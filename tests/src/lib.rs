@@ -206,10 +206,6 @@ impl Proc {
             std::thread::sleep(Duration::from_millis(20));
         }
     }
-
-    pub fn pid(&self) -> u32 {
-        self.child.id()
-    }
 }
 
 impl Drop for Proc {
