@@ -111,7 +111,7 @@ fn ready(s: &Option<StateTelemetry>) -> bool {
 /// `health` is asked often and ends the flight with its error (a vehicle process that
 /// died, in the demo).
 pub fn fly(
-    station: &mut Station,
+    station: &Station,
     opts: &FlyOptions,
     stop: &AtomicBool,
     health: &mut dyn FnMut() -> Result<()>,

@@ -1,14 +1,18 @@
 //! aerotouch-ground: the operator station.
 //!
-//! This version holds the profile side of it: building the force profiles an operator
-//! streams (the paper's sine and smoothed trapezoid, constant, ramp), checking them the way
-//! the agent will (range, C⁴ ends, Theorem 1's z_f,d > 0) and previewing them with their
-//! derivatives; and shaping live operator input to C⁴ ([`shaping`]). The Zenoh link, the
-//! live input devices, Rerun and the web panel build on it.
+//! - here: the force profiles an operator streams (the paper's sine and smoothed
+//!   trapezoid, constant, ramp), checked the way the agent will (range, C⁴ ends,
+//!   Theorem 1's z_f,d > 0) and previewed with their derivatives; live input is shaped to
+//!   C⁴ ([`shaping`]);
+//! - [`station`]: the Zenoh link to one vehicle (mode commands, the f_d stream, telemetry);
+//! - [`fly`]: one profile through contact, scored; [`demo`]: the whole system on this host;
+//! - [`viewer`]: the live Rerun recording; [`panel`]: the web panel's server.
 
 pub mod demo;
 pub mod fly;
+pub mod panel;
 pub mod station;
+pub mod viewer;
 
 /// Live input shaped to C⁴ (in proto: the agent's ramp-down uses the same shaper).
 pub use aerotouch_proto::shaping;

@@ -1,16 +1,20 @@
 use aerotouch_ground::demo::{self, Vehicle};
 use aerotouch_ground::fly::{self, FlightRun, FlyOptions, Plan};
+use aerotouch_ground::panel::{self, Limits, Panel, PanelConfig};
 use aerotouch_ground::station::Station;
+use aerotouch_ground::viewer::Viewer;
 use aerotouch_link::LinkConfig;
 use aerotouch_proto::keys::{Keys, VehicleId};
 use aerotouch_proto::shaping::C4Shaper;
 use aerotouch_proto::{ForceProfile, ModeCommand};
+use aerotouch_viz::Sink;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// The aerotouch operator station.
@@ -67,6 +71,116 @@ impl LinkArgs {
         };
         Station::open(keys, &link)
     }
+}
+
+/// The operator's views: the Rerun recording and the web panel.
+#[derive(Debug, clap::Args)]
+struct SurfaceArgs {
+    /// Rerun: `spawn` (start a viewer: `rerun` from PyPI's rerun-sdk on PATH), `off`,
+    /// `save:PATH` (an .rrd file), `connect[:URL]` (a running viewer). Default: spawn when
+    /// there is a display, else off.
+    #[arg(long)]
+    rerun: Option<Sink>,
+    /// The spawned viewer's memory limit ("1GB", "25%"): past it, it drops its oldest data.
+    #[arg(long, default_value = "1GB")]
+    rerun_memory_limit: String,
+    /// The web panel's address (commands need the token it prints), or `off`.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    panel: String,
+    /// Also write the panel's token to this file (mode 0600).
+    #[arg(long)]
+    panel_token_file: Option<PathBuf>,
+    /// The panel's files (default: web/static of this source tree).
+    #[arg(long)]
+    web_root: Option<PathBuf>,
+}
+
+/// The running views; dropping them stops the panel and flushes the recording.
+#[derive(Debug)]
+struct Surfaces {
+    _panel: Option<Panel>,
+    _viewer: Option<Viewer>,
+}
+
+impl SurfaceArgs {
+    /// Starts what was asked for. A view that cannot start is reported and left out: the
+    /// flight does not depend on it.
+    fn start(&self, station: &Arc<Station>, plan: &PlanArgs) -> Result<Surfaces> {
+        let sink = match &self.rerun {
+            Some(s) => s.clone(),
+            None if std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some() => {
+                Sink::Spawn
+            }
+            None => {
+                eprintln!(
+                    "aerotouch-ground: no display, so no Rerun viewer (--rerun save:FILE.rrd or connect:URL to record)"
+                );
+                Sink::Off
+            }
+        };
+        let viewer = match Viewer::start(station, &sink, &self.rerun_memory_limit) {
+            Ok(v) => {
+                if v.is_some() {
+                    eprintln!("aerotouch-ground: logging to Rerun ({sink:?})");
+                }
+                v
+            }
+            Err(e) => {
+                eprintln!("aerotouch-ground: rerun: {e:#}");
+                None
+            }
+        };
+        let panel = match panel::parse_panel(&self.panel)? {
+            None => None,
+            Some(addr) => {
+                let token = panel::new_token()?;
+                if let Some(path) = &self.panel_token_file {
+                    write_secret(path, &token)?;
+                }
+                let cfg = PanelConfig {
+                    addr,
+                    web_root: self.web_root.clone().unwrap_or_else(panel::default_web_root),
+                    token: token.clone(),
+                    limits: Limits {
+                        max_force_n: plan.max_force,
+                        lambda1: plan.lambda1,
+                        tau_s: plan.tau,
+                    },
+                };
+                match Panel::start(station.clone(), cfg) {
+                    Ok(p) => {
+                        eprintln!(
+                            "aerotouch-ground: panel on http://{}/#token={token}  (commands need the token)",
+                            p.addr
+                        );
+                        Some(p)
+                    }
+                    Err(e) => {
+                        eprintln!("aerotouch-ground: no panel: {e:#}");
+                        None
+                    }
+                }
+            }
+        };
+        Ok(Surfaces {
+            _panel: panel,
+            _viewer: viewer,
+        })
+    }
+}
+
+/// Writes a secret readable by this user only.
+fn write_secret(path: &std::path::Path, text: &str) -> Result<()> {
+    use std::os::unix::fs::OpenOptionsExt;
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .mode(0o600)
+        .open(path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    f.write_all(text.as_bytes())?;
+    Ok(())
 }
 
 /// Which f_d to stream from first contact.
@@ -192,6 +306,8 @@ struct DemoArgs {
     /// Copy the vehicle processes' output to this terminal.
     #[arg(long)]
     verbose: bool,
+    #[command(flatten)]
+    surfaces: SurfaceArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -205,6 +321,8 @@ struct FlyArgs {
     /// Seconds to wait for the vehicle to be ready.
     #[arg(long, default_value_t = 60.0)]
     ready_timeout: f64,
+    #[command(flatten)]
+    surfaces: SurfaceArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -213,6 +331,8 @@ struct StationArgs {
     link: LinkArgs,
     #[command(flatten)]
     plan: PlanArgs,
+    #[command(flatten)]
+    surfaces: SurfaceArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -434,9 +554,11 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
         listen: listen.clone(),
         connect: Vec::new(),
     };
-    let mut station = link
-        .open()
-        .with_context(|| format!("is port {port} in use? try --zenoh-port 0"))?;
+    let station = Arc::new(
+        link.open()
+            .with_context(|| format!("is port {port} in use? try --zenoh-port 0"))?,
+    );
+    let surfaces = args.surfaces.start(&station, &args.plan)?;
     let ports = demo::VehiclePorts {
         ground_endpoint: listen.clone(),
         onboard_port: demo::free_tcp_port()?,
@@ -457,14 +579,15 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
         args.agent_config.as_deref(),
     )?;
     if !args.headless {
-        let result = interactive_loop(&mut station, Some(&mut vehicle), &args.plan, &stop);
+        let result = interactive_loop(&station, Some(&mut vehicle), &args.plan, &stop);
         vehicle.stop(Duration::from_secs(5));
+        drop(surfaces);
         return result.map(|()| 0);
     }
     // CPU over the flight, each process.
     let cpu_before = (vehicle.cpu_s(), demo::cpu_time_s(std::process::id()));
     let flight_start = Instant::now();
-    let result = fly::fly(&mut station, &opts, &stop, &mut || vehicle.check());
+    let result = fly::fly(&station, &opts, &stop, &mut || vehicle.check());
     let flight_s = flight_start.elapsed().as_secs_f64();
     let cpu_after = (vehicle.cpu_s(), demo::cpu_time_s(std::process::id()));
     let run = match result {
@@ -482,6 +605,7 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
         cpu_percent.insert("ground".into(), 100.0 * (b - a) / flight_s);
     }
     vehicle.stop(Duration::from_secs(5));
+    drop(surfaces);
     print_run(&run);
     let cpu: Vec<String> = cpu_percent.iter().map(|(k, v)| format!("{k} {v:.0} %")).collect();
     println!("CPU (of one core) during the flight: {}", cpu.join(", "));
@@ -501,8 +625,10 @@ fn fly_command(args: &FlyArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
     let opts = fly_options(&args.plan, args.ready_timeout)?;
     let started = Instant::now();
-    let mut station = args.link.open()?;
-    let run = fly::fly(&mut station, &opts, &stop, &mut || Ok(()))?;
+    let station = Arc::new(args.link.open()?);
+    let surfaces = args.surfaces.start(&station, &args.plan)?;
+    let run = fly::fly(&station, &opts, &stop, &mut || Ok(()))?;
+    drop(surfaces);
     print_run(&run);
     let ok = run.outcome == "ok";
     write_report(
@@ -521,8 +647,9 @@ fn fly_command(args: &FlyArgs) -> Result<i32> {
 
 fn station_command(args: &StationArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
-    let mut station = args.link.open()?;
-    interactive_loop(&mut station, None, &args.plan, &stop)?;
+    let station = Arc::new(args.link.open()?);
+    let _surfaces = args.surfaces.start(&station, &args.plan)?;
+    interactive_loop(&station, None, &args.plan, &stop)?;
     Ok(0)
 }
 
@@ -530,7 +657,7 @@ const HELP: &str = "commands: align | approach | retreat | hold | f <newtons> (l
 
 /// The terminal station: a status line every 2 s; commands on stdin (`help`).
 fn interactive_loop(
-    station: &mut Station,
+    station: &Station,
     mut vehicle: Option<&mut Vehicle>,
     plan: &PlanArgs,
     stop: &AtomicBool,

@@ -7,12 +7,15 @@ use aerotouch_link::zenoh::sample::SampleKind;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Outlet, Ticker};
 use aerotouch_proto::keys::Keys;
-use aerotouch_proto::message::{ForceCommand, ModeRequest, ParamReply, ParamRequest, SimTruth, StateTelemetry};
+use aerotouch_proto::message::{
+    FeaturesTelemetry, ForceCommand, ModeRequest, ParamReply, ParamRequest, SimTruth, StateTelemetry,
+};
 use aerotouch_proto::shaping::C4Shaper;
-use aerotouch_proto::wire::Sender;
+use aerotouch_proto::wire::{Envelope, FrameHeader, Kind, Sender};
 use aerotouch_proto::{ForceProfile, Jet, ModeCommand};
 use anyhow::{anyhow, Context, Result};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -70,6 +73,46 @@ pub struct Row {
     pub detached: bool,
 }
 
+/// What the station hears from the vehicle, for its observers (the Rerun recorder, the
+/// web panel): see [`Station::tap`].
+#[derive(Debug, Clone)]
+pub enum Update {
+    /// A telemetry message and the agent's send time (Unix s).
+    State {
+        stamp_s: f64,
+        body: Arc<StateTelemetry>,
+    },
+    Features(FeaturesTelemetry),
+    /// A camera frame: its header and grey pixels.
+    Image {
+        header: FrameHeader,
+        pixels: Arc<[u8]>,
+    },
+    /// The agent's liveliness token appeared (true) or went (false).
+    Agent(bool),
+}
+
+/// The observers' queues; a full one loses the update (counted), a closed one is dropped.
+#[derive(Debug, Default)]
+struct Taps {
+    senders: Mutex<Vec<SyncSender<Update>>>,
+    dropped: AtomicU64,
+}
+
+impl Taps {
+    fn send(&self, update: &Update) {
+        let Ok(mut senders) = self.senders.lock() else { return };
+        senders.retain(|tx| match tx.try_send(update.clone()) {
+            Ok(()) => true,
+            Err(TrySendError::Full(_)) => {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+                true
+            }
+            Err(TrySendError::Disconnected(_)) => false,
+        });
+    }
+}
+
 #[derive(Debug, Default)]
 struct Telemetry {
     latest: Option<StateTelemetry>,
@@ -82,7 +125,8 @@ struct Telemetry {
 pub struct Station {
     pub keys: Keys,
     session: aerotouch_link::zenoh::Session,
-    mode_out: Outlet,
+    mode_out: Mutex<Outlet>,
+    taps: Arc<Taps>,
     telemetry: Arc<Mutex<Telemetry>>,
     onboard_alive: Arc<AtomicBool>,
     /// Telemetry messages that did not decode.
@@ -112,32 +156,74 @@ impl Station {
         let telemetry = Arc::new(Mutex::new(Telemetry::default()));
         let rejected = Arc::new(AtomicU64::new(0));
         let onboard_alive = Arc::new(AtomicBool::new(false));
+        let taps = Arc::new(Taps::default());
         let mut subs = Vec::new();
         {
-            let (t, r) = (telemetry.clone(), rejected.clone());
+            let (t, taps) = (telemetry.clone(), taps.clone());
+            subs.push(subscribe_json(
+                &session,
+                keys.telemetry_state(),
+                &rejected,
+                move |env: Envelope<StateTelemetry>| {
+                    let b = env.body;
+                    if let Ok(mut g) = t.lock() {
+                        g.received += 1;
+                        if g.recording {
+                            g.rows.push(Row {
+                                time_s: b.time_s,
+                                mode: b.mode,
+                                f_d_n: b.f_d_n,
+                                force_n: b.force_n,
+                                detached: b.detached,
+                            });
+                        }
+                        g.latest = Some(b.clone());
+                    }
+                    taps.send(&Update::State {
+                        stamp_s: env.stamp_s,
+                        body: Arc::new(b),
+                    });
+                },
+            )?);
+        }
+        {
+            let t = telemetry.clone();
+            subs.push(subscribe_json(
+                &session,
+                keys.sim_truth(),
+                &rejected,
+                move |env: Envelope<SimTruth>| {
+                    if let Ok(mut g) = t.lock() {
+                        if g.recording {
+                            g.truth.push(env.body);
+                        }
+                    }
+                },
+            )?);
+        }
+        {
+            let taps = taps.clone();
+            subs.push(subscribe_json(
+                &session,
+                keys.telemetry_features(),
+                &rejected,
+                move |env: Envelope<FeaturesTelemetry>| taps.send(&Update::Features(env.body)),
+            )?);
+        }
+        {
+            let (r, taps) = (rejected.clone(), taps.clone());
             subs.push(
                 session
-                    .declare_subscriber(keys.telemetry_state())
-                    .callback(move |s| match decode_sample::<StateTelemetry>(&s) {
-                        Ok(env) => {
-                            if let Ok(mut g) = t.lock() {
-                                let b = env.body;
-                                g.received += 1;
-                                if g.recording {
-                                    g.rows.push(Row {
-                                        time_s: b.time_s,
-                                        mode: b.mode,
-                                        f_d_n: b.f_d_n,
-                                        force_n: b.force_n,
-                                        detached: b.detached,
-                                    });
-                                }
-                                g.latest = Some(b);
-                            }
-                        }
-                        Err(e) => {
-                            if r.fetch_add(1, Ordering::Relaxed) < 5 {
-                                eprintln!("aerotouch-ground: rejected telemetry: {e}");
+                    .declare_subscriber(keys.telemetry_image())
+                    .callback(move |s| {
+                        let bytes = s.payload().to_bytes();
+                        match FrameHeader::decode(&bytes) {
+                            Ok((header, pixels)) => taps.send(&Update::Image {
+                                header,
+                                pixels: Arc::from(pixels),
+                            }),
+                            Err(_) => {
+                                r.fetch_add(1, Ordering::Relaxed);
                             }
                         }
                     })
@@ -146,28 +232,7 @@ impl Station {
             );
         }
         {
-            let (t, r) = (telemetry.clone(), rejected.clone());
-            subs.push(
-                session
-                    .declare_subscriber(keys.sim_truth())
-                    .callback(move |s| match decode_sample::<SimTruth>(&s) {
-                        Ok(env) => {
-                            if let Ok(mut g) = t.lock() {
-                                if g.recording {
-                                    g.truth.push(env.body);
-                                }
-                            }
-                        }
-                        Err(_) => {
-                            r.fetch_add(1, Ordering::Relaxed);
-                        }
-                    })
-                    .wait()
-                    .map_err(|e| anyhow!(e))?,
-            );
-        }
-        {
-            let alive = onboard_alive.clone();
+            let (alive, taps) = (onboard_alive.clone(), taps.clone());
             subs.push(
                 session
                     .liveliness()
@@ -176,6 +241,7 @@ impl Station {
                     .callback(move |s| {
                         let up = s.kind() == SampleKind::Put;
                         if alive.swap(up, Ordering::Relaxed) != up {
+                            taps.send(&Update::Agent(up));
                             eprintln!(
                                 "aerotouch-ground: vehicle agent {}",
                                 if up { "connected" } else { "gone" }
@@ -191,7 +257,7 @@ impl Station {
             .declare_token(keys.alive_ground())
             .wait()
             .map_err(|e| anyhow!(e))?;
-        let mode_out = Outlet::new(&session, &keys.cmd_mode(), "ground", true)?;
+        let mode_out = Mutex::new(Outlet::new(&session, &keys.cmd_mode(), "ground", true)?);
         let force_out = Outlet::new(&session, &keys.cmd_force(), "ground", true)?;
         let source = Arc::new(Mutex::new(Source::Off));
         let stop_stream = Arc::new(AtomicBool::new(false));
@@ -208,6 +274,7 @@ impl Station {
             keys,
             session,
             mode_out,
+            taps,
             telemetry,
             onboard_alive,
             rejected,
@@ -229,8 +296,47 @@ impl Station {
         self.telemetry.lock().ok().and_then(|g| g.latest.clone())
     }
 
-    pub fn mode(&mut self, command: ModeCommand) -> Result<()> {
-        self.mode_out.put(&ModeRequest { command })
+    pub fn mode(&self, command: ModeCommand) -> Result<()> {
+        self.mode_out
+            .lock()
+            .map_err(|_| anyhow!("mode outlet poisoned"))?
+            .put(&ModeRequest { command })
+    }
+
+    /// A queue of what the station hears from now on, `depth` deep: an observer that falls
+    /// behind loses updates (counted in [`Station::updates_dropped`]), never the station.
+    pub fn tap(&self, depth: usize) -> Receiver<Update> {
+        let (tx, rx) = std::sync::mpsc::sync_channel(depth);
+        if let Ok(mut g) = self.taps.senders.lock() {
+            g.push(tx);
+        }
+        rx
+    }
+
+    pub fn updates_dropped(&self) -> u64 {
+        self.taps.dropped.load(Ordering::Relaxed)
+    }
+
+    /// Telemetry messages received, and those that did not decode.
+    pub fn telemetry_counts(&self) -> (u64, u64) {
+        let received = self.telemetry.lock().map_or(0, |g| g.received);
+        (received, self.rejected.load(Ordering::Relaxed))
+    }
+
+    /// Where the streamed f_d comes from now: `off`, `hold`, `profile`, `shaped`, `table`.
+    pub fn source_name(&self) -> &'static str {
+        match self.source.lock().as_deref() {
+            Ok(Source::Off) | Err(_) => "off",
+            Ok(Source::Hold(_)) => "hold",
+            Ok(Source::Profile { .. }) => "profile",
+            Ok(Source::Shaped(_)) => "shaped",
+            Ok(Source::Table { .. }) => "table",
+        }
+    }
+
+    /// The jet the stream sent last (none while it streams nothing).
+    pub fn streamed_jet(&self) -> Option<Jet> {
+        self.last_jet.lock().ok().and_then(|j| *j)
     }
 
     pub fn set_source(&self, source: Source) {
@@ -291,6 +397,15 @@ impl Station {
         self.params(&ParamRequest::Get { names: names.to_vec() }, timeout)
     }
 
+    /// Sets parameters on the agent: it checks each and applies all or none.
+    pub fn set_params(
+        &self,
+        values: &std::collections::BTreeMap<String, f64>,
+        timeout: Duration,
+    ) -> Result<ParamReply> {
+        self.params(&ParamRequest::Set { values: values.clone() }, timeout)
+    }
+
     fn params(&self, request: &ParamRequest, timeout: Duration) -> Result<ParamReply> {
         let bytes = Sender::new("ground").encode(request, unix_now_s());
         let replies = self
@@ -318,6 +433,32 @@ impl Drop for Station {
             let _ = s.join();
         }
     }
+}
+
+/// Subscribes to JSON messages of one kind on `key`; those that do not decode are counted
+/// in `rejected` (the first five printed) and never handed on.
+fn subscribe_json<T>(
+    session: &aerotouch_link::zenoh::Session,
+    key: String,
+    rejected: &Arc<AtomicU64>,
+    on_message: impl Fn(Envelope<T>) + Send + Sync + 'static,
+) -> Result<aerotouch_link::zenoh::pubsub::Subscriber<()>>
+where
+    T: serde::de::DeserializeOwned + Kind + Send + 'static,
+{
+    let rejected = rejected.clone();
+    session
+        .declare_subscriber(key.clone())
+        .callback(move |s| match decode_sample::<T>(&s) {
+            Ok(env) => on_message(env),
+            Err(e) => {
+                if rejected.fetch_add(1, Ordering::Relaxed) < 5 {
+                    eprintln!("aerotouch-ground: rejected a message on {key}: {e}");
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow!(e))
 }
 
 fn stream_loop(

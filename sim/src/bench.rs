@@ -52,7 +52,14 @@ fn loop_bench(args: &BenchArgs) -> Result<()> {
         sim_s = r.sim_s;
         // A separate pass with per-tick timing (Instant::now around each update costs
         // ~40 ns twice per tick; it must not count in the speed figure).
-        let timed = runner::run(spec, RunOptions { time_ticks: true }, &mut |_| {})?;
+        let timed = runner::run(
+            spec,
+            RunOptions {
+                time_ticks: true,
+                ..RunOptions::default()
+            },
+            &mut |_| {},
+        )?;
         ticks.extend(timed.tick_ns);
         eprintln!(
             "  pass {}/{}: {:.0}× real time",

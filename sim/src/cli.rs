@@ -81,6 +81,10 @@ pub struct RunArgs {
     /// Write each run's trace (CSV) and plots (SVG) into this directory.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Write each run as a Rerun recording: `save:PATH` (one run: PATH; several:
+    /// PATH's stem + `-<label>.rrd`). The same entities as the live ground station's.
+    #[arg(long)]
+    pub rerun: Option<aerotouch_viz::Sink>,
     /// Runs simulated in parallel (default: the number of CPUs). Results do not depend on it.
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -208,7 +212,7 @@ fn render_command(args: &RenderArgs) -> Result<i32> {
 }
 
 /// Runs every run of a set, `jobs` at a time, in the set's order.
-pub fn run_set(set: &ScenarioSet, jobs: Option<usize>, quiet: bool) -> Result<Vec<RunResult>> {
+pub fn run_set(set: &ScenarioSet, jobs: Option<usize>, quiet: bool, options: RunOptions) -> Result<Vec<RunResult>> {
     let n = set.runs.len();
     let jobs = jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |p| p.get()))
@@ -224,7 +228,7 @@ pub fn run_set(set: &ScenarioSet, jobs: Option<usize>, quiet: bool) -> Result<Ve
                     break;
                 }
                 let spec = &set.runs[i];
-                let result = runner::run(spec, RunOptions::default(), &mut |f| progress.update(i, f));
+                let result = runner::run(spec, options, &mut |f| progress.update(i, f));
                 let summary = match &result {
                     Ok(r) => match (&r.metrics, &r.metrics_true) {
                         (Some(m), Some(t)) => format!(
@@ -255,12 +259,20 @@ pub fn run_set(set: &ScenarioSet, jobs: Option<usize>, quiet: bool) -> Result<Ve
 }
 
 fn run_command(args: &RunArgs) -> Result<i32> {
+    if let Some(sink) = &args.rerun {
+        aerotouch_viz::require_file(sink)?;
+    }
     let set = scenario::load(&args.scenario, args.seed)?;
     if !args.quiet {
         eprintln!("{}: {} run(s), seed {}", set.name, set.runs.len(), set.seed);
     }
     let started = Instant::now();
-    let results = run_set(&set, args.jobs, args.quiet)?;
+    // A recording keeps a camera image a second (the live recording's rate).
+    let options = RunOptions {
+        keep_frames_every_s: args.rerun.is_some().then_some(1.0 / aerotouch_viz::Throttle::IMAGE_HZ),
+        ..RunOptions::default()
+    };
+    let results = run_set(&set, args.jobs, args.quiet, options)?;
     let wall_s = started.elapsed().as_secs_f64();
     print!("{}", report::table(&results));
     let extracted: u64 = results.iter().map(|r| r.counters.frames_extracted).sum();
@@ -291,6 +303,15 @@ fn run_command(args: &RunArgs) -> Result<i32> {
         write_outputs(dir, &set, &results)?;
         println!("traces and plots in {}", dir.display());
     }
+    if let Some(aerotouch_viz::Sink::Save(path)) = &args.rerun {
+        for written in write_recordings(path, &set, &results)? {
+            println!(
+                "Rerun recording in {} (open it with `rerun {}`)",
+                written.display(),
+                written.display()
+            );
+        }
+    }
     let failed = results.iter().filter(|r| r.metrics.is_none()).count();
     if failed > 0 {
         eprintln!("{failed} run(s) never reached contact: no metrics");
@@ -304,6 +325,90 @@ fn write_file(path: &Path, text: &str) -> Result<()> {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Each run's trace as a Rerun recording (time series, the 3-D scene, the camera with its
+/// points, mode changes): the
+/// file itself for one run, `<stem>-<label>.rrd` beside it for several.
+pub fn write_recordings(path: &Path, set: &ScenarioSet, results: &[RunResult]) -> Result<Vec<PathBuf>> {
+    use aerotouch_viz::{Clock, Recorder, Sink, State};
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    let mut written = Vec::new();
+    for (r, spec) in results.iter().zip(&set.runs) {
+        let file = if results.len() == 1 {
+            path.to_path_buf()
+        } else {
+            let stem = path
+                .file_stem()
+                .map_or("run".into(), |s| s.to_string_lossy().into_owned());
+            path.with_file_name(format!("{stem}-{}.rrd", report::slug(&r.label)))
+        };
+        let name = format!("lockstep {} / {} (seed {})", set.name, r.label, r.seed);
+        let rec = Sink::Save(file.clone())
+            .open("aerotouch", &name, "")?
+            .context("a file sink always opens")?;
+        let mut recorder = Recorder::new(rec, Clock::Sim)?;
+        let c = &spec.scenario.controller;
+        recorder.set_geometry(aerotouch_viz::scene::Geometry {
+            base_in_body_m: c.arm.base_in_body_m,
+            camera_in_tool_m: c.arm.camera_in_tool_m,
+            tip_in_tool_m: c.arm.tip_in_tool_m,
+            camera: aerotouch_viz::scene::Intrinsics {
+                width_px: c.camera.width_px,
+                height_px: c.camera.height_px,
+                fx_px: c.camera.fx_px,
+                fy_px: c.camera.fy_px,
+                cx_px: c.camera.cx_px,
+                cy_px: c.camera.cy_px,
+            },
+        });
+        // Trace rows and camera frames in time order, so each frame's desired points use
+        // the e_s,t of its time.
+        let mut frames = r.frames.iter().peekable();
+        for row in &r.trace {
+            while let Some(f) = frames.next_if(|f| f.capture_time_s <= row.t_s) {
+                log_frame(&mut recorder, f);
+            }
+            let [roll, pitch, yaw] = row.euler_deg.map(f64::to_radians);
+            let q = nalgebra::UnitQuaternion::from_euler_angles(roll, pitch, yaw);
+            recorder.state(&State {
+                time_s: row.t_s,
+                mode: row.mode,
+                force_n: row.f_meas_n,
+                f_d_n: row.f_d_n,
+                s_z: row.s_z,
+                s_z_d: row.s_z_d,
+                e_s_t: row.e_s_t,
+                e_s_r: row.e_s_r,
+                tool_pitch_rad: row.tool_pitch_deg.to_radians(),
+                position_m: Some(row.p_m),
+                attitude_wxyz: Some([q.w, q.i, q.j, q.k]),
+                joints_rad: Some(row.theta_deg.map(f64::to_radians)),
+                position_setpoint_m: row.p_d_m,
+                in_contact: row.in_contact,
+            });
+        }
+        for f in frames {
+            log_frame(&mut recorder, f);
+        }
+        recorder.flush()?;
+        written.push(file);
+    }
+    Ok(written)
+}
+
+fn log_frame(recorder: &mut aerotouch_viz::Recorder, f: &runner::KeptFrame) {
+    if let Some((w, h, pixels)) = &f.image {
+        recorder.image(f.capture_time_s, *w, *h, pixels);
+    }
+    recorder.features(&aerotouch_proto::message::FeaturesTelemetry {
+        capture_time_s: f.capture_time_s,
+        points_px: f.points_px,
+        desired_px: None,
+        loss: None,
+    });
 }
 
 /// Per run: `<label>.csv` and `<label>.svg`; for several runs also `force.svg`.

@@ -347,7 +347,7 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
     for name in SCENARIOS {
         let set = scenario::load(name, None)?;
         eprintln!("{name}: {} run(s)", set.runs.len());
-        let results = run_set(&set, jobs, true)?;
+        let results = run_set(&set, jobs, true, crate::runner::RunOptions::default())?;
         sets.insert(name, (set, results));
     }
     let plot = |files: &mut BTreeMap<String, String>, md: &mut String, name: &str, true_force: bool| {

@@ -128,6 +128,8 @@ pub struct RunResult {
     pub wall_s: f64,
     /// Control-tick durations in nanoseconds, when requested.
     pub tick_ns: Vec<u32>,
+    /// What the camera saw, when requested ([`RunOptions::keep_frames_every_s`]).
+    pub frames: Vec<KeptFrame>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -145,6 +147,19 @@ pub enum RunError {
 pub struct RunOptions {
     /// Time each control tick (for the benchmark).
     pub time_ticks: bool,
+    /// Keep what the camera saw (for a recording): every frame's points, and a copy of
+    /// the image at most this often (s of simulated time).
+    pub keep_frames_every_s: Option<f64>,
+}
+
+/// A camera frame as the agent saw it, kept for a recording.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeptFrame {
+    pub capture_time_s: f64,
+    /// The four points the agent found, pixels (`None`: lost).
+    pub points_px: Option<[[f64; 2]; 4]>,
+    /// The 8-bit image (width, height, pixels), when one was due.
+    pub image: Option<(u32, u32, Vec<u8>)>,
 }
 
 /// Runs one scenario run to its end. `progress(fraction)` is called about 100 times.
@@ -157,6 +172,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
     // depend on the machine's core count.
     opencv::core::set_num_threads(1).map_err(VisionError::OpenCv)?;
     let mut vision = Vision::new(sc)?;
+    vision.keep_every_s = options.keep_frames_every_s;
     let control_every = sc.world.divisor(sc.control_hz).unwrap_or(1);
     let control_dt = 1.0 / sc.control_hz;
     let total_steps = (sc.duration_s * sc.world.physics_hz).round() as u64;
@@ -303,6 +319,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
         sim_s,
         wall_s: started.elapsed().as_secs_f64(),
         tick_ns,
+        frames: std::mem::take(&mut vision.kept),
     })
 }
 
@@ -310,6 +327,9 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
 /// points mode the points as they come; and the error against the truth.
 struct Vision {
     extractor: Option<Extractor>,
+    keep_every_s: Option<f64>,
+    kept: Vec<KeptFrame>,
+    last_image_s: f64,
     off_by_1px: u64,
     found_while_hidden: u64,
     failed: u64,
@@ -330,6 +350,9 @@ impl Vision {
         };
         Ok(Vision {
             extractor,
+            keep_every_s: None,
+            kept: Vec::new(),
+            last_image_s: f64::NEG_INFINITY,
             off_by_1px: 0,
             found_while_hidden: 0,
             failed: 0,
@@ -347,9 +370,17 @@ impl Vision {
             hidden,
             ..
         } = frame;
+        let mut kept_image = None;
         let points_px = match (content, self.extractor.as_mut()) {
             (FrameContent::Points(points), _) => points,
             (FrameContent::Image(image), Some(extractor)) => {
+                if self
+                    .keep_every_s
+                    .is_some_and(|every| capture_time_s - self.last_image_s >= every - 1e-9)
+                {
+                    self.last_image_s = capture_time_s;
+                    kept_image = Some((image.width_px(), image.height_px(), image.pixels().to_vec()));
+                }
                 let result = extractor.extract(&image);
                 world.recycle(image);
                 match result {
@@ -391,6 +422,13 @@ impl Vision {
                 None
             }
         };
+        if self.keep_every_s.is_some() {
+            self.kept.push(KeptFrame {
+                capture_time_s,
+                points_px: points_px.map(|p| p.map(|v| [v.x, v.y])),
+                image: kept_image,
+            });
+        }
         Ok(PointObservation {
             capture_time_s,
             points_px,

@@ -93,6 +93,10 @@ impl Vehicle {
     fn ground(&self, command: &str, args: &[&str]) -> Proc {
         let mut all = vec![
             command,
+            "--rerun",
+            "off",
+            "--panel",
+            "off",
             "--vehicle",
             self.keys.vehicle().as_str(),
             "--listen",

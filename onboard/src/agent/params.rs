@@ -91,7 +91,18 @@ pub fn apply(cfg: &AgentConfig, values: &BTreeMap<String, f64>) -> Result<AgentC
         }
     };
     if let Err(e) = new.validate() {
-        rejected.insert(values.keys().cloned().collect::<Vec<_>>().join(","), e);
+        // Each name the validation error is about is refused with it; when it names none of
+        // them, every name is (the values are refused together).
+        let named: Vec<&String> = values.keys().filter(|n| e.contains(n.as_str())).collect();
+        if named.is_empty() {
+            for name in values.keys() {
+                rejected.insert(name.clone(), format!("the configuration would not validate: {e}"));
+            }
+        } else {
+            for name in named {
+                rejected.insert(name.clone(), e.clone());
+            }
+        }
         return Err(rejected);
     }
     Ok(new)
@@ -118,7 +129,17 @@ mod tests {
         let why = apply(&cfg, &bad).expect_err("rejected");
         assert_eq!(why.len(), 2, "{why:?}");
         // A value that does not validate (a negative mass) is refused whole.
-        let invalid = BTreeMap::from([("controller.gains.m_d".to_string(), -1.0)]);
-        assert!(apply(&cfg, &invalid).is_err());
+        let invalid = BTreeMap::from([
+            ("controller.gains.m_d".to_string(), -1.0),
+            ("controller.gains.lambda3".to_string(), 0.02),
+        ]);
+        let why = apply(&cfg, &invalid).expect_err("invalid");
+        // Refused per name: one entry each, never one joined key.
+        assert!(why.keys().all(|k| values_named(&invalid, k)), "{why:?}");
+        assert!(why.contains_key("controller.gains.m_d"), "{why:?}");
+    }
+
+    fn values_named(values: &BTreeMap<String, f64>, key: &str) -> bool {
+        values.contains_key(key)
     }
 }

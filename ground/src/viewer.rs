@@ -1,0 +1,119 @@
+//! The live Rerun recording: a thread that takes what the station hears (its
+//! [`Station::tap`]) and logs it with [`aerotouch_viz::Recorder`]. The vehicle's geometry
+//! (arm, camera) comes from the agent's parameters, asked once it is connected.
+
+use crate::station::{Station, Update};
+use aerotouch_viz::scene::Geometry;
+use aerotouch_viz::{Clock, Recorder, Sink, State};
+use anyhow::Result;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// The recorder's thread; dropping it flushes the recording.
+#[derive(Debug)]
+pub struct Viewer {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Viewer {
+    /// Starts logging to `sink` (`None` for `off`). A viewer that cannot be started is an
+    /// error: the caller says so and goes on without it.
+    pub fn start(station: &Arc<Station>, sink: &Sink, memory_limit: &str) -> Result<Option<Viewer>> {
+        let name = format!("vehicle {}", station.keys.vehicle());
+        let Some(rec) = sink.open("aerotouch", &name, memory_limit)? else {
+            return Ok(None);
+        };
+        let mut recorder = Recorder::new(rec, Clock::Unix)?;
+        let updates = station.tap(512);
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread = {
+            let (station, stop) = (station.clone(), stop.clone());
+            std::thread::Builder::new().name("rerun".into()).spawn(move || {
+                let mut geometry = GeometryWatch::default();
+                while !stop.load(Ordering::Relaxed) {
+                    let Ok(update) = updates.recv_timeout(Duration::from_millis(100)) else {
+                        continue;
+                    };
+                    match update {
+                        Update::State { body, .. } => {
+                            if let Some(g) = geometry.poll(&station) {
+                                recorder.set_geometry(g);
+                            }
+                            recorder.state(&State::from(&*body));
+                        }
+                        Update::Features(f) => recorder.features(&f),
+                        Update::Image { header, pixels } => {
+                            recorder.image(header.capture_time_s, header.width_px, header.height_px, &pixels)
+                        }
+                        Update::Agent(up) => {
+                            if !up {
+                                geometry.reset();
+                            }
+                        }
+                    }
+                }
+                if let Err(e) = recorder.flush() {
+                    eprintln!("aerotouch-ground: {e:#}");
+                }
+                let l = recorder.logged;
+                eprintln!(
+                    "aerotouch-ground: rerun: logged {} series rows, {} scenes, {} feature sets, {} images ({} errors)",
+                    l.series, l.scenes, l.features, l.images, l.errors
+                );
+            })?
+        };
+        Ok(Some(Viewer {
+            stop,
+            thread: Some(thread),
+        }))
+    }
+}
+
+/// The vehicle's geometry, asked of the agent once per connection (again every 5 s until
+/// it answers).
+#[derive(Debug, Default)]
+pub struct GeometryWatch {
+    known: bool,
+    asked: Option<Instant>,
+}
+
+impl GeometryWatch {
+    /// The geometry when it has just been learned; `None` otherwise (known already, or
+    /// not yet).
+    pub fn poll(&mut self, station: &Station) -> Option<Geometry> {
+        if self.known || self.asked.is_some_and(|t| t.elapsed() < Duration::from_secs(5)) {
+            return None;
+        }
+        self.asked = Some(Instant::now());
+        match station
+            .get_params(&[], Duration::from_secs(1))
+            .map_err(|e| format!("{e:#}"))
+            .and_then(|r| Geometry::from_params(&r.values))
+        {
+            Ok(g) => {
+                self.known = true;
+                Some(g)
+            }
+            Err(e) => {
+                eprintln!("aerotouch-ground: no vehicle geometry yet: {e}");
+                None
+            }
+        }
+    }
+
+    /// The agent went: ask again when it is back.
+    pub fn reset(&mut self) {
+        *self = GeometryWatch::default();
+    }
+}
+
+impl Drop for Viewer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

@@ -1,0 +1,172 @@
+//! The operator's views as a user meets them: the web panel driven in Debian's Chromium
+//! (playwright-core) against the real demo, and Rerun recordings read back by PyPI's
+//! rerun-sdk, an independent reader of the format.
+//!
+//! Needs what scripts/setup installs: node + web/node_modules (playwright-core), chromium,
+//! and python3 with rerun-sdk==0.36.3.
+
+use aerotouch_e2e::{binary, run_with_deadline, Proc, TempDir};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn check_rrd(path: &Path, kind: &str, min_span_s: f64) -> serde_json::Value {
+    let out = run_with_deadline(
+        Command::new("python3")
+            .arg(repo().join("tests/python/check_rrd.py"))
+            .args([
+                path.to_str().expect("utf-8"),
+                "--kind",
+                kind,
+                "--min-span",
+                &min_span_s.to_string(),
+            ]),
+        Duration::from_secs(120),
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "check_rrd.py {kind} failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&stdout).expect("check_rrd.py prints JSON")
+}
+
+#[test]
+fn lockstep_recording_reads_back_with_rerun_sdk() {
+    let dir = TempDir::new("rrd-lockstep");
+    let rrd = dir.path().join("recontact.rrd");
+    let out = run_with_deadline(
+        Command::new(binary("aerotouch-sim")).args([
+            "run",
+            "--scenario",
+            "recontact",
+            "--quiet",
+            "--rerun",
+            &format!("save:{}", rrd.display()),
+        ]),
+        Duration::from_secs(300),
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("Rerun recording in"));
+    let report = check_rrd(&rrd, "lockstep", 30.0);
+    // 25 Hz series over the whole run: the run is 46.9 s of simulated time.
+    let f = report["entities"]["plots/force/f"].as_u64().expect("count");
+    assert!((1000..=1250).contains(&f), "{report}");
+
+    // The lockstep runner writes files only.
+    let out = run_with_deadline(
+        Command::new(binary("aerotouch-sim")).args(["run", "--scenario", "recontact", "--rerun", "spawn"]),
+        Duration::from_secs(60),
+    );
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("save:PATH"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Waits for `needle` in the process's output; returns the rest of its line.
+fn wait_for_line(p: &mut Proc, needle: &str, deadline: Duration) -> String {
+    let start = Instant::now();
+    loop {
+        if let Some(rest) = p
+            .log()
+            .lines()
+            .find_map(|l| l.split_once(needle).map(|(_, r)| r.to_string()))
+        {
+            return rest;
+        }
+        if let Some(status) = p.exited() {
+            panic!("{} exited ({status}) before printing `{needle}`:\n{}", p.name, p.log());
+        }
+        assert!(
+            start.elapsed() < deadline,
+            "no `{needle}` within {deadline:?}:\n{}",
+            p.log()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn panel_flies_the_demo_in_chromium_and_the_live_recording_reads_back() {
+    let web = repo().join("web");
+    assert!(
+        web.join("node_modules/playwright-core").is_dir(),
+        "web/node_modules/playwright-core is missing: run scripts/setup (npm ci in web/)"
+    );
+    let dir = TempDir::new("panel");
+    let rrd = dir.path().join("live.rrd");
+    let token_file = dir.path().join("token");
+    let args: Vec<String> = [
+        "demo",
+        "--zenoh-port",
+        "0",
+        "--panel",
+        "127.0.0.1:0",
+        "--panel-token-file",
+        token_file.to_str().expect("utf-8"),
+        "--rerun",
+        &format!("save:{}", rrd.display()),
+        "--logs",
+        dir.path().join("logs").to_str().expect("utf-8"),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let mut ground = Proc::spawn("ground demo", &binary("aerotouch-ground"), &args);
+    let rest = wait_for_line(&mut ground, "panel on http://", Duration::from_secs(60));
+    let (addr, token_part) = rest.split_once("/#token=").expect("address and token");
+    let token = token_part.split_whitespace().next().expect("token");
+    assert_eq!(std::fs::read_to_string(&token_file).expect("token file"), token);
+    // Reads need no token; commands do (the browser test checks the refusal too).
+    let url = format!("http://{addr}/");
+
+    let screenshot = dir.path().join("panel.png");
+    let figures = dir.path().join("panel.json");
+    let out = run_with_deadline(
+        Command::new("node").arg(web.join("tests/panel.mjs")).args([
+            "--url",
+            &url,
+            "--token",
+            token,
+            "--screenshot",
+            screenshot.to_str().expect("utf-8"),
+            "--json",
+            figures.to_str().expect("utf-8"),
+        ]),
+        Duration::from_secs(420),
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    if !out.status.success() {
+        panic!(
+            "the browser test failed:\n{stdout}\n{stderr}\n--- ground ---\n{}",
+            ground.log()
+        );
+    }
+    println!("{stdout}");
+    let png = std::fs::read(&screenshot).expect("screenshot written");
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 20_000, "{} bytes", png.len());
+    // Keep the last screenshot and figures where a person can look at them.
+    let keep = repo().join("target/panel-test");
+    let _ = std::fs::create_dir_all(&keep);
+    let _ = std::fs::copy(&screenshot, keep.join("panel.png"));
+    let _ = std::fs::copy(&figures, keep.join("panel.json"));
+    let f: serde_json::Value = serde_json::from_slice(&std::fs::read(&figures).expect("figures")).expect("json");
+    let rate = f["state_rate_hz"].as_f64().expect("rate");
+    assert!(rate > 20.0, "telemetry reached the browser at {rate} Hz: {f}");
+
+    ground.send_line("quit");
+    let status = ground.wait(Duration::from_secs(30));
+    assert!(status.success(), "{status}\n{}", ground.log());
+    assert!(ground.log().contains("rerun: logged"), "{}", ground.log());
+    let report = check_rrd(&rrd, "live", 30.0);
+    println!("{report}");
+}

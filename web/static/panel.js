@@ -1,0 +1,997 @@
+// The aerotouch operator panel: the browser side of docs/panel.md.
+//
+// Reads come over the WebSocket (`/api/ws`) and `GET /api/state`, `/api/params`;
+// commands are `POST /api/...` with the token as `Authorization: Bearer`. All drawing
+// happens in one requestAnimationFrame callback; messages only update data and mark
+// what needs drawing.
+
+(() => {
+  'use strict';
+
+  const PLOT_WINDOW_S = 30;
+  const EVENTS_SHOWN = 15;
+  const EVENTS_KEPT = 50;
+  const DEBUG_SAMPLES = 2000;
+  const STATUS_PERIOD_MS = 200;
+  const FORCE_SEND_PERIOD_MS = 120; // fewer than 10 live f_d targets per second
+  const TELEMETRY_STALE_MS = 1000;
+  const SNAPSHOT_POLL_MS = 2000;
+  const SNAPSHOT_REFRESH_MS = 10000;
+  const RECONNECT_MIN_MS = 500;
+  const RECONNECT_MAX_MS = 8000;
+  const TOKEN_KEY = 'aerotouch.token';
+
+  // Profile parameters and their defaults (docs/panel.md, "Profile parameters").
+  const PROFILES = {
+    sine: { mean_n: 2, amplitude_n: 1, period_s: 10, duration_s: 30 },
+    trapezoid: { mean_n: 2, amplitude_n: 1, period_s: 10, hold_s: 10, blend_s: 1 },
+    constant: { force_n: 2, duration_s: 30 },
+    ramp: { from_n: 1, to_n: 3, ramp_s: 5, duration_s: 30 },
+  };
+
+  const COLOURS = {
+    force: '#4fc3f7',
+    forceDesired: '#ffb74d',
+    sz: '#81c784',
+    szDesired: '#ce93d8',
+    axis: '#8a94a3',
+    grid: '#2a313c',
+    current: '#37e07a',
+    desired: '#ff5ee0',
+  };
+
+  const $ = (id) => document.getElementById(id);
+
+  // ---- What the panel knows ---------------------------------------------------------
+
+  const view = {
+    vehicle: null,
+    limits: { max_force_n: 8 },
+    agentConnected: null,
+    lastState: null,         // the last `state` message
+    lastStateAtMs: null,     // Date.now() when it arrived
+    ground: null,
+    features: null,
+    thumbnail: null,         // { canvas, width, height, fullWidth, fullHeight }
+    events: [],              // {time_s, text}, oldest first
+  };
+
+  const counts = { state: 0, features: 0, thumbnails: 0, thumbnailsInvalid: 0 };
+  const latencies = [];      // per state message: receive ms − stamp_s·1000
+  const drawLatencies = [];  // per plot redraw: draw ms − newest drawn stamp_s·1000
+
+  // The plotted columns, oldest first; x is Unix seconds.
+  const series = { t: [], f: [], fd: [], sz: [], szd: [] };
+
+  const dirty = { plots: false, features: false, events: false, header: true };
+  let frameRequested = false;
+
+  function pushBounded(array, value) {
+    array.push(value);
+    if (array.length > DEBUG_SAMPLES) array.splice(0, array.length - DEBUG_SAMPLES);
+  }
+
+  // Read-only view for the browser tests (web/tests/panel.mjs).
+  window.aerotouchPanel = Object.freeze({
+    get stateMessages() { return counts.state; },
+    get featureMessages() { return counts.features; },
+    get thumbnails() { return counts.thumbnails; },
+    get lastState() { return view.lastState; },
+    get plotPoints() { return series.t.length; },
+    get latencies() { return latencies.slice(); },
+    get drawLatencies() { return drawLatencies.slice(); },
+  });
+
+  // ---- Formatting -------------------------------------------------------------------
+
+  function setText(el, text) {
+    if (el.textContent !== text) el.textContent = text;
+  }
+
+  function fixed(value, digits) {
+    return typeof value === 'number' && Number.isFinite(value) ? value.toFixed(digits) : '—';
+  }
+
+  // Local clock time of a Unix time, to the second or the tenth.
+  function clock(unixS, tenths = true) {
+    const d = new Date(unixS * 1000);
+    const pad = (n) => String(n).padStart(2, '0');
+    const seconds = `${pad(d.getHours())}:${pad(d.getMinutes())}:${pad(d.getSeconds())}`;
+    return tenths ? `${seconds}.${Math.floor(d.getMilliseconds() / 100)}` : seconds;
+  }
+
+  function yesNo(value) {
+    if (value === true) return 'yes';
+    if (value === false) return 'no';
+    return '—';
+  }
+
+  // ---- Token ------------------------------------------------------------------------
+
+  // The token arrives as `#token=...` (the fragment never reaches the server); keep it for
+  // this tab only and take it out of the address bar.
+  function takeTokenFromAddress() {
+    const hash = new URLSearchParams(location.hash.slice(1));
+    const token = hash.get('token');
+    if (token) {
+      sessionStorage.setItem(TOKEN_KEY, token);
+      history.replaceState(null, '', location.pathname + location.search);
+    }
+  }
+
+  function token() {
+    return sessionStorage.getItem(TOKEN_KEY) || '';
+  }
+
+  function showToken() {
+    const has = token() !== '';
+    $('token-input').hidden = has;
+    $('token-state').hidden = !has;
+    $('token-forget').hidden = !has;
+  }
+
+  function setupToken() {
+    takeTokenFromAddress();
+    $('token-input').addEventListener('change', (e) => {
+      const value = e.target.value.trim();
+      if (value) sessionStorage.setItem(TOKEN_KEY, value);
+      e.target.value = '';
+      showToken();
+    });
+    $('token-forget').addEventListener('click', () => {
+      sessionStorage.removeItem(TOKEN_KEY);
+      showToken();
+    });
+    showToken();
+  }
+
+  // ---- Commands ---------------------------------------------------------------------
+
+  function showStatus(text, kind) {
+    const line = $('status-line');
+    line.textContent = `${clock(Date.now() / 1000)}  ${text}`;
+    line.dataset.kind = kind;
+  }
+
+  // POSTs one command and reports the outcome on the status line. Returns
+  // `{status, answer}` (answer: the parsed JSON body or null), or null on a network error.
+  async function command(label, path, body) {
+    const headers = { 'Content-Type': 'application/json' };
+    const bearer = token();
+    if (bearer) headers.Authorization = `Bearer ${bearer}`;
+    showStatus(`${label}: sending…`, 'pending');
+    let response;
+    try {
+      response = await fetch(path, { method: 'POST', headers, body: JSON.stringify(body) });
+    } catch (err) {
+      showStatus(`${label}: no answer from the ground station (${err.message})`, 'error');
+      return null;
+    }
+    let answer = null;
+    try {
+      answer = await response.json();
+    } catch {
+      // Not JSON (a proxy's error page, an empty body): the status says enough.
+    }
+    const reason = answer && typeof answer.error === 'string' ? answer.error : response.statusText;
+    if (response.ok) {
+      showStatus(`${label}: ok`, 'ok');
+    } else if (response.status === 401) {
+      showStatus(bearer
+        ? `${label}: 401 unauthorized: the token was refused (wrong token?). Paste the one the station printed.`
+        : `${label}: 401 unauthorized: no token. Open the address the station printed (…/#token=…) or paste the token at the top.`,
+      'error');
+      if (bearer) {
+        // A wrong token is no use; ask for another one.
+        sessionStorage.removeItem(TOKEN_KEY);
+        showToken();
+      }
+    } else if (response.status === 503) {
+      showStatus(`${label}: 503 the vehicle cannot be reached: ${reason}`, 'error');
+    } else {
+      showStatus(`${label}: refused (${response.status}): ${reason}`, 'error');
+    }
+    return { status: response.status, answer };
+  }
+
+  // ---- Plots ------------------------------------------------------------------------
+
+  let plotForce = null;
+  let plotSz = null;
+
+  function makePlot(el, series0, series1, yLabel) {
+    const axis = {
+      stroke: COLOURS.axis,
+      grid: { stroke: COLOURS.grid, width: 1 },
+      ticks: { stroke: COLOURS.grid, width: 1 },
+    };
+    const options = {
+      width: el.clientWidth || 560,
+      height: 180,
+      scales: {
+        x: {
+          time: true,
+          range: (u, min, max) => (max == null ? [min, max] : [max - PLOT_WINDOW_S, max]),
+        },
+      },
+      series: [
+        { label: 'time', value: (u, v) => (v == null ? '--' : clock(v)) },
+        { label: series0.label, stroke: series0.colour, width: 1 },
+        { label: series1.label, stroke: series1.colour, width: 1, dash: [6, 4] },
+      ],
+      axes: [
+        { ...axis, values: (u, splits) => splits.map((v) => clock(v, false)) },
+        { ...axis, label: yLabel, size: 52 },
+      ],
+      legend: { live: true },
+      cursor: { drag: { x: false, y: false } },
+    };
+    return new uPlot(options, [[], [], []], el);
+  }
+
+  function setupPlots() {
+    plotForce = makePlot($('plot-force'),
+      { label: 'f (N)', colour: COLOURS.force },
+      { label: 'f_d (N)', colour: COLOURS.forceDesired }, 'N');
+    plotSz = makePlot($('plot-sz'),
+      { label: 's_z (m)', colour: COLOURS.sz },
+      { label: 's_z,d (m)', colour: COLOURS.szDesired }, 'm');
+    const resize = new ResizeObserver(() => {
+      for (const [plot, el] of [[plotForce, $('plot-force')], [plotSz, $('plot-sz')]]) {
+        if (el.clientWidth > 0 && el.clientWidth !== plot.width) {
+          plot.setSize({ width: el.clientWidth, height: plot.height });
+        }
+      }
+    });
+    resize.observe($('plot-force'));
+  }
+
+  function replaceSeries(history) {
+    series.t = (history.t || []).slice();
+    series.f = (history.f || []).slice();
+    series.fd = (history.f_d || []).slice();
+    series.sz = (history.s_z || []).slice();
+    series.szd = (history.s_z_d || []).slice();
+    trimSeries();
+    dirty.plots = true;
+  }
+
+  function appendSample(stampS, telemetry) {
+    const n = series.t.length;
+    // uPlot needs x ascending: a sample not newer than the last one is not plotted.
+    if (n > 0 && stampS <= series.t[n - 1]) return;
+    series.t.push(stampS);
+    series.f.push(telemetry.force_n);
+    series.fd.push(telemetry.f_d_n);
+    series.sz.push(telemetry.s_z);   // null: a gap
+    series.szd.push(telemetry.s_z_d);
+    dirty.plots = true;
+  }
+
+  function trimSeries() {
+    const n = series.t.length;
+    if (n === 0) return;
+    const from = series.t[n - 1] - PLOT_WINDOW_S;
+    let first = 0;
+    while (first < n && series.t[first] < from) first += 1;
+    if (first > 0) {
+      for (const key of Object.keys(series)) series[key].splice(0, first);
+    }
+  }
+
+  function drawPlots() {
+    trimSeries();
+    plotForce.setData([series.t, series.f, series.fd]);
+    plotSz.setData([series.t, series.sz, series.szd]);
+    const n = series.t.length;
+    if (n > 0) pushBounded(drawLatencies, Date.now() - series.t[n - 1] * 1000);
+  }
+
+  // ---- Camera thumbnail and features ------------------------------------------------
+
+  // A binary frame: "AT1G", u16 width, height, full width, full height (LE), then the
+  // grey pixels row by row. Returns null for anything else.
+  function parseThumbnail(buffer) {
+    if (buffer.byteLength < 12) return null;
+    const bytes = new Uint8Array(buffer);
+    if (String.fromCharCode(bytes[0], bytes[1], bytes[2], bytes[3]) !== 'AT1G') return null;
+    const header = new DataView(buffer);
+    const width = header.getUint16(4, true);
+    const height = header.getUint16(6, true);
+    const fullWidth = header.getUint16(8, true);
+    const fullHeight = header.getUint16(10, true);
+    if (width === 0 || height === 0 || fullWidth === 0 || fullHeight === 0) return null;
+    if (buffer.byteLength !== 12 + width * height) return null;
+    const grey = bytes.subarray(12);
+    const image = new ImageData(width, height);
+    for (let i = 0; i < grey.length; i += 1) {
+      const o = i * 4;
+      image.data[o] = grey[i];
+      image.data[o + 1] = grey[i];
+      image.data[o + 2] = grey[i];
+      image.data[o + 3] = 255;
+    }
+    const canvas = document.createElement('canvas');
+    canvas.width = width;
+    canvas.height = height;
+    canvas.getContext('2d').putImageData(image, 0, 0);
+    return { canvas, width, height, fullWidth, fullHeight };
+  }
+
+  function drawQuad(ctx, points, scale, colour, dashed) {
+    ctx.strokeStyle = colour;
+    ctx.fillStyle = colour;
+    ctx.lineWidth = 2;
+    ctx.setLineDash(dashed ? [5, 4] : []);
+    ctx.beginPath();
+    points.forEach(([x, y], i) => {
+      if (i === 0) ctx.moveTo(x * scale.k + scale.dx, y * scale.k + scale.dy);
+      else ctx.lineTo(x * scale.k + scale.dx, y * scale.k + scale.dy);
+    });
+    ctx.closePath();
+    ctx.stroke();
+    ctx.setLineDash([]);
+    for (const [x, y] of points) {
+      ctx.beginPath();
+      ctx.arc(x * scale.k + scale.dx, y * scale.k + scale.dy, 3, 0, 2 * Math.PI);
+      ctx.fill();
+    }
+  }
+
+  function validQuad(points) {
+    return Array.isArray(points) && points.length === 4 &&
+      points.every((p) => Array.isArray(p) && p.length === 2 &&
+        Number.isFinite(p[0]) && Number.isFinite(p[1]));
+  }
+
+  function drawFeatures() {
+    const canvas = $('features');
+    const ctx = canvas.getContext('2d');
+    ctx.fillStyle = '#000';
+    ctx.fillRect(0, 0, canvas.width, canvas.height);
+    const thumb = view.thumbnail;
+    const features = view.features;
+    if (!thumb) {
+      ctx.fillStyle = '#8a94a3';
+      ctx.font = '13px sans-serif';
+      ctx.fillText('no camera image yet', 12, 22);
+    } else {
+      // Fit the thumbnail, keeping its aspect; feature points are full-frame pixels.
+      const k = Math.min(canvas.width / thumb.width, canvas.height / thumb.height);
+      const dw = thumb.width * k;
+      const dh = thumb.height * k;
+      const dx = (canvas.width - dw) / 2;
+      const dy = (canvas.height - dh) / 2;
+      ctx.imageSmoothingEnabled = true;
+      ctx.drawImage(thumb.canvas, dx, dy, dw, dh);
+      const scale = { k: dw / thumb.fullWidth, dx, dy };
+      if (features) {
+        const current = validQuad(features.points_px) ? features.points_px : null;
+        const desired = validQuad(features.desired_px) ? features.desired_px : null;
+        if (current && desired) {
+          // Each point's error: a thin line to where it should be.
+          ctx.strokeStyle = 'rgba(255,255,255,0.45)';
+          ctx.lineWidth = 1;
+          for (let i = 0; i < 4; i += 1) {
+            ctx.beginPath();
+            ctx.moveTo(current[i][0] * scale.k + dx, current[i][1] * scale.k + dy);
+            ctx.lineTo(desired[i][0] * scale.k + dx, desired[i][1] * scale.k + dy);
+            ctx.stroke();
+          }
+        }
+        if (desired) drawQuad(ctx, desired, scale, COLOURS.desired, true);
+        if (current) drawQuad(ctx, current, scale, COLOURS.current, false);
+      }
+    }
+    const lost = features && !validQuad(features.points_px);
+    if (lost) {
+      const text = `features lost: ${features.loss || 'no points'}`;
+      ctx.fillStyle = 'rgba(0,0,0,0.6)';
+      ctx.fillRect(0, canvas.height - 26, canvas.width, 26);
+      ctx.fillStyle = '#ff6b70';
+      ctx.font = 'bold 14px sans-serif';
+      ctx.fillText(text, 8, canvas.height - 8);
+      setText($('features-loss'), text);
+    } else {
+      setText($('features-loss'), '');
+    }
+    setText($('features-info'), thumb
+      ? `${thumb.width}×${thumb.height} of ${thumb.fullWidth}×${thumb.fullHeight} · ${counts.thumbnails}`
+      : '');
+  }
+
+  // ---- Status tables ----------------------------------------------------------------
+
+  // Each table is a list of [label, cell id]; the cells are filled in updateStatus().
+  const STATUS_ROWS = {
+    'status-vehicle': [
+      ['force f', 'st-force'], ['target f_d', 'st-fd'], ['s_z / s_z,d', 'st-sz'],
+      ['tool pitch', 'st-pitch'], ['position (m)', 'st-position'], ['thrust', 'st-thrust'],
+      ['in contact / detached', 'st-contact'], ['features fresh', 'st-features-fresh'],
+      ['sensor fault', 'st-sensor-fault'],
+    ],
+    'status-link': [
+      ['flight controller', 'st-age-fc'], ['ground', 'st-age-ground'],
+      ['force stream', 'st-age-stream'], ['camera', 'st-age-camera'],
+      ['fc armed / offboard', 'st-fc'], ['panel rate / delay', 'st-panel-rate'],
+    ],
+    'status-latency': [
+      ['f_d command', 'st-lat-fd'], ['frame → setpoint', 'st-lat-frame'],
+      ['capture → setpoint', 'st-lat-capture'],
+    ],
+    'status-agent-counters': [
+      ['frames', 'ct-frames'], ['frames lost', 'ct-frames_lost'],
+      ['frames invalid', 'ct-frames_invalid'], ['inputs rej.', 'ct-inputs_rejected'],
+      ['commands rej.', 'ct-commands_rejected'], ['messages rej.', 'ct-messages_rejected'],
+    ],
+    'status-ground-counters': [
+      ['telemetry', 'gc-telemetry_received'], ['telemetry rej.', 'gc-telemetry_rejected'],
+      ['cmds accepted', 'gc-commands_accepted'], ['cmds refused', 'gc-commands_refused'],
+      ['unauthorized', 'gc-unauthorized'], ['clients', 'gc-clients'],
+    ],
+  };
+
+  function setupStatus() {
+    for (const [tableId, rows] of Object.entries(STATUS_ROWS)) {
+      const table = $(tableId);
+      for (const [label, cellId] of rows) {
+        const tr = table.insertRow();
+        tr.insertCell().textContent = label;
+        const td = tr.insertCell();
+        td.id = cellId;
+        td.textContent = '—';
+      }
+    }
+  }
+
+  function setCell(id, text, level) {
+    const td = $(id);
+    setText(td, text);
+    const cls = level || '';
+    if (td.className !== cls) td.className = cls;
+  }
+
+  function ageCell(id, ageS) {
+    if (ageS === null || ageS === undefined) {
+      setCell(id, 'never', 'warn');
+      return;
+    }
+    const ms = ageS * 1000;
+    setCell(id, `${ms.toFixed(0)} ms`, ms > 1000 ? 'bad' : ms > 250 ? 'warn' : '');
+  }
+
+  function latencyCell(id, pair) {
+    if (!Array.isArray(pair)) {
+      setCell(id, '—');
+      return;
+    }
+    setCell(id, `${fixed(pair[0], 1)} / ${fixed(pair[1], 1)} ms`);
+  }
+
+  function percentile(values, p) {
+    if (values.length === 0) return null;
+    const sorted = values.slice().sort((a, b) => a - b);
+    return sorted[Math.min(sorted.length - 1, Math.floor(p * sorted.length))];
+  }
+
+  const rate = { atMs: Date.now(), count: 0, hz: null };
+
+  function updateStatus() {
+    const now = Date.now();
+    if (now - rate.atMs >= 1000) {
+      rate.hz = ((counts.state - rate.count) * 1000) / (now - rate.atMs);
+      rate.atMs = now;
+      rate.count = counts.state;
+    }
+    const delay = percentile(latencies.slice(-200), 0.5);
+    setCell('st-panel-rate', `${fixed(rate.hz, 0)} Hz / ${fixed(delay, 0)} ms`);
+
+    const tel = view.lastState && view.lastState.telemetry;
+    if (tel) {
+      setCell('st-force', `${fixed(tel.force_n, 2)} N`);
+      setCell('st-fd', `${fixed(tel.f_d_n, 2)} N`);
+      setCell('st-sz', `${fixed(tel.s_z, 3)} / ${fixed(tel.s_z_d, 3)} m`);
+      setCell('st-pitch', `${fixed(tel.tool_pitch_rad, 3)} rad`);
+      setCell('st-position', Array.isArray(tel.position_m)
+        ? tel.position_m.map((v) => fixed(v, 2)).join(', ') : '—');
+      setCell('st-thrust', fixed(tel.thrust, 3));
+      setCell('st-contact', `${yesNo(tel.in_contact)} / ${yesNo(tel.detached)}`,
+        tel.detached ? 'warn' : '');
+      setCell('st-features-fresh', yesNo(tel.features_fresh), tel.features_fresh ? '' : 'warn');
+      setCell('st-sensor-fault', yesNo(tel.sensor_fault), tel.sensor_fault ? 'bad' : '');
+      const link = tel.link || {};
+      ageCell('st-age-fc', link.flight_controller_age_s);
+      ageCell('st-age-ground', link.ground_age_s);
+      ageCell('st-age-stream', link.force_stream_age_s);
+      ageCell('st-age-camera', link.camera_age_s);
+      setCell('st-fc', `${yesNo(link.fc_armed)} / ${yesNo(link.fc_offboard)}`);
+      const lat = tel.latency || {};
+      latencyCell('st-lat-fd', lat.f_d_ms);
+      latencyCell('st-lat-frame', lat.frame_to_setpoint_ms);
+      latencyCell('st-lat-capture', lat.capture_to_setpoint_ms);
+      const counters = tel.counters || {};
+      for (const [, id] of STATUS_ROWS['status-agent-counters']) {
+        const value = counters[id.slice(3)];
+        setCell(id, value === undefined ? '—' : String(value), value > 0 && id !== 'ct-frames' ? 'warn' : '');
+      }
+    }
+    const ground = view.ground;
+    if (ground) {
+      for (const [, id] of STATUS_ROWS['status-ground-counters']) {
+        const value = ground[id.slice(3)];
+        setCell(id, value === undefined ? '—' : String(value));
+      }
+    }
+  }
+
+  // The header: connection, mode, safing, f_d source, telemetry age.
+  function updateHeader() {
+    setText($('vehicle'), view.vehicle || '—');
+    const agent = $('agent-status');
+    const agentState = view.agentConnected === null ? 'unknown'
+      : view.agentConnected ? 'connected' : 'disconnected';
+    agent.dataset.state = agentState;
+    setText(agent, agentState);
+
+    const tel = view.lastState && view.lastState.telemetry;
+    const ageMs = view.lastStateAtMs === null ? null : Date.now() - view.lastStateAtMs;
+    const stale = ageMs === null || ageMs > TELEMETRY_STALE_MS;
+    const mode = $('mode');
+    setText(mode, tel ? tel.mode : '—');
+    mode.classList.toggle('stale', stale);
+    const safing = $('safing');
+    setText(safing, tel && tel.safing ? tel.safing : 'none');
+    safing.classList.toggle('active', Boolean(tel && tel.safing));
+    setText($('fd-source'), tel ? tel.f_d_source : '—');
+    setText($('ground-source'), view.ground ? view.ground.f_d_source : '—');
+    // Said only when something is wrong: no telemetry, or none for a while.
+    const age = $('telemetry-age');
+    setText(age, ageMs === null ? 'no telemetry yet'
+      : stale ? `no telemetry for ${(ageMs / 1000).toFixed(1)} s` : '');
+    age.classList.toggle('stale', stale);
+  }
+
+  // ---- Events -----------------------------------------------------------------------
+
+  // Merges events from /api/state and the WebSocket: the same event may come from both.
+  function addEvents(list) {
+    const byKey = new Map(view.events.map((e) => [`${e.time_s}|${e.text}`, e]));
+    for (const e of list) {
+      if (typeof e.time_s === 'number' && typeof e.text === 'string') {
+        byKey.set(`${e.time_s}|${e.text}`, { time_s: e.time_s, text: e.text });
+      }
+    }
+    view.events = [...byKey.values()].sort((a, b) => a.time_s - b.time_s).slice(-EVENTS_KEPT);
+    dirty.events = true;
+  }
+
+  function drawEvents() {
+    const list = $('events');
+    const items = view.events.slice(-EVENTS_SHOWN).reverse(); // newest first
+    list.replaceChildren(...items.map((e) => {
+      const li = document.createElement('li');
+      const time = document.createElement('time');
+      time.textContent = clock(e.time_s);
+      li.append(time, e.text);
+      li.title = e.text;
+      return li;
+    }));
+  }
+
+  // ---- Controls: mode, profile, live f_d --------------------------------------------
+
+  function setupModeButtons() {
+    for (const name of ['align', 'approach', 'retreat', 'hold']) {
+      $(`btn-${name}`).addEventListener('click', () => {
+        command(`mode ${name}`, '/api/mode', { command: name });
+      });
+    }
+    $('estop').addEventListener('click', () => command('E-STOP', '/api/estop', {}));
+  }
+
+  function showProfileParams() {
+    const kind = $('profile-kind').value;
+    for (const fieldset of $('profile-params').children) {
+      fieldset.hidden = fieldset.dataset.kind !== kind;
+    }
+  }
+
+  function setupProfileForm() {
+    const box = $('profile-params');
+    for (const [kind, defaults] of Object.entries(PROFILES)) {
+      const group = document.createElement('span');
+      group.className = 'row';
+      group.dataset.kind = kind;
+      for (const [name, value] of Object.entries(defaults)) {
+        const label = document.createElement('label');
+        const id = `profile-${kind}-${name}`;
+        label.htmlFor = id;
+        label.textContent = name;
+        const input = document.createElement('input');
+        input.type = 'number';
+        input.id = id;
+        input.name = name;
+        input.step = 'any';
+        input.value = String(value);
+        group.append(label, input);
+      }
+      box.append(group);
+    }
+    $('profile-kind').addEventListener('change', showProfileParams);
+    showProfileParams();
+
+    $('profile-form').addEventListener('submit', (e) => {
+      e.preventDefault();
+      const kind = $('profile-kind').value;
+      const body = { profile: kind };
+      for (const name of Object.keys(PROFILES[kind])) {
+        const text = $(`profile-${kind}-${name}`).value.trim();
+        if (text === '') continue; // left empty: the server's default
+        const value = Number(text);
+        if (!Number.isFinite(value)) {
+          showStatus(`profile: ${name} is not a number`, 'error');
+          return;
+        }
+        body[name] = value;
+      }
+      command(`profile ${kind}`, '/api/profile/start', body);
+    });
+    $('profile-stop').addEventListener('click', () => command('profile stop', '/api/profile/stop', {}));
+  }
+
+  // The live target: sent as the slider moves, at most every FORCE_SEND_PERIOD_MS, and the
+  // value it comes to rest at always.
+  function setupForceSlider() {
+    const slider = $('fd-slider');
+    const readout = $('fd-value');
+    let lastSentMs = 0;
+    let pending = null;
+    let timer = null;
+
+    function send() {
+      timer = null;
+      if (pending === null) return;
+      const value = pending;
+      pending = null;
+      lastSentMs = Date.now();
+      command(`f_d ${value.toFixed(2)} N`, '/api/force', { f_d_n: value });
+    }
+
+    function target(value) {
+      pending = value;
+      const wait = FORCE_SEND_PERIOD_MS - (Date.now() - lastSentMs);
+      if (wait <= 0 && timer === null) send();
+      else if (timer === null) timer = setTimeout(send, Math.max(wait, 0));
+    }
+
+    slider.addEventListener('input', () => {
+      const value = Number(slider.value);
+      readout.value = value.toFixed(2);
+      target(value);
+    });
+    readout.addEventListener('change', () => {
+      const value = Number(readout.value);
+      if (!Number.isFinite(value) || value < 0 || value > view.limits.max_force_n) {
+        showStatus(`f_d: ${readout.value} is not within 0..${view.limits.max_force_n} N`, 'error');
+        return;
+      }
+      slider.value = String(value);
+      target(value);
+    });
+  }
+
+  function applyLimits(limits) {
+    if (!limits || !Number.isFinite(limits.max_force_n)) return;
+    view.limits = limits;
+    for (const el of [$('fd-slider'), $('fd-value')]) el.max = String(limits.max_force_n);
+    setText($('fd-max'), String(limits.max_force_n));
+  }
+
+  // ---- Parameters -------------------------------------------------------------------
+
+  // Parameters are numbers (docs/protocol.md, `param_reply`): name → the value the agent
+  // last reported.
+  let params = {};
+
+  // What the agent lets an operator set (docs/protocol.md, `param_request`); the others
+  // are shown read-only. The agent checks again, and refuses all outside hover.
+  const SETTABLE = /^(controller\.(gains|filter|ibvs|position|modes)|supervisor)\./;
+
+  // The input's text as a number, or undefined if it is not one.
+  function parseParam(text) {
+    const trimmed = text.trim();
+    const value = trimmed === '' ? NaN : Number(trimmed);
+    return Number.isFinite(value) ? value : undefined;
+  }
+
+  function filterParams() {
+    const needle = $('params-filter').value.trim().toLowerCase();
+    for (const row of $('params-table').tBodies[0].rows) {
+      row.hidden = needle !== '' && !row.dataset.name.toLowerCase().includes(needle);
+    }
+  }
+
+  function showParams() {
+    const body = $('params-table').tBodies[0];
+    // The ones an operator can set first, each group by name.
+    const names = Object.keys(params).sort((a, b) =>
+      (SETTABLE.test(b) - SETTABLE.test(a)) || (a < b ? -1 : a > b ? 1 : 0));
+    body.replaceChildren(...names.map((name) => {
+      const tr = document.createElement('tr');
+      tr.dataset.name = name;
+      const nameCell = tr.insertCell();
+      nameCell.className = 'name';
+      // Let long dotted names wrap after a dot rather than anywhere.
+      name.split('.').forEach((part, i, parts) => {
+        nameCell.append(i < parts.length - 1 ? `${part}.` : part);
+        if (i < parts.length - 1) nameCell.append(document.createElement('wbr'));
+      });
+      const valueCell = tr.insertCell();
+      if (SETTABLE.test(name)) {
+        const input = document.createElement('input');
+        input.value = String(params[name]);
+        input.spellcheck = false;
+        input.addEventListener('input', () => {
+          tr.classList.toggle('changed', parseParam(input.value) !== params[name]);
+        });
+        valueCell.append(input);
+      } else {
+        valueCell.textContent = String(params[name]);
+        valueCell.className = 'fixed';
+        valueCell.title = 'fixed at start-up: the agent does not take it over the link';
+      }
+      tr.insertCell().className = 'why';
+      return tr;
+    }));
+    filterParams();
+    const settable = Object.keys(params).filter((name) => SETTABLE.test(name)).length;
+    setText($('params-info'), `${Object.keys(params).length} parameters, ${settable} settable`);
+  }
+
+  async function loadParams() {
+    setText($('params-info'), 'loading…');
+    try {
+      const response = await fetch('/api/params');
+      if (!response.ok) {
+        setText($('params-info'), response.status === 504
+          ? 'the agent did not answer (504)' : `error ${response.status}`);
+        return;
+      }
+      const answer = await response.json();
+      params = answer.values || {};
+      showParams();
+    } catch (err) {
+      setText($('params-info'), `no answer: ${err.message}`);
+    }
+  }
+
+  async function applyParams() {
+    const values = {};
+    let bad = 0;
+    for (const row of $('params-table').tBodies[0].rows) {
+      const name = row.dataset.name;
+      const input = row.querySelector('input');
+      if (!input) continue; // read-only
+      const why = row.querySelector('.why');
+      const value = parseParam(input.value);
+      row.classList.remove('refused');
+      why.textContent = '';
+      if (value === undefined) {
+        bad += 1;
+        row.classList.add('refused');
+        why.textContent = 'not a number';
+      } else if (value !== params[name]) {
+        values[name] = value;
+      }
+    }
+    if (bad > 0) {
+      showStatus(`params: ${bad} value(s) cannot be read; nothing sent`, 'error');
+      return;
+    }
+    if (Object.keys(values).length === 0) {
+      showStatus('params: nothing changed', 'ok');
+      return;
+    }
+    const result = await command(`params (${Object.keys(values).length})`, '/api/params', { values });
+    if (!result) return;
+    if (result.status === 200) {
+      await loadParams();
+      showStatus(`params: applied ${Object.keys(values).join(', ')}`, 'ok');
+    } else if (result.answer && result.answer.rejected) {
+      const rejected = result.answer.rejected;
+      for (const row of $('params-table').tBodies[0].rows) {
+        if (row.dataset.name in rejected) {
+          row.classList.add('refused');
+          row.querySelector('.why').textContent = String(rejected[row.dataset.name]);
+        }
+      }
+      const reasons = Object.entries(rejected).map(([name, why]) => `${name}: ${why}`);
+      showStatus(`params: nothing applied; refused ${reasons.join('; ')}`, 'error');
+    }
+  }
+
+  function setupParams() {
+    $('params-filter').addEventListener('input', filterParams);
+    $('params-reload').addEventListener('click', loadParams);
+    $('params-apply').addEventListener('click', applyParams);
+    loadParams();
+  }
+
+  // ---- The server's snapshot and the WebSocket --------------------------------------
+
+  async function loadSnapshot() {
+    try {
+      const response = await fetch('/api/state');
+      if (!response.ok) return;
+      const snapshot = await response.json();
+      view.vehicle = snapshot.vehicle;
+      view.agentConnected = snapshot.agent_connected;
+      if (snapshot.ground) view.ground = snapshot.ground;
+      applyLimits(snapshot.limits);
+      if (snapshot.features && !view.features) {
+        view.features = snapshot.features;
+        dirty.features = true;
+      }
+      if (snapshot.telemetry && !view.lastState) {
+        view.lastState = {
+          type: 'state', stamp_s: snapshot.telemetry_stamp_s, agent_connected: snapshot.agent_connected,
+          telemetry: snapshot.telemetry, ground: snapshot.ground,
+        };
+      }
+      addEvents(snapshot.events || []);
+      dirty.header = true;
+      requestFrame();
+    } catch {
+      // The WebSocket's state shows the station is unreachable; nothing more to say here.
+    }
+  }
+
+  function onMessage(msg) {
+    switch (msg.type) {
+      case 'hello':
+        view.vehicle = msg.vehicle;
+        applyLimits(msg.limits);
+        replaceSeries(msg.history || {});
+        // Events are not in the hello: take the ones this panel missed from the snapshot.
+        loadSnapshot();
+        break;
+      case 'state':
+        counts.state += 1;
+        pushBounded(latencies, Date.now() - msg.stamp_s * 1000);
+        view.lastState = msg;
+        view.lastStateAtMs = Date.now();
+        view.agentConnected = msg.agent_connected;
+        if (msg.ground) view.ground = msg.ground;
+        if (msg.telemetry) appendSample(msg.stamp_s, msg.telemetry);
+        dirty.header = true;
+        break;
+      case 'features':
+        counts.features += 1;
+        view.features = msg.features;
+        dirty.features = true;
+        break;
+      case 'event':
+        addEvents([{ time_s: msg.time_s, text: msg.text }]);
+        break;
+      default:
+        // A newer server may say more; this panel ignores what it does not know.
+        break;
+    }
+    requestFrame();
+  }
+
+  const socket = { ws: null, retryMs: RECONNECT_MIN_MS };
+
+  function showSocket(state, text) {
+    const el = $('ws-status');
+    el.dataset.state = state;
+    setText(el, text);
+  }
+
+  function connect() {
+    const scheme = location.protocol === 'https:' ? 'wss:' : 'ws:';
+    const ws = new WebSocket(`${scheme}//${location.host}/api/ws`);
+    ws.binaryType = 'arraybuffer';
+    socket.ws = ws;
+    showSocket('connecting', 'connecting');
+    ws.addEventListener('open', () => {
+      socket.retryMs = RECONNECT_MIN_MS;
+      showSocket('connected', 'connected');
+    });
+    ws.addEventListener('message', (e) => {
+      if (typeof e.data === 'string') {
+        let msg;
+        try {
+          msg = JSON.parse(e.data);
+        } catch {
+          return; // not JSON: not from this protocol
+        }
+        onMessage(msg);
+      } else {
+        const thumb = parseThumbnail(e.data);
+        if (thumb) {
+          counts.thumbnails += 1;
+          view.thumbnail = thumb;
+          dirty.features = true;
+          requestFrame();
+        } else {
+          counts.thumbnailsInvalid += 1;
+        }
+      }
+    });
+    ws.addEventListener('close', () => {
+      socket.ws = null;
+      const wait = socket.retryMs;
+      socket.retryMs = Math.min(socket.retryMs * 2, RECONNECT_MAX_MS);
+      showSocket('disconnected', `disconnected, retry in ${(wait / 1000).toFixed(1)} s`);
+      view.agentConnected = null;
+      dirty.header = true;
+      requestFrame();
+      setTimeout(connect, wait);
+    });
+    // An error is always followed by `close`, which reconnects.
+  }
+
+  // ---- The frame loop ---------------------------------------------------------------
+
+  let lastStatusMs = 0;
+
+  function requestFrame() {
+    if (!frameRequested) {
+      frameRequested = true;
+      requestAnimationFrame(frame);
+    }
+  }
+
+  function frame() {
+    frameRequested = false;
+    if (dirty.plots) {
+      dirty.plots = false;
+      drawPlots();
+    }
+    if (dirty.features) {
+      dirty.features = false;
+      drawFeatures();
+    }
+    if (dirty.events) {
+      dirty.events = false;
+      drawEvents();
+    }
+    const now = Date.now();
+    if (dirty.header || now - lastStatusMs >= STATUS_PERIOD_MS) {
+      dirty.header = false;
+      updateHeader();
+    }
+    if (now - lastStatusMs >= STATUS_PERIOD_MS) {
+      lastStatusMs = now;
+      updateStatus();
+    }
+  }
+
+  function start() {
+    setupToken();
+    setupStatus();
+    setupPlots();
+    setupModeButtons();
+    setupProfileForm();
+    setupForceSlider();
+    setupParams();
+    drawFeatures();
+    connect();
+    // Ages and staleness change without messages: refresh the header and status anyway.
+    setInterval(requestFrame, STATUS_PERIOD_MS);
+    // Without telemetry the WebSocket says nothing about the agent, and a browser that
+    // falls behind misses messages: ask for the snapshot now and then.
+    let lastSnapshotMs = Date.now();
+    setInterval(() => {
+      if (socket.ws === null || socket.ws.readyState !== WebSocket.OPEN) return;
+      const silent = view.lastStateAtMs === null || Date.now() - view.lastStateAtMs > SNAPSHOT_POLL_MS;
+      if (silent || Date.now() - lastSnapshotMs >= SNAPSHOT_REFRESH_MS) {
+        lastSnapshotMs = Date.now();
+        loadSnapshot();
+      }
+    }, SNAPSHOT_POLL_MS);
+  }
+
+  start();
+})();

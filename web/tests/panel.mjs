@@ -1,0 +1,453 @@
+// Browser test of the operator panel against a running ground station.
+//
+//   node web/tests/panel.mjs --url http://127.0.0.1:8090/ --token TOKEN \
+//        --screenshot panel.png --json panel.json [--timeout 300] [--chromium /usr/bin/chromium]
+//
+// It flies the demo vehicle from the panel (align, approach, a sine profile, E-STOP),
+// checks that commands without the token are refused and that a second browser sees the
+// same state, and writes the measured rates and latencies. Exit code 0 only if every step
+// passes.
+
+import { chromium } from 'playwright-core';
+import fs from 'node:fs';
+import os from 'node:os';
+import path from 'node:path';
+
+const USAGE = 'usage: node web/tests/panel.mjs --url URL --token TOKEN --screenshot OUT.png ' +
+  '--json OUT.json [--timeout SECONDS] [--chromium PATH]';
+
+const SAMPLE_PERIOD_MS = 100;
+
+function parseArgs(argv) {
+  const options = { timeout: '300', chromium: '/usr/bin/chromium' };
+  for (let i = 0; i < argv.length; i += 2) {
+    const key = argv[i];
+    const value = argv[i + 1];
+    if (!key.startsWith('--') || value === undefined) throw new Error(USAGE);
+    options[key.slice(2)] = value;
+  }
+  for (const required of ['url', 'token', 'screenshot', 'json']) {
+    if (!options[required]) throw new Error(`--${required} is missing\n${USAGE}`);
+  }
+  const timeoutS = Number(options.timeout);
+  if (!Number.isFinite(timeoutS) || timeoutS <= 0) throw new Error(`--timeout ${options.timeout}: not a positive number`);
+  const url = new URL(options.url);
+  url.hash = '';
+  return { ...options, url: url.href, timeoutS };
+}
+
+class StepFailed extends Error {}
+
+const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+// Polls `check` until it returns something truthy; fails with `what` after `timeoutMs`.
+async function waitFor(what, timeoutMs, check, describe = () => '') {
+  const deadline = Date.now() + timeoutMs;
+  for (;;) {
+    const value = await check();
+    if (value) return value;
+    if (Date.now() > deadline) {
+      const detail = describe();
+      throw new StepFailed(`${what}: not within ${(timeoutMs / 1000).toFixed(0)} s${detail ? ` (${detail})` : ''}`);
+    }
+    await sleep(SAMPLE_PERIOD_MS);
+  }
+}
+
+function percentiles(values) {
+  const finite = values.filter(Number.isFinite).sort((a, b) => a - b);
+  const at = (p) => (finite.length === 0 ? null
+    : Number(finite[Math.min(finite.length - 1, Math.floor(p * finite.length))].toFixed(2)));
+  return { p50: at(0.5), p99: at(0.99), n: finite.length };
+}
+
+// What the test reads from a page's debug object (window.aerotouchPanel), in one call.
+function readPanel() {
+  const panel = window.aerotouchPanel;
+  const state = panel.lastState;
+  const tel = state && state.telemetry;
+  return {
+    ms: Date.now(),
+    count: panel.stateMessages,
+    features: panel.featureMessages,
+    thumbnails: panel.thumbnails,
+    plotPoints: panel.plotPoints,
+    stamp_s: state ? state.stamp_s : null,
+    mode: tel ? tel.mode : null,
+    f_d_n: tel ? tel.f_d_n : null,
+    force_n: tel ? tel.force_n : null,
+    safing: tel ? tel.safing : null,
+    f_d_source: tel ? tel.f_d_source : null,
+    features_fresh: tel ? tel.features_fresh : null,
+    unauthorized: state && state.ground ? state.ground.unauthorized : null,
+  };
+}
+
+// Reads the first page every SAMPLE_PERIOD_MS in the background; steps look at the samples.
+class Sampler {
+  constructor(page) {
+    this.page = page;
+    this.samples = [];
+    this.running = false;
+    this.error = null;
+  }
+
+  start() {
+    this.running = true;
+    this.done = (async () => {
+      while (this.running) {
+        try {
+          this.samples.push(await this.page.evaluate(readPanel));
+        } catch (err) {
+          this.error = err;
+          this.running = false;
+          return;
+        }
+        await sleep(SAMPLE_PERIOD_MS);
+      }
+    })();
+  }
+
+  async stop() {
+    this.running = false;
+    await this.done;
+  }
+
+  latest() {
+    if (this.error) throw new StepFailed(`reading the page failed: ${this.error.message}`);
+    return this.samples[this.samples.length - 1] || null;
+  }
+
+  since(ms) {
+    return this.samples.filter((s) => s.ms >= ms);
+  }
+
+  // How long, up to the latest sample, `predicate` has held without a break (ms).
+  heldFor(predicate) {
+    let i = this.samples.length - 1;
+    if (i < 0 || !predicate(this.samples[i])) return 0;
+    while (i > 0 && predicate(this.samples[i - 1])) i -= 1;
+    return this.latest().ms - this.samples[i].ms;
+  }
+}
+
+// Clicks a command button and returns the HTTP status of the POST it makes.
+async function clickCommand(page, selector, apiPath) {
+  const [response] = await Promise.all([
+    page.waitForResponse((r) => r.request().method() === 'POST' && new URL(r.url()).pathname === apiPath,
+      { timeout: 5000 }),
+    page.click(selector),
+  ]);
+  return response.status();
+}
+
+async function expectOk(page, selector, apiPath) {
+  const status = await clickCommand(page, selector, apiPath);
+  if (status !== 200) {
+    const line = await page.textContent('#status-line');
+    throw new StepFailed(`${selector} → POST ${apiPath} answered ${status}: ${line.trim()}`);
+  }
+}
+
+// The panel's newest events, for failure messages.
+async function recentEvents(page, n = 5) {
+  const items = await page.$$eval('#events li', (lis) => lis.map((li) => li.textContent));
+  return items.slice(0, n).join(' | ');
+}
+
+async function main() {
+  const options = parseArgs(process.argv.slice(2));
+  const result = {
+    ok: false, failed_step: null, error: null,
+    state_rate_hz: null, state_rate_window_s: null, state_rate_10s_min_hz: null,
+    receive_latency_ms: null, draw_latency_ms: null, thumbnails: 0,
+    steps: {}, page_errors: [], console_errors: [],
+  };
+  let currentStep = 'launch';
+
+  const overall = setTimeout(() => {
+    console.error(`FAIL: overall timeout of ${options.timeoutS} s during step "${currentStep}"`);
+    result.failed_step = currentStep;
+    result.error = 'overall timeout';
+    fs.writeFileSync(options.json, `${JSON.stringify(result, null, 2)}\n`);
+    process.exit(1);
+  }, options.timeoutS * 1000);
+
+  const userDataDir = fs.mkdtempSync(path.join(os.tmpdir(), 'aerotouch-panel-'));
+  const context = await chromium.launchPersistentContext(userDataDir, {
+    executablePath: options.chromium,
+    headless: true,
+    viewport: { width: 1280, height: 800 },
+    // `--user-data-dir` is given as the first argument: Playwright refuses it in `args`.
+    args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
+      '--disable-background-networking', '--disable-component-update', '--disable-sync'],
+  });
+  const browser = context.browser();
+
+  function watchErrors(page, label) {
+    page.on('pageerror', (err) => result.page_errors.push(`${label}: ${err.message}`));
+    page.on('console', (msg) => {
+      // Chromium logs every non-2xx answer as an error; those are expected here (401).
+      if (msg.type() === 'error' && result.console_errors.length < 50) {
+        result.console_errors.push(`${label}: ${msg.text()}`);
+      }
+    });
+  }
+
+  const page = context.pages()[0] || await context.newPage();
+  watchErrors(page, 'page 1');
+  const sampler = new Sampler(page);
+
+  async function step(name, title, body) {
+    currentStep = name;
+    const started = Date.now();
+    process.stdout.write(`${name}. ${title} … `);
+    try {
+      await body();
+      if (result.page_errors.length > 0) {
+        throw new StepFailed(`uncaught page error: ${result.page_errors.join('; ')}`);
+      }
+    } catch (err) {
+      result.steps[name] = { ok: false, duration_s: (Date.now() - started) / 1000 };
+      console.log('FAILED');
+      throw Object.assign(err, { step: name });
+    }
+    const duration = (Date.now() - started) / 1000;
+    result.steps[name] = { ok: true, duration_s: duration };
+    console.log(`ok (${duration.toFixed(1)} s)`);
+  }
+
+  const mode = () => (sampler.latest() || {}).mode;
+  let bStartMs = null;
+  let steadyEndMs = null;
+  let profileStartMs = null;
+
+  try {
+    await step('a', 'the panel loads and its WebSocket connects', async () => {
+      await page.goto(`${options.url}#token=${encodeURIComponent(options.token)}`, { waitUntil: 'load' });
+      await page.waitForSelector('#ws-status[data-state="connected"]', { timeout: 10000 })
+        .catch(() => { throw new StepFailed('#ws-status did not show "connected" within 10 s'); });
+      if (new URL(page.url()).hash.includes('token')) {
+        throw new StepFailed('the token is still in the address bar');
+      }
+      sampler.start();
+    });
+
+    await step('b', 'telemetry arrives and is plotted', async () => {
+      bStartMs = Date.now();
+      await waitFor('a first state message', 5000, () => sampler.latest());
+      const first = sampler.latest();
+      await sleep(2000);
+      const last = sampler.latest();
+      const received = last.count - first.count;
+      if (received < 20) throw new StepFailed(`${received} state messages in 2 s (want ≥ 20)`);
+      if (!(last.plotPoints > 0)) throw new StepFailed('the force plot has no points');
+    });
+
+    await step('c', 'align and approach from the panel until the vehicle tracks', async () => {
+      const describe = () => {
+        const s = sampler.latest();
+        return `mode ${s.mode}, features_fresh ${s.features_fresh}`;
+      };
+      // The agent checks each mode command and may refuse it after the station has sent it
+      // on (align without fresh features): ask again while the mode has not moved.
+      let askedMs = -Infinity;
+      await waitFor('the vehicle in hover to start from', 30000, () => mode() === 'hover', describe);
+      const alignBy = Date.now() + 60000;
+      while (mode() === 'hover') {
+        if (Date.now() > alignBy) throw new StepFailed(`mode align: not within 60 s (${describe()})`);
+        if (Date.now() - askedMs >= 8000) {
+          await expectOk(page, '#btn-align', '/api/mode');
+          askedMs = Date.now();
+        }
+        await sleep(SAMPLE_PERIOD_MS);
+      }
+      // Once aligned for its dwell time the agent goes on to approach by itself (its
+      // auto-advance); if it stays in align 4 s with features fresh for 3 s, ask for it.
+      const aligned = () => sampler.heldFor((s) => s.mode === 'align') >= 4000 &&
+        sampler.heldFor((s) => s.features_fresh === true) >= 3000;
+      const trackBy = Date.now() + 60000;
+      askedMs = -Infinity;
+      result.approach = 'by the agent';
+      while (mode() !== 'track') {
+        if (Date.now() > trackBy) throw new StepFailed(`mode track (contact): not within 60 s (${describe()})`);
+        if (mode() === 'hover' || mode() === 'retreat') {
+          throw new StepFailed(`the vehicle went back to ${mode()} before contact (events: ${await recentEvents(page)})`);
+        }
+        if (mode() === 'align' && aligned() && Date.now() - askedMs >= 5000) {
+          await expectOk(page, '#btn-approach', '/api/mode');
+          askedMs = Date.now();
+          result.approach = 'clicked';
+        }
+        await sleep(SAMPLE_PERIOD_MS);
+      }
+    });
+
+    await step('d', 'a sine profile started from the form moves f_d', async () => {
+      await page.selectOption('#profile-kind', 'sine');
+      await page.fill('#profile-sine-mean_n', '2');
+      await page.fill('#profile-sine-amplitude_n', '1');
+      await page.fill('#profile-sine-period_s', '10'); // the paper's f_sine
+      await page.fill('#profile-sine-duration_s', '30');
+      profileStartMs = Date.now();
+      await expectOk(page, '#profile-start', '/api/profile/start');
+      let span = 0;
+      await waitFor('f_d spanning ≥ 0.8 N with f_d_source stream', 8000, () => {
+        const after = sampler.since(profileStartMs)
+          .filter((s) => s.stamp_s * 1000 >= profileStartMs && Number.isFinite(s.f_d_n));
+        if (after.length === 0) return false;
+        const values = after.map((s) => s.f_d_n);
+        span = Math.max(...values) - Math.min(...values);
+        return span >= 0.8 && sampler.latest().f_d_source === 'stream';
+      }, () => `span ${span.toFixed(2)} N, f_d_source ${sampler.latest().f_d_source}, mode ${mode()}`);
+    });
+
+    await step('two-browsers', 'a second browser sees the same and cannot command without the token', async () => {
+      const other = await browser.newContext({ viewport: { width: 1280, height: 800 } });
+      try {
+        const page2 = await other.newPage();
+        watchErrors(page2, 'page 2');
+        await page2.goto(options.url, { waitUntil: 'load' });
+        await page2.waitForSelector('#ws-status[data-state="connected"]', { timeout: 10000 })
+          .catch(() => { throw new StepFailed('page 2: #ws-status did not show "connected" within 10 s'); });
+        const both = async (selector) => Promise.all([page.textContent(selector), page2.textContent(selector)]);
+        let seen = null;
+        await waitFor('page 2 showing the same #mode and #events as page 1', 2000, async () => {
+          const [mode1, mode2] = await both('#mode');
+          const [events1, events2] = await both('#events');
+          seen = { mode1, mode2, same_events: events1 === events2 };
+          return mode1 === mode2 && events1 === events2 && events1 !== '';
+        }, () => JSON.stringify(seen));
+        if (!(await page2.isVisible('#token-input'))) throw new StepFailed('page 2 has no token but shows no token field');
+
+        const modeBefore = mode();
+        if (modeBefore !== 'track') {
+          throw new StepFailed(`the vehicle left track before this check (mode ${modeBefore}; events: ${await recentEvents(page)})`);
+        }
+        const unauthorizedBefore = sampler.latest().unauthorized;
+        const status = await clickCommand(page2, '#btn-hold', '/api/mode');
+        if (status !== 401) throw new StepFailed(`page 2 #btn-hold without a token answered ${status}, not 401`);
+        await waitFor('the 401 message on page 2\'s #status-line', 2000,
+          async () => (await page2.textContent('#status-line')).includes('401'));
+        const clickedMs = Date.now();
+        await sleep(2000);
+        const changed = sampler.since(clickedMs).find((s) => s.mode !== modeBefore);
+        if (changed) {
+          throw new StepFailed(`the mode changed to ${changed.mode} after a refused hold (events: ${await recentEvents(page)})`);
+        }
+        const unauthorizedAfter = sampler.latest().unauthorized;
+        if (unauthorizedBefore !== null && !(unauthorizedAfter > unauthorizedBefore)) {
+          throw new StepFailed(`ground.unauthorized did not count the refusal (${unauthorizedBefore} → ${unauthorizedAfter})`);
+        }
+      } finally {
+        await other.close();
+      }
+    });
+
+    await step('e', 'screenshot while tracking the profile', async () => {
+      await sleep(Math.max(0, profileStartMs + 5000 - Date.now()));
+      await page.screenshot({ path: options.screenshot, fullPage: true });
+      steadyEndMs = Date.now();
+      if (mode() !== 'track') throw new StepFailed(`mode ${mode()} at the screenshot, not track`);
+    });
+
+    await step('f', 'E-STOP ramps the force down and leaves track', async () => {
+      const before = sampler.latest();
+      if (before.mode !== 'track') {
+        throw new StepFailed(`the vehicle left track before the E-STOP (mode ${before.mode}; events: ${await recentEvents(page)})`);
+      }
+      const clickedMs = Date.now();
+      await expectOk(page, '#estop', '/api/estop');
+      const describe = () => {
+        const s = sampler.latest();
+        return `mode ${s.mode}, safing ${s.safing}, f_d_source ${s.f_d_source}, f_d ${s.f_d_n?.toFixed(2)} N`;
+      };
+      await waitFor('safing stopped (or f_d_source ramp_down/latched)', 10000 - (Date.now() - clickedMs), () => {
+        const s = sampler.latest();
+        return s.safing === 'stopped' || s.f_d_source === 'ramp_down' || s.f_d_source === 'latched';
+      }, describe);
+      await waitFor('f_d ≤ 0.5 N', 15000 - (Date.now() - clickedMs), () => sampler.latest().f_d_n <= 0.5, describe);
+      const peak = Math.max(...sampler.since(clickedMs).map((s) => s.f_d_n).filter(Number.isFinite));
+      result.estop = { f_d_at_click_n: before.f_d_n, f_d_peak_after_n: peak };
+      await waitFor('mode leaving track', 30000 - (Date.now() - clickedMs), () => mode() !== 'track', describe);
+      result.estop.mode_after = mode();
+    });
+
+    await step('g', 'commands without the token or with a wrong one are refused', async () => {
+      const statuses = await page.evaluate(async () => {
+        const post = (headers) => fetch('/api/mode', {
+          method: 'POST',
+          headers: { 'Content-Type': 'application/json', ...headers },
+          body: JSON.stringify({ command: 'align' }),
+        }).then((r) => r.status);
+        return {
+          none: await post({}),
+          wrong: await post({ Authorization: 'Bearer not-the-token' }),
+        };
+      });
+      if (statuses.none !== 401) throw new StepFailed(`no token: answered ${statuses.none}, not 401`);
+      if (statuses.wrong !== 401) throw new StepFailed(`a wrong token: answered ${statuses.wrong}, not 401`);
+      const sentMs = Date.now();
+      await sleep(2000);
+      const aligned = sampler.since(sentMs).find((s) => s.mode === 'align');
+      if (aligned) throw new StepFailed('the mode went to align after refused commands');
+    });
+
+    await step('h', 'figures', async () => {
+      const figures = await page.evaluate(() => ({
+        latencies: window.aerotouchPanel.latencies,
+        drawLatencies: window.aerotouchPanel.drawLatencies,
+        thumbnails: window.aerotouchPanel.thumbnails,
+      }));
+      // The state rate over one window from b to the screenshot (e, still tracking: at
+      // least 10 s), and the slowest 10 s within it to show it was steady.
+      const steady = sampler.samples.filter((s) => s.ms >= bStartMs && s.ms <= steadyEndMs);
+      if (steady.length >= 2) {
+        const first = steady[0];
+        const last = steady[steady.length - 1];
+        result.state_rate_window_s = Number(((last.ms - first.ms) / 1000).toFixed(1));
+        result.state_rate_hz = Number(((last.count - first.count) * 1000 / (last.ms - first.ms)).toFixed(1));
+        let slowest = null;
+        let j = 0;
+        for (let i = 0; i < steady.length; i += 1) {
+          while (j < steady.length && steady[j].ms - steady[i].ms < 10000) j += 1;
+          if (j === steady.length) break;
+          const hz = (steady[j].count - steady[i].count) * 1000 / (steady[j].ms - steady[i].ms);
+          slowest = slowest === null ? hz : Math.min(slowest, hz);
+        }
+        result.state_rate_10s_min_hz = slowest === null ? null : Number(slowest.toFixed(1));
+      }
+      result.receive_latency_ms = percentiles(figures.latencies);
+      result.draw_latency_ms = percentiles(figures.drawLatencies);
+      result.thumbnails = figures.thumbnails;
+    });
+    result.ok = true;
+  } catch (err) {
+    result.failed_step = err.step || currentStep;
+    // Playwright's messages repeat the address, token included: keep it out of the logs.
+    result.error = err.message.split(options.token).join('<token>');
+    console.error(`FAIL in step ${result.failed_step}: ${result.error}`);
+  } finally {
+    await sampler.stop();
+    fs.writeFileSync(options.json, `${JSON.stringify(result, null, 2)}\n`);
+    await context.close().catch(() => {});
+    fs.rmSync(userDataDir, { recursive: true, force: true });
+    clearTimeout(overall);
+  }
+
+  const r = result;
+  if (r.state_rate_hz !== null) {
+    console.log(`state rate ${r.state_rate_hz} Hz over ${r.state_rate_window_s} s (slowest 10 s: ${r.state_rate_10s_min_hz} Hz)`);
+  }
+  if (r.receive_latency_ms) {
+    console.log(`receive latency p50 ${r.receive_latency_ms.p50} ms, p99 ${r.receive_latency_ms.p99} ms (n ${r.receive_latency_ms.n})`);
+    console.log(`draw latency p50 ${r.draw_latency_ms.p50} ms, p99 ${r.draw_latency_ms.p99} ms (n ${r.draw_latency_ms.n})`);
+  }
+  console.log(`thumbnails ${r.thumbnails}; console errors ${r.console_errors.length}; ${r.ok ? 'PASS' : `FAIL (step ${r.failed_step})`}`);
+  return r.ok ? 0 : 1;
+}
+
+main().then((code) => process.exit(code), (err) => {
+  console.error(`FAIL: ${err.message}`);
+  process.exit(1);
+});
