@@ -167,6 +167,8 @@ fn panel_flies_the_demo_in_chromium_and_the_live_recording_reads_back() {
     let status = ground.wait(Duration::from_secs(30));
     assert!(status.success(), "{status}\n{}", ground.log());
     assert!(ground.log().contains("rerun: logged"), "{}", ground.log());
-    let report = check_rrd(&rrd, "live", 30.0);
+    // The flight from the panel lasts about 25 s from the first telemetry; the rates are
+    // checked over whatever span there is.
+    let report = check_rrd(&rrd, "live", 15.0);
     println!("{report}");
 }
