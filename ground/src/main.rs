@@ -680,6 +680,7 @@ fn interactive_loop(
         }
         while let Ok(line) = rx.try_recv() {
             let words: Vec<&str> = line.split_whitespace().collect();
+            let latched = station.agent_latched();
             let result: Result<()> = match words.as_slice() {
                 [] => Ok(()),
                 ["align"] => station.mode(ModeCommand::Align),
@@ -690,15 +691,14 @@ fn interactive_loop(
                     station.stop_force();
                     Ok(())
                 }
+                // The agent would ignore f_d now: say so rather than stream it.
+                ["f" | "profile", ..] if latched.is_some() => Err(anyhow::anyhow!("{}", latched.unwrap_or_default())),
                 ["f", value] => match value.parse::<f64>() {
-                    Ok(f) => {
-                        let from = station.latest().map_or(f, |s| s.f_d_n.max(0.0));
-                        match station.live_target(f, plan.tau, plan.lambda1, plan.max_force, from) {
-                            Ok(true) => Ok(()),
-                            Ok(false) => Err(anyhow::anyhow!("f_d {f} N: must be in [0, {}] N", plan.max_force)),
-                            Err(e) => Err(e),
-                        }
-                    }
+                    Ok(f) => match station.live_target(f, plan.tau, plan.lambda1, plan.max_force) {
+                        Ok(true) => Ok(()),
+                        Ok(false) => Err(anyhow::anyhow!("f_d {f} N: must be in [0, {}] N", plan.max_force)),
+                        Err(e) => Err(e),
+                    },
                     Err(_) => Err(anyhow::anyhow!("f <newtons>: `{value}` is not a number")),
                 },
                 ["profile"] => plan

@@ -661,16 +661,9 @@ struct ForceBody {
     f_d_n: f64,
 }
 
-/// The agent ignores the stream while its supervisor is latched (after a trip, until the
-/// next mode command): refuse f_d commands then, rather than stream into the void.
+/// Refuses f_d commands while the agent would ignore them ([`Station::agent_latched`]).
 fn not_latched(sh: &Shared) -> Result<(), Refusal> {
-    match sh.station.latest() {
-        Some(s) if s.f_d_source == "latched" => Err(Refusal::Bad(format!(
-            "the agent is latched after `{}`: it takes f_d again after the next mode command (align, approach)",
-            s.safing.as_deref().unwrap_or("a trip")
-        ))),
-        _ => Ok(()),
-    }
+    sh.station.agent_latched().map_or(Ok(()), |why| Err(Refusal::Bad(why)))
 }
 
 fn live_target(sh: &Shared, f_d_n: f64) -> Result<(), Refusal> {
@@ -682,8 +675,7 @@ fn live_target(sh: &Shared, f_d_n: f64) -> Result<(), Refusal> {
             l.max_force_n
         )));
     }
-    let from = sh.station.latest().map_or(f_d_n, |s| s.f_d_n.max(0.0));
-    match sh.station.live_target(f_d_n, l.tau_s, l.lambda1, l.max_force_n, from) {
+    match sh.station.live_target(f_d_n, l.tau_s, l.lambda1, l.max_force_n) {
         Ok(true) => Ok(()),
         Ok(false) => Err(Refusal::Bad(format!("f_d {f_d_n} N refused by the shaper"))),
         Err(e) => Err(Refusal::Bad(format!("{e:#}"))),

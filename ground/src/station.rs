@@ -345,10 +345,24 @@ impl Station {
         }
     }
 
+    /// Why the agent would ignore f_d now: its supervisor is latched after a trip (until
+    /// the next mode command). Commands that stream f_d are refused then, rather than
+    /// streamed into the void.
+    pub fn agent_latched(&self) -> Option<String> {
+        self.latest().filter(|s| s.f_d_source == "latched").map(|s| {
+            format!(
+                "the agent is latched after `{}`: it takes f_d again after the next mode command (align, approach)",
+                s.safing.as_deref().unwrap_or("a trip")
+            )
+        })
+    }
+
     /// A live target (a key, a slider): the stream moves to it through the C⁴ shaper,
-    /// continuing from the jet it is streaming now (or from `from_n` at rest when it streams
-    /// nothing), so the agent sees one smooth signal. False if refused (out of range).
-    pub fn live_target(&self, target_n: f64, tau_s: f64, lambda1: f64, max_force_n: f64, from_n: f64) -> Result<bool> {
+    /// continuing from the jet it is streaming now (or, when it streams nothing, at rest
+    /// from the f_d the agent last reported), so the agent sees one smooth signal. False if
+    /// refused (out of range).
+    pub fn live_target(&self, target_n: f64, tau_s: f64, lambda1: f64, max_force_n: f64) -> Result<bool> {
+        let from_n = self.latest().map_or(target_n, |s| s.f_d_n.max(0.0));
         let mut src = self.source.lock().map_err(|_| anyhow!("stream state poisoned"))?;
         if let Source::Shaped(s) = &mut *src {
             return Ok(s.set_target(target_n));
