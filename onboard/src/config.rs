@@ -84,7 +84,7 @@ impl Default for FilterConfig {
     fn default() -> Self {
         FilterConfig {
             variant: FilterVariant::Risate,
-            offset: OffsetTerm::ZF0,
+            offset: OffsetTerm::None,
             stiffness: StiffnessSign::Consistent,
             max_step_s: 0.005,
             force_rate_tau_s: 0.03,
@@ -153,6 +153,32 @@ pub enum YawSource {
     Ibvs,
 }
 
+/// How the contact force is made in track.
+///
+/// The paper's loop makes it through the image alone: the filter moves s_z,d, IBVS turns
+/// that into a velocity, the vehicle integrates it into p_Ib,d, and the position
+/// controller's disturbance observer treats the contact reaction as a disturbance to
+/// reject. That assumes a stiff position source; this vehicle is not one (a soft position
+/// loop, an observer that rejects the reaction only below 1/τ, an attitude loop that the
+/// contact moment deflects), so the loop's force response peaks and the tool bounces off
+/// vertical and forward-tilted boards (docs/results.md, "Tilt").
+///
+/// `Feedforward` (the default) tells the position controller what the force sensor
+/// already knows: the measured reaction along the tool axis is a known force to its
+/// observer (not a disturbance to fight), and f_d is fed forward as the acceleration the
+/// vehicle needs to push with it, through the inverse of the nominal attitude lag,
+/// a_ff = n_f·(f_d + τ_a·ḟ_d)/m_n. The filter → IBVS → p_d chain stays and corrects
+/// what the model gets wrong.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ForcePath {
+    /// The paper's loop as printed (Sec. V–VI): force through s_z,d and p_Ib,d only.
+    Paper,
+    /// The paper's loop plus the measured reaction and the f_d feed-forward.
+    #[default]
+    Feedforward,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct JointLimits {
@@ -184,6 +210,7 @@ pub struct ControllerConfig {
     pub position: PositionGains,
     pub modes: ModesConfig,
     pub yaw: YawSource,
+    pub force_path: ForcePath,
     /// The feature extractor's thresholds (the board it looks for is the world's).
     pub vision: crate::vision::VisionConfig,
 }

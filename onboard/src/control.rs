@@ -13,7 +13,7 @@
 //! ṗ_Ib,d. Eq. 13 is evaluated with the measured φ̇ and joint angles and the joint rates
 //! actually commanded (θ̇1 = −φ̇1, θ̇_d2).
 
-use crate::config::{ConfigError, ControllerConfig, YawSource};
+use crate::config::{ConfigError, ControllerConfig, ForcePath, YawSource};
 use crate::features::{FeatureError, FeatureSet};
 use crate::filter::{DirtyDerivative, FilterInput, ImpedanceFilter};
 use crate::geometry::{euler_from_rotation, euler_rates};
@@ -545,7 +545,7 @@ impl ControlLoop {
             &PositionInput {
                 p_d: sp.p_d,
                 v_d: v_world,
-                a_d: Vector3::zeros(),
+                a_d: self.force_feedforward(step.mode, jet, &tick),
                 yaw_d: sp.yaw_d,
                 p: input.state.position_m,
                 v: input.state.velocity_mps,
@@ -850,15 +850,27 @@ impl ControlLoop {
         }
     }
 
-    /// The contact reaction as a known force for the position observer: zero in track
-    /// (where the observer compensates it: that is what makes the vehicle a stiff position
-    /// source at low frequency), the measured reaction along −tool axis in every other
-    /// mode, so a touch is yielded to, not fought.
+    /// The contact reaction as a known force for the position observer: the measured
+    /// reaction along −tool axis, so a touch is yielded to, not fought; in track with the
+    /// paper's force path zero (the observer compensates it, which is what makes the
+    /// vehicle a stiff position source at low frequency in the paper's loop).
     fn known_force(&self, mode: Mode, force_n: f64, tick: &Tick) -> Vector3<f64> {
-        if mode == Mode::Track {
+        if mode == Mode::Track && self.cfg.force_path == ForcePath::Paper {
             return Vector3::zeros();
         }
         -tick.optical_axis(&self.cfg.arm) * force_n
+    }
+
+    /// The acceleration that pushes with f_d along the tool axis (track, feed-forward force
+    /// path): n_f·(f_d + τ_a·ḟ_d)/m_n, f_d through the inverse of the nominal attitude lag.
+    fn force_feedforward(&self, mode: Mode, jet: Option<Jet>, tick: &Tick) -> Vector3<f64> {
+        let p = &self.cfg.position;
+        match (mode, jet, self.cfg.force_path) {
+            (Mode::Track, Some(j), ForcePath::Feedforward) => {
+                tick.optical_axis(&self.cfg.arm) * ((j.value() + p.attitude_lag_s * j.rate()) / p.nominal_mass_kg)
+            }
+            _ => Vector3::zeros(),
+        }
     }
 }
 

@@ -1,11 +1,11 @@
 //! The 2-DOF arm's servos (Dynamixel XH540-class in position mode): a first-order
 //! response to the target with a rate limit and joint limits, and quantized encoders.
 //!
-//! The arm is kinematic for the vehicle: its servos hold the commanded angles against the
-//! contact force (stall torque ≈ 10 N·m against ≈ 1.5 N·m at 3 N on a 0.5 m tool), its
-//! mass is part of the vehicle's, and the gravity torque of its centre of mass moving
-//! with the joints acts on the vehicle (see `world`). Its own inertial reaction is
-//! neglected: the joint rates in this task are ≲ 0.5 rad/s.
+//! The arm is kinematic: its servos hold the commanded angles against the contact force
+//! (stall torque ≈ 10 N·m against ≈ 1.5 N·m at 3 N on a 0.5 m tool), its mass is part of
+//! the vehicle's, and what the servos do to move and hold it acts on the vehicle (see
+//! `world`): the gravity torque of its centre of mass moving with the joints, and the
+//! reaction to accelerating it (the change of its momentum relative to the body).
 
 use crate::config::ArmConfig;
 use nalgebra::Vector2;

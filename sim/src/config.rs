@@ -86,25 +86,17 @@ impl Default for VehicleConfig {
     }
 }
 
-/// A Pixhawk-like attitude controller: attitude P → body-rate setpoint → rate PID →
-/// torque → mixer (PX4's structure; gains in physical units).
+/// PX4's multicopter attitude and rate controllers (`mc_att_control`, `mc_rate_control`)
+/// with PX4's own parameters, names and units, so a vehicle's parameters can be pasted
+/// into `[world.flight_controller.px4]`: attitude P → body-rate setpoint → rate PID in
+/// normalized torque → PX4's normalized mixer → rotors.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FlightControllerConfig {
-    /// Loop rate, Hz (PX4 runs the attitude loop at 250 Hz and rates at the gyro rate).
+    /// Loop rate, Hz (PX4 runs the rate loop at the gyro rate, the attitude loop at
+    /// 250 Hz or more; one rate for both here).
     pub rate_hz: f64,
-    /// Attitude P per axis (roll, pitch, yaw), 1/s: PX4's MC_ROLL_P, MC_PITCH_P = 6.5,
-    /// MC_YAW_P = 2.8.
-    pub attitude_p: [f64; 3],
-    /// Rate loop gains: angular acceleration per rad/s of error (P), per rad (I),
-    /// per rad/s² (D).
-    pub rate_p: [f64; 3],
-    pub rate_i: [f64; 3],
-    pub rate_d: [f64; 3],
-    /// Bound on the rate integrator, rad/s² of angular acceleration.
-    pub rate_i_limit: f64,
-    /// Body-rate setpoint limits, deg/s (PX4 MC_ROLLRATE_MAX 220).
-    pub max_rate_dps: [f64; 3],
+    pub px4: Px4Params,
     /// Gyro and attitude-estimate noise seen by the flight controller.
     pub gyro_noise_radps: f64,
     pub attitude_noise_rad: f64,
@@ -117,16 +109,157 @@ impl Default for FlightControllerConfig {
     fn default() -> Self {
         FlightControllerConfig {
             rate_hz: 500.0,
-            attitude_p: [6.5, 6.5, 2.8],
-            rate_p: [15.0, 15.0, 8.0],
-            rate_i: [5.0, 5.0, 2.0],
-            rate_d: [0.1, 0.1, 0.0],
-            rate_i_limit: 3.0,
-            max_rate_dps: [220.0, 220.0, 200.0],
+            px4: Px4Params::default(),
             gyro_noise_radps: 0.003,
             attitude_noise_rad: 0.001,
             setpoint_timeout_s: 0.5,
         }
+    }
+}
+
+/// PX4 parameters of the multicopter attitude and rate controllers, in PX4's units: the
+/// attitude gains in 1/s, the rate gains in *normalized torque* (PX4's actuator control,
+/// ±1) per rad/s (P), per rad (I), per rad/s² (D), the integrator limits in normalized
+/// torque, the rate limits in deg/s.
+///
+/// Normalized torque becomes N·m through this airframe's mixer, normalized the way PX4's
+/// control allocator normalizes it (`Quadrotor::normalized_torque_nm`): a unit roll or
+/// pitch torque is 2·T_max·l (7.2 N·m for the default S500: 15 N rotors on a 0.24 m arm),
+/// a unit yaw torque 4·T_max·k_m (0.96 N·m). So MC_PITCHRATE_P 0.18 is 0.18 × 7.2 / 0.035
+/// = 37 rad/s² of angular acceleration per rad/s of rate error.
+///
+/// Defaults: PX4's multicopter defaults with its S500 airframe's rate gains (airframe
+/// 4014 "S500 Generic": MC_ROLLRATE_P/MC_PITCHRATE_P 0.18, _I 0.15, _D 0.003), the
+/// vehicle of the paper. The attitude stiffness against a moment they give is
+/// MC_PITCH_P × MC_PITCHRATE_P × 7.2 N·m ≈ 8.4 N·m/rad, while the rate integrator (up to
+/// MC_PR_INT_LIM × 7.2 = 2.2 N·m) removes a steady moment altogether.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields, rename_all = "SCREAMING_SNAKE_CASE")]
+pub struct Px4Params {
+    pub mc_roll_p: f64,
+    pub mc_pitch_p: f64,
+    pub mc_yaw_p: f64,
+    /// Weight of yaw against roll and pitch in the attitude error (reduced attitude first).
+    pub mc_yaw_weight: f64,
+    pub mc_rollrate_p: f64,
+    pub mc_rollrate_i: f64,
+    pub mc_rollrate_d: f64,
+    pub mc_rollrate_ff: f64,
+    /// Gain multiplier of P, I and D (PX4's "K" form).
+    pub mc_rollrate_k: f64,
+    pub mc_rr_int_lim: f64,
+    pub mc_pitchrate_p: f64,
+    pub mc_pitchrate_i: f64,
+    pub mc_pitchrate_d: f64,
+    pub mc_pitchrate_ff: f64,
+    pub mc_pitchrate_k: f64,
+    pub mc_pr_int_lim: f64,
+    pub mc_yawrate_p: f64,
+    pub mc_yawrate_i: f64,
+    pub mc_yawrate_d: f64,
+    pub mc_yawrate_ff: f64,
+    pub mc_yawrate_k: f64,
+    pub mc_yr_int_lim: f64,
+    /// Body-rate setpoint limits, deg/s.
+    pub mc_rollrate_max: f64,
+    pub mc_pitchrate_max: f64,
+    pub mc_yawrate_max: f64,
+    /// Low-pass cutoff of the angular acceleration the D term differentiates, Hz.
+    pub imu_dgyro_cutoff: f64,
+}
+
+impl Default for Px4Params {
+    fn default() -> Self {
+        Px4Params {
+            mc_roll_p: 6.5,
+            mc_pitch_p: 6.5,
+            mc_yaw_p: 2.8,
+            mc_yaw_weight: 0.4,
+            mc_rollrate_p: 0.18,
+            mc_rollrate_i: 0.15,
+            mc_rollrate_d: 0.003,
+            mc_rollrate_ff: 0.0,
+            mc_rollrate_k: 1.0,
+            mc_rr_int_lim: 0.3,
+            mc_pitchrate_p: 0.18,
+            mc_pitchrate_i: 0.15,
+            mc_pitchrate_d: 0.003,
+            mc_pitchrate_ff: 0.0,
+            mc_pitchrate_k: 1.0,
+            mc_pr_int_lim: 0.3,
+            mc_yawrate_p: 0.2,
+            mc_yawrate_i: 0.1,
+            mc_yawrate_d: 0.0,
+            mc_yawrate_ff: 0.0,
+            mc_yawrate_k: 1.0,
+            mc_yr_int_lim: 0.3,
+            mc_rollrate_max: 220.0,
+            mc_pitchrate_max: 220.0,
+            mc_yawrate_max: 200.0,
+            imu_dgyro_cutoff: 30.0,
+        }
+    }
+}
+
+impl Px4Params {
+    /// Attitude P per axis (roll, pitch, yaw), 1/s.
+    pub fn attitude_p(&self) -> [f64; 3] {
+        [self.mc_roll_p, self.mc_pitch_p, self.mc_yaw_p]
+    }
+
+    /// Rate P, I, D per axis with the K multiplier applied, normalized torque.
+    pub fn rate_pid(&self) -> [[f64; 3]; 3] {
+        let k = [self.mc_rollrate_k, self.mc_pitchrate_k, self.mc_yawrate_k];
+        [
+            [
+                k[0] * self.mc_rollrate_p,
+                k[1] * self.mc_pitchrate_p,
+                k[2] * self.mc_yawrate_p,
+            ],
+            [
+                k[0] * self.mc_rollrate_i,
+                k[1] * self.mc_pitchrate_i,
+                k[2] * self.mc_yawrate_i,
+            ],
+            [
+                k[0] * self.mc_rollrate_d,
+                k[1] * self.mc_pitchrate_d,
+                k[2] * self.mc_yawrate_d,
+            ],
+        ]
+    }
+
+    pub fn rate_ff(&self) -> [f64; 3] {
+        [self.mc_rollrate_ff, self.mc_pitchrate_ff, self.mc_yawrate_ff]
+    }
+
+    pub fn integrator_limit(&self) -> [f64; 3] {
+        [self.mc_rr_int_lim, self.mc_pr_int_lim, self.mc_yr_int_lim]
+    }
+
+    /// Body-rate limits, rad/s.
+    pub fn max_rate_radps(&self) -> [f64; 3] {
+        [self.mc_rollrate_max, self.mc_pitchrate_max, self.mc_yawrate_max].map(f64::to_radians)
+    }
+
+    fn validate(&self) -> Result<(), WorldConfigError> {
+        use aerotouch_proto::validate::{ensure, non_negative, positive};
+        let key = "world.flight_controller.px4";
+        positive(&format!("{key}.MC_ROLL_P/MC_PITCH_P/MC_YAW_P"), &self.attitude_p())?;
+        let [p, i, d] = self.rate_pid();
+        positive(&format!("{key}.MC_*RATE_P (times MC_*RATE_K)"), &p)?;
+        non_negative(&format!("{key}.MC_*RATE_I"), &i)?;
+        non_negative(&format!("{key}.MC_*RATE_D"), &d)?;
+        non_negative(&format!("{key}.MC_*RATE_FF"), &self.rate_ff())?;
+        non_negative(&format!("{key}.MC_RR/PR/YR_INT_LIM"), &self.integrator_limit())?;
+        positive(&format!("{key}.MC_*RATE_MAX"), &self.max_rate_radps())?;
+        positive(&format!("{key}.IMU_DGYRO_CUTOFF"), &[self.imu_dgyro_cutoff])?;
+        ensure(
+            (0.0..=1.0).contains(&self.mc_yaw_weight),
+            &format!("{key}.MC_YAW_WEIGHT"),
+            self.mc_yaw_weight,
+            "must be in [0, 1]",
+        )
     }
 }
 
@@ -135,8 +268,11 @@ impl Default for FlightControllerConfig {
 pub struct ArmConfig {
     /// The true geometry (the controller has its own, possibly different, copy).
     pub geometry: ArmGeometry,
-    /// Moving mass of the arm (XH540 165 g + XM430 82 g + links and tool), kg. Its
-    /// centre of mass is halfway along the tool; the vehicle is balanced at θ = 0.
+    /// The mass that swings with the joints, kg: the tool beyond joint 2 (link tube,
+    /// camera, force sensor and tip; the arm's 0.45 kg less its two servos, XH540 165 g and
+    /// XM430 82 g, whose bodies sit on the joint axes and so move no centre of mass). Its
+    /// centre of mass is halfway along the tool; the vehicle is balanced at θ = 0. It sets
+    /// the arm's gravity torque and the servos' reaction on the vehicle (`world`).
     pub mass_kg: f64,
     /// Dynamixel position loop, first order, s.
     pub servo_time_constant_s: f64,
@@ -152,7 +288,7 @@ impl Default for ArmConfig {
     fn default() -> Self {
         ArmConfig {
             geometry: ArmGeometry::default(),
-            mass_kg: 0.45,
+            mass_kg: 0.2,
             servo_time_constant_s: 0.03,
             servo_max_rate_radps: 4.8,
             encoder_counts_per_rev: 4096.0,
@@ -424,13 +560,8 @@ impl WorldConfig {
             "four rotors must lift at least 1.2 × the weight",
         )?;
         let fc = &self.flight_controller;
-        positive("world.flight_controller.attitude_p", &fc.attitude_p)?;
-        positive("world.flight_controller.rate_p", &fc.rate_p)?;
-        positive("world.flight_controller.max_rate_dps", &fc.max_rate_dps)?;
-        non_negative("world.flight_controller.rate_i", &fc.rate_i)?;
-        non_negative("world.flight_controller.rate_d", &fc.rate_d)?;
+        fc.px4.validate()?;
         for (key, x) in [
-            ("world.flight_controller.rate_i_limit", fc.rate_i_limit),
             ("world.flight_controller.gyro_noise_radps", fc.gyro_noise_radps),
             ("world.flight_controller.attitude_noise_rad", fc.attitude_noise_rad),
         ] {

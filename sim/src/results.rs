@@ -22,7 +22,7 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 11] = [
+const SCENARIOS: [&str; 13] = [
     "reproducibility-markers",
     "reproducibility-grid",
     "vision-cost",
@@ -34,6 +34,8 @@ const SCENARIOS: [&str; 11] = [
     "recontact",
     "sensitivity-position",
     "sensitivity-stiffness",
+    "sensitivity-friction",
+    "sensitivity-attitude",
 ];
 
 fn mean_metrics(ms: &[Metrics]) -> Option<Metrics> {
@@ -383,7 +385,7 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
          e_f = f_d − f, as the paper computes them, on the raw measured force (the simulated sensor has σ = {} N of \
          noise, sampled at {} Hz). The *true* columns are the same on the simulator's noise-free contact force; \
          \"off surface\" is the time the tool was not touching inside the window. The world and the controller are \
-         the defaults of `sim/scenarios/default.toml` ({} kg vehicle under a PX4-like attitude loop, 2-DOF arm, \
+         the defaults of `sim/scenarios/default.toml` ({} kg vehicle under PX4's attitude and rate controllers with its S500 gains, 2-DOF arm, \
          whiteboard with k_e = {} N/m, {} fps camera with {} ms latency) unless a scenario says otherwise.\n",
         world.force_sensor.noise_n,
         world.force_sensor.rate_hz,
@@ -524,7 +526,8 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
              +k1(b_d − k1·m_d) does. We use the consistent one by default (every other section) and keep the \
              printed one as `controller.filter.stiffness = \"printed\"`: with a vehicle that lags its setpoint \
              the printed term is positive feedback on s_z,d − s_z. The z_f0 offset of eq. 11 is the other choice \
-             (`controller.filter.offset`, default as printed). Averages over the trials:\n"
+             (`controller.filter.offset`): as printed it leaves e_f = z_f0/λ1 until λ2 removes it, so the \
+             default is without it (compare the rows below). Averages over the trials:\n"
         );
         group_table(&mut md, rs);
     }
@@ -572,6 +575,11 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
     for (name, title) in [
         ("sensitivity-position", "Sensitivity: the position loop's stiffness"),
         ("sensitivity-stiffness", "Sensitivity: the surface's stiffness"),
+        ("sensitivity-friction", "Sensitivity: the tip's friction"),
+        (
+            "sensitivity-attitude",
+            "Sensitivity: the flight controller's attitude stiffness",
+        ),
     ] {
         let (set, rs) = &sets[name];
         heading(&mut md, title, set);

@@ -44,6 +44,14 @@ pub const BUILTIN: &[(&str, &str)] = &[
         include_str!("../scenarios/sensitivity-stiffness.toml"),
     ),
     ("sensitivity-tilt", include_str!("../scenarios/sensitivity-tilt.toml")),
+    (
+        "sensitivity-friction",
+        include_str!("../scenarios/sensitivity-friction.toml"),
+    ),
+    (
+        "sensitivity-attitude",
+        include_str!("../scenarios/sensitivity-attitude.toml"),
+    ),
     ("vision-cost", include_str!("../scenarios/vision-cost.toml")),
 ];
 

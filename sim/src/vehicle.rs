@@ -90,6 +90,20 @@ impl Quadrotor {
         4.0 * self.cfg.max_thrust_per_rotor_n
     }
 
+    /// The torque, N·m per axis, of a unit normalized torque command: the airframe's mixer
+    /// normalized as PX4's control allocator does it (`ControlAllocationPseudoInverse`).
+    /// With the mix matrix in rotor outputs (thrust / T_max) per N·m, roll and pitch share
+    /// the scale √(max(|roll column|², |pitch column|²) / (n/2)), yaw takes its column's
+    /// largest entry; a unit command is 1/scale N·m. For a symmetric quad X of arm l this
+    /// is 2·T_max·l in roll and pitch and 4·T_max·k_m in yaw.
+    pub fn normalized_torque_nm(&self) -> Vector3<f64> {
+        let mix = self.mixer * self.cfg.max_thrust_per_rotor_n.recip();
+        let col_sq = |j: usize| mix.column(j).norm_squared();
+        let rp_scale = (col_sq(1).max(col_sq(2)) / 2.0).sqrt();
+        let yaw_scale = mix.column(3).amax();
+        Vector3::new(rp_scale.recip(), rp_scale.recip(), yaw_scale.recip())
+    }
+
     /// Rotor thrusts for a collective thrust and body torque, each clipped to
     /// [5 %, 100 %] of the rotor maximum (rotors idle but never stop in flight).
     pub fn mix(&self, total_thrust_n: f64, torque_body: &Vector3<f64>) -> Vector4<f64> {
@@ -164,6 +178,18 @@ mod tests {
         }
         assert!(q.state.body_rate_radps.x > 0.0);
         assert!(q.state.body_rate_radps.y.abs() < 1e-9);
+    }
+
+    /// PX4's normalization against a hand calculation for the default S500: a unit roll or
+    /// pitch command is 2 × 15 N × 0.24 m = 7.2 N·m, a unit yaw 4 × 15 N × 0.016 m = 0.96 N·m.
+    #[test]
+    fn normalized_torque_matches_a_hand_calculation() {
+        let q = Quadrotor::new(VehicleConfig::default(), at_rest()).expect("valid vehicle");
+        let unit = q.normalized_torque_nm();
+        assert!((unit.x - 7.2).abs() < 1e-9 && (unit.y - 7.2).abs() < 1e-9, "{unit}");
+        assert!((unit.z - 0.96).abs() < 1e-9, "{unit}");
+        // MC_PITCHRATE_P 0.18 on J = 0.035 kg·m²: 37.0 rad/s² per rad/s.
+        assert!((0.18 * unit.y / 0.035 - 37.028_571).abs() < 1e-5);
     }
 
     #[test]

@@ -51,6 +51,9 @@ pub struct World {
     camera_before: Pose,
     contact: ContactState,
     axial_force_n: f64,
+    /// The arm's momentum relative to the body one physics step ago (linear, angular about
+    /// the centre of mass; body frame): its change is the servos' reaction on the vehicle.
+    arm_momentum: Option<(Vector3<f64>, Vector3<f64>)>,
 }
 
 impl World {
@@ -100,6 +103,7 @@ impl World {
             },
             contact: ContactState::default(),
             axial_force_n: 0.0,
+            arm_momentum: None,
             cfg,
         };
         world.update_contact();
@@ -303,6 +307,13 @@ impl World {
         let arm_weight_b = r_ib.transpose() * Vector3::new(0.0, 0.0, -self.cfg.arm.mass_kg * GRAVITY_MPS2);
         torque_b += (com(&theta) - com(&Vector2::zeros())).cross(&arm_weight_b);
         let mut force = self.contact.force_world_n;
+        // The servos' reaction: what accelerates the arm relative to the body pushes the
+        // body back (−dp/dt, −dh/dt of the arm's relative momentum).
+        let momentum = arm_momentum(&self.cfg.arm, &theta, &self.arm.rate_radps());
+        if let Some((p0, h0)) = self.arm_momentum.replace(momentum) {
+            force -= r_ib * (momentum.0 - p0) / self.dt;
+            torque_b -= (momentum.1 - h0) / self.dt;
+        }
         for d in &self.cfg.disturbances {
             if t >= d.start_s && t < d.start_s + d.duration_s {
                 force += Vector3::from(d.force_n);
@@ -315,10 +326,62 @@ impl World {
     }
 }
 
+/// The arm's momentum relative to the body, body frame: linear m·v_c and angular about
+/// the body origin (the vehicle's centre of mass) m·c × v_c + I_c·ω_arm, for a uniform rod
+/// of the arm's mass along the tool (centre of mass c halfway along it, I_c = m·L²/12
+/// across it). Terms of the body's own rotation (ω × h) are left out: the arm's momentum
+/// is small against the vehicle's and the vehicle turns slowly in contact.
+pub fn arm_momentum(
+    arm: &crate::config::ArmConfig,
+    theta: &Vector2<f64>,
+    theta_rate: &Vector2<f64>,
+) -> (Vector3<f64>, Vector3<f64>) {
+    let g = &arm.geometry;
+    let half = g.p_at() * 0.5;
+    let com = g.p_ba() + g.tool_rotation(theta) * half;
+    let v_com = g.point_jacobian(theta, &half) * theta_rate;
+    let omega = Vector3::x() * theta_rate.x + aerotouch_onboard::geometry::rot_x(theta.x) * Vector3::y() * theta_rate.y;
+    let r = g.tool_rotation(theta);
+    let length = g.p_at().norm();
+    let across = arm.mass_kg * length * length / 12.0;
+    let inertia = r * Matrix3::from_diagonal(&Vector3::new(0.0, across, across)) * r.transpose();
+    let linear = v_com * arm.mass_kg;
+    (linear, com.cross(&linear) + inertia * omega)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::UnitQuaternion;
+
+    /// The arm's momentum against finite differences of its centre of mass, and a pitch
+    /// swing of the arm pitches the vehicle the other way.
+    #[test]
+    fn the_arm_pushes_the_vehicle_back() {
+        let cfg = WorldConfig::default();
+        let theta = Vector2::new(0.1, -0.2);
+        let rate = Vector2::new(0.3, 0.5);
+        let (p, _) = arm_momentum(&cfg.arm, &theta, &rate);
+        let g = &cfg.arm.geometry;
+        let com = |th: &Vector2<f64>| g.p_ba() + g.tool_rotation(th) * (g.p_at() * 0.5);
+        let h = 1e-6;
+        let fd = (com(&(theta + rate * h)) - com(&(theta - rate * h))) / (2.0 * h) * cfg.arm.mass_kg;
+        assert!((p - fd).norm() < 1e-8, "{p} against {fd}");
+        // Swing the tool up (θ2 < 0 pitches it up in FLU) with the vehicle held level by
+        // nothing: the body pitches the other way (nose down, positive pitch rate).
+        let mut cfg = WorldConfig::default();
+        cfg.initial.position_jitter_m = [0.0; 3];
+        cfg.initial.yaw_jitter_deg = 0.0;
+        cfg.flight_controller.setpoint_timeout_s = 1e-3;
+        let mut w = World::new(cfg, 1).expect("valid");
+        w.command_joints(Vector2::new(0.0, -0.5));
+        let mut peak: f64 = 0.0;
+        for _ in 0..40 {
+            w.step();
+            peak = peak.max(w.truth().body.body_rate_radps.y);
+        }
+        assert!(peak > 0.01, "body pitch rate from the arm's swing: {peak}");
+    }
 
     /// Under its own flight controller with a level hover setpoint the vehicle stays put.
     #[test]

@@ -76,6 +76,51 @@ fn reproducibility_run_keeps_contact_and_tracks() {
     assert!((mean + 6.0).abs() < 0.3, "mean φ2+θ2 = {mean}°");
 }
 
+/// The boards the paper's loop loses: vertical and tilted forward by 10° (points camera,
+/// seed of the first trial). With the default force path the tool stays on the surface
+/// through the window and the true force tracks within the bounds below; the paper's
+/// literal loop (`controller.force_path = "paper"`) on the same vertical board loses
+/// contact or tracks at least twice as badly.
+#[test]
+fn tracks_on_vertical_and_forward_tilted_boards() {
+    let set = scenario::load("sensitivity-tilt", None).expect("scenario");
+    let pick = |label: &str| {
+        set.runs
+            .iter()
+            .find(|s| s.label == format!("{label} #1"))
+            .unwrap_or_else(|| panic!("no run {label} #1"))
+    };
+    let mut vertical_mu = f64::NAN;
+    // Bounds on the true-force μ: 0.08 N on the vertical board; 0.15 N at +10°, where the
+    // default 0.3-friction tip works against the loop (docs/results.md, friction sweep).
+    for (label, bound) in [("tilt 0 (vertical)", 0.08), ("tilt +10", 0.15)] {
+        let r = simulate(pick(label));
+        assert_eq!(r.outcome, Outcome::Ok, "{label}: {:?}", reasons(&r));
+        let truth = r.metrics_true.expect("metrics");
+        assert_eq!(truth.contact_lost_s, 0.0, "{label}");
+        assert!(
+            truth.mean_abs_error_n < bound,
+            "{label}: mu_true = {}",
+            truth.mean_abs_error_n
+        );
+        assert!(
+            truth.max_abs_error_n < 0.5,
+            "{label}: M_true = {}",
+            truth.max_abs_error_n
+        );
+        if label.starts_with("tilt 0") {
+            vertical_mu = truth.mean_abs_error_n;
+        }
+    }
+    let paper = simulate(pick("paper loop, tilt 0 (vertical)"));
+    let paper_mu = paper.metrics_true.map_or(f64::INFINITY, |m| m.mean_abs_error_n);
+    assert!(
+        paper.outcome != Outcome::Ok || paper_mu > 2.0 * vertical_mu,
+        "the paper's loop on the vertical board: {:?}, mu_true {paper_mu} against {vertical_mu}",
+        paper.outcome
+    );
+}
+
 /// Theorem 1: after a gust pulls the tool off the surface the loop re-contacts by itself
 /// and the task continues in track.
 #[test]
@@ -249,39 +294,30 @@ fn approach_without_contact_gives_up() {
     assert!(r.metrics.is_none());
 }
 
-/// The paper's claim behind Figs. 10–11, on the sine with Table II gains: a larger λ3
-/// tracks faster. Every run of the sweep stays in track through its window, and the mean
-/// true-force error falls as λ3 grows from 0 to 0.3.
+/// The λ3 sweep of Figs. 10–11 (Table II gains, the sine from t0): every run stays in
+/// track and on the surface through its window, and λ3 moves the true-force error by less
+/// than 0.05 N either way. On this loop the feed-forward already follows f_d, and the
+/// window from t0 is dominated by the touch-down (docs/results.md): the paper's claim that
+/// a larger λ3 tracks faster is not reproduced here, and this test says so rather than
+/// assuming it.
 #[test]
-fn larger_lambda3_tracks_better() {
+fn lambda3_sweep_stays_in_track() {
     let set = scenario::load("lambda3-sweep", None).expect("scenario");
-    let mut by_lambda3: Vec<(f64, f64)> = set
+    let mus: Vec<f64> = set
         .runs
         .iter()
         .map(|s| {
             let r = simulate(s);
             assert_eq!(r.outcome, Outcome::Ok, "{}", s.label);
-            (r.gains.lambda3, r.metrics_true.expect("contact").mean_abs_error_n)
+            let truth = r.metrics_true.expect("contact");
+            assert_eq!(truth.contact_lost_s, 0.0, "{}", s.label);
+            truth.mean_abs_error_n
         })
         .collect();
-    by_lambda3.sort_by(|a, b| a.0.total_cmp(&b.0));
-    for pair in by_lambda3.windows(2) {
-        assert!(
-            pair[1].1 <= pair[0].1 + 1e-3,
-            "μ rose from {:?} to {:?}",
-            pair[0],
-            pair[1]
-        );
-    }
-    let (first, last) = (by_lambda3[0], by_lambda3[by_lambda3.len() - 1]);
-    assert!(
-        last.1 < first.1 - 0.05,
-        "λ3 = {} gives {} N, λ3 = {} gives {} N",
-        first.0,
-        first.1,
-        last.0,
-        last.1
-    );
+    let (lo, hi) = mus
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(lo, hi), &m| (lo.min(m), hi.max(m)));
+    assert!(hi - lo < 0.05, "true-force μ over the sweep: {mus:?}");
 }
 
 /// The operator leaves mid-task: a `retreat` command in track backs off, the tool leaves
