@@ -761,6 +761,14 @@ fn describe(p: &ForceProfile) -> String {
             ramp_s,
             duration_s,
         } => format!("ramp {from_n} → {to_n} N in {ramp_s} s, {duration_s} s"),
+        ForceProfile::Chirp {
+            mean_n,
+            amplitude_n,
+            start_hz,
+            end_hz,
+            duration_s,
+            ..
+        } => format!("chirp {mean_n} ± {amplitude_n} N, {start_hz} → {end_hz} Hz, {duration_s} s"),
     }
 }
 

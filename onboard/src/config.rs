@@ -143,11 +143,18 @@ impl Default for TargetConfig {
 }
 
 /// Where the yaw rate comes from (paper Sec. VI-B: the operator).
+///
+/// The arm has no yaw joint, so a board that does not face the vehicle can only be
+/// squared by turning the vehicle: with the operator's yaw alone (the paper's choice) a
+/// board yawed 15° is never aligned (docs/results.md, "Align on a yawed board").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum YawSource {
-    /// The operator's yaw-rate command (the paper's choice).
+    /// φ̇_d3 from eq. 13 while the operator commands no yaw rate; the operator's command
+    /// whenever it is not zero.
     #[default]
+    Auto,
+    /// The operator's yaw-rate command only (the paper's choice).
     Operator,
     /// φ̇_d3 from eq. 13 (aligns the heading with the surface normal by itself).
     Ibvs,

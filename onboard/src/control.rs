@@ -9,7 +9,7 @@
 //!
 //! Sec. VI-B of the paper, as implemented: θ_d1 = −φ1 (roll compensation), θ_d2
 //! integrates θ̇_d2 from eq. 13 (the other two solved rates are not applied), the yaw rate
-//! comes from the operator (or from eq. 13 with [`YawSource::Ibvs`]), p_Ib,d integrates
+//! comes from eq. 13 unless the operator commands one ([`YawSource`]), p_Ib,d integrates
 //! ṗ_Ib,d. Eq. 13 is evaluated with the measured φ̇ and joint angles and the joint rates
 //! actually commanded (θ̇1 = −φ̇1, θ̇_d2).
 
@@ -706,7 +706,7 @@ impl ControlLoop {
         let cfg = self.cfg;
         let mut out = Servo {
             yaw_rate: match cfg.yaw {
-                YawSource::Operator => input.yaw_rate_cmd_radps,
+                YawSource::Operator | YawSource::Auto => input.yaw_rate_cmd_radps,
                 YawSource::Ibvs => 0.0,
             },
             ..Servo::default()
@@ -770,7 +770,8 @@ impl ControlLoop {
                 let (yaw_rate_ik, theta_rate) =
                     solve_rates(&cfg.arm, &tick.euler, &roll_pitch_rate, &tick.theta, &angular)
                         .unwrap_or((0.0, Vector2::zeros()));
-                if cfg.yaw == YawSource::Ibvs {
+                let operator_yaws = input.yaw_rate_cmd_radps != 0.0;
+                if cfg.yaw == YawSource::Ibvs || (cfg.yaw == YawSource::Auto && !operator_yaws) {
                     out.yaw_rate = yaw_rate_ik;
                 }
                 // Sec. VI-B: θ̇1 = −φ̇1 is what the roll compensation applies; θ̇2 from eq. 13.

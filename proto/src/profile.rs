@@ -141,6 +141,23 @@ fn cosine(t: f64, mean: f64, amplitude: f64, period: f64) -> Jet {
     ])
 }
 
+/// `sin(φ(t))` of a linear chirp φ(t) = 2π(f0·t + (f1 − f0)·t²/(2T)), with derivatives
+/// (Faà di Bruno with φ‴ = 0): a = φ̇, b = φ̈.
+fn chirp_sine(t: f64, start_hz: f64, end_hz: f64, duration_s: f64) -> Jet {
+    let k = (end_hz - start_hz) / duration_s;
+    let phase = 2.0 * PI * (start_hz * t + 0.5 * k * t * t);
+    let a = 2.0 * PI * (start_hz + k * t);
+    let b = 2.0 * PI * k;
+    let (s, c) = phase.sin_cos();
+    Jet([
+        s,
+        c * a,
+        -s * a * a + c * b,
+        -c * a.powi(3) - 3.0 * s * a * b,
+        s * a.powi(4) - 6.0 * c * a * a * b - 3.0 * s * b * b,
+    ])
+}
+
 /// A desired-force profile, as an operator or a scenario file names it.
 ///
 /// In TOML: `kind = "sine"` plus the fields of that variant, e.g.
@@ -172,6 +189,18 @@ pub enum ForceProfile {
         amplitude_n: f64,
         period_s: f64,
         hold_s: f64,
+        blend_s: f64,
+    },
+    /// A linear chirp around `mean_n`: `mean + amplitude·w(t)·sin(φ(t))`, the frequency
+    /// sweeping from `start_hz` to `end_hz` over `duration_s`; the envelope w fades in over
+    /// the first `blend_s` and out over the last (degree-9 smoothsteps), so the profile
+    /// starts and ends flat at the mean and is C⁴ everywhere.
+    Chirp {
+        mean_n: f64,
+        amplitude_n: f64,
+        start_hz: f64,
+        end_hz: f64,
+        duration_s: f64,
         blend_s: f64,
     },
 }
@@ -221,7 +250,8 @@ impl ForceProfile {
         match *self {
             ForceProfile::Constant { duration_s, .. }
             | ForceProfile::Ramp { duration_s, .. }
-            | ForceProfile::Sine { duration_s, .. } => duration_s,
+            | ForceProfile::Sine { duration_s, .. }
+            | ForceProfile::Chirp { duration_s, .. } => duration_s,
             ForceProfile::Trapezoid { period_s, hold_s, .. } => period_s + hold_s,
         }
     }
@@ -262,6 +292,20 @@ impl ForceProfile {
                 };
                 // f = P − (P − g)(1 − w)
                 g.sub_from(peak).mul(&w.sub_from(1.0)).sub_from(peak)
+            }
+            ForceProfile::Chirp {
+                mean_n,
+                amplitude_n,
+                start_hz,
+                end_hz,
+                duration_s,
+                blend_s,
+            } => {
+                let envelope = ramp(t, 0.0, blend_s).mul(&ramp(t, duration_s - blend_s, blend_s).sub_from(1.0));
+                chirp_sine(t, start_hz, end_hz, duration_s)
+                    .mul(&envelope)
+                    .scale(amplitude_n)
+                    .add(&Jet::constant(mean_n))
             }
         };
         if held {
@@ -319,6 +363,32 @@ impl ForceProfile {
                     "must be ≤ period_s / 2",
                 )?;
             }
+            ForceProfile::Chirp {
+                mean_n,
+                amplitude_n,
+                start_hz,
+                end_hz,
+                duration_s,
+                blend_s,
+            } => {
+                finite("profile.mean_n", &[mean_n])?;
+                positive(
+                    "profile.amplitude_n/start_hz/end_hz/duration_s/blend_s",
+                    &[amplitude_n, start_hz, end_hz, duration_s, blend_s],
+                )?;
+                ensure(
+                    blend_s <= 0.5 * duration_s,
+                    "profile.blend_s",
+                    blend_s,
+                    "must be ≤ duration_s / 2",
+                )?;
+                ensure(
+                    start_hz.max(end_hz) <= 20.0,
+                    "profile.start_hz/end_hz",
+                    start_hz.max(end_hz),
+                    "must be at most 20 Hz (validation samples every millisecond)",
+                )?;
+            }
         }
         let duration = self.duration_s();
         ensure(
@@ -372,7 +442,57 @@ mod tests {
             },
             ForceProfile::paper_sine(30.0),
             ForceProfile::paper_trapezoid(1.0),
+            ForceProfile::Chirp {
+                mean_n: 2.0,
+                amplitude_n: 0.5,
+                start_hz: 0.05,
+                end_hz: 1.0,
+                duration_s: 30.0,
+                blend_s: 3.0,
+            },
         ]
+    }
+
+    /// The chirp: C⁴ where its envelope starts and stops, flat at both ends, its
+    /// instantaneous frequency where it should be, and Theorem 1's condition checked.
+    #[test]
+    fn chirp_is_c4_flat_at_its_ends_and_sweeps() {
+        let p = ForceProfile::Chirp {
+            mean_n: 2.0,
+            amplitude_n: 0.5,
+            start_hz: 0.05,
+            end_hz: 1.0,
+            duration_s: 30.0,
+            blend_s: 3.0,
+        };
+        for t in [3.0, 27.0] {
+            let (l, r) = (p.eval(t - 1e-9), p.eval(t + 1e-9));
+            for k in 0..=JET_ORDER {
+                assert!((l.0[k] - r.0[k]).abs() < 1e-5, "order {k} jumps at {t}");
+            }
+        }
+        assert_eq!(p.eval(0.0), Jet::constant(2.0));
+        assert!((p.eval(30.0).value() - 2.0).abs() < 1e-12 && p.eval(30.0 - 1e-9).rate().abs() < 1e-6);
+        // Between the blends the envelope is 1: the rate's amplitude is 2π·f(t)·A.
+        let t = 15.0;
+        let f_hz = 0.05 + (1.0 - 0.05) * t / 30.0;
+        let j = p.eval(t);
+        let (x, v) = ((j.value() - 2.0) / 0.5, j.rate() / (0.5 * 2.0 * PI * f_hz));
+        assert!((x * x + v * v - 1.0).abs() < 0.05, "{x} {v}");
+        assert!(p.validate(0.0, 10.0, 60.0).is_ok());
+        // Fast and deep with a small λ1: ḟ_d + λ1·f_d goes negative.
+        let deep = ForceProfile::Chirp {
+            mean_n: 1.0,
+            amplitude_n: 0.9,
+            start_hz: 0.5,
+            end_hz: 3.0,
+            duration_s: 10.0,
+            blend_s: 1.0,
+        };
+        assert!(matches!(
+            deep.validate(0.0, 10.0, 1.0),
+            Err(ProfileError::ZfdNotPositive { .. })
+        ));
     }
 
     /// Each derivative in the jet is the derivative of the one before (central differences).

@@ -317,6 +317,22 @@ pub struct SurfaceConfig {
     pub friction: f64,
     /// Speed below which friction is regularized (viscous), m/s.
     pub friction_slip_mps: f64,
+    /// The surface moving along its normal (a flexing panel, a swaying structure):
+    /// displacement A·sin(2π·f·t) into the board, amplitude m and frequency Hz (0: still).
+    pub normal_motion_amplitude_m: f64,
+    pub normal_motion_hz: f64,
+    /// A stiffness seam in time: from `at_s` on, k_e is `stiffness_npm` (the tool moved
+    /// onto a stiffer or softer part of the structure). None: k_e never changes.
+    pub stiffness_step: Option<StiffnessStep>,
+}
+
+/// A change of the contact stiffness at a time.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StiffnessStep {
+    /// From the start of the run, s.
+    pub at_s: f64,
+    pub stiffness_npm: f64,
 }
 
 impl Default for SurfaceConfig {
@@ -330,6 +346,9 @@ impl Default for SurfaceConfig {
             damping_nspm: 2.0,
             friction: 0.3,
             friction_slip_mps: 0.01,
+            normal_motion_amplitude_m: 0.0,
+            normal_motion_hz: 0.0,
+            stiffness_step: None,
         }
     }
 }
@@ -598,6 +617,20 @@ impl WorldConfig {
         positive("world.surface.friction_slip_mps", &[s.friction_slip_mps])?;
         non_negative("world.surface.damping_nspm", &[s.damping_nspm])?;
         non_negative("world.surface.friction", &[s.friction])?;
+        non_negative(
+            "world.surface.normal_motion_amplitude_m/normal_motion_hz",
+            &[s.normal_motion_amplitude_m, s.normal_motion_hz],
+        )?;
+        ensure(
+            s.normal_motion_amplitude_m <= 0.1,
+            "world.surface.normal_motion_amplitude_m",
+            s.normal_motion_amplitude_m,
+            "must be at most 0.1 m",
+        )?;
+        if let Some(step) = s.stiffness_step {
+            non_negative("world.surface.stiffness_step.at_s", &[step.at_s])?;
+            positive("world.surface.stiffness_step.stiffness_npm", &[step.stiffness_npm])?;
+        }
         self.board.validate("world.board")?;
         let c = &self.camera;
         c.intrinsics.validate().map_err(|e| {

@@ -13,6 +13,7 @@ pub mod plot;
 pub mod progress;
 pub mod render;
 pub mod report;
+pub mod response;
 pub mod results;
 pub mod rng;
 pub mod runner;

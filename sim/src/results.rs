@@ -22,11 +22,12 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 13] = [
+const SCENARIOS: [&str; 16] = [
     "reproducibility-markers",
     "reproducibility-grid",
     "vision-cost",
     "sensitivity-tilt",
+    "align-yawed",
     "filter-variants",
     "comparison-sine",
     "comparison-trapezoid",
@@ -36,6 +37,8 @@ const SCENARIOS: [&str; 13] = [
     "sensitivity-stiffness",
     "sensitivity-friction",
     "sensitivity-attitude",
+    "risate-disturbances",
+    "frequency-response",
 ];
 
 fn mean_metrics(ms: &[Metrics]) -> Option<Metrics> {
@@ -261,6 +264,132 @@ fn grid_note(s: &mut String, runs: &[RunResult], tilt: &[RunResult]) {
         }
     }
     let _ = writeln!(s, "\n");
+}
+
+/// RISATE against the baseline per disturbance case (labels `CASE: VARIANT #i`): the mean
+/// true-force μ of each variant, the best RISATE's gain over the baseline, and which
+/// cases it helps by at least 30 %.
+fn risate_table(s: &mut String, runs: &[RunResult]) {
+    /// (variant, mean true μ, runs that did not track, runs).
+    type Variant = (String, f64, usize, usize);
+    let mut cases: Vec<(String, Vec<Variant>)> = Vec::new();
+    for (key, rs) in groups(runs) {
+        let (case, variant) = key.split_once(": ").unwrap_or((key.as_str(), ""));
+        let mus: Vec<f64> = rs
+            .iter()
+            .filter_map(|r| r.metrics_true)
+            .map(|m| m.mean_abs_error_n)
+            .collect();
+        let mean = mus.iter().sum::<f64>() / mus.len().max(1) as f64;
+        let failed = rs.iter().filter(|r| r.outcome != Outcome::Ok).count();
+        let entry = (variant.to_string(), mean, failed, rs.len());
+        match cases.iter_mut().find(|(c, _)| c == case) {
+            Some((_, v)) => v.push(entry),
+            None => cases.push((case.to_string(), vec![entry])),
+        }
+    }
+    let Some((_, first)) = cases.first() else {
+        return;
+    };
+    let variants: Vec<String> = first.iter().map(|v| v.0.clone()).collect();
+    let _ = writeln!(
+        s,
+        "| case | {} | best RISATE against the baseline |",
+        variants
+            .iter()
+            .map(|v| format!("{v}: μ true [N]"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    let _ = writeln!(s, "|---|{}---|", "---|".repeat(variants.len()));
+    let mut helped = Vec::new();
+    let mut not = Vec::new();
+    for (case, vs) in &cases {
+        let cells: Vec<String> = vs
+            .iter()
+            .map(|(_, mu, failed, n)| match failed {
+                0 => format!("{mu:.3}"),
+                f => format!("{mu:.3} ({f} of {n} did not track)"),
+            })
+            .collect();
+        let base = vs.iter().find(|v| v.0 == "baseline").map(|v| v.1);
+        let best = vs
+            .iter()
+            .filter(|v| v.0 != "baseline")
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        let gain = match (base, best) {
+            (Some(b), Some(r)) if b > 0.0 => {
+                let g = (b - r.1) / b * 100.0;
+                if g >= 30.0 {
+                    helped.push(format!("{case} ({g:.0} %)"));
+                } else {
+                    not.push(format!("{case} ({g:+.0} %)"));
+                }
+                format!("{g:+.0} % (`{}`)", r.0)
+            }
+            _ => "–".into(),
+        };
+        let _ = writeln!(s, "| {case} | {} | {gain} |", cells.join(" | "));
+    }
+    let list = |v: &[String]| if v.is_empty() { "none".to_string() } else { v.join(", ") };
+    let _ = writeln!(
+        s,
+        "\nRISATE (the better of its two rows) lowers the true-force μ by at least 30 % on: {}. \
+         It does not, on: {} (a positive figure: RISATE's μ that much lower; negative: higher).\n",
+        list(&helped),
+        list(&not)
+    );
+}
+
+/// The frequency response of the `frequency-response` runs (a sine each, fitted over its
+/// window), per force path, with the −3 dB bandwidth.
+fn response_table(s: &mut String, set: &ScenarioSet, runs: &[RunResult]) {
+    let mut paths: Vec<(String, Vec<crate::response::ResponsePoint>)> = Vec::new();
+    let mut missing = Vec::new();
+    for (spec, run) in set.runs.iter().zip(runs) {
+        let aerotouch_proto::ForceProfile::Sine { period_s, .. } = spec.scenario.profile else {
+            continue;
+        };
+        let w = spec.scenario.window;
+        let path = if run.label.starts_with("paper loop") {
+            "paper loop"
+        } else {
+            "default force path"
+        };
+        match crate::response::of_run(run, 1.0 / period_s, (w.start_s, w.end_s)) {
+            Some(p) if run.outcome == Outcome::Ok => match paths.iter_mut().find(|(k, _)| k == path) {
+                Some((_, v)) => v.push(p),
+                None => paths.push((path.to_string(), vec![p])),
+            },
+            _ => missing.push(format!("`{}` ({})", run.label, run.outcome.label())),
+        }
+    }
+    for (path, points) in &paths {
+        let _ = writeln!(
+            s,
+            "**{path}**\n\n| f [Hz] | \\|f/f_d\\| [dB] | phase [deg] |\n|---|---|---|"
+        );
+        for p in points {
+            let _ = writeln!(s, "| {} | {:.2} | {:.1} |", p.frequency_hz, p.gain_db(), p.phase_deg);
+        }
+        let hz = |f: Option<f64>| f.map_or("above the highest frequency".to_string(), |b| format!("{b:.2} Hz"));
+        let bw = hz(crate::response::bandwidth_hz(points));
+        let flat = hz(crate::response::flat_band_hz(points));
+        let peak = crate::response::peak(points).map_or("–".to_string(), |p| {
+            format!("{:.1} dB at {} Hz", p.gain_db(), p.frequency_hz)
+        });
+        let _ = writeln!(
+            s,
+            "\n−3 dB bandwidth: {bw}. f follows f_d within ±3 dB up to {flat}; the largest gain is {peak}.\n"
+        );
+    }
+    if !missing.is_empty() {
+        let _ = writeln!(
+            s,
+            "Not fitted (did not track through the window): {}.\n",
+            missing.join(", ")
+        );
+    }
 }
 
 fn heading(s: &mut String, title: &str, set: &ScenarioSet) {
@@ -516,6 +645,14 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
     }
 
     {
+        let (set, rs) = &sets["align-yawed"];
+        heading(&mut md, "Align on a yawed board", set);
+        window_note(&mut md, set);
+        run_table(&mut md, rs);
+        ranking(&mut md, rs);
+    }
+
+    {
         let (set, rs) = &sets["filter-variants"];
         heading(&mut md, "The two choices in eq. 11", set);
         window_note(&mut md, set);
@@ -570,6 +707,29 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
             recontact_note(&mut md, set, r);
             let _ = writeln!(md, "![recontact](results/recontact.svg)\n");
         }
+    }
+
+    {
+        let (set, rs) = &sets["risate-disturbances"];
+        heading(&mut md, "RISATE against the baseline, on disturbances", set);
+        window_note(&mut md, set);
+        let _ = writeln!(
+            md,
+            "The same loop and the same gains in every column; only λ2 and λ3 differ (the baseline is \
+             eq. 11 with λ2 = λ3 = 0). The window starts 5 s after contact, past the touch-down transient \
+             that dominates the paper's comparison windows above. Averages over the trials:\n"
+        );
+        risate_table(&mut md, rs);
+    }
+    {
+        let (set, rs) = &sets["frequency-response"];
+        heading(&mut md, "The force loop's frequency response", set);
+        let _ = writeln!(
+            md,
+            "Each run flies one sine; the true force and f_d are fitted at the sine's frequency over whole \
+             periods after the loop has settled (each run's window), means removed.\n"
+        );
+        response_table(&mut md, set, rs);
     }
 
     for (name, title) in [

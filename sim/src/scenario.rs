@@ -52,6 +52,15 @@ pub const BUILTIN: &[(&str, &str)] = &[
         "sensitivity-attitude",
         include_str!("../scenarios/sensitivity-attitude.toml"),
     ),
+    ("align-yawed", include_str!("../scenarios/align-yawed.toml")),
+    (
+        "risate-disturbances",
+        include_str!("../scenarios/risate-disturbances.toml"),
+    ),
+    (
+        "frequency-response",
+        include_str!("../scenarios/frequency-response.toml"),
+    ),
     ("vision-cost", include_str!("../scenarios/vision-cost.toml")),
 ];
 

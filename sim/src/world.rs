@@ -107,7 +107,7 @@ impl World {
             cfg,
         };
         world.update_contact();
-        world.camera_before = world.camera_pose();
+        world.camera_before = world.camera_pose_seen(0.0);
         Ok(world)
     }
 
@@ -129,6 +129,34 @@ impl World {
 
     pub fn plane(&self) -> &Plane {
         &self.plane
+    }
+
+    /// How far the surface has moved along its inward normal now, and how fast (m, m/s).
+    fn surface_motion(&self, t: f64) -> (f64, f64) {
+        let s = &self.cfg.surface;
+        let w = 2.0 * std::f64::consts::PI * s.normal_motion_hz;
+        let a = s.normal_motion_amplitude_m;
+        (a * (w * t).sin(), a * w * (w * t).cos())
+    }
+
+    /// The surface as it is at `t`: the plane moved along its normal, and its stiffness.
+    fn surface_at(&self, t: f64) -> (Plane, crate::config::SurfaceConfig) {
+        let (d, _) = self.surface_motion(t);
+        let mut plane = self.plane;
+        plane.point += plane.normal() * d;
+        let mut surface = self.cfg.surface;
+        if let Some(step) = surface.stiffness_step.filter(|s| t >= s.at_s) {
+            surface.stiffness_npm = step.stiffness_npm;
+        }
+        (plane, surface)
+    }
+
+    /// The camera's pose relative to the board as drawn at rest: a board moved by d along
+    /// its normal looks, to the camera, like the camera moved by −d.
+    fn camera_pose_seen(&self, t: f64) -> Pose {
+        let mut pose = self.camera_pose();
+        pose.position_m -= self.plane.normal() * self.surface_motion(t).0;
+        pose
     }
 
     /// The board's four feature points in the world.
@@ -160,8 +188,11 @@ impl World {
         let tip = s.position_m + r_ib * tip_b;
         let tip_rate_b =
             s.body_rate_radps.cross(&tip_b) + geometry.point_jacobian(&theta, &geometry.p_at()) * self.arm.rate_radps();
-        let tip_velocity = s.velocity_mps + r_ib * tip_rate_b;
-        self.contact = contact(&self.plane, &self.cfg.surface, &tip, &tip_velocity);
+        let t = self.time_s();
+        let (plane, surface) = self.surface_at(t);
+        // Relative to the moving surface.
+        let tip_velocity = s.velocity_mps + r_ib * tip_rate_b - plane.normal() * self.surface_motion(t).1;
+        self.contact = contact(&plane, &surface, &tip, &tip_velocity);
         let tool_axis = self.tool_rotation_world() * Vector3::x();
         self.axial_force_n = -self.contact.force_world_n.dot(&tool_axis);
     }
@@ -192,7 +223,7 @@ impl World {
             self.estimator.sample(&self.vehicle.state);
         }
         if k % self.camera_every == 0 {
-            let now = self.camera_pose();
+            let now = self.camera_pose_seen(t);
             let occluder = self.occluder(t);
             self.camera.capture(t, &now, &self.camera_before, self.dt, occluder);
         }
@@ -268,10 +299,11 @@ impl World {
             world_from_camera: r,
             position_m: p,
         } = self.camera_pose();
+        let (plane, _) = self.surface_at(self.time_s());
         let axis = r * Vector3::z();
-        let along = axis.dot(&self.plane.normal());
+        let along = axis.dot(&plane.normal());
         let depth = if along > 1e-6 {
-            -(p - self.plane.point).dot(&self.plane.normal()) / along
+            -(p - plane.point).dot(&plane.normal()) / along
         } else {
             f64::INFINITY
         };
@@ -288,7 +320,7 @@ impl World {
     /// One physics step.
     pub fn step(&mut self) {
         let t = self.time_s();
-        self.camera_before = self.camera_pose();
+        self.camera_before = self.camera_pose_seen(t);
         if self.step_index % self.fc_every == 0 {
             let fc_dt = self.dt * self.fc_every as f64;
             self.fc.update(&mut self.vehicle, t, fc_dt);
@@ -419,6 +451,42 @@ mod tests {
         };
         assert!(frame.truth_px.is_some());
         assert!(matches!(frame.content, crate::sensors::FrameContent::Image(_)));
+    }
+
+    /// A tool held still against a board that moves along its normal feels k_e·A·sin(ωt)
+    /// on top of its static force; a stiffness step changes the force at its time.
+    #[test]
+    fn a_moving_board_and_a_stiffness_step_reach_the_tool() {
+        let mut cfg = WorldConfig::default();
+        cfg.initial.position_jitter_m = [0.0; 3];
+        cfg.initial.yaw_jitter_deg = 0.0;
+        cfg.surface.damping_nspm = 0.0;
+        cfg.surface.normal_motion_amplitude_m = 0.005;
+        cfg.surface.normal_motion_hz = 1.0;
+        cfg.surface.stiffness_step = Some(crate::config::StiffnessStep {
+            at_s: 2.0,
+            stiffness_npm: 200.0,
+        });
+        let mut w = World::new(cfg, 1).expect("valid");
+        let tip = w.config().arm.geometry.tip_in_body(&Vector2::zeros());
+        // 2 cm into the board at rest.
+        let x = w.plane().point.x - tip.x + 0.02;
+        let body = RigidBodyState::at_rest(Vector3::new(x, 0.0, w.plane().point.z - tip.z), 0.0);
+        let at = |w: &mut World, t: f64| {
+            while w.time_s() < t - 1e-9 {
+                w.hold_vehicle(&body);
+                w.step();
+            }
+            w.hold_vehicle(&body);
+            w.truth().contact.normal_force_n
+        };
+        // k_e·(0.02 − A·sin ωt): 2 N at t = 0.5 s, 1.5 N at 0.25 s, 2.5 N at 0.75 s.
+        for (t, f) in [(0.25, 1.5), (0.5, 2.0), (0.75, 2.5)] {
+            let got = at(&mut w, t);
+            assert!((got - f).abs() < 0.02, "t = {t}: {got} N against {f} N");
+        }
+        let got = at(&mut w, 2.5);
+        assert!((got - 4.0).abs() < 0.04, "after the step: {got} N");
     }
 
     #[test]

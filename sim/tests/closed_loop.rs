@@ -12,6 +12,14 @@ fn spec(name: &str) -> RunSpec {
         .remove(0)
 }
 
+/// The run of a built-in scenario with this label.
+fn named<'a>(set: &'a scenario::ScenarioSet, label: &str) -> &'a RunSpec {
+    set.runs
+        .iter()
+        .find(|s| s.label == label)
+        .unwrap_or_else(|| panic!("{}: no run {label}", set.name))
+}
+
 fn simulate(spec: &RunSpec) -> RunResult {
     run(spec, RunOptions::default(), &mut |_| {}).expect("run")
 }
@@ -84,12 +92,7 @@ fn reproducibility_run_keeps_contact_and_tracks() {
 #[test]
 fn tracks_on_vertical_and_forward_tilted_boards() {
     let set = scenario::load("sensitivity-tilt", None).expect("scenario");
-    let pick = |label: &str| {
-        set.runs
-            .iter()
-            .find(|s| s.label == format!("{label} #1"))
-            .unwrap_or_else(|| panic!("no run {label} #1"))
-    };
+    let pick = |label: &str| named(&set, &format!("{label} #1"));
     let mut vertical_mu = f64::NAN;
     // Bounds on the true-force μ: 0.08 N on the vertical board; 0.15 N at +10°, where the
     // default 0.3-friction tip works against the loop (docs/results.md, friction sweep).
@@ -119,6 +122,28 @@ fn tracks_on_vertical_and_forward_tilted_boards() {
         "the paper's loop on the vertical board: {:?}, mu_true {paper_mu} against {vertical_mu}",
         paper.outcome
     );
+}
+
+/// A board yawed 20° is squared by `align` alone (the default yaw source turns the
+/// vehicle with eq. 13's yaw rate) and tracked; with the operator's yaw only, as the paper
+/// flies, a board yawed 15° is never reached.
+#[test]
+fn align_squares_a_yawed_board() {
+    let set = scenario::load("align-yawed", None).expect("scenario");
+    let pick = |label: &str| named(&set, label);
+    for label in ["yaw +20 #1", "yaw -20 #1"] {
+        let r = simulate(pick(label));
+        assert_eq!(r.outcome, Outcome::Ok, "{label}: {:?}", reasons(&r));
+        let truth = r.metrics_true.expect("metrics");
+        assert_eq!(truth.contact_lost_s, 0.0, "{label}");
+        assert!(
+            truth.mean_abs_error_n < 0.08,
+            "{label}: mu_true = {}",
+            truth.mean_abs_error_n
+        );
+    }
+    let operator = simulate(pick("operator yaw only, yaw +15"));
+    assert_eq!(operator.outcome, Outcome::NoContact, "{:?}", reasons(&operator));
 }
 
 /// Theorem 1: after a gust pulls the tool off the surface the loop re-contacts by itself
