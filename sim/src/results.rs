@@ -22,9 +22,10 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 16] = [
+const SCENARIOS: [&str; 17] = [
     "reproducibility-markers",
     "reproducibility-grid",
+    "reproducibility-paper-loop",
     "vision-cost",
     "sensitivity-tilt",
     "align-yawed",
@@ -572,7 +573,36 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
                 }
             );
         }
+        let (_, literal) = &sets["reproducibility-paper-loop"];
+        for (key, rs) in groups(literal) {
+            let measured: Vec<Metrics> = rs.iter().filter_map(|r| r.metrics).collect();
+            let truth: Vec<Metrics> = rs.iter().filter_map(|r| r.metrics_true).collect();
+            let _ = writeln!(
+                md,
+                "| the paper's literal loop (`force_path = \"paper\"`), measured force: {key}, {} trials (avg) | {} |",
+                rs.len(),
+                m3(mean_metrics(&measured))
+            );
+            let _ = writeln!(
+                md,
+                "| the paper's literal loop, true force: {key}, {} trials (avg) | {} |",
+                rs.len(),
+                m3(mean_metrics(&truth))
+            );
+        }
         let _ = writeln!(md);
+        let failed: Vec<String> = literal
+            .iter()
+            .filter(|r| r.outcome != Outcome::Ok)
+            .map(|r| format!("`{}` ({})", r.label, r.outcome.label()))
+            .collect();
+        if !failed.is_empty() {
+            let _ = writeln!(
+                md,
+                "The paper's literal loop did not track through the window in: {} (`reproducibility-paper-loop`).\n",
+                failed.join(", ")
+            );
+        }
         grid_note(&mut md, grid, &sets["sensitivity-tilt"].1);
         let _ = writeln!(
             md,

@@ -52,6 +52,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
         "sensitivity-attitude",
         include_str!("../scenarios/sensitivity-attitude.toml"),
     ),
+    (
+        "reproducibility-paper-loop",
+        include_str!("../scenarios/reproducibility-paper-loop.toml"),
+    ),
     ("align-yawed", include_str!("../scenarios/align-yawed.toml")),
     (
         "risate-disturbances",
