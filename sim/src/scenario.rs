@@ -352,6 +352,26 @@ fn validate(s: &Scenario) -> Result<(), String> {
 mod tests {
     use super::*;
 
+    /// A vehicle's PX4 parameters paste in under their PX4 names; a name PX4 does not have
+    /// here is refused, naming it, rather than ignored.
+    #[test]
+    fn px4_parameters_paste_in_and_a_typo_is_refused() {
+        let set = parse(
+            "[world.flight_controller.px4]\nMC_PITCH_P = 9.0\nMC_PITCHRATE_P = 0.2\n",
+            "pasted",
+            None,
+        )
+        .expect("parses");
+        let px4 = set.runs[0].scenario.world.flight_controller.px4;
+        assert_eq!((px4.mc_pitch_p, px4.mc_pitchrate_p, px4.mc_roll_p), (9.0, 0.2, 6.5));
+        let err = parse("[world.flight_controller.px4]\nMC_PITCHRATE_PX = 0.2\n", "typo", None)
+            .expect_err("unknown parameter");
+        assert!(err.to_string().contains("MC_PITCHRATE_PX"), "{err}");
+        let err =
+            parse("[world.flight_controller.px4]\nMC_YAW_WEIGHT = 2.0\n", "range", None).expect_err("out of range");
+        assert!(err.to_string().contains("MC_YAW_WEIGHT"), "{err}");
+    }
+
     /// The commented reference is exactly the defaults (so the docs cannot drift).
     #[test]
     fn default_toml_lists_the_defaults() {
