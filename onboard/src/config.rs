@@ -167,8 +167,9 @@ pub enum YawSource {
 /// controller's disturbance observer treats the contact reaction as a disturbance to
 /// reject. That assumes a stiff position source; this vehicle is not one (a soft position
 /// loop, an observer that rejects the reaction only below 1/τ, an attitude loop that the
-/// contact moment deflects), so the loop's force response peaks and the tool bounces off
-/// vertical and forward-tilted boards (docs/results.md, "Tilt").
+/// contact moment deflects), so the force lags f_d and overshoots it, and on the steepest
+/// boards the tool leaves the surface (docs/results.md: Table III beside the literal loop,
+/// "Sensitivity: the board's tilt" and the frequency response, both paths).
 ///
 /// `Feedforward` (the default) tells the position controller what the force sensor
 /// already knows: the measured reaction along the tool axis is a known force to its

@@ -399,8 +399,9 @@ mod tests {
         let h = 1e-6;
         let fd = (com(&(theta + rate * h)) - com(&(theta - rate * h))) / (2.0 * h) * cfg.arm.mass_kg;
         assert!((p - fd).norm() < 1e-8, "{p} against {fd}");
-        // Swing the tool up (θ2 < 0 pitches it up in FLU) with the vehicle held level by
-        // nothing: the body pitches the other way (nose down, positive pitch rate).
+        // Swing the tool up (θ2 < 0 pitches it up in FLU) under a levelling flight
+        // controller: the body pitches the other way (nose down, positive pitch rate). The
+        // arm's weight moving back pitches it nose up, so only the reaction can do this.
         let mut cfg = WorldConfig::default();
         cfg.initial.position_jitter_m = [0.0; 3];
         cfg.initial.yaw_jitter_deg = 0.0;
