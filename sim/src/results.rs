@@ -158,10 +158,12 @@ fn ranking(s: &mut String, runs: &[RunResult]) {
 }
 
 /// The largest |s_z,d − s_z| in track, m.
-fn depth_swing(run: &RunResult) -> Option<f64> {
+fn depth_swing(run: &RunResult, within_s: Option<(f64, f64)>) -> Option<f64> {
+    let t0 = run.t0_s.unwrap_or(0.0);
     run.trace
         .iter()
         .filter(|r| r.mode == aerotouch_proto::Mode::Track)
+        .filter(|r| within_s.is_none_or(|(a, b)| r.t_s >= t0 + a && r.t_s < t0 + b))
         .filter_map(|r| r.s_z.map(|s_z| (r.s_z_d - s_z).abs()))
         .reduce(f64::max)
 }
@@ -620,13 +622,16 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
                 "results/reproducibility-best.svg".into(),
                 report::run_figure(&set.name, best, tilt).to_svg(),
             );
-            let swing = depth_swing(best).map_or("–".into(), |m| format!("{:.1} cm", m * 100.0));
+            let cm = |m: Option<f64>| m.map_or("–".into(), |m| format!("{:.1} cm", m * 100.0));
+            let w = set.runs[0].scenario.window;
+            let swing = cm(depth_swing(best, None));
+            let in_window = cm(depth_swing(best, Some((w.start_s, w.end_s))));
             let _ = writeln!(
                 md,
                 "The best trial (`{}`, lowest measured μ) in detail, as the paper's Fig. 8: the force, s_z against \
                  s_z,d, the feature errors e_s,t and e_s,r, and φ2 + θ2 settling at the board's {tilt}°. In track \
-                 s_z,d is up to {swing} from s_z: the vehicle lags its setpoint (its position loop is soft, see the \
-                 sensitivity sections), so the filter has to move the setpoint that far to press.\n\n\
+                 s_z,d is up to {swing} from s_z ({in_window} inside the metric window): the gap through which the \
+                 filter → IBVS → p_Ib,d chain presses, on top of the force feed-forward.\n\n\
                  ![best trial](results/reproducibility-best.svg)\n",
                 best.label
             );

@@ -169,8 +169,15 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
     let mut world = World::new(sc.world.clone(), spec.seed)?;
     let mut agent = ControlLoop::new(sc.controller, sc.profile.clone())?;
     // OpenCV on one thread per run: runs go in parallel already, and the result must not
-    // depend on the machine's core count.
-    opencv::core::set_num_threads(1).map_err(VisionError::OpenCv)?;
+    // depend on the machine's core count. The setting is process-wide, and OpenCV's TBB
+    // backend rebuilds its task arena on every call: two runs setting it at once crashed
+    // inside libtbb (seen once in `results`), so it is set once per process.
+    static OPENCV_THREADS: std::sync::OnceLock<Result<(), (i32, String)>> = std::sync::OnceLock::new();
+    if let Err((code, message)) =
+        OPENCV_THREADS.get_or_init(|| opencv::core::set_num_threads(1).map_err(|e| (e.code, e.message)))
+    {
+        return Err(VisionError::OpenCv(opencv::Error::new(*code, message.clone())).into());
+    }
     let mut vision = Vision::new(sc)?;
     vision.keep_every_s = options.keep_frames_every_s;
     let control_every = sc.world.divisor(sc.control_hz).unwrap_or(1);
