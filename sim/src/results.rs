@@ -129,6 +129,14 @@ fn group_table(s: &mut String, runs: &[RunResult]) {
     let _ = writeln!(s);
 }
 
+/// The runs that did not track through the window, as "`label` (outcome)".
+fn did_not_track(runs: &[RunResult]) -> Vec<String> {
+    runs.iter()
+        .filter(|r| r.outcome != Outcome::Ok)
+        .map(|r| format!("`{}` ({})", r.label, r.outcome.label()))
+        .collect()
+}
+
 /// Computed sentences: the run with the lowest true μ among those that tracked through
 /// the window (and the baseline's), and which runs did not.
 fn ranking(s: &mut String, runs: &[RunResult]) {
@@ -146,11 +154,7 @@ fn ranking(s: &mut String, runs: &[RunResult]) {
         }
         let _ = writeln!(s, ".");
     }
-    let failed: Vec<String> = runs
-        .iter()
-        .filter(|r| r.outcome != Outcome::Ok)
-        .map(|r| format!("`{}` ({})", r.label, r.outcome.label()))
-        .collect();
+    let failed = did_not_track(runs);
     if !failed.is_empty() {
         let _ = writeln!(s, "Did not track through the window: {}.", failed.join(", "));
     }
@@ -222,11 +226,7 @@ fn grid_note(s: &mut String, runs: &[RunResult], tilt: &[RunResult]) {
         .filter(|r| r.outcome == Outcome::Ok)
         .map(|r| r.label.as_str())
         .collect();
-    let failed: Vec<String> = runs
-        .iter()
-        .filter(|r| r.outcome != Outcome::Ok)
-        .map(|r| format!("`{}` ({})", r.label, r.outcome.label()))
-        .collect();
+    let failed = did_not_track(runs);
     let lost: u64 = runs.iter().map(|r| r.counters.frames_lost).sum();
     let hidden: u64 = runs.iter().map(|r| r.counters.frames_found_while_hidden).sum();
     let worst = runs
@@ -593,11 +593,7 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
             );
         }
         let _ = writeln!(md);
-        let failed: Vec<String> = literal
-            .iter()
-            .filter(|r| r.outcome != Outcome::Ok)
-            .map(|r| format!("`{}` ({})", r.label, r.outcome.label()))
-            .collect();
+        let failed = did_not_track(literal);
         if !failed.is_empty() {
             let _ = writeln!(
                 md,

@@ -42,6 +42,8 @@ pub struct Quadrotor {
     mixer: Matrix4<f64>,
     inertia: Matrix3<f64>,
     inertia_inv: Matrix3<f64>,
+    /// N·m per unit normalized torque (see [`Self::normalized_torque_nm`]).
+    torque_unit_nm: Vector3<f64>,
 }
 
 impl Quadrotor {
@@ -66,6 +68,11 @@ impl Quadrotor {
         let inertia = Matrix3::from_diagonal(&Vector3::from(cfg.inertia_kgm2));
         let inertia_inv = inertia.try_inverse()?;
         let hover = cfg.mass_kg * GRAVITY_MPS2 / 4.0;
+        // PX4's normalization of the mix matrix, in rotor outputs (thrust / T_max) per N·m.
+        let mix = mixer * cfg.max_thrust_per_rotor_n.recip();
+        let col_sq = |j: usize| mix.column(j).norm_squared();
+        let rp_scale = (col_sq(1).max(col_sq(2)) / 2.0).sqrt(); // n/2 = 2 for four rotors
+        let yaw_scale = mix.column(3).amax();
         Some(Quadrotor {
             cfg,
             state,
@@ -75,6 +82,7 @@ impl Quadrotor {
             mixer,
             inertia,
             inertia_inv,
+            torque_unit_nm: Vector3::new(rp_scale.recip(), rp_scale.recip(), yaw_scale.recip()),
         })
     }
 
@@ -97,11 +105,7 @@ impl Quadrotor {
     /// largest entry; a unit command is 1/scale N·m. For a symmetric quad X of arm l this
     /// is 2·T_max·l in roll and pitch and 4·T_max·k_m in yaw.
     pub fn normalized_torque_nm(&self) -> Vector3<f64> {
-        let mix = self.mixer * self.cfg.max_thrust_per_rotor_n.recip();
-        let col_sq = |j: usize| mix.column(j).norm_squared();
-        let rp_scale = (col_sq(1).max(col_sq(2)) / 2.0).sqrt();
-        let yaw_scale = mix.column(3).amax();
-        Vector3::new(rp_scale.recip(), rp_scale.recip(), yaw_scale.recip())
+        self.torque_unit_nm
     }
 
     /// Rotor thrusts for a collective thrust and body torque, each clipped to
