@@ -550,6 +550,7 @@ impl ControlLoop {
                 p: input.state.position_m,
                 v: input.state.velocity_mps,
                 known_force_n: self.known_force(step.mode, input.force_n, &tick),
+                contact_normal: (step.mode == Mode::Track).then(|| tick.optical_axis(&cfg.arm)),
             },
             dt,
         );

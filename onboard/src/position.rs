@@ -2,8 +2,9 @@
 //! REFERENCE.md) producing an attitude and thrust setpoint, as the paper sends to its
 //! Pixhawk 4.
 //!
-//! Per world axis, with the nominal model p̈ = u:
-//! - u_c = p̈_d + K_v·(ṗ_d − ṗ) + K_p·(p_d − p)
+//! Per axis, with the nominal model p̈ = u:
+//! - u_c = p̈_d + R·K_v·Rᵀ·(ṗ_d − ṗ) + R·K_p·Rᵀ·(p_d − p), R = I in free flight and the
+//!   contact frame when pressing on a surface ([`gain_frame`])
 //! - d̂ = Q[s²·p] − Q[G_a·u + F_k/m_n],  Q(s) = a0 / ((τs)² + a1·τs + a0)
 //! - u = u_c − d̂
 //!
@@ -96,6 +97,10 @@ pub struct PositionInput {
     pub v: Vector3<f64>,
     /// External force the nominal model should include (zero: none known), N.
     pub known_force_n: Vector3<f64>,
+    /// The contact normal (unit, world; the tool axis in track, square to the board),
+    /// when the tool presses on a surface: the gains then act in the contact frame instead
+    /// of the world's axes (see [`gain_frame`]).
+    pub contact_normal: Option<Vector3<f64>>,
 }
 
 impl PositionInput {
@@ -109,6 +114,7 @@ impl PositionInput {
             p,
             v,
             known_force_n: Vector3::zeros(),
+            contact_normal: None,
         }
     }
 }
@@ -204,6 +210,7 @@ impl PositionController {
             p,
             v,
             known_force_n,
+            contact_normal,
         } = *input;
         let (p, p_d) = (&p, &p_d);
         // Q[p] starts at rest at the current position, so d̂ starts at zero.
@@ -212,8 +219,10 @@ impl PositionController {
             zdot: Vector3::zeros(),
         });
         let d_hat = (q_p.accel(p, &g) - self.q_u.z).map(|d| d.clamp(-g.max_disturbance_mps2, g.max_disturbance_mps2));
+        let frame = gain_frame(contact_normal.as_ref());
         let (kp, kv) = (Vector3::from(g.kp), Vector3::from(g.kv));
-        let u_c = a_d + kv.component_mul(&(v_d * g.velocity_feedforward - v)) + kp.component_mul(&(p_d - p));
+        let in_frame = |k: &Vector3<f64>, e: Vector3<f64>| frame * k.component_mul(&(frame.transpose() * e));
+        let u_c = a_d + in_frame(&kv, v_d * g.velocity_feedforward - v) + in_frame(&kp, p_d - p);
         let u = limit_accel(&(u_c - d_hat), &g);
         // Advance both Q filters with this tick's inputs (Q[G_a·u]'s output is its z).
         q_p.step(p, &g, dt);
@@ -242,6 +251,30 @@ impl PositionController {
             disturbance_mps2: d_hat,
         }
     }
+}
+
+/// The axes the gains act along, as the columns of a rotation (world from gain frame).
+///
+/// In free flight the world's: x and y (the soft horizontal gains), z (the stiff vertical
+/// ones). Pressing on a surface with normal n, the frame turns about the horizontal
+/// tangent t_h = e3 × n / |e3 × n| so that its first axis is n and its third the tangent
+/// t_v = n × t_h that climbs along the surface: the soft gains act along the normal (the
+/// force path) and across the board horizontally, the stiff ones along the board's slope.
+/// On a vertical board this is the world frame. With world-axis gains on a tilted board
+/// the vehicle's answer to the normal force would not be along the normal — z resists,
+/// x yields — and the tip would slide, the friction coupling the study of the force loop
+/// found behind the tilt sensitivity. A normal within 30° of vertical (a floor or a
+/// ceiling, which the world does not model) keeps the world frame.
+pub fn gain_frame(contact_normal: Option<&Vector3<f64>>) -> Matrix3<f64> {
+    let Some(n) = contact_normal else {
+        return Matrix3::identity();
+    };
+    let t_h = Vector3::z().cross(n);
+    if t_h.norm() < 0.5 || (n.norm() - 1.0).abs() > 1e-6 {
+        return Matrix3::identity();
+    }
+    let t_h = t_h.normalize();
+    Matrix3::from_columns(&[*n, t_h, n.cross(&t_h)])
 }
 
 /// Bounds the commanded acceleration: each axis to ±max_accel, then the tilt of
@@ -372,6 +405,54 @@ mod tests {
         assert!(run(false).abs() < 1e-3, "unknown push is rejected");
         // Known: the PD alone holds it, deflecting by F/(m·K_p) = 1/4 m.
         assert!((run(true) + 0.25).abs() < 0.01, "{}", run(true));
+    }
+
+    /// Pressing on a board tilted 15°, the gains act in the contact frame: a known push
+    /// along the normal deflects the vehicle along the normal only, where world-axis gains
+    /// (soft x, stiff z) would also move it along the board, and the tip would slide.
+    #[test]
+    fn contact_frame_gains_yield_along_the_normal_only() {
+        let tilt = 15f64.to_radians();
+        let n = Vector3::new(tilt.cos(), 0.0, tilt.sin());
+        let frame = gain_frame(Some(&n));
+        assert!(
+            (frame.determinant() - 1.0).abs() < 1e-12
+                && (frame.transpose() * frame - Matrix3::identity()).norm() < 1e-12
+        );
+        assert!((frame.column(0) - n).norm() < 1e-12 && frame.column(2).z > 0.9 && frame.column(1).z.abs() < 1e-12);
+        assert_eq!(
+            gain_frame(Some(&Vector3::x())),
+            Matrix3::identity(),
+            "a vertical board keeps the world's axes"
+        );
+        let run = |normal: Option<Vector3<f64>>| {
+            let mut ctl = PositionController::new(PositionGains::default());
+            let (mut p, mut v) = (Vector3::zeros(), Vector3::zeros());
+            let push = -n; // 1 N of contact reaction, measured
+            let dt = 0.005;
+            for _ in 0..8000 {
+                let mut inp = PositionInput::hold(Vector3::zeros(), p, v, 0.0);
+                inp.known_force_n = push;
+                inp.contact_normal = normal;
+                let o = ctl.update(&inp, dt);
+                let f = o.setpoint.world_from_body * Vector3::z() * (o.setpoint.thrust * 60.0);
+                let a = (f + push) / 2.8 - Vector3::z() * GRAVITY_MPS2;
+                v += a * dt;
+                p += v * dt;
+            }
+            (p.dot(&n), (p - n * p.dot(&n)).norm())
+        };
+        let (along, across) = run(Some(n));
+        // K_p along the normal is the horizontal 1.2: 1 N / (2.8 kg · 1.2 s⁻²).
+        assert!(
+            (along + 1.0 / (2.8 * 1.2)).abs() < 2e-3 && across < 1e-3,
+            "contact frame: {along} along, {across} across"
+        );
+        let (_, across_world) = run(None);
+        assert!(
+            across_world > 0.05,
+            "world axes slide along the board by {across_world} m"
+        );
     }
 
     #[test]

@@ -84,19 +84,25 @@ fn reproducibility_run_keeps_contact_and_tracks() {
     assert!((mean + 6.0).abs() < 0.3, "mean φ2+θ2 = {mean}°");
 }
 
-/// The boards the paper's loop loses: vertical and tilted forward by 10° (points camera,
-/// seed of the first trial). With the default force path the tool stays on the surface
-/// through the window and the true force tracks within the bounds below; the paper's
-/// literal loop (`controller.force_path = "paper"`) on the same vertical board loses
-/// contact or tracks at least twice as badly.
+/// The vertical board, and boards tilted 15° back and 15° forward (points camera, seed of
+/// the first trial). With the default force path the tool stays on the surface through
+/// the window and the true force tracks within the bounds below — with world-axis
+/// position gains the +15° board made the tool bounce off; the paper's literal loop
+/// (`controller.force_path = "paper"`) on the same vertical board loses contact or tracks
+/// at least twice as badly.
 #[test]
-fn tracks_on_vertical_and_forward_tilted_boards() {
+fn tracks_on_vertical_and_tilted_boards() {
     let set = scenario::load("sensitivity-tilt", None).expect("scenario");
     let pick = |label: &str| named(&set, &format!("{label} #1"));
     let mut vertical_mu = f64::NAN;
-    // Bounds on the true-force μ: 0.08 N on the vertical board; 0.15 N at +10°, where the
-    // default 0.3-friction tip works against the loop (docs/results.md, friction sweep).
-    for (label, bound) in [("tilt 0 (vertical)", 0.08), ("tilt +10", 0.15)] {
+    // Bounds on the true-force μ and M: 0.08 and 0.5 N on the vertical board; 0.15 and
+    // 1.0 N at ±15°, where the default 0.3-friction tip still tracks (docs/results.md,
+    // friction sweep).
+    for (label, bound, max_bound) in [
+        ("tilt 0 (vertical)", 0.08, 0.5),
+        ("tilt -15", 0.15, 1.0),
+        ("tilt +15", 0.15, 1.0),
+    ] {
         let r = simulate(pick(label));
         assert_eq!(r.outcome, Outcome::Ok, "{label}: {:?}", reasons(&r));
         let truth = r.metrics_true.expect("metrics");
@@ -107,7 +113,7 @@ fn tracks_on_vertical_and_forward_tilted_boards() {
             truth.mean_abs_error_n
         );
         assert!(
-            truth.max_abs_error_n < 0.5,
+            truth.max_abs_error_n < max_bound,
             "{label}: M_true = {}",
             truth.max_abs_error_n
         );

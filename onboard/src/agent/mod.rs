@@ -478,7 +478,15 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         }
         let telemetry_due = now - last_telemetry_s >= telemetry_period_s - 1e-4;
         if telemetry_due || out.telemetry.transition.is_some() || decision.tripped.is_some() {
-            last_telemetry_s = now;
+            // On a grid of telemetry periods, so jitter in the ticks (and the extra tick
+            // per camera frame) does not thin the stream out: a tick 9.9 ms after the last
+            // sample would otherwise wait for the next, 15 ms after it. Far behind (a
+            // stall): start the grid again from now.
+            last_telemetry_s = if telemetry_due && now - last_telemetry_s < 2.0 * telemetry_period_s {
+                last_telemetry_s + telemetry_period_s
+            } else {
+                now
+            };
             let age = |t: Option<f64>| t.map(|t| now - t);
             let tel = &out.telemetry;
             let body = StateTelemetry {
