@@ -262,9 +262,10 @@ impl PositionController {
 /// force path) and across the board horizontally, the stiff ones along the board's slope.
 /// On a vertical board this is the world frame. With world-axis gains on a tilted board
 /// the vehicle's answer to the normal force would not be along the normal — z resists,
-/// x yields — and the tip would slide, the friction coupling the study of the force loop
-/// found behind the tilt sensitivity. A normal within 30° of vertical (a floor or a
-/// ceiling, which the world does not model) keeps the world frame.
+/// x yields — and the tip would slide: its friction then damped the loop on boards tilted
+/// back and drove it on boards tilted forward (docs/results.md, the tilt and friction
+/// sweeps). A normal within 30° of vertical (a floor or a ceiling, which the world does
+/// not model) keeps the world frame.
 pub fn gain_frame(contact_normal: Option<&Vector3<f64>>) -> Matrix3<f64> {
     let Some(n) = contact_normal else {
         return Matrix3::identity();
