@@ -6,7 +6,17 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
+
+/// Held for the length of a test that flies in real time (or fills the cores), so the
+/// tests of one test binary take turns: on a 2-core machine a simulator that shares its
+/// cores with another flight, or with a lockstep run, falls behind the wall clock, and the
+/// agent rightly treats the stale frames and readings as faults.
+pub fn serial() -> MutexGuard<'static, ()> {
+    static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// The path of a workspace binary built with the same profile as this test.
 pub fn binary(name: &str) -> PathBuf {

@@ -6,7 +6,7 @@
 //!
 //! These run one at a time (a lock): each is a real-time system sharing two cores.
 
-use aerotouch_e2e::{binary, free_tcp_port, free_udp_port, Proc};
+use aerotouch_e2e::{binary, free_tcp_port, free_udp_port, serial, Proc};
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Role};
 use aerotouch_proto::keys::{Keys, VehicleId};
@@ -14,14 +14,8 @@ use aerotouch_proto::message::{ParamReply, ParamRequest, SimFault, StateTelemetr
 use aerotouch_proto::wire::Sender;
 use aerotouch_proto::Mode;
 use std::collections::BTreeMap;
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-
-static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
-
-fn serial() -> MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 /// The vehicle: agent and simulator, and where the ground must listen.
 struct Vehicle {

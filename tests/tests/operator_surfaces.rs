@@ -5,7 +5,7 @@
 //! Needs what scripts/setup installs: node + web/node_modules (playwright-core), chromium,
 //! and python3 with rerun-sdk==0.36.3.
 
-use aerotouch_e2e::{binary, run_with_deadline, Proc, TempDir};
+use aerotouch_e2e::{binary, run_with_deadline, serial, Proc, TempDir};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -38,6 +38,7 @@ fn check_rrd(path: &Path, kind: &str, min_span_s: f64) -> serde_json::Value {
 
 #[test]
 fn lockstep_recording_reads_back_with_rerun_sdk() {
+    let _one = serial();
     let dir = TempDir::new("rrd-lockstep");
     let rrd = dir.path().join("recontact.rrd");
     let out = run_with_deadline(
@@ -96,6 +97,7 @@ fn wait_for_line(p: &mut Proc, needle: &str, deadline: Duration) -> String {
 
 #[test]
 fn panel_flies_the_demo_in_chromium_and_the_live_recording_reads_back() {
+    let _one = serial();
     let web = repo().join("web");
     assert!(
         web.join("node_modules/playwright-core").is_dir(),
