@@ -345,6 +345,7 @@ impl ControllerConfig {
         for (key, v) in [
             ("controller.modes.standoff_m", m.standoff_m),
             ("controller.modes.approach_speed_mps", m.approach_speed_mps),
+            ("controller.modes.touchdown_speed_mps", m.touchdown_speed_mps),
             ("controller.modes.approach_overtravel_m", m.approach_overtravel_m),
             ("controller.modes.retreat_speed_mps", m.retreat_speed_mps),
             ("controller.modes.blind_retreat_m", m.blind_retreat_m),
@@ -359,6 +360,7 @@ impl ControllerConfig {
             positive(key, &[v])?;
         }
         non_negative("controller.modes.contact_debounce_s", &[m.contact_debounce_s])?;
+        non_negative("controller.modes.touchdown_zone_m", &[m.touchdown_zone_m])?;
         non_negative("controller.modes.release_threshold_n", &[m.release_threshold_n])?;
         non_negative("controller.modes.aligned_dwell_s", &[m.aligned_dwell_s])?;
         ensure(

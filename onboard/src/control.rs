@@ -724,10 +724,14 @@ impl ControlLoop {
             (Mode::Align | Mode::Approach | Mode::Track | Mode::Retreat, None, Some(fs)) if tick.fresh => {
                 let s_z = fs.s_t(self.c_scale).z;
                 let (s_z_d, rate) = match mode {
-                    Mode::Approach => (
-                        self.s_t_des.z - cfg.modes.approach_speed_mps * dt,
-                        -cfg.modes.approach_speed_mps,
-                    ),
+                    Mode::Approach => {
+                        let speed = if self.s_t_des.z > cfg.arm.l_cee() + cfg.modes.touchdown_zone_m {
+                            cfg.modes.approach_speed_mps
+                        } else {
+                            cfg.modes.touchdown_speed_mps
+                        };
+                        (self.s_t_des.z - speed * dt, -speed)
+                    }
                     Mode::Track => match (self.filter.as_mut(), jet) {
                         (Some(filter), Some(j)) => {
                             let f = filter.update(
@@ -944,6 +948,35 @@ mod tests {
             }
         }
         panic!("never reached track");
+    }
+
+    /// The approach reference runs at the approach speed until it is within the touchdown
+    /// zone of the expected contact depth, then at the touchdown speed.
+    #[test]
+    fn the_approach_slows_for_the_touchdown() {
+        let cfg = ControllerConfig::default();
+        let m = cfg.modes;
+        assert!(m.touchdown_speed_mps < m.approach_speed_mps);
+        let zone_edge = cfg.arm.l_cee() + m.touchdown_zone_m;
+        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        let (mut fast, mut slow, mut before) = (0, 0, f64::NAN);
+        for k in 0..6000 {
+            let t = agent
+                .update(&input(&cfg, k, 0.0, (k == 1).then_some(ModeCommand::Align)), 0.005)
+                .telemetry;
+            let s_z_d_before = std::mem::replace(&mut before, t.s_z_d);
+            if t.mode != Mode::Approach || !t.features_fresh || s_z_d_before.is_nan() {
+                continue;
+            }
+            if s_z_d_before > zone_edge {
+                assert_eq!(t.s_z_d_rate, -m.approach_speed_mps, "at s_z,d = {}", t.s_z_d);
+                fast += 1;
+            } else {
+                assert_eq!(t.s_z_d_rate, -m.touchdown_speed_mps, "at s_z,d = {}", t.s_z_d);
+                slow += 1;
+            }
+        }
+        assert!(fast > 100 && slow > 100, "{fast} fast and {slow} slow approach ticks");
     }
 
     fn finite(out: &LoopOutput) -> bool {

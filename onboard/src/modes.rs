@@ -34,6 +34,12 @@ pub struct ModesConfig {
     pub standoff_m: f64,
     /// ṡ_z,d during approach (REFERENCE: ≤ 5 cm/s), m/s.
     pub approach_speed_mps: f64,
+    /// The last stretch of the approach: once s_z,d is within `touchdown_zone_m` of the
+    /// expected contact depth l_cee it moves at `touchdown_speed_mps` (a guarded move).
+    /// The tip meets the board at the vehicle's speed, and the impact's overshoot,
+    /// ≈ v·√(k_e·m), is what the force loop then spends seconds working off.
+    pub touchdown_zone_m: f64,
+    pub touchdown_speed_mps: f64,
     /// Give up the approach this far past the expected contact depth l_cee, m.
     pub approach_overtravel_m: f64,
     pub retreat_speed_mps: f64,
@@ -66,6 +72,8 @@ impl Default for ModesConfig {
         ModesConfig {
             standoff_m: 0.5,
             approach_speed_mps: 0.05,
+            touchdown_zone_m: 0.1,
+            touchdown_speed_mps: 0.02,
             approach_overtravel_m: 0.1,
             retreat_speed_mps: 0.05,
             blind_retreat_m: 0.2,
