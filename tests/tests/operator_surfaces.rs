@@ -132,17 +132,24 @@ fn panel_flies_the_demo_in_chromium_and_the_live_recording_reads_back() {
 
     let screenshot = dir.path().join("panel.png");
     let figures = dir.path().join("panel.json");
+    // The browser runs niced: on a vehicle the operator's browser is on another computer,
+    // here it shares two cores with the real-time simulator and the agent, and a second
+    // panel page opening once starved the simulator until the agent declared its flight
+    // controller lost (SAFING flight_controller_lost in the two-browsers step).
     let out = run_with_deadline(
-        Command::new("node").arg(web.join("tests/panel.mjs")).args([
-            "--url",
-            &url,
-            "--token",
-            token,
-            "--screenshot",
-            screenshot.to_str().expect("utf-8"),
-            "--json",
-            figures.to_str().expect("utf-8"),
-        ]),
+        Command::new("nice")
+            .args(["-n", "10", "node"])
+            .arg(web.join("tests/panel.mjs"))
+            .args([
+                "--url",
+                &url,
+                "--token",
+                token,
+                "--screenshot",
+                screenshot.to_str().expect("utf-8"),
+                "--json",
+                figures.to_str().expect("utf-8"),
+            ]),
         Duration::from_secs(420),
     );
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
