@@ -65,6 +65,26 @@ pub fn sibling(name: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
+/// The nice value of the vehicle's processes when this process may raise priorities.
+///
+/// They stand in for computers of their own (the flight controller, the sensors, the
+/// vehicle's companion computer), which an operator's browser or a build on this machine
+/// would never slow down; sharing its cores with them, the simulator falls behind the wall
+/// clock and the agent rightly treats its late samples as sensor faults.
+pub const VEHICLE_NICE: i32 = -10;
+
+/// True when this process has CAP_SYS_NICE (root, or granted), read from
+/// /proc/self/status; false where that cannot be read.
+pub fn may_raise_priority() -> bool {
+    const CAP_SYS_NICE: u32 = 23;
+    std::fs::read_to_string("/proc/self/status").is_ok_and(|s| {
+        s.lines()
+            .find_map(|l| l.strip_prefix("CapEff:"))
+            .and_then(|hex| u64::from_str_radix(hex.trim(), 16).ok())
+            .is_some_and(|caps| caps & (1 << CAP_SYS_NICE) != 0)
+    })
+}
+
 impl Vehicle {
     /// Starts the agent, then the simulator. `echo`: copy their stderr to ours.
     pub fn spawn(
@@ -108,6 +128,11 @@ impl Vehicle {
             mavlink,
             "--exit-on-stdin-close".into(),
         ];
+        if may_raise_priority() {
+            eprintln!("aerotouch-ground: the agent and the simulator run at nice {VEHICLE_NICE} (they stand in for the vehicle's own computers)");
+        } else {
+            eprintln!("aerotouch-ground: the agent and the simulator run at normal priority (no CAP_SYS_NICE): a busy machine can make the simulator fall behind the wall clock, which the agent treats as sensor faults");
+        }
         let mut v = Vehicle { procs: Vec::new() };
         v.start("onboard", &sibling("aerotouch-onboard")?, &onboard, logs, echo)?;
         v.start("sim", &sibling("aerotouch-sim")?, &sim, logs, echo)?;
@@ -116,7 +141,14 @@ impl Vehicle {
 
     fn start(&mut self, name: &'static str, exe: &Path, args: &[String], logs: &Path, echo: bool) -> Result<()> {
         let log = logs.join(format!("{name}.log"));
-        let mut child = Command::new(exe)
+        let mut cmd = if may_raise_priority() {
+            let mut c = Command::new("nice");
+            c.args(["-n", &VEHICLE_NICE.to_string()]).arg(exe);
+            c
+        } else {
+            Command::new(exe)
+        };
+        let mut child = cmd
             .args(args)
             .stdin(Stdio::piped())
             .stdout(Stdio::null())

@@ -155,7 +155,12 @@ pub fn fly(
                     t_s: unix_now_s() - commanded,
                     mode: s.mode,
                 });
-                eprintln!("aerotouch-ground: mode {} at {:.2} s", s.mode, unix_now_s() - commanded);
+                let why = s.mode_reason.map_or(String::new(), |r| format!(" ({})", r.as_str()));
+                eprintln!(
+                    "aerotouch-ground: mode {}{why} at {:.2} s",
+                    s.mode,
+                    unix_now_s() - commanded
+                );
             }
         }
     };

@@ -299,7 +299,8 @@ fn hub(sh: &Shared, updates: &std::sync::mpsc::Receiver<Update>, stop: &AtomicBo
                 }
                 if last_mode != Some(body.mode) {
                     if let Some(from) = last_mode {
-                        sh.event(format!("mode {} → {}", from.as_str(), body.mode.as_str()));
+                        let why = body.mode_reason.map_or(String::new(), |r| format!(" ({})", r.as_str()));
+                        sh.event(format!("mode {} → {}{why}", from.as_str(), body.mode.as_str()));
                     }
                     last_mode = Some(body.mode);
                 }

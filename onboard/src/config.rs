@@ -375,6 +375,12 @@ impl ControllerConfig {
             m.release_threshold_n,
             "must be below controller.modes.contact_threshold_n (hysteresis)",
         )?;
+        ensure(
+            m.touchdown_speed_mps <= m.approach_speed_mps,
+            "controller.modes.touchdown_speed_mps",
+            m.touchdown_speed_mps,
+            "must not exceed controller.modes.approach_speed_mps (the guarded approach slows down)",
+        )?;
         symmetric_range("controller.joints.roll_deg", self.joints.roll_deg)?;
         symmetric_range("controller.joints.pitch_deg", self.joints.pitch_deg)?;
         self.vision.validate("controller.vision")
@@ -404,6 +410,11 @@ mod tests {
         assert_eq!(
             c.validate().expect_err("inside l_cee").key,
             "controller.modes.standoff_m"
+        );
+        let c: ControllerConfig = toml::from_str("[modes]\ntouchdown_speed_mps = 0.08").expect("parses");
+        assert_eq!(
+            c.validate().expect_err("faster than the approach").key,
+            "controller.modes.touchdown_speed_mps"
         );
     }
 }

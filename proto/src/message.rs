@@ -4,7 +4,7 @@
 use crate::profile::ForceProfile;
 use crate::validate::{ensure, finite, Invalid};
 use crate::wire::Kind;
-use crate::{Mode, ModeCommand};
+use crate::{Mode, ModeCommand, TransitionReason};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -143,6 +143,8 @@ pub struct StateTelemetry {
     /// The agent's loop time, s.
     pub time_s: f64,
     pub mode: Mode,
+    /// Why the agent entered its current mode (null before its first transition).
+    pub mode_reason: Option<TransitionReason>,
     /// Measured and desired force along the tool, N.
     pub force_n: f64,
     pub f_d_n: f64,

@@ -44,6 +44,7 @@ fn the_protocol_page_names_every_field() {
     let state = StateTelemetry {
         time_s: 0.0,
         mode: aerotouch_proto::Mode::Hover,
+        mode_reason: None,
         force_n: 0.0,
         f_d_n: 0.0,
         s_z: None,

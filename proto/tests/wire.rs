@@ -6,7 +6,7 @@ use aerotouch_proto::wire::{
     decode, encode, DecodeError, Envelope, FrameHeader, Kind, Sender, SeqTracker, FRAME_HEADER_BYTES,
     MAX_MESSAGE_BYTES, SCHEMA_VERSION,
 };
-use aerotouch_proto::{ForceProfile, Mode, ModeCommand};
+use aerotouch_proto::{ForceProfile, Mode, ModeCommand, TransitionReason};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -73,6 +73,7 @@ fn state(g: &mut Gen) -> StateTelemetry {
     StateTelemetry {
         time_s: g.f64(),
         mode: g.mode(),
+        mode_reason: g.bool().then_some(TransitionReason::FeatureLoss),
         force_n: g.f64(),
         f_d_n: g.f64(),
         s_z: g.opt(),

@@ -179,6 +179,11 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
     let mut last_joints: Option<(f64, Vector2<f64>)> = None;
     let mut frame_seq = 0u64;
     let mut max_lag_s: f64 = 0.0;
+    // Where the lag comes from: the longest catch-up pass and the longest sleep (a sleep
+    // far over its 0.5 ms is this process waiting for a core).
+    let mut max_pass_s: f64 = 0.0;
+    let mut max_sleep_s: f64 = 0.0;
+    let mut max_put_s: f64 = 0.0;
     eprintln!(
         "aerotouch-sim: serving {} (run {}, seed {}) as vehicle {}; flight controller on udp {}",
         set.name,
@@ -262,6 +267,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
         // Physics up to the wall clock.
         let target = started.elapsed().as_secs_f64();
         max_lag_s = max_lag_s.max(target - world.time_s());
+        let pass_started = Instant::now();
         while world.time_s() < target {
             world.sense();
             let k = world.step_index();
@@ -319,7 +325,9 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                             capture_time_s: epoch + frame.capture_time_s,
                         };
                         frame_seq += 1;
+                        let put_started = Instant::now();
                         let _ = camera_out.put_bytes(header.encode(image.pixels()));
+                        max_put_s = max_put_s.max(put_started.elapsed().as_secs_f64());
                     }
                     world.recycle(image);
                 }
@@ -329,11 +337,12 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 world.hold_vehicle(&on_stand);
             }
         }
+        max_pass_s = max_pass_s.max(pass_started.elapsed().as_secs_f64());
         if args.status_every > 0.0 && last_status.elapsed().as_secs_f64() >= args.status_every {
             last_status = Instant::now();
             let truth = world.truth();
             eprintln!(
-                "aerotouch-sim: t {:.1} s | {} | setpoints {} | force {:.2} N | frames {} | behind by up to {:.1} ms | rejected {}",
+                "aerotouch-sim: t {:.1} s | {} | setpoints {} | force {:.2} N | frames {} | behind by up to {:.1} ms (longest pass {:.1} ms, sleep {:.1} ms, frame put {:.1} ms) | rejected {}",
                 world.time_s(),
                 match (side.peer.is_some(), flying) {
                     (false, _) => "no companion yet",
@@ -344,11 +353,19 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 truth.axial_force_n,
                 frame_seq,
                 max_lag_s * 1e3,
+                max_pass_s * 1e3,
+                max_sleep_s * 1e3,
+                max_put_s * 1e3,
                 side.rejected + rejected_zenoh.load(Ordering::Relaxed),
             );
             max_lag_s = 0.0;
+            max_pass_s = 0.0;
+            max_sleep_s = 0.0;
+            max_put_s = 0.0;
         }
+        let slept = Instant::now();
         std::thread::sleep(Duration::from_micros(500));
+        max_sleep_s = max_sleep_s.max(slept.elapsed().as_secs_f64());
     }
     eprintln!("aerotouch-sim: stopped at {:.1} s", world.time_s());
     Ok(0)

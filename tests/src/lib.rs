@@ -97,6 +97,38 @@ impl Drop for TempDir {
     }
 }
 
+/// The last `lines` lines of every `*.log` in `dir`, each under its file name: what a
+/// failing test prints so the processes' own account of the failure reaches the CI log.
+pub fn log_tails(dir: &Path, lines: usize) -> String {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return format!("(no logs in {})", dir.display());
+    };
+    let mut paths: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "log"))
+        .collect();
+    paths.sort();
+    let mut out = String::new();
+    for path in paths {
+        let text = std::fs::read_to_string(&path).unwrap_or_default();
+        let all: Vec<&str> = text.lines().collect();
+        let from = all.len().saturating_sub(lines);
+        let name = path
+            .file_name()
+            .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+        out.push_str(&format!(
+            "--- {name} (last {} of {} lines) ---\n",
+            all.len() - from,
+            all.len()
+        ));
+        for line in &all[from..] {
+            out.push_str(line);
+            out.push('\n');
+        }
+    }
+    out
+}
+
 /// A free port on 127.0.0.1 (the OS picks it; it is free when this returns).
 pub fn free_tcp_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

@@ -5,7 +5,7 @@
 //! Needs what scripts/setup installs: node + web/node_modules (playwright-core), chromium,
 //! and python3 with rerun-sdk==0.36.3.
 
-use aerotouch_e2e::{binary, run_with_deadline, serial, Proc, TempDir};
+use aerotouch_e2e::{binary, log_tails, run_with_deadline, serial, Proc, TempDir};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -95,6 +95,28 @@ fn wait_for_line(p: &mut Proc, needle: &str, deadline: Duration) -> String {
     }
 }
 
+/// `node` for the browser test, at a lower CPU priority than the vehicle's processes.
+///
+/// On a vehicle the operator's browser is on another computer; here it shares two cores
+/// with the real-time simulator and the agent, and a panel page opening once starved the
+/// simulator until the agent declared its flight controller lost. `nice` alone is not
+/// enough as root: Chromium sets its compositor and display threads to nice −8 itself
+/// (seen in `top` during this test), above the simulator. Without CAP_SYS_NICE in its
+/// bounding set (`setpriv`, util-linux) it cannot; a user other than root cannot anyway.
+fn browser_command() -> Command {
+    use std::os::unix::fs::MetadataExt;
+    let root = std::fs::metadata("/proc/self").is_ok_and(|m| m.uid() == 0);
+    let mut cmd = if root {
+        let mut c = Command::new("setpriv");
+        c.args(["--bounding-set", "-sys_nice", "--", "nice"]);
+        c
+    } else {
+        Command::new("nice")
+    };
+    cmd.args(["-n", "10", "node"]);
+    cmd
+}
+
 #[test]
 fn panel_flies_the_demo_in_chromium_and_the_live_recording_reads_back() {
     let _one = serial();
@@ -132,35 +154,31 @@ fn panel_flies_the_demo_in_chromium_and_the_live_recording_reads_back() {
 
     let screenshot = dir.path().join("panel.png");
     let figures = dir.path().join("panel.json");
-    // The browser runs niced: on a vehicle the operator's browser is on another computer,
-    // here it shares two cores with the real-time simulator and the agent, and a second
-    // panel page opening once starved the simulator until the agent declared its flight
-    // controller lost (SAFING flight_controller_lost in the two-browsers step).
     let out = run_with_deadline(
-        Command::new("nice")
-            .args(["-n", "10", "node"])
-            .arg(web.join("tests/panel.mjs"))
-            .args([
-                "--url",
-                &url,
-                "--token",
-                token,
-                "--screenshot",
-                screenshot.to_str().expect("utf-8"),
-                "--json",
-                figures.to_str().expect("utf-8"),
-            ]),
+        browser_command().arg(web.join("tests/panel.mjs")).args([
+            "--url",
+            &url,
+            "--token",
+            token,
+            "--screenshot",
+            screenshot.to_str().expect("utf-8"),
+            "--json",
+            figures.to_str().expect("utf-8"),
+        ]),
         Duration::from_secs(420),
     );
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     let stderr = String::from_utf8_lossy(&out.stderr).to_string();
     if !out.status.success() {
         panic!(
-            "the browser test failed:\n{stdout}\n{stderr}\n--- ground ---\n{}",
-            ground.log()
+            "the browser test failed:\n{stdout}\n{stderr}\n--- ground ---\n{}\n{}",
+            ground.log(),
+            log_tails(&dir.path().join("logs"), 60)
         );
     }
     println!("{stdout}");
+    // The processes' last status lines (the simulator's lag behind the wall clock, say).
+    println!("{}", log_tails(&dir.path().join("logs"), 3));
     let png = std::fs::read(&screenshot).expect("screenshot written");
     assert!(png.starts_with(b"\x89PNG") && png.len() > 20_000, "{} bytes", png.len());
     // Keep the last screenshot and figures where a person can look at them.

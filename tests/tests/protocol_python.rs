@@ -4,7 +4,7 @@
 use aerotouch_e2e::{run_with_deadline, TempDir};
 use aerotouch_proto::message::{AgentCounters, FeaturesTelemetry, LatencyStats, LinkHealth, StateTelemetry};
 use aerotouch_proto::wire::{FrameHeader, Sender};
-use aerotouch_proto::Mode;
+use aerotouch_proto::{Mode, TransitionReason};
 use std::process::Command;
 use std::time::Duration;
 
@@ -32,6 +32,7 @@ fn python_decodes_messages_and_frames_with_the_standard_library() {
     let state = StateTelemetry {
         time_s: 12.5,
         mode: Mode::Track,
+        mode_reason: Some(TransitionReason::Contact),
         force_n: 2.0625,
         f_d_n: 2.1,
         s_z: None,

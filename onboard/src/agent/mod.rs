@@ -337,6 +337,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
     let mut ticker = Ticker::new(agent_cfg.agent.control_hz);
     let telemetry_period_s = 1.0 / agent_cfg.agent.telemetry_hz;
     let mut last_telemetry_s = f64::NEG_INFINITY;
+    // Why the current mode was entered, for the telemetry.
+    let mut mode_reason = None;
     let mut f_d_latency = LatencyWindow::new(500);
     let mut frame_latency = LatencyWindow::new(500);
     let mut capture_latency = LatencyWindow::new(500);
@@ -453,6 +455,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             capture_latency.push_s(sent - o.obs.capture_time_s);
         }
         if let Some(tr) = out.telemetry.transition {
+            mode_reason = Some(tr.reason);
             eprintln!(
                 "aerotouch-onboard: {} → {} ({}) at {:.3}",
                 tr.from,
@@ -492,6 +495,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             let body = StateTelemetry {
                 time_s: now,
                 mode: tel.mode,
+                mode_reason,
                 force_n: tel.force_n,
                 f_d_n: tel.f_d_n,
                 s_z: tel.s_z,
