@@ -11,6 +11,7 @@ use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
 use aerotouch_onboard::VehicleState;
 use nalgebra::{Rotation3, UnitQuaternion, Vector2, Vector3};
 use std::collections::VecDeque;
+use std::sync::mpsc;
 
 /// A compression-only load cell along the tool: noise, bias, saturation at both ends.
 #[derive(Debug, Clone)]
@@ -120,13 +121,78 @@ pub struct CameraFrame {
     pub ready_s: f64,
 }
 
+/// One exposure for the render thread: its sub-poses, the occluder, the image to draw in.
+struct RenderJob {
+    poses: Vec<Pose>,
+    occluder: Option<Occluder>,
+    image: GrayImage,
+}
+
+/// A renderer on a thread of its own: jobs in, drawn images out, in the same order.
+#[derive(Debug)]
+struct RenderThread {
+    jobs: Option<mpsc::Sender<RenderJob>>,
+    done: mpsc::Receiver<GrayImage>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl RenderThread {
+    fn start(mut renderer: Renderer) -> std::io::Result<Self> {
+        let (jobs, inbox) = mpsc::channel::<RenderJob>();
+        let (outbox, done) = mpsc::channel();
+        let handle = std::thread::Builder::new().name("render".into()).spawn(move || {
+            for mut job in inbox {
+                renderer.render(&job.poses, job.occluder, &mut job.image);
+                if outbox.send(job.image).is_err() {
+                    break;
+                }
+            }
+        })?;
+        Ok(RenderThread {
+            jobs: Some(jobs),
+            done,
+            handle: Some(handle),
+        })
+    }
+
+    /// Queues an exposure; false if the thread is gone.
+    fn submit(&self, job: RenderJob) -> bool {
+        self.jobs.as_ref().is_some_and(|j| j.send(job).is_ok())
+    }
+
+    /// The oldest submitted image, waiting for it if it is still being drawn.
+    fn finish(&self) -> Option<GrayImage> {
+        self.done.recv().ok()
+    }
+}
+
+impl Drop for RenderThread {
+    fn drop(&mut self) {
+        self.jobs = None; // ends the thread's loop
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// A captured frame in the latency queue; `drawing`: its image is still on the render
+/// thread.
+#[derive(Debug)]
+struct Queued {
+    frame: CameraFrame,
+    drawing: bool,
+}
+
 /// The camera with latency. Frames become available `latency_s` after capture; the
 /// queue is bounded (latency × rate + 2 frames) and never grows; images are recycled.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct Camera {
     cfg: CameraConfig,
     rng: Rng,
-    queue: VecDeque<CameraFrame>,
+    queue: VecDeque<Queued>,
+    /// Pixels mode in real time: the frames are drawn here, within the camera's latency,
+    /// so a frame does not hold up the physics (see [`Camera::render_on_a_thread`]).
+    render_thread: Option<RenderThread>,
     capacity: usize,
     renderer: Option<Renderer>,
     spare: Vec<GrayImage>,
@@ -156,6 +222,7 @@ impl Camera {
             queue: VecDeque::with_capacity(capacity),
             capacity,
             renderer,
+            render_thread: None,
             spare: Vec::new(),
             points_m: board.feature_points_m().map(|p| frame.world_point(p)),
             normal: frame.normal,
@@ -163,6 +230,31 @@ impl Camera {
             frames_captured: 0,
             frames_without_points: 0,
         })
+    }
+
+    /// Draws the frames on a thread of their own from now on (pixels mode; nothing to do
+    /// in points mode). For the real-time simulator: drawing a frame takes ≈ 12 ms, which
+    /// inline holds the physics and every sensor behind the wall clock, while the camera's
+    /// latency (40 ms by default) leaves the time to draw it beside them. A frame is waited
+    /// for when it falls due, so the frames and their order are the same.
+    pub fn render_on_a_thread(&mut self) -> std::io::Result<()> {
+        if self.render_thread.is_none() {
+            if let Some(r) = &self.renderer {
+                self.render_thread = Some(RenderThread::start(r.clone())?);
+            }
+        }
+        Ok(())
+    }
+
+    /// The frame's image, once the render thread has drawn it.
+    fn settle(&mut self, q: Queued) -> CameraFrame {
+        let mut frame = q.frame;
+        if q.drawing {
+            if let Some(image) = self.render_thread.as_ref().and_then(RenderThread::finish) {
+                frame.content = FrameContent::Image(image);
+            }
+        }
+        frame
     }
 
     /// The feature points in the world.
@@ -215,7 +307,7 @@ impl Camera {
     /// An exposure ending at `time_s` with the camera at `now`; `before` is its pose
     /// `dt_s` earlier (the camera's motion, for the blur).
     pub fn capture(&mut self, time_s: f64, now: &Pose, before: &Pose, dt_s: f64, occluder: Option<Occluder>) {
-        let (capture_time_s, content, truth_px, hidden) = match self.renderer.is_some() {
+        let (capture_time_s, content, truth_px, hidden, drawing) = match self.renderer.is_some() {
             false => {
                 let truth = self.visible_points(now, occluder.as_ref());
                 let hidden = self.any_hidden(now, occluder.as_ref());
@@ -227,7 +319,7 @@ impl Camera {
                         )
                     })
                 });
-                (time_s, FrameContent::Points(noisy), truth, hidden)
+                (time_s, FrameContent::Points(noisy), truth, hidden, false)
             }
             true => {
                 let exposure = self.cfg.exposure_s;
@@ -251,10 +343,21 @@ impl Camera {
                 let hidden = self.any_hidden(&mid, occluder.as_ref());
                 let (w, h) = (self.cfg.intrinsics.width_px, self.cfg.intrinsics.height_px);
                 let mut image = self.spare.pop().unwrap_or_else(|| GrayImage::new(w, h));
-                if let Some(r) = self.renderer.as_mut() {
+                let mut drawing = false;
+                if let Some(t) = &self.render_thread {
+                    drawing = t.submit(RenderJob { poses, occluder, image });
+                    // The image travels with the job; the frame gets it back when due.
+                    image = GrayImage::new(0, 0);
+                } else if let Some(r) = self.renderer.as_mut() {
                     r.render(&poses, occluder, &mut image);
                 }
-                (time_s - 0.5 * exposure, FrameContent::Image(image), truth, hidden)
+                (
+                    time_s - 0.5 * exposure,
+                    FrameContent::Image(image),
+                    truth,
+                    hidden,
+                    drawing,
+                )
             }
         };
         self.frames_captured += 1;
@@ -262,21 +365,22 @@ impl Camera {
             self.frames_without_points += 1;
         }
         if self.queue.len() == self.capacity {
-            if let Some(CameraFrame {
-                content: FrameContent::Image(img),
-                ..
-            }) = self.queue.pop_front()
-            {
-                self.spare.push(img);
+            if let Some(q) = self.queue.pop_front() {
+                if let FrameContent::Image(img) = self.settle(q).content {
+                    self.spare.push(img);
+                }
             }
         }
-        self.queue.push_back(CameraFrame {
-            capture_time_s,
-            content,
-            truth_px,
-            hidden,
-            // The exposure ends at `time_s` (points mode has no exposure).
-            ready_s: time_s + self.cfg.latency_s,
+        self.queue.push_back(Queued {
+            frame: CameraFrame {
+                capture_time_s,
+                content,
+                truth_px,
+                hidden,
+                // The exposure ends at `time_s` (points mode has no exposure).
+                ready_s: time_s + self.cfg.latency_s,
+            },
+            drawing,
         });
     }
 
@@ -284,8 +388,8 @@ impl Camera {
     /// dropped, as a driver that always hands out the latest frame does).
     pub fn take_ready(&mut self, time_s: f64) -> Option<CameraFrame> {
         let mut latest: Option<CameraFrame> = None;
-        while let Some(f) = self.queue.front() {
-            if f.ready_s <= time_s + 1e-9 {
+        while let Some(q) = self.queue.front() {
+            if q.frame.ready_s <= time_s + 1e-9 {
                 if let Some(CameraFrame {
                     content: FrameContent::Image(img),
                     ..
@@ -293,7 +397,7 @@ impl Camera {
                 {
                     self.spare.push(img);
                 }
-                latest = self.queue.pop_front();
+                latest = self.queue.pop_front().map(|q| self.settle(q));
             } else {
                 break;
             }
@@ -458,6 +562,43 @@ mod tests {
         assert!(img.get(c.x.round() as u32, c.y.round() as u32) < 60);
         assert!(img.get(376, 240) > 150);
         cam.recycle(img);
+    }
+
+    #[test]
+    fn the_render_thread_gives_the_same_frames_in_the_same_order() {
+        let mut inline = camera(CameraMode::Pixels);
+        let mut threaded = camera(CameraMode::Pixels);
+        threaded.render_on_a_thread().expect("thread");
+        let mut got = 0;
+        // 30 frames at 20 Hz with a 40 ms latency, the camera moving; taken late now and
+        // then, so older ready frames are dropped and the queue overflows on both.
+        for k in 0..30u32 {
+            let t = f64::from(k) * 0.05;
+            let at = |dx: f64| Pose {
+                position_m: pose().position_m + Vector3::new(dx, 0.002 * dx, 0.0),
+                ..pose()
+            };
+            let (now, before) = (at(0.01 * f64::from(k)), at(0.01 * f64::from(k) - 0.0005));
+            inline.capture(t, &now, &before, 0.001, None);
+            threaded.capture(t, &now, &before, 0.001, None);
+            if k % 7 == 6 {
+                continue;
+            }
+            let (a, b) = (inline.take_ready(t + 0.02), threaded.take_ready(t + 0.02));
+            assert_eq!(a.is_some(), b.is_some(), "frame {k}");
+            if let (Some(a), Some(b)) = (a, b) {
+                assert_eq!(a.capture_time_s, b.capture_time_s);
+                let (FrameContent::Image(ia), FrameContent::Image(ib)) = (a.content, b.content) else {
+                    panic!("images")
+                };
+                assert_eq!((ib.width_px(), ib.height_px()), (ia.width_px(), ia.height_px()));
+                assert!(ia.pixels() == ib.pixels(), "frame {k}: the pixels differ");
+                got += 1;
+                inline.recycle(ia);
+                threaded.recycle(ib);
+            }
+        }
+        assert!(got >= 20, "{got} frames compared");
     }
 
     #[test]

@@ -26,7 +26,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use mavlink::dialects::common::MavMessage;
 use nalgebra::Vector2;
 use std::net::{SocketAddr, UdpSocket};
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -105,6 +105,8 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
     let truth_every = every("truth-hz", args.truth_hz)?;
     let heartbeat_every = every("heartbeat", 1.0)?;
     let mut world = World::new(world_cfg, spec.seed)?;
+    // Drawing a frame inline would hold the physics ≈ 12 ms behind the wall clock.
+    world.render_frames_on_a_thread()?;
     opencv::core::set_num_threads(1)?;
 
     let keys = Keys::new(VehicleId::new(&args.vehicle)?);
@@ -121,7 +123,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
     let mut truth_out = Outlet::new(&session, &keys.sim_truth(), "sim", false)?;
     let arm_cmd: Arc<Mutex<Option<Vector2<f64>>>> = Arc::new(Mutex::new(None));
     let faults: Arc<Mutex<SimFault>> = Arc::new(Mutex::new(SimFault::default()));
-    let rejected_zenoh = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let rejected_zenoh = Arc::new(AtomicU64::new(0));
     let _arm_sub = {
         let (slot, rejected) = (arm_cmd.clone(), rejected_zenoh.clone());
         session
@@ -183,7 +185,22 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
     // far over its 0.5 ms is this process waiting for a core).
     let mut max_pass_s: f64 = 0.0;
     let mut max_sleep_s: f64 = 0.0;
-    let mut max_put_s: f64 = 0.0;
+    // The camera hands its frames to the link from a thread of its own, as a camera
+    // driver does: one frame's put takes 10–30 ms, which in this loop held the physics.
+    // At most two wait; a frame the link cannot take is dropped and counted.
+    let longest_put_us = Arc::new(AtomicU64::new(0));
+    let (frames_to_link, frames_in) = std::sync::mpsc::sync_channel::<Vec<u8>>(2);
+    {
+        let longest = longest_put_us.clone();
+        std::thread::Builder::new().name("camera link".into()).spawn(move || {
+            for bytes in frames_in {
+                let started = Instant::now();
+                let _ = camera_out.put_bytes(bytes);
+                longest.fetch_max(started.elapsed().as_micros() as u64, Ordering::Relaxed);
+            }
+        })?;
+    }
+    let mut frames_dropped = 0u64;
     eprintln!(
         "aerotouch-sim: serving {} (run {}, seed {}) as vehicle {}; flight controller on udp {}",
         set.name,
@@ -325,9 +342,11 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                             capture_time_s: epoch + frame.capture_time_s,
                         };
                         frame_seq += 1;
-                        let put_started = Instant::now();
-                        let _ = camera_out.put_bytes(header.encode(image.pixels()));
-                        max_put_s = max_put_s.max(put_started.elapsed().as_secs_f64());
+                        if let Err(std::sync::mpsc::TrySendError::Full(_)) =
+                            frames_to_link.try_send(header.encode(image.pixels()))
+                        {
+                            frames_dropped += 1;
+                        }
                     }
                     world.recycle(image);
                 }
@@ -342,7 +361,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
             last_status = Instant::now();
             let truth = world.truth();
             eprintln!(
-                "aerotouch-sim: t {:.1} s | {} | setpoints {} | force {:.2} N | frames {} | behind by up to {:.1} ms (longest pass {:.1} ms, sleep {:.1} ms, frame put {:.1} ms) | rejected {}",
+                "aerotouch-sim: t {:.1} s | {} | setpoints {} | force {:.2} N | frames {} (dropped {}) | behind by up to {:.1} ms (longest pass {:.1} ms, sleep {:.1} ms; frame put {:.1} ms) | rejected {}",
                 world.time_s(),
                 match (side.peer.is_some(), flying) {
                     (false, _) => "no companion yet",
@@ -352,16 +371,16 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 side.setpoints,
                 truth.axial_force_n,
                 frame_seq,
+                frames_dropped,
                 max_lag_s * 1e3,
                 max_pass_s * 1e3,
                 max_sleep_s * 1e3,
-                max_put_s * 1e3,
+                longest_put_us.swap(0, Ordering::Relaxed) as f64 * 1e-3,
                 side.rejected + rejected_zenoh.load(Ordering::Relaxed),
             );
             max_lag_s = 0.0;
             max_pass_s = 0.0;
             max_sleep_s = 0.0;
-            max_put_s = 0.0;
         }
         let slept = Instant::now();
         std::thread::sleep(Duration::from_micros(500));

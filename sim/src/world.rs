@@ -31,7 +31,7 @@ pub struct Truth {
     pub camera_depth_m: f64,
 }
 
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct World {
     cfg: WorldConfig,
     dt: f64,
@@ -245,6 +245,12 @@ impl World {
 
     pub fn joint_encoders_rad(&self) -> Vector2<f64> {
         self.arm.encoder_rad()
+    }
+
+    /// Draws the camera's frames on a thread of their own (the real-time simulator; see
+    /// [`crate::sensors::Camera::render_on_a_thread`]).
+    pub fn render_frames_on_a_thread(&mut self) -> std::io::Result<()> {
+        self.camera.render_on_a_thread()
     }
 
     /// The newest camera frame available now (after its latency), if a new one is.
