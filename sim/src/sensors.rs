@@ -155,9 +155,12 @@ impl RenderThread {
         })
     }
 
-    /// Queues an exposure; false if the thread is gone.
-    fn submit(&self, job: RenderJob) -> bool {
-        self.jobs.as_ref().is_some_and(|j| j.send(job).is_ok())
+    /// Queues an exposure; the job back if the thread is gone (it panicked).
+    fn submit(&self, job: RenderJob) -> Result<(), RenderJob> {
+        match &self.jobs {
+            Some(j) => j.send(job).map_err(|e| e.0),
+            None => Err(job),
+        }
     }
 
     /// The oldest submitted image, waiting for it if it is still being drawn.
@@ -342,15 +345,26 @@ impl Camera {
                 let truth = self.visible_points(&mid, occluder.as_ref());
                 let hidden = self.any_hidden(&mid, occluder.as_ref());
                 let (w, h) = (self.cfg.intrinsics.width_px, self.cfg.intrinsics.height_px);
-                let mut image = self.spare.pop().unwrap_or_else(|| GrayImage::new(w, h));
+                let image = self.spare.pop().unwrap_or_else(|| GrayImage::new(w, h));
                 let mut drawing = false;
-                if let Some(t) = &self.render_thread {
-                    drawing = t.submit(RenderJob { poses, occluder, image });
+                let job = RenderJob { poses, occluder, image };
+                let job = match &self.render_thread {
                     // The image travels with the job; the frame gets it back when due.
-                    image = GrayImage::new(0, 0);
-                } else if let Some(r) = self.renderer.as_mut() {
-                    r.render(&poses, occluder, &mut image);
-                }
+                    Some(t) => t.submit(job).err(),
+                    None => Some(job),
+                };
+                let image = match job {
+                    None => {
+                        drawing = true;
+                        GrayImage::new(0, 0)
+                    }
+                    Some(mut job) => {
+                        if let Some(r) = self.renderer.as_mut() {
+                            r.render(&job.poses, job.occluder, &mut job.image);
+                        }
+                        job.image
+                    }
+                };
                 (
                     time_s - 0.5 * exposure,
                     FrameContent::Image(image),
