@@ -128,20 +128,30 @@ impl Vehicle {
             mavlink,
             "--exit-on-stdin-close".into(),
         ];
-        if may_raise_priority() {
+        let raise = may_raise_priority();
+        if raise {
             eprintln!("aerotouch-ground: the agent and the simulator run at nice {VEHICLE_NICE} (they stand in for the vehicle's own computers)");
         } else {
             eprintln!("aerotouch-ground: the agent and the simulator run at normal priority (no CAP_SYS_NICE): a busy machine can make the simulator fall behind the wall clock, which the agent treats as sensor faults");
         }
         let mut v = Vehicle { procs: Vec::new() };
-        v.start("onboard", &sibling("aerotouch-onboard")?, &onboard, logs, echo)?;
-        v.start("sim", &sibling("aerotouch-sim")?, &sim, logs, echo)?;
+        v.start("onboard", &sibling("aerotouch-onboard")?, &onboard, logs, echo, raise)?;
+        v.start("sim", &sibling("aerotouch-sim")?, &sim, logs, echo, raise)?;
         Ok(v)
     }
 
-    fn start(&mut self, name: &'static str, exe: &Path, args: &[String], logs: &Path, echo: bool) -> Result<()> {
+    /// `raise`: start it at [`VEHICLE_NICE`] (through `nice`, which execs it: same pid).
+    fn start(
+        &mut self,
+        name: &'static str,
+        exe: &Path,
+        args: &[String],
+        logs: &Path,
+        echo: bool,
+        raise: bool,
+    ) -> Result<()> {
         let log = logs.join(format!("{name}.log"));
-        let mut cmd = if may_raise_priority() {
+        let mut cmd = if raise {
             let mut c = Command::new("nice");
             c.args(["-n", &VEHICLE_NICE.to_string()]).arg(exe);
             c

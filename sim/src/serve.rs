@@ -186,8 +186,9 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
     let mut max_pass_s: f64 = 0.0;
     let mut max_sleep_s: f64 = 0.0;
     // The camera hands its frames to the link from a thread of its own, as a camera
-    // driver does: one frame's put takes 10–30 ms, which in this loop held the physics.
-    // At most two wait; a frame the link cannot take is dropped and counted.
+    // driver does: a frame's put measured up to 13–27 ms inside this loop (0.4–1.5 ms on
+    // its own thread), holding the physics. At most two wait; a frame the link cannot
+    // take (or a link thread gone) is dropped and counted.
     let longest_put_us = Arc::new(AtomicU64::new(0));
     let (frames_to_link, frames_in) = std::sync::mpsc::sync_channel::<Vec<u8>>(2);
     {
@@ -342,9 +343,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                             capture_time_s: epoch + frame.capture_time_s,
                         };
                         frame_seq += 1;
-                        if let Err(std::sync::mpsc::TrySendError::Full(_)) =
-                            frames_to_link.try_send(header.encode(image.pixels()))
-                        {
+                        if frames_to_link.try_send(header.encode(image.pixels())).is_err() {
                             frames_dropped += 1;
                         }
                     }
