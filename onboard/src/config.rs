@@ -175,14 +175,18 @@ pub enum YawSource {
 /// already knows: the measured reaction along the tool axis is a known force to its
 /// observer (not a disturbance to fight), and f_d is fed forward as the acceleration the
 /// vehicle needs to push with it, through the inverse of the nominal attitude lag,
-/// a_ff = n_f·(f_d + τ_a·ḟ_d)/m_n. The filter → IBVS → p_d chain stays and corrects
+/// a_ff = n_f·(f_d + τ_a·ḟ_d)/m_n; and the contact moment's pitching of the vehicle,
+/// which tilts the thrust against the surface until the flight controller's integrator
+/// removes it, is read from the measured attitude and compensated (the thrust-direction
+/// channel, onboard/src/position.rs). The filter → IBVS → p_d chain stays and corrects
 /// what the model gets wrong.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ForcePath {
     /// The paper's loop as printed (Sec. V–VI): force through s_z,d and p_Ib,d only.
     Paper,
-    /// The paper's loop plus the measured reaction and the f_d feed-forward.
+    /// The paper's loop plus the measured reaction, the f_d feed-forward and the position
+    /// controller's thrust-direction channel (`controller.position.thrust_direction_tau_s`).
     #[default]
     Feedforward,
 }
@@ -328,6 +332,10 @@ impl ControllerConfig {
             positive(key, &[v])?;
         }
         non_negative("controller.position.attitude_lag_s", &[p.attitude_lag_s])?;
+        non_negative(
+            "controller.position.thrust_direction_tau_s",
+            &[p.thrust_direction_tau_s],
+        )?;
         non_negative("controller.position.max_disturbance_mps2", &[p.max_disturbance_mps2])?;
         ensure(
             (0.0..=1.0).contains(&p.velocity_feedforward),

@@ -50,6 +50,9 @@ pub struct LoopInput {
     pub joint_angles_rad: Vector2<f64>,
     /// Latest force-sensor sample, N.
     pub force_n: f64,
+    /// When that sample was taken (or arrived), s: a tick whose stamp equals the previous
+    /// tick's holds the same sample, which the contact debounce does not count again.
+    pub force_sample_s: f64,
     /// A camera frame that arrived since the last tick.
     pub frame: Option<PointObservation>,
     pub command: Option<ModeCommand>,
@@ -199,6 +202,8 @@ pub struct ControlLoop {
     commands_rejected: u64,
     surface: SurfaceMemory,
     guard: InputGuard,
+    /// The previous tick's force sample stamp (a new sample has another).
+    last_force_sample_s: f64,
     /// What the last tick with a usable state commanded (held through a short state
     /// dropout).
     last_output: Option<LoopOutput>,
@@ -318,6 +323,7 @@ impl ControlLoop {
             commands_rejected: 0,
             surface: SurfaceMemory::Clear,
             guard: InputGuard::default(),
+            last_force_sample_s: f64::NAN,
             last_output: None,
             profile,
             cfg,
@@ -485,6 +491,9 @@ impl ControlLoop {
     /// One control tick of `dt` seconds.
     pub fn update(&mut self, raw: &LoopInput, dt: f64) -> LoopOutput {
         let cfg = self.cfg;
+        // NaN stamps (no sample) differ from everything, so they count as new.
+        let force_fresh = raw.force_sample_s != self.last_force_sample_s;
+        self.last_force_sample_s = raw.force_sample_s;
         let (clean, dt, force_fault) = match self.check(raw, dt) {
             Checked::Usable { input, dt, force_fault } => (input, dt, force_fault),
             Checked::NoState { time_s, dt, fault } => return self.without_state(raw, time_s, dt, fault),
@@ -517,7 +526,7 @@ impl ControlLoop {
             yaw_d: tick.euler.z,
             theta2_d: tick.theta.y,
         });
-        let step = self.decide(&tick, input, sensor_fault, dt);
+        let step = self.decide(&tick, input, force_fresh, sensor_fault, dt);
         if let Some(t) = step.transition {
             self.enter(&t, &tick, input, &mut sp);
         }
@@ -551,6 +560,8 @@ impl ControlLoop {
                 v: input.state.velocity_mps,
                 known_force_n: self.known_force(step.mode, input.force_n, &tick),
                 contact_normal: (step.mode == Mode::Track).then(|| tick.optical_axis(&cfg.arm)),
+                // The thrust-direction channel belongs to our force path, not the paper's loop.
+                world_from_body: (cfg.force_path == ForcePath::Feedforward).then_some(input.state.world_from_body),
             },
             dt,
         );
@@ -635,7 +646,7 @@ impl ControlLoop {
     }
 
     /// The mode machine's inputs, and its step.
-    fn decide(&mut self, tick: &Tick, input: &LoopInput, sensor_fault: bool, dt: f64) -> ModeStep {
+    fn decide(&mut self, tick: &Tick, input: &LoopInput, force_fresh: bool, sensor_fault: bool, dt: f64) -> ModeStep {
         let cfg = &self.cfg;
         let mode = self.modes.mode();
         let s_r_des = Vector3::from(cfg.target.s_r_desired);
@@ -660,6 +671,7 @@ impl ControlLoop {
                 features_fresh: tick.fresh,
                 aligned,
                 force_n: input.force_n,
+                force_fresh,
                 profile_done: input.force_ref.is_none()
                     && self
                         .t0_s
@@ -925,6 +937,7 @@ mod tests {
             state: hover_state(),
             joint_angles_rad: Vector2::zeros(),
             force_n,
+            force_sample_s: t,
             frame: (k % 10 == 0).then_some(PointObservation {
                 capture_time_s: t,
                 points_px: Some(view(cfg, cfg.modes.standoff_m)),

@@ -9,7 +9,7 @@
 //! | hover | align | `Align` command, features fresh (else rejected: `NoFeatures`) |
 //! | align | approach | `Approach` command or auto-advance, aligned for the dwell time (else `NotAligned`) |
 //! | align | hover | `Hold`/`Retreat` command; features lost (`FeatureLoss`) |
-//! | approach | track | contact: force above threshold for the debounce time (t0 latched) |
+//! | approach | track | contact: force above threshold for the debounce time, in new samples (t0 latched) |
 //! | approach | hover | `Hold` command; features lost |
 //! | approach | retreat | contact with the features lost |
 //! | approach | retreat | `Retreat` command; past the expected contact depth (`NoContact`); sensor fault |
@@ -45,7 +45,7 @@ pub struct ModesConfig {
     pub retreat_speed_mps: f64,
     /// Blind retreat (features lost in contact): back off this far along the optical axis.
     pub blind_retreat_m: f64,
-    /// Contact: measured force above this for `contact_debounce_s`.
+    /// Contact: measured force above this for `contact_debounce_s` of new samples.
     pub contact_threshold_n: f64,
     pub contact_debounce_s: f64,
     /// Detached: measured force below this for `contact_debounce_s`.
@@ -102,6 +102,10 @@ pub struct ModeInputs {
     pub aligned: bool,
     /// Measured contact force, N.
     pub force_n: f64,
+    /// `force_n` is a new sample (false: the last one, held because no new one came): only
+    /// new samples count towards the contact and release debounces, so one noisy sample
+    /// that a late sensor stream holds for several ticks is not a contact.
+    pub force_fresh: bool,
     /// The force profile has finished.
     pub profile_done: bool,
     /// The retreat has reached the stand-off (or its blind distance).
@@ -179,17 +183,19 @@ impl ModeMachine {
 
     pub fn update(&mut self, input: &ModeInputs, dt: f64) -> ModeStep {
         let p = self.params;
-        // Debounced contact.
-        self.above_for_s = if input.force_n > p.contact_threshold_n {
-            self.above_for_s + dt
-        } else {
-            0.0
-        };
-        self.below_for_s = if input.force_n < p.release_threshold_n {
-            self.below_for_s + dt
-        } else {
-            0.0
-        };
+        // Debounced contact, over new samples only.
+        if input.force_fresh {
+            self.above_for_s = if input.force_n > p.contact_threshold_n {
+                self.above_for_s + dt
+            } else {
+                0.0
+            };
+            self.below_for_s = if input.force_n < p.release_threshold_n {
+                self.below_for_s + dt
+            } else {
+                0.0
+            };
+        }
         if self.above_for_s >= p.contact_debounce_s {
             self.in_contact = true;
         }
@@ -338,6 +344,7 @@ mod tests {
     fn ok() -> ModeInputs {
         ModeInputs {
             features_fresh: true,
+            force_fresh: true,
             ..Default::default()
         }
     }
@@ -534,6 +541,37 @@ mod tests {
         );
     }
 
+    /// A late sensor stream holds one noisy sample for several ticks: that is still one
+    /// sample, not a contact; the same force in new samples is.
+    #[test]
+    fn a_held_sample_is_not_counted_again() {
+        let mut m = machine_in(Mode::Approach);
+        run(&mut m, ModeInputs { force_n: 0.5, ..ok() }, DT);
+        let held = ModeInputs {
+            force_n: 0.5,
+            force_fresh: false,
+            ..ok()
+        };
+        assert_eq!(run(&mut m, held, 0.1), None, "a held sample made a contact");
+        expect(
+            run(&mut m, ModeInputs { force_n: 0.5, ..ok() }, 0.03),
+            Mode::Approach,
+            Mode::Track,
+            TransitionReason::Contact,
+        );
+        // Out of contact the same way: a held low sample is not a release.
+        let mut m = machine_in(Mode::Track);
+        let low_held = ModeInputs {
+            force_n: 0.0,
+            force_fresh: false,
+            ..ok()
+        };
+        run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 0.05);
+        run(&mut m, ModeInputs { force_n: 0.0, ..ok() }, DT);
+        run(&mut m, low_held, 0.1);
+        assert!(m.in_contact(), "a held sample released the contact");
+    }
+
     #[test]
     fn over_force_retreats_from_approach_and_track() {
         for mode in [Mode::Approach, Mode::Track] {
@@ -572,6 +610,7 @@ mod tests {
         let lost = ModeInputs {
             features_fresh: false,
             force_n: 1.0,
+            force_fresh: true,
             ..Default::default()
         };
         let mut m = machine_in(Mode::Align);
@@ -653,6 +692,7 @@ mod tests {
         run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 2.0 * DT);
         let blind_touch = ModeInputs {
             force_n: 1.0,
+            force_fresh: true,
             ..Default::default()
         };
         expect(

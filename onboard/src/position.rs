@@ -5,8 +5,8 @@
 //! Per axis, with the nominal model p̈ = u:
 //! - u_c = p̈_d + R·K_v·Rᵀ·(ṗ_d − ṗ) + R·K_p·Rᵀ·(p_d − p), R = I in free flight and the
 //!   contact frame when pressing on a surface ([`gain_frame`])
-//! - d̂ = Q[s²·p] − Q[G_a·u + F_k/m_n],  Q(s) = a0 / ((τs)² + a1·τs + a0)
-//! - u = u_c − d̂
+//! - d̂ = Q[s²·p] − Q[G_a·u + F_k/m_n + a_θ],  Q(s) = a0 / ((τs)² + a1·τs + a0)
+//! - u = u_c − d̂ − L[a_θ],  L(s) = 1/(τ_c·s + 1)
 //!
 //! Q[s²·p] is realized without differentiating p: z = Q[p] with
 //! z̈ = (a0/τ²)(p − z) − (a1/τ)·ż, and Q[s²·p] = z̈. The second term is the acceleration
@@ -15,6 +15,18 @@
 //! first-order lag G_a(s) = 1/(τ_a·s + 1), plus a known external force F_k (the measured
 //! contact reaction outside track), which is then yielded to rather than compensated. The thrust vector F = m_n·(u + g·e3) gives the attitude (body z
 //! along F, heading from the yaw setpoint) and the normalized thrust |F|/T_max.
+//!
+//! a_θ, the thrust-direction channel (pressing on a surface only): the acceleration the
+//! thrust adds because the vehicle does not point where the nominal model says,
+//! a_θ = |G_a·u + g·e3|·(R·e3) − (G_a·u + g·e3) with R the measured attitude. The tool's
+//! reaction acts below the centre of mass, so the contact force pitches the vehicle; the
+//! flight controller's rate integrator removes that pitch only over seconds, and meanwhile
+//! the tilted thrust pushes on the surface. The attitude estimate shows this error
+//! directly, where the observer would find it only through Q[s²·p]; a_θ is therefore part
+//! of the nominal model (the observer does not count it twice) and compensated through the
+//! first-order L, whose τ_c = 1 s keeps the compensation below the ≈ 1 Hz contact mode
+//! (the same pitching damps that mode; docs/results.md, `error-sources`, and the τ_c rows of
+//! `sensitivity-tilt`: 0.5 s sets the mode off, 2 s is weaker).
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -36,6 +48,10 @@ pub struct PositionGains {
     pub dob_a0: f64,
     /// τ_a: the nominal model's first-order lag from commanded to actual acceleration, s.
     pub attitude_lag_s: f64,
+    /// τ_c of the thrust-direction channel, s (0 disables it): pressing on a surface, the
+    /// acceleration the measured attitude adds to the nominal model's (see the module
+    /// docs), low-passed with τ_c and compensated.
+    pub thrust_direction_tau_s: f64,
     /// Bound on |d̂| per axis, m/s² (0 disables the observer).
     pub max_disturbance_mps2: f64,
     /// The controller's model of the vehicle.
@@ -66,6 +82,7 @@ impl Default for PositionGains {
             dob_a1: 2.0,
             dob_a0: 1.0,
             attitude_lag_s: 0.15,
+            thrust_direction_tau_s: 1.0,
             max_disturbance_mps2: 4.0,
             nominal_mass_kg: 2.8,
             max_thrust_n: 60.0,
@@ -101,6 +118,8 @@ pub struct PositionInput {
     /// when the tool presses on a surface: the gains then act in the contact frame instead
     /// of the world's axes (see [`gain_frame`]).
     pub contact_normal: Option<Vector3<f64>>,
+    /// The measured attitude (world from body), for the thrust-direction channel.
+    pub world_from_body: Option<UnitQuaternion<f64>>,
 }
 
 impl PositionInput {
@@ -115,6 +134,7 @@ impl PositionInput {
             v,
             known_force_n: Vector3::zeros(),
             contact_normal: None,
+            world_from_body: None,
         }
     }
 }
@@ -155,6 +175,8 @@ pub struct PositionController {
     q_u: QFilter,
     /// G_a·u: the commanded acceleration through the nominal lag.
     u_lagged: Vector3<f64>,
+    /// The thrust-direction channel's low-passed acceleration error.
+    thrust_direction_error: Vector3<f64>,
 }
 
 impl PositionController {
@@ -167,6 +189,7 @@ impl PositionController {
                 zdot: Vector3::zeros(),
             },
             u_lagged: Vector3::zeros(),
+            thrust_direction_error: Vector3::zeros(),
         }
     }
 
@@ -211,6 +234,7 @@ impl PositionController {
             v,
             known_force_n,
             contact_normal,
+            world_from_body,
         } = *input;
         let (p, p_d) = (&p, &p_d);
         // Q[p] starts at rest at the current position, so d̂ starts at zero.
@@ -223,7 +247,20 @@ impl PositionController {
         let (kp, kv) = (Vector3::from(g.kp), Vector3::from(g.kv));
         let in_frame = |k: &Vector3<f64>, e: Vector3<f64>| frame * k.component_mul(&(frame.transpose() * e));
         let u_c = a_d + in_frame(&kv, v_d * g.velocity_feedforward - v) + in_frame(&kp, p_d - p);
-        let u = limit_accel(&(u_c - d_hat), &g);
+        // The acceleration the thrust adds beyond the nominal model's because the vehicle
+        // does not point where the model says it does (|u_a + g·e3|·(R·e3 − b3_nominal)).
+        let nominal_thrust = self.u_lagged + Vector3::z() * GRAVITY_MPS2;
+        let direction_error = match world_from_body {
+            Some(q) if g.thrust_direction_tau_s > 0.0 && contact_normal.is_some() => {
+                (q * Vector3::z()) * nominal_thrust.norm() - nominal_thrust
+            }
+            _ => Vector3::zeros(),
+        };
+        if g.thrust_direction_tau_s > 0.0 {
+            self.thrust_direction_error +=
+                (direction_error - self.thrust_direction_error) * (1.0 - (-dt / g.thrust_direction_tau_s).exp());
+        }
+        let u = limit_accel(&(u_c - d_hat - self.thrust_direction_error), &g);
         // Advance both Q filters with this tick's inputs (Q[G_a·u]'s output is its z).
         q_p.step(p, &g, dt);
         if g.attitude_lag_s > 0.0 {
@@ -231,7 +268,7 @@ impl PositionController {
         } else {
             self.u_lagged = u;
         }
-        let nominal_accel = self.u_lagged + known_force_n / g.nominal_mass_kg;
+        let nominal_accel = self.u_lagged + known_force_n / g.nominal_mass_kg + direction_error;
         self.q_u.step(&nominal_accel, &g, dt);
 
         let thrust_vec = (u + Vector3::z() * GRAVITY_MPS2) * g.nominal_mass_kg;
@@ -341,6 +378,54 @@ mod tests {
         let without = run(false);
         assert!(with < 1e-3, "DOB steady error {with}");
         assert!(without > 0.1, "plain PD should keep an offset, got {without}");
+    }
+
+    /// Pressing on a surface, the flight controller leaves the vehicle pitched 2° beyond
+    /// what it was asked (a contact moment its integrator has not removed yet): the tilted
+    /// thrust pushes the vehicle off its setpoint. The thrust-direction channel sees the
+    /// error in the measured attitude and cancels it sooner than the observer alone (here
+    /// 26 % less integrated position error), and it is not counted twice (the vehicle
+    /// settles on its setpoint, not beyond it).
+    #[test]
+    fn the_thrust_direction_channel_cancels_an_attitude_error_once() {
+        let run = |tau_c: f64| {
+            let g = PositionGains {
+                thrust_direction_tau_s: tau_c,
+                ..PositionGains::default()
+            };
+            let mut ctl = PositionController::new(g);
+            let bias = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 2f64.to_radians());
+            let (mut p, mut v) = (Vector3::zeros(), Vector3::zeros());
+            let mut attitude = UnitQuaternion::identity();
+            let dt = 0.005;
+            let mut integrated_error = 0.0;
+            for _ in 0..6000 {
+                let mut inp = PositionInput::hold(Vector3::zeros(), p, v, 0.0);
+                inp.contact_normal = Some(Vector3::x());
+                inp.world_from_body = Some(attitude);
+                let o = ctl.update(&inp, dt);
+                // The attitude loop: the nominal first-order lag, then the unrejected bias.
+                let lagged = attitude * bias.inverse();
+                let lagged = lagged.slerp(&o.setpoint.world_from_body, 1.0 - (-dt / g.attitude_lag_s).exp());
+                attitude = bias * lagged;
+                let f = attitude * Vector3::z() * (o.setpoint.thrust * g.max_thrust_n);
+                let a = f / g.nominal_mass_kg - Vector3::z() * GRAVITY_MPS2;
+                v += a * dt;
+                p += v * dt;
+                integrated_error += p.norm() * dt;
+            }
+            (integrated_error, p.norm())
+        };
+        let (off, off_final) = run(0.0);
+        let (on, on_final) = run(1.0);
+        assert!(
+            off_final < 2e-3 && on_final < 2e-3,
+            "both settle: {off_final} {on_final}"
+        );
+        assert!(
+            on < 0.85 * off,
+            "integrated position error {on} with the channel, {off} without"
+        );
     }
 
     #[test]

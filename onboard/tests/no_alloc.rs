@@ -54,6 +54,7 @@ fn a_control_tick_does_not_allocate() {
             joint_angles_rad: Vector2::zeros(),
             // Touch the surface after 5 s (the approach starts after ~2 s).
             force_n: if t > 5.0 { 1.0 } else { 0.0 },
+            force_sample_s: t,
             frame: (k % 10 == 0).then_some(PointObservation {
                 capture_time_s: t,
                 points_px: Some(pixels),

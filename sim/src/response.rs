@@ -1,6 +1,8 @@
 //! The force loop's frequency response from sine runs: the true force and f_d fitted at
 //! the sine's frequency over whole periods (a one-bin discrete Fourier transform of each,
-//! means removed), gain |F/F_d| and phase arg(F/F_d); and the −3 dB bandwidth of a sweep.
+//! means removed), gain |F/F_d| and phase arg(F/F_d); the −3 dB bandwidth of a sweep; and
+//! a sine run's true-force error split into the loop's response at f_d's own frequency and
+//! the rest.
 
 use crate::runner::{RunResult, TraceRow};
 use std::f64::consts::PI;
@@ -58,6 +60,81 @@ pub fn fit(rows: &[TraceRow], frequency_hz: f64, start_s: f64, end_s: f64) -> Op
 pub fn of_run(run: &RunResult, frequency_hz: f64, window: (f64, f64)) -> Option<ResponsePoint> {
     let t0 = run.t0_s?;
     fit(&run.trace, frequency_hz, t0 + window.0, t0 + window.1)
+}
+
+/// Where a sine run's true-force error lies: e_f = f_d − f split into the part at f_d's
+/// own frequency (f_d minus the mean and the sinusoid fitted to f there: the loop's gain and
+/// phase) and the rest (f minus that fit: what the loop adds on its own), each as a mean
+/// |·| like μ, and the share of the rest's variance between `band_hz`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ErrorSplit {
+    pub at_profile: ResponsePoint,
+    /// Mean |f_d − fit| over the window, N.
+    pub mu_profile_n: f64,
+    /// Mean |f − fit| over the window, N.
+    pub mu_rest_n: f64,
+    /// The share of the rest's variance in `band_hz` (0–1), on the window's own
+    /// frequency grid (k/T).
+    pub rest_band_share: f64,
+    pub band_hz: (f64, f64),
+}
+
+/// Splits the error of the rows with `start_s ≤ t < end_s` (uniformly sampled) at
+/// `frequency_hz`; `None` where [`fit`] has none.
+pub fn split_error(
+    rows: &[TraceRow],
+    frequency_hz: f64,
+    start_s: f64,
+    end_s: f64,
+    band_hz: (f64, f64),
+) -> Option<ErrorSplit> {
+    let at_profile = fit(rows, frequency_hz, start_s, end_s)?;
+    let window: Vec<&TraceRow> = rows.iter().filter(|r| r.t_s >= start_s && r.t_s < end_s).collect();
+    let n = window.len() as f64;
+    let w = 2.0 * PI * frequency_hz;
+    // Least squares of f on [1, cos ωt, sin ωt] (the window need not hold whole periods).
+    let basis = |t: f64| [1.0, (w * t).cos(), (w * t).sin()];
+    let mut ata = nalgebra::Matrix3::<f64>::zeros();
+    let mut atb = nalgebra::Vector3::<f64>::zeros();
+    for r in &window {
+        let b = nalgebra::Vector3::from(basis(r.t_s));
+        ata += b * b.transpose();
+        atb += b * r.f_true_n;
+    }
+    let c = ata.lu().solve(&atb)?;
+    let fitted = |t: f64| nalgebra::Vector3::from(basis(t)).dot(&c);
+    let rest: Vec<f64> = window.iter().map(|r| r.f_true_n - fitted(r.t_s)).collect();
+    let mu_profile_n = window.iter().map(|r| (r.f_d_n - fitted(r.t_s)).abs()).sum::<f64>() / n;
+    let mu_rest_n = rest.iter().map(|x| x.abs()).sum::<f64>() / n;
+    let mean_rest = rest.iter().sum::<f64>() / n;
+    let variance = rest.iter().map(|x| (x - mean_rest).powi(2)).sum::<f64>();
+    let span_s = window.last()?.t_s - window.first()?.t_s;
+    let step_s = span_s / (n - 1.0).max(1.0);
+    let length_s = span_s + step_s;
+    // Parseval on the grid k/T: a one-sided bin k holds 2|R_k|²/N of Σ(x − x̄)².
+    let k_lo = (band_hz.0 * length_s).ceil().max(1.0) as usize;
+    let k_hi = (band_hz.1 * length_s).floor() as usize;
+    let in_band: f64 = (k_lo..=k_hi)
+        .map(|k| {
+            let wk = 2.0 * PI * k as f64 / length_s;
+            let (re, im) = window.iter().zip(&rest).fold((0.0, 0.0), |(re, im), (r, x)| {
+                let (s, c) = (wk * (r.t_s - window[0].t_s)).sin_cos();
+                (re + (x - mean_rest) * c, im - (x - mean_rest) * s)
+            });
+            2.0 * (re * re + im * im) / n
+        })
+        .sum();
+    Some(ErrorSplit {
+        at_profile,
+        mu_profile_n,
+        mu_rest_n,
+        rest_band_share: if variance > 0.0 {
+            (in_band / variance).min(1.0)
+        } else {
+            0.0
+        },
+        band_hz,
+    })
 }
 
 /// The lowest frequency at which the gain has fallen to −3 dB, interpolated in log
@@ -126,6 +203,33 @@ mod tests {
             in_contact: true,
             features_fresh: true,
         }
+    }
+
+    /// A trace whose force is f_d at 0.9 gain and 10° lead plus a 1 Hz wobble: the split
+    /// finds the gain, the phase, mean |·| of each part (2A/π for a sine of amplitude A) and
+    /// puts the wobble inside 0.5–2 Hz and outside 2–5 Hz.
+    #[test]
+    fn splits_the_error_at_the_profile_frequency_from_the_rest() {
+        let (f, lead) = (0.1, 10f64.to_radians());
+        let w = 2.0 * PI * f;
+        let rows: Vec<TraceRow> = (0..4000)
+            .map(|k| {
+                let t = k as f64 * 0.005;
+                let f_d = 2.0 - (w * t).cos();
+                let f_true = 2.0 - 0.9 * (w * t + lead).cos() + 0.05 * (2.0 * PI * t).sin();
+                row(t, f_d, f_true)
+            })
+            .collect();
+        let split = split_error(&rows, f, 0.0, 20.0, (0.5, 2.0)).expect("split");
+        assert!((split.at_profile.gain - 0.9).abs() < 1e-3, "{split:?}");
+        assert!((split.at_profile.phase_deg - 10.0).abs() < 0.1, "{split:?}");
+        // |1 − 0.9·e^{j10°}| is the amplitude of the part at f_d's frequency.
+        let amplitude = (1.0 - 0.9 * lead.cos()).hypot(0.9 * lead.sin());
+        assert!((split.mu_profile_n - 2.0 * amplitude / PI).abs() < 1e-3, "{split:?}");
+        assert!((split.mu_rest_n - 2.0 * 0.05 / PI).abs() < 1e-3, "{split:?}");
+        assert!(split.rest_band_share > 0.99, "{split:?}");
+        let outside = split_error(&rows, f, 0.0, 20.0, (2.0, 5.0)).expect("split");
+        assert!(outside.rest_band_share < 0.01, "{outside:?}");
     }
 
     /// A known gain and lag come back out; the bandwidth of a first-order lag is its

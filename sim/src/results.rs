@@ -22,12 +22,13 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 17] = [
+const SCENARIOS: [&str; 18] = [
     "reproducibility-markers",
     "reproducibility-grid",
     "reproducibility-paper-loop",
     "vision-cost",
     "sensitivity-tilt",
+    "error-sources",
     "align-yawed",
     "filter-variants",
     "comparison-sine",
@@ -341,6 +342,90 @@ fn risate_table(s: &mut String, runs: &[RunResult]) {
          It does not, on: {} (a positive figure: RISATE's μ that much lower; negative: higher).\n",
         list(&helped),
         list(&not)
+    );
+}
+
+/// Where the default loop's true-force error lies, per tilt (the `sensitivity-tilt` runs
+/// on our force path): at f_d's own frequency (gain and phase) or in what the loop adds,
+/// and how much of that is in the band of the contact mode.
+fn error_split_table(s: &mut String, set: &ScenarioSet, runs: &[RunResult], explain: bool) {
+    const BAND_HZ: (f64, f64) = (0.5, 2.0);
+    let mut groups: Vec<(String, Vec<crate::response::ErrorSplit>, Vec<f64>)> = Vec::new();
+    for (spec, run) in set.runs.iter().zip(runs) {
+        let (aerotouch_proto::ForceProfile::Sine { period_s, .. }, Some(t0), Some(m)) =
+            (&spec.scenario.profile, run.t0_s, run.metrics_true)
+        else {
+            continue;
+        };
+        if run.outcome != Outcome::Ok || run.label.starts_with("paper loop") {
+            continue;
+        }
+        let w = spec.scenario.window;
+        let Some(split) =
+            crate::response::split_error(&run.trace, 1.0 / period_s, t0 + w.start_s, t0 + w.end_s, BAND_HZ)
+        else {
+            continue;
+        };
+        let key = run.label.split(" #").next().unwrap_or(&run.label).to_string();
+        match groups.iter_mut().find(|(k, _, _)| *k == key) {
+            Some((_, v, mu)) => {
+                v.push(split);
+                mu.push(m.mean_abs_error_n);
+            }
+            None => groups.push((key, vec![split], vec![m.mean_abs_error_n])),
+        }
+    }
+    if groups.is_empty() {
+        return;
+    }
+    let mean = |xs: &mut dyn Iterator<Item = f64>| {
+        let v: Vec<f64> = xs.collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    if !explain {
+        let _ = writeln!(
+            s,
+            "The true-force error split as in the tilt sweep above, averaged over the trials:\n"
+        );
+    } else {
+        let _ = writeln!(
+            s,
+            "Where the true-force error of our force path lies. Each trial's true force is fitted at f_d's own \
+             frequency (mean and sinusoid, least squares over the window): the part of e_f at that frequency is the \
+             loop's gain and phase there (f_d minus the fit); the rest (f minus the fit) is what the loop adds on its \
+             own, with the share of its variance between {} and {} Hz, the band of the contact mode that the \
+             frequency response below peaks in. Each part as a mean |·| like μ (they do not add up to μ), averaged \
+             over the trials:\n",
+            BAND_HZ.0, BAND_HZ.1
+        );
+    }
+    let _ = writeln!(
+        s,
+        "| variant | gain at f_d's frequency | phase [deg] | μ true [N] | μ at f_d's frequency [N] | μ of the rest [N] | rest in {}–{} Hz |\n\
+         |---|---|---|---|---|---|---|",
+        BAND_HZ.0, BAND_HZ.1
+    );
+    let mut worse_rest = Vec::new();
+    for (key, splits, mus) in &groups {
+        let profile = mean(&mut splits.iter().map(|x| x.mu_profile_n));
+        let rest = mean(&mut splits.iter().map(|x| x.mu_rest_n));
+        let _ = writeln!(
+            s,
+            "| {key} | {:.3} | {:+.1} | {:.3} | {profile:.3} | {rest:.3} | {:.0} % |",
+            mean(&mut splits.iter().map(|x| x.at_profile.gain)),
+            mean(&mut splits.iter().map(|x| x.at_profile.phase_deg)),
+            mean(&mut mus.iter().copied()),
+            100.0 * mean(&mut splits.iter().map(|x| x.rest_band_share)),
+        );
+        if rest > profile {
+            worse_rest.push(format!("`{key}`"));
+        }
+    }
+    let list = |v: &[String]| if v.is_empty() { "none".to_string() } else { v.join(", ") };
+    let _ = writeln!(
+        s,
+        "\nThe rest is the larger part on: {}. A positive phase is a lead: f runs ahead of f_d.\n",
+        list(&worse_rest)
     );
 }
 
@@ -672,7 +757,16 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         window_note(&mut md, set);
         group_table(&mut md, rs);
         ranking(&mut md, rs);
+        error_split_table(&mut md, set, rs, true);
         plot(&mut files, &mut md, "sensitivity-tilt", true);
+    }
+
+    {
+        let (set, rs) = &sets["error-sources"];
+        heading(&mut md, "Where the error comes from", set);
+        window_note(&mut md, set);
+        group_table(&mut md, rs);
+        error_split_table(&mut md, set, rs, false);
     }
 
     {

@@ -215,6 +215,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
                 state: world.estimate(),
                 joint_angles_rad: world.joint_encoders_rad(),
                 force_n: world.force_reading_n(),
+                force_sample_s: world.force_sampled_s(),
                 frame: match world.take_frame() {
                     Some(frame) => Some(vision.observe(frame, &mut world)?),
                     None => None,

@@ -45,6 +45,7 @@ pub struct World {
     arm: Arm,
     plane: Plane,
     force_sensor: ForceSensor,
+    force_sampled_s: f64,
     estimator: Estimator,
     camera: Camera,
     /// The camera's pose one physics step ago (its motion blurs the exposure).
@@ -95,6 +96,7 @@ impl World {
             arm: Arm::new(cfg.arm),
             plane,
             force_sensor: ForceSensor::new(cfg.force_sensor, seed),
+            force_sampled_s: f64::NAN,
             estimator: Estimator::new(cfg.estimator, seed),
             camera,
             camera_before: Pose {
@@ -218,6 +220,7 @@ impl World {
         let t = self.time_s();
         if k % self.force_every == 0 {
             self.force_sensor.sample(self.axial_force_n);
+            self.force_sampled_s = t;
         }
         if k % self.estimator_every == 0 {
             self.estimator.sample(&self.vehicle.state);
@@ -241,6 +244,11 @@ impl World {
 
     pub fn force_reading_n(&self) -> f64 {
         self.force_sensor.reading_n()
+    }
+
+    /// When the force sensor last sampled, s (NaN before its first sample).
+    pub fn force_sampled_s(&self) -> f64 {
+        self.force_sampled_s
     }
 
     pub fn joint_encoders_rad(&self) -> Vector2<f64> {

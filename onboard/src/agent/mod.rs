@@ -437,6 +437,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                 Some(Stamped { time_s, value }) if !stale(Some(time_s)) => value,
                 _ => f64::NAN,
             },
+            force_sample_s: force.map_or(f64::NAN, |s| s.time_s),
             frame: observation.map(|o| o.obs),
             command: decision.command,
             yaw_rate_cmd_radps: 0.0,
