@@ -202,13 +202,16 @@ impl PositionController {
     /// the tool leaves the surface: the observer has learnt the contact reaction as a
     /// disturbance, and compensating a force that is no longer there would throw the
     /// vehicle at the surface while the estimate decays (~τ). A real horizontal
-    /// disturbance (wind) is forgotten with it and relearnt within ~τ.
+    /// disturbance (wind) is forgotten with it and relearnt within ~τ. The thrust-direction
+    /// channel's estimate goes too: it compensates the contact's pitching, and off the
+    /// surface the observer, whose nominal model no longer includes it, takes over.
     ///
     /// `p` and `v` are the vehicle's position and velocity now; `known_force_n` is the
     /// known force the next updates will pass: the observer's state is set as if thrust
     /// had produced p̈ − F_k/m all along.
     pub fn forget_horizontal_disturbance(&mut self, p: &Vector3<f64>, v: &Vector3<f64>, known_force_n: &Vector3<f64>) {
         let g = self.gains;
+        self.thrust_direction_error = Vector3::zeros();
         let Some(q_p) = self.q_p.as_ref() else {
             return;
         };
@@ -426,6 +429,21 @@ mod tests {
             on < 0.85 * off,
             "integrated position error {on} with the channel, {off} without"
         );
+        // Leaving the surface drops the channel's estimate with the observer's.
+        let mut ctl = PositionController::new(PositionGains::default());
+        let mut inp = PositionInput::hold(Vector3::zeros(), Vector3::zeros(), Vector3::zeros(), 0.0);
+        inp.contact_normal = Some(Vector3::x());
+        inp.world_from_body = Some(UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.05));
+        for _ in 0..200 {
+            ctl.update(&inp, 0.005);
+        }
+        assert!(
+            ctl.thrust_direction_error.norm() > 0.1,
+            "{}",
+            ctl.thrust_direction_error
+        );
+        ctl.forget_horizontal_disturbance(&Vector3::zeros(), &Vector3::zeros(), &Vector3::zeros());
+        assert_eq!(ctl.thrust_direction_error, Vector3::zeros());
     }
 
     #[test]
