@@ -95,10 +95,15 @@ fn run_table(s: &mut String, runs: &[RunResult]) {
 }
 
 /// The runs by label prefix (the part before ` #`), in order of first appearance.
+/// The group a run belongs to: its label before ` #` (the trial number).
+fn group_key(label: &str) -> &str {
+    label.split(" #").next().unwrap_or(label)
+}
+
 fn groups(runs: &[RunResult]) -> Vec<(String, Vec<&RunResult>)> {
     let mut groups: Vec<(String, Vec<&RunResult>)> = Vec::new();
     for r in runs {
-        let key = r.label.split(" #").next().unwrap_or(&r.label).to_string();
+        let key = group_key(&r.label).to_string();
         match groups.iter_mut().find(|(k, _)| *k == key) {
             Some((_, v)) => v.push(r),
             None => groups.push((key, vec![r])),
@@ -366,21 +371,21 @@ fn error_split_table(s: &mut String, set: &ScenarioSet, runs: &[RunResult], expl
         else {
             continue;
         };
-        let key = run.label.split(" #").next().unwrap_or(&run.label).to_string();
-        match groups.iter_mut().find(|(k, _, _)| *k == key) {
+        let key = group_key(&run.label);
+        match groups.iter_mut().find(|(k, _, _)| k == key) {
             Some((_, v, mu)) => {
                 v.push(split);
                 mu.push(m.mean_abs_error_n);
             }
-            None => groups.push((key, vec![split], vec![m.mean_abs_error_n])),
+            None => groups.push((key.to_string(), vec![split], vec![m.mean_abs_error_n])),
         }
     }
     if groups.is_empty() {
         return;
     }
-    let mean = |xs: &mut dyn Iterator<Item = f64>| {
-        let v: Vec<f64> = xs.collect();
-        v.iter().sum::<f64>() / v.len() as f64
+    let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
+    let of = |splits: &[crate::response::ErrorSplit], f: fn(&crate::response::ErrorSplit) -> f64| {
+        mean(&splits.iter().map(f).collect::<Vec<_>>())
     };
     if !explain {
         let _ = writeln!(
@@ -407,15 +412,15 @@ fn error_split_table(s: &mut String, set: &ScenarioSet, runs: &[RunResult], expl
     );
     let mut worse_rest = Vec::new();
     for (key, splits, mus) in &groups {
-        let profile = mean(&mut splits.iter().map(|x| x.mu_profile_n));
-        let rest = mean(&mut splits.iter().map(|x| x.mu_rest_n));
+        let profile = of(splits, |x| x.mu_profile_n);
+        let rest = of(splits, |x| x.mu_rest_n);
         let _ = writeln!(
             s,
             "| {key} | {:.3} | {:+.1} | {:.3} | {profile:.3} | {rest:.3} | {:.0} % |",
-            mean(&mut splits.iter().map(|x| x.at_profile.gain)),
-            mean(&mut splits.iter().map(|x| x.at_profile.phase_deg)),
-            mean(&mut mus.iter().copied()),
-            100.0 * mean(&mut splits.iter().map(|x| x.rest_band_share)),
+            of(splits, |x| x.at_profile.gain),
+            of(splits, |x| x.at_profile.phase_deg),
+            mean(mus),
+            100.0 * of(splits, |x| x.rest_band_share),
         );
         if rest > profile {
             worse_rest.push(format!("`{key}`"));
