@@ -175,7 +175,8 @@ pub enum YawSource {
 /// already knows: the measured reaction along the tool axis is a known force to its
 /// observer (not a disturbance to fight), and f_d is fed forward as the acceleration the
 /// vehicle needs to push with it, through the inverse of the nominal attitude lag,
-/// a_ff = n_f·(f_d + τ_a·ḟ_d)/m_n; and the contact moment's pitching of the vehicle,
+/// a_ff = n_f·(f_d + τ_a·ḟ_d)/m_n (blended in from nothing over
+/// `modes.touchdown_blend_s` after contact); and the contact moment's pitching of the vehicle,
 /// which tilts the thrust against the surface until the flight controller's integrator
 /// removes it, is read from the measured attitude and compensated (the thrust-direction
 /// channel, onboard/src/position.rs). The filter → IBVS → p_d chain stays and corrects
@@ -369,6 +370,7 @@ impl ControllerConfig {
         }
         non_negative("controller.modes.contact_debounce_s", &[m.contact_debounce_s])?;
         non_negative("controller.modes.touchdown_zone_m", &[m.touchdown_zone_m])?;
+        non_negative("controller.modes.touchdown_blend_s", &[m.touchdown_blend_s])?;
         non_negative("controller.modes.release_threshold_n", &[m.release_threshold_n])?;
         non_negative("controller.modes.aligned_dwell_s", &[m.aligned_dwell_s])?;
         ensure(

@@ -554,7 +554,7 @@ impl ControlLoop {
             &PositionInput {
                 p_d: sp.p_d,
                 v_d: v_world,
-                a_d: self.force_feedforward(step.mode, jet, &tick),
+                a_d: self.force_feedforward(step.mode, jet, input.time_s, &tick),
                 yaw_d: sp.yaw_d,
                 p: input.state.position_m,
                 v: input.state.velocity_mps,
@@ -880,12 +880,17 @@ impl ControlLoop {
     }
 
     /// The acceleration that pushes with f_d along the tool axis (track, feed-forward force
-    /// path): n_f·(f_d + τ_a·ḟ_d)/m_n, f_d through the inverse of the nominal attitude lag.
-    fn force_feedforward(&self, mode: Mode, jet: Option<Jet>, tick: &Tick) -> Vector3<f64> {
+    /// path): n_f·(f + τ_a·ḟ)/m_n, f through the inverse of the nominal attitude lag, with
+    /// f = w·f_d rising from nothing at t0 (before track nothing is fed forward) to f_d, w the
+    /// smoothstep of (t − t0)/T over `modes.touchdown_blend_s` = T (w = 1 for T = 0).
+    fn force_feedforward(&self, mode: Mode, jet: Option<Jet>, time_s: f64, tick: &Tick) -> Vector3<f64> {
         let p = &self.cfg.position;
-        match (mode, jet, self.cfg.force_path) {
-            (Mode::Track, Some(j), ForcePath::Feedforward) => {
-                tick.optical_axis(&self.cfg.arm) * ((j.value() + p.attitude_lag_s * j.rate()) / p.nominal_mass_kg)
+        match (mode, jet, self.cfg.force_path, self.t0_s) {
+            (Mode::Track, Some(j), ForcePath::Feedforward, Some(t0)) => {
+                let (w, w_rate) = smoothstep(time_s - t0, self.cfg.modes.touchdown_blend_s);
+                let f = w * j.value();
+                let f_rate = w * j.rate() + w_rate * j.value();
+                tick.optical_axis(&self.cfg.arm) * ((f + p.attitude_lag_s * f_rate) / p.nominal_mass_kg)
             }
             _ => Vector3::zeros(),
         }
@@ -900,6 +905,16 @@ impl BlindRetreat {
             travelled_m: 0.0,
         }
     }
+}
+
+/// w(s) = 3s² − 2s³ of s = t/T clamped to [0, 1], and dw/dt: from 0 to 1 with zero slope at
+/// both ends. T = 0: (1, 0) at once.
+fn smoothstep(t: f64, duration: f64) -> (f64, f64) {
+    if duration <= 0.0 || t >= duration {
+        return (1.0, 0.0);
+    }
+    let s = (t / duration).max(0.0);
+    (s * s * (3.0 - 2.0 * s), 6.0 * s * (1.0 - s) / duration)
 }
 
 fn cap_norm(v: Vector3<f64>, max: f64) -> Vector3<f64> {
@@ -961,6 +976,52 @@ mod tests {
             }
         }
         panic!("never reached track");
+    }
+
+    /// Given a contact at 0.4 N and f_d = 2 N, when track begins, then the feed-forward
+    /// rises from nothing over `touchdown_blend_s` instead of stepping: the
+    /// commanded acceleration along the tool moves by under 10 mm/s² at the first tick
+    /// where without the blend it steps by f_d / m_n = 2 N / m_n at once.
+    #[test]
+    fn the_feed_forward_blends_in_at_contact() {
+        let step_at_entry = |blend_s: f64| {
+            let mut cfg = ControllerConfig::default();
+            cfg.modes.touchdown_blend_s = blend_s;
+            let profile = ForceProfile::Constant {
+                force_n: 2.0,
+                duration_s: 30.0,
+            };
+            let mut agent = ControlLoop::new(cfg, profile).expect("valid");
+            let mut before = f64::NAN;
+            for k in 0..1400 {
+                let force = if k >= 1000 { 0.4 } else { 0.0 };
+                let out = agent.update(&input(&cfg, k, force, (k == 1).then_some(ModeCommand::Align)), 0.005);
+                let a = out.telemetry.accel_cmd_mps2.x;
+                if out.telemetry.mode == Mode::Track {
+                    return a - before;
+                }
+                before = a;
+            }
+            panic!("never reached track");
+        };
+        let stepped = step_at_entry(0.0);
+        let blended = step_at_entry(0.5);
+        let m = ControllerConfig::default().position.nominal_mass_kg;
+        assert!((stepped - 2.0 / m).abs() < 0.05, "without the blend: {stepped} m/s²");
+        assert!(blended.abs() < 0.01, "with the blend: {blended} m/s²");
+    }
+
+    #[test]
+    fn smoothstep_rises_from_rest_to_rest() {
+        assert_eq!(smoothstep(-0.1, 0.5), (0.0, 0.0));
+        assert_eq!(smoothstep(0.5, 0.5), (1.0, 0.0));
+        assert_eq!(smoothstep(0.0, 0.0), (1.0, 0.0));
+        let (w, rate) = smoothstep(0.25, 0.5);
+        assert!((w - 0.5).abs() < 1e-12 && (rate - 3.0).abs() < 1e-12);
+        // The rate is dw/dt: a central difference agrees.
+        let h = 1e-6;
+        let fd = (smoothstep(0.1 + h, 0.5).0 - smoothstep(0.1 - h, 0.5).0) / (2.0 * h);
+        assert!((fd - smoothstep(0.1, 0.5).1).abs() < 1e-6);
     }
 
     /// The approach reference runs at the approach speed until it is within the touchdown

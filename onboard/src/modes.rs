@@ -40,6 +40,16 @@ pub struct ModesConfig {
     /// ≈ v·√(k_e·m), is what the force loop then spends seconds working off.
     pub touchdown_zone_m: f64,
     pub touchdown_speed_mps: f64,
+    /// In track with the feed-forward force path, f_d's feed-forward rises from nothing at
+    /// contact to f_d over this long (a smoothstep, 0: at once), s. A step would pitch the
+    /// vehicle forward at once to push, and the pitching swings the tool's tip back off the
+    /// surface that it touches with only ≈ 2 mm at the contact threshold: the arm's base
+    /// sits 8 cm below the centre of mass, so 2° of pitch takes the tool ≈ 3 mm back. In 18
+    /// runs of the paper's comparison task from t0 (3 tilts × 6 seeds) a step lifted the tool
+    /// in 3 (true M 1.07–1.31 N) and a 0.75 s blend in none (0.99–1.06 N; true μ from t0
+    /// 0.157 → 0.152 N). With a PTFE tip a step lifted it in 1 of 18 and 0.5, 0.75 and 1 s
+    /// in none.
+    pub touchdown_blend_s: f64,
     /// Give up the approach this far past the expected contact depth l_cee, m.
     pub approach_overtravel_m: f64,
     pub retreat_speed_mps: f64,
@@ -74,6 +84,7 @@ impl Default for ModesConfig {
             approach_speed_mps: 0.05,
             touchdown_zone_m: 0.1,
             touchdown_speed_mps: 0.02,
+            touchdown_blend_s: 0.75,
             approach_overtravel_m: 0.1,
             retreat_speed_mps: 0.05,
             blind_retreat_m: 0.2,

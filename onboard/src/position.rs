@@ -24,9 +24,13 @@
 //! the tilted thrust pushes on the surface. The attitude estimate shows this error
 //! directly, where the observer would find it only through Q[s²·p]; a_θ is therefore part
 //! of the nominal model (the observer does not count it twice) and compensated through the
-//! first-order L, whose τ_c = 1 s keeps the compensation below the ≈ 1 Hz contact mode
-//! (the same pitching damps that mode; docs/results.md, `error-sources`, and the τ_c rows of
-//! `sensitivity-tilt`: 0.5 s sets the mode off, 2 s is weaker).
+//! first-order L. A first-order L leaves |jωτ_c / (jωτ_c + 1)| of the push at ω
+//! uncompensated (at f_sine's 0.1 Hz: 30 % with τ_c = 0.5 s, 53 % with 1 s) and feeds the
+//! ≈ 1 Hz contact mode's own pitching back the more, the faster it is (that pitching damps
+//! the mode; docs/results.md, `error-sources`). τ_c = 1 s: with the 0.3-friction tip
+//! 0.5 s sets the mode off at ±15° and 2 s is weaker (the τ_c rows of `sensitivity-tilt`);
+//! with a low-friction (PTFE) tip the mode is quieter and 0.5 s is the better choice (its
+//! "PTFE tip" rows).
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};

@@ -313,7 +313,13 @@ pub struct SurfaceConfig {
     pub stiffness_npm: f64,
     /// Normal damping, N·s/m.
     pub damping_nspm: f64,
-    /// Coulomb friction coefficient of the tool tip on the board.
+    /// Coulomb friction coefficient of the tool tip on the board: 0.3, a bare tip (a PTFE
+    /// cap would be ≈ 0.05–0.1). The tip's friction, on a lever of ≈ 0.6 m about the centre
+    /// of mass, is what makes the force loop sensitive to the board's tilt, and it is also
+    /// what holds the vehicle's yaw while it presses: the contact force on that lever turns
+    /// a yawed vehicle further (a pushed stick buckling), more than PX4's yaw loop resists
+    /// at 3 N. A PTFE tip tracks better on every tilt (docs/results.md, the tilt sweep's PTFE
+    /// rows) but the yaw ran away within 40 s of pressing in 4 of 8 runs (0 of 16 with 0.3).
     pub friction: f64,
     /// Speed below which friction is regularized (viscous), m/s.
     pub friction_slip_mps: f64,

@@ -85,6 +85,7 @@ mod tests {
     fn spring_damper_friction_and_compression_only() {
         let cfg = SurfaceConfig {
             tilt_deg: -6.0,
+            friction: 0.3,
             ..SurfaceConfig::default()
         };
         let plane = Plane::new(&cfg);

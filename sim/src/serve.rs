@@ -360,7 +360,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
             last_status = Instant::now();
             let truth = world.truth();
             eprintln!(
-                "aerotouch-sim: t {:.1} s | {} | setpoints {} | force {:.2} N | frames {} (dropped {}) | behind by up to {:.1} ms (longest pass {:.1} ms, sleep {:.1} ms; frame put {:.1} ms) | rejected {}",
+                "aerotouch-sim: t {:.1} s | {} | setpoints {} | force {:.2} N | at ({:.3}, {:.3}, {:.3}) m, yaw {:.1}° | frames {} (dropped {}) | behind by up to {:.1} ms (longest pass {:.1} ms, sleep {:.1} ms; frame put {:.1} ms) | rejected {}",
                 world.time_s(),
                 match (side.peer.is_some(), flying) {
                     (false, _) => "no companion yet",
@@ -369,6 +369,10 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 },
                 side.setpoints,
                 truth.axial_force_n,
+                truth.body.position_m.x,
+                truth.body.position_m.y,
+                truth.body.position_m.z,
+                truth.body.world_from_body.euler_angles().2.to_degrees(),
                 frame_seq,
                 frames_dropped,
                 max_lag_s * 1e3,

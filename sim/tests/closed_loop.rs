@@ -84,24 +84,28 @@ fn reproducibility_run_keeps_contact_and_tracks() {
     assert!((mean + 6.0).abs() < 0.3, "mean φ2+θ2 = {mean}°");
 }
 
-/// The vertical board, and boards tilted 15° back and 15° forward (points camera, seed of
-/// the first trial). With the default force path the tool stays on the surface through
-/// the window and the true force tracks within the bounds below — with world-axis
-/// position gains the +15° board made the tool bounce off; the paper's literal loop
-/// (`controller.force_path = "paper"`) on the same vertical board loses contact or tracks
-/// at least twice as badly.
+/// The vertical board, and boards tilted 15° back, 10° and 15° forward (points camera, seed
+/// of the first trial). With the default force path the tool stays on the surface through
+/// the window and the true force tracks within the bounds below (with world-axis position
+/// gains the +15° board made the tool bounce off); a PTFE tip with the thrust-direction
+/// channel at 0.5 s tracks within the 0.05 N (a margin for one seed); the paper's
+/// literal loop (`controller.force_path = "paper"`) on the same vertical board loses
+/// contact or tracks at least twice as badly.
 #[test]
 fn tracks_on_vertical_and_tilted_boards() {
     let set = scenario::load("sensitivity-tilt", None).expect("scenario");
     let pick = |label: &str| named(&set, &format!("{label} #1"));
     let mut vertical_mu = f64::NAN;
-    // Bounds on the true-force μ and M: 0.08 and 0.5 N on the vertical board; 0.15 and
-    // 1.0 N at ±15°, where the default 0.3-friction tip still tracks (docs/results.md,
-    // friction sweep).
+    // Bounds on the true-force μ and M: 0.08 and 0.4 N on the vertical board, 0.12 and
+    // 0.6 N on the tilted ones with the default 0.3-friction tip (docs/results.md, tilt
+    // sweep: 0.043–0.065 N over three seeds); 0.06 and 0.25 N with the PTFE tip.
     for (label, bound, max_bound) in [
-        ("tilt 0 (vertical)", 0.08, 0.5),
-        ("tilt -15", 0.15, 1.0),
-        ("tilt +15", 0.15, 1.0),
+        ("tilt 0 (vertical)", 0.08, 0.4),
+        ("tilt -15", 0.12, 0.6),
+        ("tilt +10", 0.12, 0.6),
+        ("tilt +15", 0.12, 0.6),
+        ("PTFE tip, tau_c 0.5 s, tilt -15", 0.06, 0.25),
+        ("PTFE tip, tau_c 0.5 s, tilt +15", 0.06, 0.25),
     ] {
         let r = simulate(pick(label));
         assert_eq!(r.outcome, Outcome::Ok, "{label}: {:?}", reasons(&r));

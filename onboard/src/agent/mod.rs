@@ -20,7 +20,7 @@ use crate::fc::{FcIds, FcStatus};
 use crate::supervisor::{Links, Supervisor, SupervisorConfig};
 use crate::vision::board::BoardSpec;
 use crate::vision::source::{FrameSource, SourceError};
-use crate::vision::{Extraction, Extractor};
+use crate::vision::{Extraction, Extractor, LossReason};
 use crate::ControllerConfig;
 use aerotouch_link::zenoh::sample::SampleKind;
 use aerotouch_link::zenoh::Wait;
@@ -30,6 +30,7 @@ use aerotouch_proto::message::{
     AgentCounters, FeaturesTelemetry, ForceCommand, LatencyStats, LinkHealth, ModeRequest, ParamReply, ParamRequest,
     StateTelemetry,
 };
+use aerotouch_proto::mode::TransitionReason;
 use aerotouch_proto::wire::{decode, FrameHeader, SeqTracker};
 use aerotouch_proto::{ForceProfile, Mode};
 use anyhow::{anyhow, Context, Result};
@@ -198,6 +199,27 @@ struct Shared {
     ground_alive: AtomicBool,
     frames: AtomicU64,
     frames_lost: AtomicU64,
+    /// The lost frames by the extractor's reason (`LossReason::ALL`'s order), then the
+    /// frames OpenCV itself failed on.
+    frames_lost_by: [AtomicU64; LossReason::ALL.len() + 1],
+}
+
+impl Shared {
+    /// "jump 25, at_border 4": the reasons frames were lost, most frequent first.
+    fn loss_reasons(&self) -> String {
+        let mut by: Vec<(&str, u64)> = LossReason::ALL
+            .iter()
+            .map(|r| r.as_str())
+            .chain(["opencv_error"])
+            .zip(self.frames_lost_by.iter().map(|n| n.load(Ordering::Relaxed)))
+            .filter(|(_, n)| *n > 0)
+            .collect();
+        by.sort_by_key(|(_, n)| std::cmp::Reverse(*n));
+        by.iter()
+            .map(|(r, n)| format!("{r} {n}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
 }
 
 /// Runs the agent until `stop` is set. Errors only for what prevents starting.
@@ -457,8 +479,13 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         }
         if let Some(tr) = out.telemetry.transition {
             mode_reason = Some(tr.reason);
+            // A feature loss says why the frames were lost (the extractor's reasons so far).
+            let why = match tr.reason {
+                TransitionReason::FeatureLoss => format!("; frames lost so far: {}", shared.loss_reasons()),
+                _ => String::new(),
+            };
             eprintln!(
-                "aerotouch-onboard: {} → {} ({}) at {:.3}",
+                "aerotouch-onboard: {} → {} ({}) at {:.3}{why}",
                 tr.from,
                 tr.to,
                 tr.reason.as_str(),
@@ -562,6 +589,12 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                 ),
                 FcStatus::Lost { age_s } => format!("LOST {age_s:.1} s"),
             };
+            let lost = shared.frames_lost.load(Ordering::Relaxed);
+            let lost_text = if lost == 0 {
+                "0".to_string()
+            } else {
+                format!("{lost} ({})", shared.loss_reasons())
+            };
             eprintln!(
                 "aerotouch-onboard: {} f {:.2} N f_d {:.2} N | fc {} | ground {} | frames {} lost {} | refused {} rejected {}",
                 out.telemetry.mode,
@@ -570,7 +603,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                 fc_text,
                 if link_state.ground_alive { "ok" } else { "none" },
                 shared.frames.load(Ordering::Relaxed),
-                shared.frames_lost.load(Ordering::Relaxed),
+                lost_text,
                 supervisor.commands_refused + out.telemetry.commands_rejected,
                 shared.rejects.count() + rejects.count(),
             );
@@ -729,13 +762,20 @@ fn camera_loop(
         };
         let arrived_s = unix_now_s();
         shared.frames.fetch_add(1, Ordering::Relaxed);
-        let (points, loss) = match extractor.extract(&frame.image) {
-            Ok(Extraction::Found(d)) => (Some(d.points_px), None),
-            Ok(Extraction::Lost(reason)) => (None, Some(reason.as_str().to_string())),
-            Err(e) => (None, Some(format!("opencv: {e}"))),
+        let (points, loss, reason_index) = match extractor.extract(&frame.image) {
+            Ok(Extraction::Found(d)) => (Some(d.points_px), None, None),
+            Ok(Extraction::Lost(reason)) => (
+                None,
+                Some(reason.as_str().to_string()),
+                LossReason::ALL.iter().position(|r| *r == reason),
+            ),
+            Err(e) => (None, Some(format!("opencv: {e}")), Some(LossReason::ALL.len())),
         };
         if points.is_none() {
             shared.frames_lost.fetch_add(1, Ordering::Relaxed);
+            if let Some(i) = reason_index {
+                shared.frames_lost_by[i].fetch_add(1, Ordering::Relaxed);
+            }
         }
         if let Ok(mut g) = latest.lock() {
             *g = Some(Observation {
@@ -766,5 +806,23 @@ fn camera_loop(
             image_seq += 1;
             let _ = image.put_bytes(header.encode(frame.image.pixels()));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The status line's loss reasons: most frequent first, OpenCV's own failures last in
+    /// the table but counted like the others, nothing for reasons that did not occur.
+    #[test]
+    fn loss_reasons_are_counted_by_name() {
+        let shared = Shared::default();
+        assert_eq!(shared.loss_reasons(), "");
+        let at = |r: LossReason| LossReason::ALL.iter().position(|x| *x == r).expect("listed");
+        shared.frames_lost_by[at(LossReason::AtBorder)].fetch_add(1, Ordering::Relaxed);
+        shared.frames_lost_by[at(LossReason::TooFew)].fetch_add(3, Ordering::Relaxed);
+        shared.frames_lost_by[LossReason::ALL.len()].fetch_add(2, Ordering::Relaxed);
+        assert_eq!(shared.loss_reasons(), "too_few 3, opencv_error 2, at_border 1");
     }
 }
