@@ -94,12 +94,12 @@ fn run_table(s: &mut String, runs: &[RunResult]) {
     let _ = writeln!(s);
 }
 
-/// The runs by label prefix (the part before ` #`), in order of first appearance.
 /// The group a run belongs to: its label before ` #` (the trial number).
 fn group_key(label: &str) -> &str {
     label.split(" #").next().unwrap_or(label)
 }
 
+/// The runs by label prefix (the part before ` #`), in order of first appearance.
 fn groups(runs: &[RunResult]) -> Vec<(String, Vec<&RunResult>)> {
     let mut groups: Vec<(String, Vec<&RunResult>)> = Vec::new();
     for r in runs {
