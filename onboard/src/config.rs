@@ -337,6 +337,10 @@ impl ControllerConfig {
             "controller.position.thrust_direction_tau_s",
             &[p.thrust_direction_tau_s],
         )?;
+        non_negative(
+            "controller.position.yaw_stiffness_nm_per_rad",
+            &[p.yaw_stiffness_nm_per_rad],
+        )?;
         non_negative("controller.position.max_disturbance_mps2", &[p.max_disturbance_mps2])?;
         ensure(
             (0.0..=1.0).contains(&p.velocity_feedforward),

@@ -262,6 +262,12 @@ enum SurfaceMemory {
 /// reaction (a noisy dip to zero force must not reset it).
 const FORGET_CONTACT_AFTER_S: f64 = 0.5;
 
+/// The most the contact yaw compensation leans the yaw setpoint away from yaw_d, rad
+/// (17°): a bound on what a bad force reading can ask of the flight controller. At 3 N
+/// (S/K ≈ 3.4 with the default arm and yaw stiffness) it covers deviations up to 5°; the
+/// long presses on the results page stay within 0.3°.
+const MAX_CONTACT_YAW_LEAN_RAD: f64 = 0.3;
+
 /// The integrated references p_Ib,d, φ_d3 and θ_d2.
 #[derive(Debug, Clone, Copy)]
 struct Setpoints {
@@ -555,7 +561,7 @@ impl ControlLoop {
                 p_d: sp.p_d,
                 v_d: v_world,
                 a_d: self.force_feedforward(step.mode, jet, input.time_s, &tick),
-                yaw_d: sp.yaw_d,
+                yaw_d: self.contact_yaw_setpoint(step.mode, &tick, input.force_n, sp.yaw_d),
                 p: input.state.position_m,
                 v: input.state.velocity_mps,
                 known_force_n: self.known_force(step.mode, input.force_n, &tick),
@@ -879,6 +885,29 @@ impl ControlLoop {
         -tick.optical_axis(&self.cfg.arm) * force_n
     }
 
+    /// The yaw setpoint for the flight controller. Pressing on a surface (track, our force
+    /// path), the contact force F·(−n) on the tip's lever r turns a vehicle yawed by δψ
+    /// further, by S·δψ with S = F·((e_z × r) × (−n))_z (F·l for a tip l ahead of the centre
+    /// of mass, n the tool axis); the flight controller returns K·δψ, K =
+    /// `position.yaw_stiffness_nm_per_rad`. On this vehicle S > K from F ≈ 1 N: the yaw
+    /// buckles like a stick pushed against a wall, held back by the tip's friction and the
+    /// flight controller's rate integrator (docs/results.md, `long-press`). So
+    /// the setpoint leans against the deviation from yaw_d by (S/K)·δψ, which cancels the
+    /// contact's stiffness and leaves the flight controller's own; the lean is bounded by
+    /// `MAX_CONTACT_YAW_LEAN_RAD`.
+    fn contact_yaw_setpoint(&self, mode: Mode, tick: &Tick, force_n: f64, yaw_d: f64) -> f64 {
+        let cfg = self.cfg;
+        let k = cfg.position.yaw_stiffness_nm_per_rad;
+        if mode != Mode::Track || cfg.force_path != ForcePath::Feedforward || k <= 0.0 {
+            return yaw_d;
+        }
+        let lever = tick.r_ib * cfg.arm.tip_in_body(&tick.theta);
+        let push = -tick.optical_axis(&cfg.arm) * force_n.max(0.0);
+        let s = Vector3::z().cross(&lever).cross(&push).z;
+        let deviation = wrap_angle(tick.euler.z - yaw_d);
+        yaw_d - (s.max(0.0) / k * deviation).clamp(-MAX_CONTACT_YAW_LEAN_RAD, MAX_CONTACT_YAW_LEAN_RAD)
+    }
+
     /// The acceleration that pushes with f_d along the tool axis (track, feed-forward force
     /// path): n_f·(f + τ_a·ḟ)/m_n, f through the inverse of the nominal attitude lag, with
     /// f = w·f_d rising from nothing at t0 (before track nothing is fed forward) to f_d, w the
@@ -915,6 +944,17 @@ fn smoothstep(t: f64, duration: f64) -> (f64, f64) {
     }
     let s = (t / duration).max(0.0);
     (s * s * (3.0 - 2.0 * s), 6.0 * s * (1.0 - s) / duration)
+}
+
+/// `a` in (−π, π].
+fn wrap_angle(a: f64) -> f64 {
+    let two_pi = 2.0 * std::f64::consts::PI;
+    let w = a.rem_euclid(two_pi);
+    if w > std::f64::consts::PI {
+        w - two_pi
+    } else {
+        w
+    }
 }
 
 fn cap_norm(v: Vector3<f64>, max: f64) -> Vector3<f64> {
@@ -1009,6 +1049,37 @@ mod tests {
         let m = ControllerConfig::default().position.nominal_mass_kg;
         assert!((stepped - 2.0 / m).abs() < 0.05, "without the blend: {stepped} m/s²");
         assert!(blended.abs() < 0.01, "with the blend: {blended} m/s²");
+    }
+
+    /// Pressing with 3 N, the vehicle yawed 0.05 rad from yaw_d: the contact's turning
+    /// stiffness is S = F·l for the tip l ahead of the centre of mass, and the yaw setpoint
+    /// leans against the deviation by S/K of it (K the flight controller's stiffness).
+    /// With K = 0 the compensation is off and the setpoint is yaw_d.
+    #[test]
+    fn the_yaw_setpoint_leans_against_the_contact_moment() {
+        let lean = |stiffness: f64| {
+            let (mut agent, k0) = in_track();
+            agent.cfg.position.yaw_stiffness_nm_per_rad = stiffness;
+            let cfg = agent.cfg;
+            let mut inp = input(&cfg, k0, 3.0, None);
+            inp.state.world_from_body = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.05);
+            let out = agent.update(&inp, 0.005);
+            assert_eq!(out.telemetry.mode, Mode::Track);
+            let sent = out.setpoint.world_from_body.euler_angles().2;
+            (sent - out.telemetry.yaw_d_rad, 0.05 - out.telemetry.yaw_d_rad)
+        };
+        let cfg = ControllerConfig::default();
+        let k = cfg.position.yaw_stiffness_nm_per_rad;
+        let l = cfg.arm.tip_in_body(&Vector2::zeros()).x;
+        let (leaned, deviation) = lean(k);
+        let expected = -3.0 * l / k * deviation;
+        assert!(deviation > 0.04, "yaw_d stays near the board's normal: {deviation}");
+        assert!(
+            (leaned - expected).abs() < 2e-3,
+            "lean {leaned} rad, expected {expected}"
+        );
+        let (off, _) = lean(0.0);
+        assert!(off.abs() < 1e-3, "no compensation: {off}");
     }
 
     #[test]

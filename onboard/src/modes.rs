@@ -47,8 +47,8 @@ pub struct ModesConfig {
     /// sits 8 cm below the centre of mass, so 2° of pitch takes the tool ≈ 3 mm back. In 18
     /// runs of the paper's comparison task from t0 (3 tilts × 6 seeds) a step lifted the tool
     /// in 3 (true M 1.07–1.31 N) and a 0.75 s blend in none (0.99–1.06 N; true μ from t0
-    /// 0.157 → 0.152 N). With a PTFE tip a step lifted it in 1 of 18 and 0.5, 0.75 and 1 s
-    /// in none.
+    /// 0.157 → 0.152 N), measured with the bare tip of friction 0.3; with a PTFE tip a step
+    /// lifted it in 1 of 18 and 0.5, 0.75 and 1 s in none.
     pub touchdown_blend_s: f64,
     /// Give up the approach this far past the expected contact depth l_cee, m.
     pub approach_overtravel_m: f64,

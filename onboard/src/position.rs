@@ -27,10 +27,20 @@
 //! first-order L. A first-order L leaves |jωτ_c / (jωτ_c + 1)| of the push at ω
 //! uncompensated (at f_sine's 0.1 Hz: 30 % with τ_c = 0.5 s, 53 % with 1 s) and feeds the
 //! ≈ 1 Hz contact mode's own pitching back the more, the faster it is (that pitching damps
-//! the mode; docs/results.md, `error-sources`). τ_c = 1 s: with the 0.3-friction tip
-//! 0.5 s sets the mode off at ±15° and 2 s is weaker (the τ_c rows of `sensitivity-tilt`);
-//! with a low-friction (PTFE) tip the mode is quieter and 0.5 s is the better choice (its
-//! "PTFE tip" rows).
+//! the mode; docs/results.md, `error-sources`). τ_c = 0.5 s suits the default low-friction
+//! (PTFE) tip, whose contact mode is quiet; with a bare tip of friction 0.3 it sets the
+//! mode off on boards tilted forward, and 1 s is the better choice there (the tip and τ_c
+//! rows of `sensitivity-tilt`).
+//!
+//! Across the board (along its horizontal tangent) d̂ is held, pressing on a surface, at
+//! its value when the tool touched (`hold_disturbance_across`): there the tip's friction,
+//! which creeps like a damper of μ·F_n/v_slip ≈ 20–75 N·s/m, is most of what the observer
+//! would learn, and cancelling a damper through Q's lag leaves an added mass of ≈ 2τ·c
+//! (30–100 kg on a 2.8 kg vehicle) that the soft horizontal gains and IBVS's integration
+//! turn into a slowly growing oscillation of ≈ 20 s period: with a bare tip every run of
+//! 120 s left track in 60–125 s (docs/results.md, `long-press`). A horizontal disturbance that changes
+//! while the tool presses (a gust) is then met by the position gains alone, and the tip's
+//! friction helps hold it.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -56,6 +66,14 @@ pub struct PositionGains {
     /// acceleration the measured attitude adds to the nominal model's (see the module
     /// docs), low-passed with τ_c and compensated.
     pub thrust_direction_tau_s: f64,
+    /// Pressing on a surface, hold d̂ across the board (see the module docs).
+    pub hold_disturbance_across: bool,
+    /// The flight controller's yaw stiffness, N·m/rad: the torque it returns per radian of
+    /// yaw setpoint error, MC_YAW_P × MC_YAWRATE_P × the airframe's unit yaw torque (PX4's
+    /// defaults on an S500: 2.8 × 0.2 × 0.96 N·m = 0.54). Pressing on a surface, the
+    /// contact force turns a yawed vehicle further and the yaw setpoint leans against that
+    /// by this (the control loop's `contact_yaw_setpoint`); 0 disables it.
+    pub yaw_stiffness_nm_per_rad: f64,
     /// Bound on |d̂| per axis, m/s² (0 disables the observer).
     pub max_disturbance_mps2: f64,
     /// The controller's model of the vehicle.
@@ -86,7 +104,9 @@ impl Default for PositionGains {
             dob_a1: 2.0,
             dob_a0: 1.0,
             attitude_lag_s: 0.15,
-            thrust_direction_tau_s: 1.0,
+            thrust_direction_tau_s: 0.5,
+            hold_disturbance_across: true,
+            yaw_stiffness_nm_per_rad: 0.54,
             max_disturbance_mps2: 4.0,
             nominal_mass_kg: 2.8,
             max_thrust_n: 60.0,
@@ -181,6 +201,9 @@ pub struct PositionController {
     u_lagged: Vector3<f64>,
     /// The thrust-direction channel's low-passed acceleration error.
     thrust_direction_error: Vector3<f64>,
+    /// Pressing on a surface: d̂ across the board (along its horizontal tangent) as it was
+    /// when the tool touched, held there (see the module docs).
+    held_across_mps2: Option<f64>,
 }
 
 impl PositionController {
@@ -194,6 +217,7 @@ impl PositionController {
             },
             u_lagged: Vector3::zeros(),
             thrust_direction_error: Vector3::zeros(),
+            held_across_mps2: None,
         }
     }
 
@@ -249,8 +273,16 @@ impl PositionController {
             z: *p,
             zdot: Vector3::zeros(),
         });
-        let d_hat = (q_p.accel(p, &g) - self.q_u.z).map(|d| d.clamp(-g.max_disturbance_mps2, g.max_disturbance_mps2));
+        let mut d_hat =
+            (q_p.accel(p, &g) - self.q_u.z).map(|d| d.clamp(-g.max_disturbance_mps2, g.max_disturbance_mps2));
         let frame = gain_frame(contact_normal.as_ref());
+        match contact_normal.as_ref().and_then(across_board) {
+            Some(across) if g.hold_disturbance_across => {
+                let held = *self.held_across_mps2.get_or_insert(d_hat.dot(&across));
+                d_hat += across * (held - d_hat.dot(&across));
+            }
+            _ => self.held_across_mps2 = None,
+        }
         let (kp, kv) = (Vector3::from(g.kp), Vector3::from(g.kv));
         let in_frame = |k: &Vector3<f64>, e: Vector3<f64>| frame * k.component_mul(&(frame.transpose() * e));
         let u_c = a_d + in_frame(&kv, v_d * g.velocity_feedforward - v) + in_frame(&kp, p_d - p);
@@ -311,15 +343,17 @@ impl PositionController {
 /// sweeps). A normal within 30° of vertical (a floor or a ceiling, which the world does
 /// not model) keeps the world frame.
 pub fn gain_frame(contact_normal: Option<&Vector3<f64>>) -> Matrix3<f64> {
-    let Some(n) = contact_normal else {
-        return Matrix3::identity();
-    };
-    let t_h = Vector3::z().cross(n);
-    if t_h.norm() < 0.5 || (n.norm() - 1.0).abs() > 1e-6 {
-        return Matrix3::identity();
+    match contact_normal.and_then(|n| Some((n, across_board(n)?))) {
+        Some((n, t_h)) => Matrix3::from_columns(&[*n, t_h, n.cross(&t_h)]),
+        None => Matrix3::identity(),
     }
-    let t_h = t_h.normalize();
-    Matrix3::from_columns(&[*n, t_h, n.cross(&t_h)])
+}
+
+/// The board's horizontal tangent t_h = e3 × n / |e3 × n| for a unit normal n; none for a
+/// normal within 30° of vertical.
+fn across_board(n: &Vector3<f64>) -> Option<Vector3<f64>> {
+    let t_h = Vector3::z().cross(n);
+    (t_h.norm() >= 0.5 && (n.norm() - 1.0).abs() <= 1e-6).then(|| t_h.normalize())
 }
 
 /// Bounds the commanded acceleration: each axis to ±max_accel, then the tilt of
@@ -448,6 +482,61 @@ mod tests {
         );
         ctl.forget_horizontal_disturbance(&Vector3::zeros(), &Vector3::zeros(), &Vector3::zeros());
         assert_eq!(ctl.thrust_direction_error, Vector3::zeros());
+    }
+
+    /// Pressing on a vertical board (normal x), the tip creeps across it (y) against its
+    /// friction, a damper of c = μ·F_n/v_slip = 0.3 × 2.5 N / 0.01 m/s, and the feature error
+    /// moves p_d toward the board's centre at IBVS's k_t = 0.2/s; a 1 N side wind blew
+    /// before the tool touched. An observer that learns the friction as a disturbance
+    /// cancels the damper and the loop oscillates, growing; held across the board the
+    /// offset settles and the wind learnt before contact is still compensated.
+    #[test]
+    fn the_observer_holds_across_the_board_while_pressing() {
+        let run = |hold: bool| {
+            let g = PositionGains {
+                hold_disturbance_across: hold,
+                attitude_lag_s: 0.0,
+                ..PositionGains::default()
+            };
+            let mut ctl = PositionController::new(g);
+            let (damper, wind, dt) = (75.0, 1.0, 0.005);
+            let (mut p, mut v) = (Vector3::zeros(), Vector3::zeros());
+            // The board's centre, 1 cm to the side of where the tool touched.
+            let centre = 0.01;
+            let mut p_d = Vector3::zeros();
+            let mut late_peak = 0.0_f64;
+            let mut d_across = 0.0;
+            for k in 0..40_000 {
+                let pressing = k >= 4000;
+                let mut inp = PositionInput::hold(p_d, p, v, 0.0);
+                if pressing {
+                    inp.contact_normal = Some(Vector3::x());
+                    p_d.y += -0.2 * (p.y - centre) * dt;
+                }
+                let o = ctl.update(&inp, dt);
+                d_across = o.disturbance_mps2.y;
+                let f = o.setpoint.world_from_body * Vector3::z() * (o.setpoint.thrust * g.max_thrust_n);
+                let friction = if pressing { -damper * v.y } else { 0.0 };
+                let a = (f + Vector3::new(0.0, wind + friction, 0.0)) / g.nominal_mass_kg - Vector3::z() * GRAVITY_MPS2;
+                v += a * dt;
+                p += v * dt;
+                if k >= 30_000 {
+                    late_peak = late_peak.max((p.y - centre).abs());
+                }
+            }
+            (late_peak, d_across)
+        };
+        let (held_peak, held_d) = run(true);
+        let (free_peak, _) = run(false);
+        assert!(held_peak < 2e-3, "held: {held_peak} m late in the press");
+        assert!(
+            free_peak > 5.0 * held_peak.max(1e-3),
+            "learning the friction: {free_peak} m"
+        );
+        assert!(
+            (held_d - 1.0 / 2.8).abs() < 0.03,
+            "the wind stays compensated: {held_d}"
+        );
     }
 
     #[test]

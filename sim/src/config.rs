@@ -313,13 +313,13 @@ pub struct SurfaceConfig {
     pub stiffness_npm: f64,
     /// Normal damping, N·s/m.
     pub damping_nspm: f64,
-    /// Coulomb friction coefficient of the tool tip on the board: 0.3, a bare tip (a PTFE
-    /// cap would be ≈ 0.05–0.1). The tip's friction, on a lever of ≈ 0.6 m about the centre
-    /// of mass, is what makes the force loop sensitive to the board's tilt, and it is also
-    /// what holds the vehicle's yaw while it presses: the contact force on that lever turns
-    /// a yawed vehicle further (a pushed stick buckling), more than PX4's yaw loop resists
-    /// at 3 N. A PTFE tip tracks better on every tilt (docs/results.md, the tilt sweep's PTFE
-    /// rows) but the yaw ran away within 40 s of pressing in 4 of 8 runs (0 of 16 with 0.3).
+    /// Coulomb friction coefficient of the tool tip on the board: 0.1, the default tool's
+    /// PTFE cap on a whiteboard's lacquer (PTFE on hard smooth surfaces: ≈ 0.05–0.15; a
+    /// bare aluminium or printed tip: ≈ 0.3). The tip's friction acts on a lever of ≈ 0.6 m
+    /// about the centre of mass, which is why a contact tool wants a low-friction tip:
+    /// across the board's slope it turns the pressing vehicle, so it couples the board's
+    /// tilt into the force loop. With 0.3 every tilt still tracks, worse on boards tilted
+    /// forward (docs/results.md, the tilt and friction sweeps).
     pub friction: f64,
     /// Speed below which friction is regularized (viscous), m/s.
     pub friction_slip_mps: f64,
@@ -327,6 +327,9 @@ pub struct SurfaceConfig {
     /// displacement A·sin(2π·f·t) into the board, amplitude m and frequency Hz (0: still).
     pub normal_motion_amplitude_m: f64,
     pub normal_motion_hz: f64,
+    /// The surface drifting along its normal at a constant speed from t = 0, positive away
+    /// from the vehicle (a board on a stand that slides as it is pushed), m/s (0: still).
+    pub normal_drift_mps: f64,
     /// A stiffness seam in time: from `at_s` on, k_e is `stiffness_npm` (the tool moved
     /// onto a stiffer or softer part of the structure). None: k_e never changes.
     pub stiffness_step: Option<StiffnessStep>,
@@ -350,10 +353,11 @@ impl Default for SurfaceConfig {
             yaw_deg: 0.0,
             stiffness_npm: 100.0,
             damping_nspm: 2.0,
-            friction: 0.3,
+            friction: 0.1,
             friction_slip_mps: 0.01,
             normal_motion_amplitude_m: 0.0,
             normal_motion_hz: 0.0,
+            normal_drift_mps: 0.0,
             stiffness_step: None,
         }
     }
@@ -632,6 +636,12 @@ impl WorldConfig {
             "world.surface.normal_motion_amplitude_m",
             s.normal_motion_amplitude_m,
             "must be at most 0.1 m",
+        )?;
+        ensure(
+            s.normal_drift_mps.is_finite() && s.normal_drift_mps.abs() <= 0.05,
+            "world.surface.normal_drift_mps",
+            s.normal_drift_mps,
+            "must be within ±0.05 m/s",
         )?;
         if let Some(step) = s.stiffness_step {
             non_negative("world.surface.stiffness_step.at_s", &[step.at_s])?;

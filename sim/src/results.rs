@@ -22,12 +22,13 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 18] = [
+const SCENARIOS: [&str; 19] = [
     "reproducibility-markers",
     "reproducibility-grid",
     "reproducibility-paper-loop",
     "vision-cost",
     "sensitivity-tilt",
+    "long-press",
     "error-sources",
     "align-yawed",
     "filter-variants",
@@ -607,11 +608,13 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
          e_f = f_d − f, as the paper computes them, on the raw measured force (the simulated sensor has σ = {} N of \
          noise, sampled at {} Hz). The *true* columns are the same on the simulator's noise-free contact force; \
          \"off surface\" is the time the tool was not touching inside the window. The world and the controller are \
-         the defaults of `sim/scenarios/default.toml` ({} kg vehicle under PX4's attitude and rate controllers with its S500 gains, 2-DOF arm, \
-         whiteboard with k_e = {} N/m, {} fps camera with {} ms latency) unless a scenario says otherwise.\n",
+         the defaults of `sim/scenarios/default.toml` ({} kg vehicle under PX4's attitude and rate controllers with its S500 gains, 2-DOF arm \
+         with a PTFE-capped tool of friction {} on the board, whiteboard with k_e = {} N/m, {} fps camera with {} ms \
+         latency) unless a scenario says otherwise.\n",
         world.force_sensor.noise_n,
         world.force_sensor.rate_hz,
         world.vehicle.mass_kg,
+        world.surface.friction,
         world.surface.stiffness_npm,
         world.camera.rate_hz,
         world.camera.latency_s * 1e3,
@@ -764,6 +767,13 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         ranking(&mut md, rs);
         error_split_table(&mut md, set, rs, true);
         plot(&mut files, &mut md, "sensitivity-tilt", true);
+    }
+
+    {
+        let (set, rs) = &sets["long-press"];
+        heading(&mut md, "Long presses", set);
+        window_note(&mut md, set);
+        group_table(&mut md, rs);
     }
 
     {

@@ -44,6 +44,7 @@ pub const BUILTIN: &[(&str, &str)] = &[
         include_str!("../scenarios/sensitivity-stiffness.toml"),
     ),
     ("sensitivity-tilt", include_str!("../scenarios/sensitivity-tilt.toml")),
+    ("long-press", include_str!("../scenarios/long-press.toml")),
     ("error-sources", include_str!("../scenarios/error-sources.toml")),
     (
         "sensitivity-friction",

@@ -138,7 +138,8 @@ impl World {
         let s = &self.cfg.surface;
         let w = 2.0 * std::f64::consts::PI * s.normal_motion_hz;
         let a = s.normal_motion_amplitude_m;
-        (a * (w * t).sin(), a * w * (w * t).cos())
+        let v = s.normal_drift_mps;
+        (a * (w * t).sin() + v * t, a * w * (w * t).cos() + v)
     }
 
     /// The surface as it is at `t`: the plane moved along its normal, and its stiffness.
@@ -502,6 +503,16 @@ mod tests {
         }
         let got = at(&mut w, 2.5);
         assert!((got - 4.0).abs() < 0.04, "after the step: {got} N");
+        // A board sliding away at 1 cm/s: k_e·(0.02 − v·t), 1.5 N after 0.5 s, 1 N after 1 s.
+        let mut cfg = w.config().clone();
+        cfg.surface.normal_motion_amplitude_m = 0.0;
+        cfg.surface.stiffness_step = None;
+        cfg.surface.normal_drift_mps = 0.01;
+        let mut w = World::new(cfg, 1).expect("valid");
+        for (t, f) in [(0.5, 1.5), (1.0, 1.0)] {
+            let got = at(&mut w, t);
+            assert!((got - f).abs() < 0.02, "sliding, t = {t}: {got} N against {f} N");
+        }
     }
 
     #[test]

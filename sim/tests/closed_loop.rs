@@ -1,5 +1,6 @@
 //! The whole loop in lockstep: the agent's laws against the simulated world.
 
+use aerotouch_proto::metrics::Metrics;
 use aerotouch_proto::{Mode, TransitionReason};
 use aerotouch_sim::report::write_trace_csv;
 use aerotouch_sim::runner::{run, Outcome, RunOptions, RunResult};
@@ -32,6 +33,16 @@ fn csv(r: &RunResult) -> Vec<u8> {
 
 fn reasons(r: &RunResult) -> Vec<(Mode, Mode, TransitionReason)> {
     r.events.iter().map(|e| (e.from, e.to, e.reason)).collect()
+}
+
+/// Simulates `spec`, which must track through its window without leaving the surface, and
+/// returns its true-force metrics.
+fn tracked(spec: &RunSpec, label: &str) -> Metrics {
+    let r = simulate(spec);
+    assert_eq!(r.outcome, Outcome::Ok, "{label}: {:?}", reasons(&r));
+    let truth = r.metrics_true.expect("metrics");
+    assert_eq!(truth.contact_lost_s, 0.0, "{label}");
+    truth
 }
 
 /// Determinism is a contract: same seed, same trace, bit for bit; another seed differs.
@@ -84,33 +95,28 @@ fn reproducibility_run_keeps_contact_and_tracks() {
     assert!((mean + 6.0).abs() < 0.3, "mean φ2+θ2 = {mean}°");
 }
 
-/// The vertical board, and boards tilted 15° back, 10° and 15° forward (points camera, seed
-/// of the first trial). With the default force path the tool stays on the surface through
-/// the window and the true force tracks within the bounds below (with world-axis position
-/// gains the +15° board made the tool bounce off); a PTFE tip with the thrust-direction
-/// channel at 0.5 s tracks within the 0.05 N (a margin for one seed); the paper's
-/// literal loop (`controller.force_path = "paper"`) on the same vertical board loses
-/// contact or tracks at least twice as badly.
+/// The tilt sweep from −15° to +15° (points camera, the first trial of each). With the
+/// default force path and tip the tool stays on the surface through the window and the
+/// true force tracks within the 0.05 N (0.06: a margin for one seed) and 0.25 N;
+/// a bare tip of friction 0.3 still tracks on every tilt within 0.15 N; the paper's literal
+/// loop (`controller.force_path = "paper"`) on the same vertical board loses contact or
+/// tracks at least twice as badly.
 #[test]
 fn tracks_on_vertical_and_tilted_boards() {
     let set = scenario::load("sensitivity-tilt", None).expect("scenario");
     let pick = |label: &str| named(&set, &format!("{label} #1"));
     let mut vertical_mu = f64::NAN;
-    // Bounds on the true-force μ and M: 0.08 and 0.4 N on the vertical board, 0.12 and
-    // 0.6 N on the tilted ones with the default 0.3-friction tip (docs/results.md, tilt
-    // sweep: 0.043–0.065 N over three seeds); 0.06 and 0.25 N with the PTFE tip.
+    // Bounds on the true-force μ and M (docs/results.md, tilt sweep: 0.041–0.045 N and
+    // ≤ 0.20 N with the default tip over three seeds; ≤ 0.112 N with the bare tip).
     for (label, bound, max_bound) in [
-        ("tilt 0 (vertical)", 0.08, 0.4),
-        ("tilt -15", 0.12, 0.6),
-        ("tilt +10", 0.12, 0.6),
-        ("tilt +15", 0.12, 0.6),
-        ("PTFE tip, tau_c 0.5 s, tilt -15", 0.06, 0.25),
-        ("PTFE tip, tau_c 0.5 s, tilt +15", 0.06, 0.25),
+        ("tilt 0 (vertical)", 0.06, 0.25),
+        ("tilt -15", 0.06, 0.25),
+        ("tilt +10", 0.06, 0.25),
+        ("tilt +15", 0.06, 0.25),
+        ("bare tip, tilt -15", 0.15, 0.8),
+        ("bare tip, tilt +15", 0.15, 0.8),
     ] {
-        let r = simulate(pick(label));
-        assert_eq!(r.outcome, Outcome::Ok, "{label}: {:?}", reasons(&r));
-        let truth = r.metrics_true.expect("metrics");
-        assert_eq!(truth.contact_lost_s, 0.0, "{label}");
+        let truth = tracked(pick(label), label);
         assert!(
             truth.mean_abs_error_n < bound,
             "{label}: mu_true = {}",
@@ -134,6 +140,23 @@ fn tracks_on_vertical_and_tilted_boards() {
     );
 }
 
+/// Pressing for two minutes (f_sine with a 1.5 N amplitude, metrics to t0 + 115 s): the
+/// default loop and a bare tip both stay in track. With the observer learning the tip's
+/// friction across the board every bare-tip run of `long-press` left track in 60–125 s,
+/// after the 25 s windows of every other scenario had closed.
+#[test]
+fn a_long_press_holds() {
+    let set = scenario::load("long-press", None).expect("scenario");
+    for label in ["tilt -15", "bare tip, tau_c 1 s, tilt 0 (vertical)"] {
+        let truth = tracked(named(&set, &format!("{label} #1")), label);
+        assert!(
+            truth.mean_abs_error_n < 0.1,
+            "{label}: mu_true = {}",
+            truth.mean_abs_error_n
+        );
+    }
+}
+
 /// A board yawed 20° is squared by `align` alone (the default yaw source turns the
 /// vehicle with eq. 13's yaw rate) and tracked; with the operator's yaw only, as the paper
 /// flies, a board yawed 15° is never reached.
@@ -142,10 +165,7 @@ fn align_squares_a_yawed_board() {
     let set = scenario::load("align-yawed", None).expect("scenario");
     let pick = |label: &str| named(&set, label);
     for label in ["yaw +20 #1", "yaw -20 #1"] {
-        let r = simulate(pick(label));
-        assert_eq!(r.outcome, Outcome::Ok, "{label}: {:?}", reasons(&r));
-        let truth = r.metrics_true.expect("metrics");
-        assert_eq!(truth.contact_lost_s, 0.0, "{label}");
+        let truth = tracked(pick(label), label);
         assert!(
             truth.mean_abs_error_n < 0.08,
             "{label}: mu_true = {}",
@@ -404,4 +424,27 @@ fn operator_retreat_ends_the_task() {
             ..
         }
     ));
+}
+
+/// On a board that slides closer at 1 cm/s (`risate-disturbances`), the baseline's
+/// single integration of the force error (ṡ_d ∝ e_f) needs a standing error to follow the
+/// board; RISATE's second integral (λ2) removes it: true μ at least 30 % below the
+/// baseline's on the same seed (docs/results.md: 0.174 against 0.066–0.072 N over three).
+/// On the nominal world it changes little either way.
+#[test]
+fn risate_beats_the_baseline_on_a_sliding_board() {
+    let set = scenario::load("risate-disturbances", None).expect("scenario");
+    let mu = |label: &str| {
+        let r = simulate(named(&set, &format!("{label} #1")));
+        assert_eq!(r.outcome, Outcome::Ok, "{label}: {:?}", reasons(&r));
+        r.metrics_true.expect("metrics").mean_abs_error_n
+    };
+    let baseline = mu("board sliding closer (1 cm/s): baseline");
+    let risate = mu("board sliding closer (1 cm/s): RISATE l3=0.1");
+    assert!(
+        risate < 0.7 * baseline,
+        "RISATE {risate} N against the baseline's {baseline} N"
+    );
+    let nominal = (mu("nominal: baseline"), mu("nominal: RISATE l3=0.1"));
+    assert!((nominal.1 - nominal.0).abs() < 0.3 * nominal.0, "nominal: {nominal:?}");
 }
