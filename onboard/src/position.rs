@@ -37,10 +37,10 @@
 //! which creeps like a damper of μ·F_n/v_slip ≈ 20–75 N·s/m, is most of what the observer
 //! would learn, and cancelling a damper through Q's lag leaves an added mass of ≈ 2τ·c
 //! (30–100 kg on a 2.8 kg vehicle) that the soft horizontal gains and IBVS's integration
-//! turn into a slowly growing oscillation of ≈ 20 s period: with a bare tip every run of
-//! 120 s left track in 60–125 s (docs/results.md, `long-press`). A horizontal disturbance that changes
-//! while the tool presses (a gust) is then met by the position gains alone, and the tip's
-//! friction helps hold it.
+//! turn into a slowly growing oscillation of ≈ 20 s period: with a bare tip 8 of 9 presses
+//! of two minutes left track after 54–109 s (docs/results.md, `long-press`). A horizontal
+//! disturbance that changes while the tool presses (a gust) is then met by the position
+//! gains alone, and the tip's friction helps hold it.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};

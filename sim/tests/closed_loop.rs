@@ -142,7 +142,7 @@ fn tracks_on_vertical_and_tilted_boards() {
 
 /// Pressing for two minutes (f_sine with a 1.5 N amplitude, metrics to t0 + 115 s): the
 /// default loop and a bare tip both stay in track. With the observer learning the tip's
-/// friction across the board every bare-tip run of `long-press` left track in 60–125 s,
+/// friction across the board 8 of 9 bare-tip runs of `long-press` left track after 54–109 s,
 /// after the 25 s windows of every other scenario had closed.
 #[test]
 fn a_long_press_holds() {
