@@ -14,6 +14,7 @@
 //! L_tv = −I, exact for a plane parallel to the image), but they are here so the tests
 //! can check the whole interaction and the telemetry can report the coupling.
 
+use crate::geometry::wrap_angle;
 use nalgebra::{Matrix3, Vector2, Vector3};
 
 /// The plane seen by the camera, as inverse depth: 1/Z = a·x + b·y + c.
@@ -81,13 +82,12 @@ pub fn order_points(points: &[Vector2<f64>; 4]) -> Result<[Vector2<f64>; 4], Fea
     idx.sort_by(|&i, &j| angle(&points[i]).total_cmp(&angle(&points[j])));
     // Bottom-left sits at +135° about the centroid (x left, y down); the others follow in
     // increasing angle: top-left (−135°), top-right (−45°), bottom-right (+45°).
-    let wrap = |a: f64| (a + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
     let target = 0.75 * std::f64::consts::PI;
     let start = (0..4)
         .min_by(|&a, &b| {
-            wrap(angle(&points[idx[a]]) - target)
+            wrap_angle(angle(&points[idx[a]]) - target)
                 .abs()
-                .total_cmp(&wrap(angle(&points[idx[b]]) - target).abs())
+                .total_cmp(&wrap_angle(angle(&points[idx[b]]) - target).abs())
         })
         .unwrap_or(0);
     let ordered = [0, 1, 2, 3].map(|k| points[idx[(start + k) % 4]]);

@@ -524,17 +524,17 @@ mod tests {
                     late_peak = late_peak.max((p.y - centre).abs());
                 }
             }
-            (late_peak, d_across)
+            (late_peak, d_across, wind / g.nominal_mass_kg)
         };
-        let (held_peak, held_d) = run(true);
-        let (free_peak, _) = run(false);
+        let (held_peak, held_d, wind_accel) = run(true);
+        let (free_peak, _, _) = run(false);
         assert!(held_peak < 2e-3, "held: {held_peak} m late in the press");
         assert!(
             free_peak > 5.0 * held_peak.max(1e-3),
             "learning the friction: {free_peak} m"
         );
         assert!(
-            (held_d - 1.0 / 2.8).abs() < 0.03,
+            (held_d - wind_accel).abs() < 0.03,
             "the wind stays compensated: {held_d}"
         );
     }

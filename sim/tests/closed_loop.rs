@@ -434,11 +434,7 @@ fn operator_retreat_ends_the_task() {
 #[test]
 fn risate_beats_the_baseline_on_a_sliding_board() {
     let set = scenario::load("risate-disturbances", None).expect("scenario");
-    let mu = |label: &str| {
-        let r = simulate(named(&set, &format!("{label} #1")));
-        assert_eq!(r.outcome, Outcome::Ok, "{label}: {:?}", reasons(&r));
-        r.metrics_true.expect("metrics").mean_abs_error_n
-    };
+    let mu = |label: &str| tracked(named(&set, &format!("{label} #1")), label).mean_abs_error_n;
     let baseline = mu("board sliding closer (1 cm/s): baseline");
     let risate = mu("board sliding closer (1 cm/s): RISATE l3=0.1");
     assert!(
