@@ -16,7 +16,7 @@
 use crate::config::{ConfigError, ControllerConfig, ForcePath, YawSource};
 use crate::features::{FeatureError, FeatureSet};
 use crate::filter::{DirtyDerivative, FilterInput, ImpedanceFilter};
-use crate::geometry::{euler_from_rotation, euler_rates, wrap_angle};
+use crate::geometry::{euler_from_rotation, euler_rates};
 use crate::ibvs::{Ibvs, IbvsOutput, IbvsReference};
 use crate::kinematics::{body_velocity, solve_rates};
 use crate::modes::{ModeInputs, ModeMachine, ModeStep, Rejection, Transition};
@@ -944,6 +944,18 @@ fn smoothstep(t: f64, duration: f64) -> (f64, f64) {
     }
     let s = (t / duration).max(0.0);
     (s * s * (3.0 - 2.0 * s), 6.0 * s * (1.0 - s) / duration)
+}
+
+/// `a` in (−π, π]. (Not `geometry::wrap_angle`, [−π, π): the two round differently in
+/// the last bit, and the results page is checked bit for bit.)
+fn wrap_angle(a: f64) -> f64 {
+    let two_pi = 2.0 * std::f64::consts::PI;
+    let w = a.rem_euclid(two_pi);
+    if w > std::f64::consts::PI {
+        w - two_pi
+    } else {
+        w
+    }
 }
 
 fn cap_norm(v: Vector3<f64>, max: f64) -> Vector3<f64> {
