@@ -3,12 +3,12 @@
 //! directory of images).
 
 use aerotouch_link::LinkConfig;
+use aerotouch_model::camera::CameraIntrinsics;
 use aerotouch_onboard::agent::{AgentConfig, AgentLinks};
-use aerotouch_onboard::camera::CameraIntrinsics;
-use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
-use aerotouch_onboard::vision::source::{FrameSource, ImageDir, SourceError};
-use aerotouch_onboard::vision::{Extraction, Extractor, LossReason, VisionConfig};
 use aerotouch_proto::keys::{Keys, VehicleId};
+use aerotouch_vision::board::{BoardKind, BoardSpec};
+use aerotouch_vision::source::{FrameSource, ImageDir, SourceError};
+use aerotouch_vision::{Extraction, Extractor, LossReason, VisionConfig};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use serde::{Deserialize, Serialize};
@@ -144,7 +144,7 @@ struct FeaturesConfig {
     vision: VisionConfig,
 }
 
-/// The contract line (DESIGN.md): one per image.
+/// The contract line (docs/design.md): one per image.
 #[derive(Debug, Serialize)]
 struct Line {
     file: String,

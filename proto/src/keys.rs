@@ -1,4 +1,4 @@
-//! The Zenoh key expressions, all of them (DESIGN.md: here and nowhere else).
+//! The Zenoh key expressions, all of them (docs/design.md: here and nowhere else).
 //!
 //! Everything of one vehicle lives under `aerotouch/<vehicle>/`:
 //!

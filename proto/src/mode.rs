@@ -2,7 +2,7 @@
 //!
 //! The sequence of one force-tracking task is
 //! `Hover → Align → Approach → Track → Retreat → Hover`; the onboard mode machine
-//! (`aerotouch_onboard::modes`) owns the transitions and their guards.
+//! (`aerotouch_control::modes`) owns the transitions and their guards.
 
 use serde::{Deserialize, Serialize};
 

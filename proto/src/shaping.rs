@@ -1,6 +1,6 @@
 //! Live operator input shaped to C⁴: a slider or a key sets a target force in steps; the
 //! ground streams a signal that reaches it with four continuous derivatives, as the agent
-//! requires (REFERENCE.md: f_d ∈ C⁴), and keeps z_f,d = ḟ_d + λ1·f_d > 0 (Theorem 1).
+//! requires (docs/control-law.md: f_d ∈ C⁴), and keeps z_f,d = ḟ_d + λ1·f_d > 0 (Theorem 1).
 //!
 //! The shaper is five equal first-order lags in series (time constant τ each; the signal
 //! follows a step about 5τ late, 99 % there after about 12τ) driven by the target: f = x5 and, with xk' = (x(k−1) − xk)/τ, its derivatives are the binomial

@@ -149,8 +149,8 @@ pub fn main_with(cli: Cli) -> Result<i32> {
 
 fn render_command(args: &RenderArgs) -> Result<i32> {
     use crate::render::{approach_pose, bench_board, Occluder, RenderedSource, Renderer};
-    use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
-    use aerotouch_onboard::vision::source::FrameSource;
+    use aerotouch_model::board::{BoardKind, BoardSpec};
+    use aerotouch_vision::source::FrameSource;
     use opencv::core::{Mat, Vector};
     use std::io::Write;
     let board = BoardSpec {

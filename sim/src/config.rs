@@ -1,12 +1,12 @@
 //! The world's configuration: `[world]` in a scenario file.
 //!
-//! Defaults describe the paper's hardware (Sec. VI-A) as REFERENCE.md estimates it; each
+//! Defaults describe the paper's hardware (Sec. VI-A) as docs/control-law.md estimates it; each
 //! field says where its number comes from. `sim/scenarios/default.toml` lists every key
 //! with its default and a test keeps the two identical.
 
-use aerotouch_onboard::camera::CameraIntrinsics;
-use aerotouch_onboard::kinematics::ArmGeometry;
-use aerotouch_onboard::vision::board::BoardSpec;
+use aerotouch_model::board::BoardSpec;
+use aerotouch_model::camera::CameraIntrinsics;
+use aerotouch_model::kinematics::ArmGeometry;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -53,7 +53,7 @@ impl Default for WorldConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct VehicleConfig {
     /// DJI S500 frame, four U3-KV700 motors, Intel NUC, 4S + 6S LiPo, 2-DOF arm:
-    /// REFERENCE.md estimates 2.6–2.9 kg all-up.
+    /// docs/control-law.md estimates 2.6–2.9 kg all-up.
     pub mass_kg: f64,
     /// Principal moments of inertia, kg·m² (S500-class with batteries).
     pub inertia_kgm2: [f64; 3],
@@ -308,7 +308,7 @@ pub struct SurfaceConfig {
     pub point_m: [f64; 3],
     pub tilt_deg: f64,
     pub yaw_deg: f64,
-    /// Normal stiffness k_e, N/m: a whiteboard on a stand. REFERENCE.md: 50–300 N/m; the
+    /// Normal stiffness k_e, N/m: a whiteboard on a stand. docs/control-law.md: 50–300 N/m; the
     /// paper's gains are unstable at ~1000 N/m.
     pub stiffness_npm: f64,
     /// Normal damping, N·s/m.
@@ -385,7 +385,7 @@ pub struct CameraConfig {
     pub intrinsics: CameraIntrinsics,
     /// The paper: 752×480 at 20 fps.
     pub rate_hz: f64,
-    /// Exposure + transfer + extraction: 30–50 ms (REFERENCE.md).
+    /// Exposure + transfer + extraction: 30–50 ms (docs/control-law.md).
     pub latency_s: f64,
     /// Points mode: noise per point coordinate, px.
     pub pixel_noise_px: f64,
@@ -434,7 +434,7 @@ impl Default for CameraConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct ForceSensorConfig {
     pub rate_hz: f64,
-    /// Gaussian noise, N (REFERENCE.md: 0.05–0.2 N).
+    /// Gaussian noise, N (docs/control-law.md: 0.05–0.2 N).
     pub noise_n: f64,
     pub bias_n: f64,
     /// Honeywell FSS2000NSB: 2000 gf ≈ 19.6 N full scale, compression only.

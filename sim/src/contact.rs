@@ -8,7 +8,7 @@
 //! This is the paper's contact model (eq. 15) in the world frame.
 
 use crate::config::SurfaceConfig;
-use aerotouch_onboard::geometry::{rot_y, rot_z};
+use aerotouch_model::geometry::{rot_y, rot_z};
 use nalgebra::{Matrix3, Vector3};
 
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -20,7 +20,7 @@
 use crate::config::{FlightControllerConfig, Px4Params};
 use crate::rng::Rng;
 use crate::vehicle::Quadrotor;
-use aerotouch_onboard::position::{AttitudeSetpoint, GRAVITY_MPS2};
+use aerotouch_model::{AttitudeSetpoint, GRAVITY_MPS2};
 use nalgebra::{UnitQuaternion, Vector3, Vector4};
 
 /// PX4 scales the rate integrator's input by 1 − (e / 400°/s)² (no wind-up on flips).

@@ -1,5 +1,11 @@
 //! aerotouch-sim: the world the agent flies in when there is no vehicle, and the
 //! deterministic lockstep scenario runner.
+//!
+//! The world (`arm`, `config`, `contact`, `flight_controller`, `render`, `rng`,
+//! `sensors`, `vehicle`, `world`) is built on `aerotouch-model` and never on the
+//! controller (`tests/tests/layers.rs` checks it); the runner (`scenario`, `runner`,
+//! `report`, `results`, `response`, `bench`, `serve`, `cli`) drives the controller and
+//! the extractor against it.
 
 pub mod arm;
 pub mod bench;

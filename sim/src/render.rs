@@ -12,10 +12,10 @@
 //! rounding and clipping to 8 bits. The board is a whiteboard that fills the view.
 
 use crate::config::{CameraConfig, Occlusion, OcclusionKind};
-use aerotouch_onboard::camera::CameraIntrinsics;
-use aerotouch_onboard::image::GrayImage;
-use aerotouch_onboard::vision::board::{aruco_cells, BoardKind, BoardSpec, ARUCO_CELLS};
-use aerotouch_onboard::vision::source::{Frame, FrameSource, SourceError};
+use aerotouch_model::camera::CameraIntrinsics;
+use aerotouch_model::image::GrayImage;
+use aerotouch_vision::board::{aruco_cells, BoardKind, BoardSpec, ARUCO_CELLS};
+use aerotouch_vision::source::{Frame, FrameSource, SourceError};
 use nalgebra::{Matrix3, RowVector3, Vector2, Vector3};
 
 /// A camera pose: the camera's axes and position in the world.

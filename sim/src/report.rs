@@ -1,11 +1,11 @@
-//! What a run leaves behind: the human table, the JSON of the DESIGN.md contract, the
+//! What a run leaves behind: the human table, the JSON of the contract in docs/design.md, the
 //! CSV trace and the plots.
 
 use crate::metrics::Metrics;
 use crate::plot::{Figure, Panel, Series, PALETTE};
 use crate::runner::{RunResult, TraceRow};
 use crate::scenario::ScenarioSet;
-use aerotouch_onboard::filter::{FilterVariant, OffsetTerm};
+use aerotouch_control::filter::{FilterVariant, OffsetTerm};
 use serde_json::{json, Value};
 use std::fmt::Write as _;
 use std::io::{self, Write};
@@ -36,7 +36,7 @@ fn metrics_json(m: &Option<Metrics>) -> Value {
     }
 }
 
-/// The JSON report (DESIGN.md contract, plus per-run details).
+/// The JSON report (the contract in docs/design.md, plus per-run details).
 pub fn json_report(set: &ScenarioSet, results: &[RunResult], wall_s: f64) -> Value {
     let runs: Vec<Value> = results
         .iter()

@@ -495,7 +495,7 @@ fn window_note(s: &mut String, set: &ScenarioSet) {
     let _ = writeln!(s, "Metric window: t0 + {} s to t0 + {} s.\n", w.start_s, w.end_s);
 }
 
-/// The λ3 sweep beside REFERENCE.md's 1-D check, and the trend, both as computed.
+/// The λ3 sweep beside the 1-D check of docs/control-law.md, and the trend, both as computed.
 fn lambda3_notes(md: &mut String, rs: &[RunResult]) {
     let mu_true = |label: &str| {
         rs.iter()
@@ -505,7 +505,7 @@ fn lambda3_notes(md: &mut String, rs: &[RunResult]) {
     };
     let _ = write!(
         md,
-        "REFERENCE.md's 1-D check of these gains (velocity-tracking lag 0.1 s, k_e = 100 N/m) predicts \
+        "The 1-D check of these gains (docs/control-law.md) (velocity-tracking lag 0.1 s, k_e = 100 N/m) predicts \
          μ = 0.087 / 0.071 / 0.016 N for λ3 = 0 / 1e-2 / 1e-1; the simulated vehicle gives true-force \
          μ = {} / {} / {} N.",
         mu_true("l3=0"),
@@ -597,7 +597,7 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
     let _ = writeln!(
         md,
         "**The camera.** Unless a section says otherwise the loop runs on pixels: the simulator renders each \
-         {}×{} frame and the agent's OpenCV extractor finds the four points (`onboard/src/vision`); \
+         {}×{} frame and the agent's OpenCV extractor finds the four points (`vision/src`); \
          `world.camera.mode = \"points\"` hands over projected points instead, and the vision section below \
          compares the two.\n",
         world.camera.intrinsics.width_px, world.camera.intrinsics.height_px
@@ -798,7 +798,7 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         window_note(&mut md, set);
         let _ = writeln!(
             md,
-            "REFERENCE.md flags eq. 16's sign: with the IBVS law of eq. 12 the error obeys ė_s = −k1·e_s, so the \
+            "Eq. 16's sign is a typo (docs/control-law.md): with the IBVS law of eq. 12 the error obeys ė_s = −k1·e_s, so the \
              printed stiffness −k1(b_d + k1·m_d) does not cancel as the proof of Theorem 2 assumes; \
              +k1(b_d − k1·m_d) does. We use the consistent one by default (every other section) and keep the \
              printed one as `controller.filter.stiffness = \"printed\"`: with a vehicle that lags its setpoint \

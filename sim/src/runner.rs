@@ -9,12 +9,12 @@ use crate::metrics::{Metrics, MetricsAccumulator};
 use crate::scenario::RunSpec;
 use crate::sensors::{CameraFrame, FrameContent};
 use crate::world::World;
-use aerotouch_onboard::config::Gains;
-use aerotouch_onboard::control::LoopError;
-use aerotouch_onboard::filter::{FilterVariant, OffsetTerm};
-use aerotouch_onboard::vision::{Extraction, Extractor, VisionError};
-use aerotouch_onboard::{ControlLoop, LoopInput, PointObservation};
+use aerotouch_control::config::Gains;
+use aerotouch_control::control::LoopError;
+use aerotouch_control::filter::{FilterVariant, OffsetTerm};
+use aerotouch_control::{ControlLoop, LoopInput, PointObservation};
 use aerotouch_proto::{Mode, TransitionReason};
+use aerotouch_vision::{Extraction, Extractor, VisionError};
 use serde::Serialize;
 use std::time::Instant;
 
@@ -459,7 +459,7 @@ impl Vision {
 }
 
 /// The gains in effect (λ2 = λ3 = 0 for the baseline).
-pub fn effective_gains(c: &aerotouch_onboard::ControllerConfig) -> Gains {
+pub fn effective_gains(c: &aerotouch_control::ControllerConfig) -> Gains {
     let (lambda2, lambda3) = c.filter_params().effective_lambdas();
     Gains {
         lambda2,

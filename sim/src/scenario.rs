@@ -11,7 +11,7 @@
 //! Unknown keys anywhere are errors.
 
 use crate::config::WorldConfig;
-use aerotouch_onboard::ControllerConfig;
+use aerotouch_control::ControllerConfig;
 use aerotouch_proto::{ForceProfile, ModeCommand};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -308,7 +308,7 @@ pub fn parse(text: &str, origin: &str, seed: Option<u64>) -> Result<ScenarioSet,
 /// Checks what the world and the controller do not check themselves.
 fn validate(s: &Scenario) -> Result<(), String> {
     s.world.validate().map_err(|e| e.to_string())?;
-    aerotouch_onboard::ControlLoop::new(s.controller, s.profile.clone()).map_err(|e| e.to_string())?;
+    aerotouch_control::ControlLoop::new(s.controller, s.profile.clone()).map_err(|e| e.to_string())?;
     let (world_cam, agent_cam) = (&s.world.camera.intrinsics, &s.controller.camera);
     if (world_cam.width_px, world_cam.height_px) != (agent_cam.width_px, agent_cam.height_px) {
         return Err(format!(

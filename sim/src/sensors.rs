@@ -6,9 +6,9 @@ use crate::config::{CameraConfig, CameraMode, EstimatorConfig, ForceSensorConfig
 use crate::render::{BoardFrame, Occluder, Pose, Renderer};
 use crate::rng::Rng;
 use crate::vehicle::RigidBodyState;
-use aerotouch_onboard::image::GrayImage;
-use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
-use aerotouch_onboard::VehicleState;
+use aerotouch_model::board::{BoardKind, BoardSpec};
+use aerotouch_model::image::GrayImage;
+use aerotouch_model::VehicleState;
 use nalgebra::{Rotation3, UnitQuaternion, Vector2, Vector3};
 use std::collections::VecDeque;
 use std::sync::mpsc;
@@ -446,7 +446,7 @@ pub fn extrapolate(now: &Pose, before: &Pose, dt_s: f64, tau: f64) -> Pose {
 mod tests {
     use super::*;
     use crate::config::CameraConfig;
-    use aerotouch_onboard::camera::CameraIntrinsics;
+    use aerotouch_model::camera::CameraIntrinsics;
     use nalgebra::Matrix3;
 
     #[test]

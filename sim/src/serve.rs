@@ -16,9 +16,9 @@
 
 use crate::scenario;
 use crate::world::World;
+use aerotouch_fc::{self as fc, FcIds, FcRequest};
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Outlet};
-use aerotouch_onboard::fc::{self, FcIds, FcRequest};
 use aerotouch_proto::keys::{Keys, VehicleId};
 use aerotouch_proto::message::{ArmCommand, ArmState, ForceSample, SimFault, SimTruth};
 use aerotouch_proto::wire::FrameHeader;

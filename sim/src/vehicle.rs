@@ -6,7 +6,7 @@
 //! fastest dynamics, the rotor lag and the rate loop, are ≥ 25× slower).
 
 use crate::config::VehicleConfig;
-use aerotouch_onboard::position::GRAVITY_MPS2;
+use aerotouch_model::GRAVITY_MPS2;
 use nalgebra::{Matrix3, Matrix4, UnitQuaternion, Vector3, Vector4};
 
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -13,9 +13,9 @@ use crate::render::{BoardFrame, Occluder, Pose};
 use crate::rng::Rng;
 use crate::sensors::{Camera, CameraFrame, Estimator, ForceSensor};
 use crate::vehicle::{Quadrotor, RigidBodyState};
-use aerotouch_onboard::image::GrayImage;
-use aerotouch_onboard::position::{AttitudeSetpoint, GRAVITY_MPS2};
-use aerotouch_onboard::VehicleState;
+use aerotouch_model::image::GrayImage;
+use aerotouch_model::VehicleState;
+use aerotouch_model::{AttitudeSetpoint, GRAVITY_MPS2};
 use nalgebra::{Matrix3, Vector2, Vector3};
 
 /// Ground truth at one instant, for traces and metrics.
@@ -387,7 +387,7 @@ pub fn arm_momentum(
     let half = g.p_at() * 0.5;
     let com = g.p_ba() + g.tool_rotation(theta) * half;
     let v_com = g.point_jacobian(theta, &half) * theta_rate;
-    let omega = Vector3::x() * theta_rate.x + aerotouch_onboard::geometry::rot_x(theta.x) * Vector3::y() * theta_rate.y;
+    let omega = Vector3::x() * theta_rate.x + aerotouch_model::geometry::rot_x(theta.x) * Vector3::y() * theta_rate.y;
     let r = g.tool_rotation(theta);
     let length = g.p_at().norm();
     let across = arm.mass_kg * length * length / 12.0;

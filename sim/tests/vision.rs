@@ -2,12 +2,12 @@
 //! 0.25–0.7 m, in-plane rotation), sensor noise, optics and motion blur, for each board;
 //! occlusion and leaving the view must give feature loss, never a wrong point.
 
-use aerotouch_onboard::camera::CameraIntrinsics;
-use aerotouch_onboard::image::GrayImage;
-use aerotouch_onboard::vision::board::{BoardKind, BoardSpec};
-use aerotouch_onboard::vision::{Extraction, Extractor, VisionConfig};
+use aerotouch_model::board::{BoardKind, BoardSpec};
+use aerotouch_model::camera::CameraIntrinsics;
+use aerotouch_model::image::GrayImage;
 use aerotouch_sim::config::CameraConfig;
 use aerotouch_sim::render::{bench_board, BoardFrame, Occluder, Pose, Renderer};
+use aerotouch_vision::{Extraction, Extractor, VisionConfig};
 use nalgebra::{Rotation3, Vector2, Vector3};
 
 /// The error bound on every point the extractor reports, px, for every board (the

@@ -1,6 +1,6 @@
 //! The feature extractor as a user checks it on image files: `aerotouch-sim render`
 //! writes frames and their truth, `aerotouch-onboard features --images DIR --json`
-//! reads them back (the DESIGN.md contract), as separate processes.
+//! reads them back (the contract in docs/design.md), as separate processes.
 
 use aerotouch_e2e::{binary, run_with_deadline, TempDir};
 use std::process::Command;

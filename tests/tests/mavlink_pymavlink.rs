@@ -3,8 +3,8 @@
 //! agent reads what pymavlink sends as a PX4 would.
 
 use aerotouch_e2e::{run_with_deadline, TempDir};
-use aerotouch_onboard::fc::{self, FcIds, FcReading};
-use aerotouch_onboard::position::AttitudeSetpoint;
+use aerotouch_fc::{self as fc, FcIds, FcReading};
+use aerotouch_model::AttitudeSetpoint;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use std::process::Command;
 use std::time::Duration;

@@ -1,5 +1,5 @@
 //! The geometry the recording draws, as pure functions: where the arm, the tool tip and
-//! the camera are on the body (the agent's kinematics, REFERENCE.md), where the desired
+//! the camera are on the body (the agent's kinematics, docs/control-law.md), where the desired
 //! features put the four points in the image, and the surface patch the camera sees.
 //!
 //! Frames: world ENU, body FLU, tool = body rotated by `Rx(θ1)·Ry(θ2)` about the arm base,

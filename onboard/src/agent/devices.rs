@@ -3,14 +3,14 @@
 //! [`FrameSource`] like the V4L2 camera; the flight controller is MAVLink over UDP for
 //! real and for the simulator alike ([`super::mavlink_udp`]).
 
-use crate::image::GrayImage;
-use crate::vision::source::{Frame, FrameSource, SourceError};
 use aerotouch_link::zenoh::handlers::RingChannelHandler;
 use aerotouch_link::zenoh::sample::Sample;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, Outlet};
+use aerotouch_model::image::GrayImage;
 use aerotouch_proto::message::{ArmCommand, ArmState, ForceSample};
 use aerotouch_proto::wire::FrameHeader;
+use aerotouch_vision::source::{Frame, FrameSource, SourceError};
 use anyhow::{anyhow, Result};
 use nalgebra::Vector2;
 use std::sync::atomic::{AtomicU64, Ordering};

@@ -8,9 +8,10 @@
 //! overridden. A reader thread turns what comes back from the flight controller (its
 //! system and component only) into the latest attitude, position and heartbeat.
 
-use crate::fc::{self, FcIds, FcMonitor, FcReading, FcStatus};
-use crate::position::AttitudeSetpoint;
+use aerotouch_control::fc_link::{FcMonitor, FcStatus};
+use aerotouch_fc::{self as fc, FcIds, FcReading};
 use aerotouch_link::unix_now_s;
+use aerotouch_model::AttitudeSetpoint;
 use anyhow::{Context, Result};
 use nalgebra::{UnitQuaternion, Vector3};
 use std::net::{SocketAddr, UdpSocket};

@@ -1,6 +1,6 @@
-//! The real-time agent: the pure loop ([`crate::ControlLoop`]) and the supervisor
-//! ([`crate::supervisor`]) wired to the devices, the flight controller (MAVLink 2 over
-//! UDP) and the ground (Zenoh). Threads:
+//! The real-time agent: the pure loop ([`aerotouch_control::ControlLoop`]) and the
+//! supervisor ([`aerotouch_control::supervisor`]) wired to the devices, the flight
+//! controller (MAVLink 2 over UDP) and the ground (Zenoh). Threads:
 //!
 //! - camera: waits for frames, runs the extractor, hands the newest observation to the
 //!   loop and publishes `telemetry/features` (and a throttled `telemetry/image`);
@@ -15,16 +15,16 @@ pub mod mavlink_udp;
 pub mod params;
 pub mod stats;
 
-use crate::control::{ControlLoop, LoopInput, LoopOutput, PointObservation, VehicleState};
-use crate::fc::{FcIds, FcStatus};
-use crate::supervisor::{Links, Supervisor, SupervisorConfig};
-use crate::vision::board::BoardSpec;
-use crate::vision::source::{FrameSource, SourceError};
-use crate::vision::{Extraction, Extractor, LossReason};
-use crate::ControllerConfig;
+use aerotouch_control::control::{ControlLoop, LoopInput, LoopOutput, PointObservation};
+use aerotouch_control::fc_link::FcStatus;
+use aerotouch_control::supervisor::{Links, Supervisor, SupervisorConfig};
+use aerotouch_control::ControllerConfig;
+use aerotouch_fc::FcIds;
 use aerotouch_link::zenoh::sample::SampleKind;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{unix_now_s, LinkConfig, Outlet, Ticker};
+use aerotouch_model::board::BoardSpec;
+use aerotouch_model::VehicleState;
 use aerotouch_proto::keys::Keys;
 use aerotouch_proto::message::{
     AgentCounters, FeaturesTelemetry, ForceCommand, LatencyStats, LinkHealth, ModeRequest, ParamReply, ParamRequest,
@@ -33,6 +33,8 @@ use aerotouch_proto::message::{
 use aerotouch_proto::mode::TransitionReason;
 use aerotouch_proto::wire::{decode, FrameHeader, SeqTracker};
 use aerotouch_proto::{ForceProfile, Mode};
+use aerotouch_vision::source::{FrameSource, SourceError};
+use aerotouch_vision::{Extraction, Extractor, LossReason};
 use anyhow::{anyhow, Context, Result};
 use devices::{ForceSensor, Rejects, Servos, Stamped};
 use mavlink_udp::FlightController;

@@ -5,7 +5,7 @@
 //! m_d·s̈_d + b_d·ṡ_d − K_s·(s_d − s_z) = −k·(z_f − z_f0) − ∫_{t0}^{t} (k·λ2·z_f + 2·λ3·sat_ε(z_f)) dτ
 //!
 //! with K_s = k1·(b_d + k1·m_d), z_f = ė_f + λ1·e_f, e_f = f_d − f, z_f0 = z_f(t0) and
-//! s_d = s_z,d. We integrate the derivative-free state-space form of REFERENCE.md, so the
+//! s_d = s_z,d. We integrate the derivative-free state-space form of docs/control-law.md, so the
 //! measured force is never differentiated except inside the bounded, integrated sat term:
 //!
 //! - ṡ_d = (p_m − k·e_f)/m_d, with p_m = m_d·ṡ_d + k·e_f
@@ -129,7 +129,7 @@ impl FilterInput {
     }
 }
 
-/// The filter's state (REFERENCE.md's derivative-free form).
+/// The filter's state (docs/control-law.md's derivative-free form).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilterState {
     pub s_d: f64,

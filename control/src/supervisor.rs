@@ -23,7 +23,7 @@
 //! - What the loop gets is checked last: the value within [0, the force limit] and
 //!   z_f,d > 0, or the value alone, held.
 
-use crate::fc::FcStatus;
+use crate::fc_link::FcStatus;
 use aerotouch_proto::message::{ForceCommand, ForceLimits};
 use aerotouch_proto::shaping::C4Shaper;
 use aerotouch_proto::{ForceProfile, Jet, Mode, ModeCommand};

@@ -2,9 +2,9 @@
 
 use super::board::BoardSpec;
 use super::{apply, homography, Candidate, LossReason, VisionConfig, VisionError};
-use crate::camera::CameraIntrinsics;
-use crate::features::order_points;
-use crate::image::GrayImage;
+use aerotouch_model::camera::CameraIntrinsics;
+use aerotouch_model::image::GrayImage;
+use aerotouch_model::quad::order_points;
 use nalgebra::{Matrix2, Matrix3, Vector2};
 use opencv::boxed_ref::BoxedRef;
 use opencv::core::{self, Mat, Point, Rect, Vector};

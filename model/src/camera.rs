@@ -30,7 +30,7 @@ pub struct CameraIntrinsics {
 
 impl Default for CameraIntrinsics {
     /// mvBlueFOX-MLC200wG class (MT9V034, 752×480, 6 µm pixels) behind a ~2.8 mm lens:
-    /// fx = fy ≈ 460 px and a mild barrel distortion, as REFERENCE.md estimates.
+    /// fx = fy ≈ 460 px and a mild barrel distortion, as docs/control-law.md estimates.
     fn default() -> Self {
         CameraIntrinsics {
             width_px: 752,

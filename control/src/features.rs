@@ -1,4 +1,4 @@
-//! Image features from four points (paper Sec. III, REFERENCE.md).
+//! Image features from four points (paper Sec. III, docs/control-law.md).
 //!
 //! Points are normalized image coordinates (camera frame x right, y down), in the order
 //! eq. 6 needs: 1 = bottom-left, 2 = top-left, 3 = top-right, 4 = bottom-right
@@ -14,7 +14,7 @@
 //! L_tv = −I, exact for a plane parallel to the image), but they are here so the tests
 //! can check the whole interaction and the telemetry can report the coupling.
 
-use crate::geometry::wrap_angle;
+pub use aerotouch_model::quad::{order_points, FeatureError};
 use nalgebra::{Matrix3, Vector2, Vector3};
 
 /// The plane seen by the camera, as inverse depth: 1/Z = a·x + b·y + c.
@@ -48,65 +48,7 @@ impl PlaneInverseDepth {
     }
 }
 
-/// Why four points do not make a usable feature set.
-#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
-pub enum FeatureError {
-    #[error("points are (nearly) coincident: smallest separation {0:.2e}")]
-    Degenerate(f64),
-    #[error("points do not form a convex quadrilateral")]
-    NotConvex,
-    #[error("a point is not finite")]
-    NotFinite,
-}
-
-/// Orders four points as eq. 6 expects: bottom-left, top-left, top-right, bottom-right
-/// (image y down). Works for any in-plane rotation below 45°; beyond that the feature
-/// s_r is singular anyway (REFERENCE.md).
-pub fn order_points(points: &[Vector2<f64>; 4]) -> Result<[Vector2<f64>; 4], FeatureError> {
-    if points.iter().any(|p| !p.x.is_finite() || !p.y.is_finite()) {
-        return Err(FeatureError::NotFinite);
-    }
-    let centroid = points.iter().fold(Vector2::zeros(), |acc, p| acc + p) / 4.0;
-    let mut min_sep = f64::INFINITY;
-    for i in 0..4 {
-        for j in (i + 1)..4 {
-            min_sep = min_sep.min((points[i] - points[j]).norm());
-        }
-    }
-    let scale = points.iter().map(|p| (p - centroid).norm()).fold(0.0, f64::max);
-    if !(min_sep > 1e-9 && min_sep > 1e-3 * scale) {
-        return Err(FeatureError::Degenerate(min_sep));
-    }
-    let angle = |p: &Vector2<f64>| (p.y - centroid.y).atan2(p.x - centroid.x);
-    let mut idx = [0usize, 1, 2, 3];
-    idx.sort_by(|&i, &j| angle(&points[i]).total_cmp(&angle(&points[j])));
-    // Bottom-left sits at +135° about the centroid (x left, y down); the others follow in
-    // increasing angle: top-left (−135°), top-right (−45°), bottom-right (+45°).
-    let target = 0.75 * std::f64::consts::PI;
-    let start = (0..4)
-        .min_by(|&a, &b| {
-            wrap_angle(angle(&points[idx[a]]) - target)
-                .abs()
-                .total_cmp(&wrap_angle(angle(&points[idx[b]]) - target).abs())
-        })
-        .unwrap_or(0);
-    let ordered = [0, 1, 2, 3].map(|k| points[idx[(start + k) % 4]]);
-    // Convexity: every turn has the same sign.
-    let mut sign = 0.0;
-    for k in 0..4 {
-        let (a, b, c) = (ordered[k], ordered[(k + 1) % 4], ordered[(k + 2) % 4]);
-        let e1 = b - a;
-        let e2 = c - b;
-        let cross = e1.x * e2.y - e1.y * e2.x;
-        if cross == 0.0 || (sign != 0.0 && cross.signum() != sign) {
-            return Err(FeatureError::NotConvex);
-        }
-        sign = cross.signum();
-    }
-    Ok(ordered)
-}
-
-/// The angle of segment a→b and its interaction rows (REFERENCE.md, *derived*).
+/// The angle of segment a→b and its interaction rows (docs/control-law.md, *derived*).
 struct Segment {
     angle: f64,
     g_omega: Vector3<f64>,
@@ -310,8 +252,8 @@ impl FeatureSet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::test_support::TestRng;
-    use crate::geometry::{rot_x, rot_y, rot_z};
+    use aerotouch_model::geometry::{rot_x, rot_y, rot_z};
+    use aerotouch_model::test_rng::TestRng;
 
     /// A random view of a rectangle of markers: camera-frame 3-D points and the plane.
     struct View {

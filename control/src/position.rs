@@ -1,5 +1,5 @@
 //! Disturbance-observer-based position controller (ref. [22], reconstructed from
-//! REFERENCE.md) producing an attitude and thrust setpoint, as the paper sends to its
+//! docs/control-law.md) producing an attitude and thrust setpoint, as the paper sends to its
 //! Pixhawk 4.
 //!
 //! Per axis, with the nominal model p̈ = u:
@@ -42,10 +42,9 @@
 //! disturbance that changes while the tool presses (a gust) is then met by the position
 //! gains alone, and the tip's friction helps hold it.
 
+use aerotouch_model::{AttitudeSetpoint, GRAVITY_MPS2};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
-
-pub const GRAVITY_MPS2: f64 = 9.80665;
 
 /// The controller's gains and limits (`[controller.position]`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -116,15 +115,6 @@ impl Default for PositionGains {
             max_position_error_m: 0.3,
         }
     }
-}
-
-/// What goes to the flight controller.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct AttitudeSetpoint {
-    /// Desired attitude, world (ENU) from body (FLU).
-    pub world_from_body: UnitQuaternion<f64>,
-    /// Collective thrust in [0, 1] of the vehicle's maximum.
-    pub thrust: f64,
 }
 
 /// One tick's references and measurements (world frame).

@@ -1,6 +1,6 @@
 //! Forward and inverse kinematics of the quadrotor + 2-DOF arm (paper eqs. 1–4, 13).
 //!
-//! Arm (our parametrization, REFERENCE.md): joint 1 rolls about body x, joint 2 pitches
+//! Arm (our parametrization, docs/control-law.md): joint 1 rolls about body x, joint 2 pitches
 //! about the joint-1-rotated y; both axes pass through the arm base `base_in_body_m`
 //! (p_ba). `tool_from_body = Rx(θ1)·Ry(θ2)`; at θ = 0 the tool frame is the body frame
 //! (FLU). The tool points along its x axis, and so does the camera's optical axis:
@@ -25,7 +25,7 @@ pub struct ArmGeometry {
 }
 
 impl Default for ArmGeometry {
-    /// REFERENCE.md estimates: base 12 cm ahead and 8 cm below the centre of mass, tool tip
+    /// docs/control-law.md estimates: base 12 cm ahead and 8 cm below the centre of mass, tool tip
     /// 0.5 m from the pitch joint, camera 0.2 m along the tool and 5 cm above its axis
     /// (so the tool stays out of the view): l_cee = 0.3 m.
     fn default() -> Self {
@@ -184,7 +184,7 @@ pub fn body_velocity(
 mod tests {
     use super::*;
     use crate::geometry::rotation_from_euler;
-    use crate::geometry::test_support::TestRng;
+    use crate::test_rng::TestRng;
 
     struct Pose {
         euler: Vector3<f64>,

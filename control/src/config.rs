@@ -4,12 +4,12 @@
 //! scenario file (see `sim/scenarios/default.toml`, the commented reference) overrides
 //! any of them. Unknown keys are errors.
 
-use crate::camera::CameraIntrinsics;
 use crate::filter::{FilterParams, FilterVariant, OffsetTerm, StiffnessSign};
 use crate::ibvs::IbvsGains;
-use crate::kinematics::ArmGeometry;
 use crate::modes::ModesConfig;
 use crate::position::PositionGains;
+use aerotouch_model::camera::CameraIntrinsics;
+use aerotouch_model::kinematics::ArmGeometry;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
@@ -179,7 +179,7 @@ pub enum YawSource {
 /// `modes.touchdown_blend_s` after contact); and the contact moment's pitching of the vehicle,
 /// which tilts the thrust against the surface until the flight controller's integrator
 /// removes it, is read from the measured attitude and compensated (the thrust-direction
-/// channel, onboard/src/position.rs). The filter → IBVS → p_d chain stays and corrects
+/// channel, control/src/position.rs). The filter → IBVS → p_d chain stays and corrects
 /// what the model gets wrong.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -225,7 +225,7 @@ pub struct ControllerConfig {
     pub yaw: YawSource,
     pub force_path: ForcePath,
     /// The feature extractor's thresholds (the board it looks for is the world's).
-    pub vision: crate::vision::VisionConfig,
+    pub vision: aerotouch_model::vision::VisionConfig,
 }
 
 /// A configuration value that cannot work (keys are full: `controller.gains.m_d`).

@@ -16,22 +16,14 @@
 use crate::config::{ConfigError, ControllerConfig, ForcePath, YawSource};
 use crate::features::{FeatureError, FeatureSet};
 use crate::filter::{DirtyDerivative, FilterInput, ImpedanceFilter};
-use crate::geometry::{euler_from_rotation, euler_rates};
 use crate::ibvs::{Ibvs, IbvsOutput, IbvsReference};
-use crate::kinematics::{body_velocity, solve_rates};
 use crate::modes::{ModeInputs, ModeMachine, ModeStep, Rejection, Transition};
-use crate::position::{AttitudeSetpoint, PositionController, PositionInput};
+use crate::position::{PositionController, PositionInput};
+use aerotouch_model::geometry::{euler_from_rotation, euler_rates};
+use aerotouch_model::kinematics::{body_velocity, solve_rates};
+use aerotouch_model::{AttitudeSetpoint, VehicleState};
 use aerotouch_proto::{ForceProfile, Jet, Mode, ModeCommand, ProfileError, TransitionReason};
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
-
-/// The vehicle's state estimate (motion capture / EKF), world ENU, body FLU.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct VehicleState {
-    pub position_m: Vector3<f64>,
-    pub velocity_mps: Vector3<f64>,
-    pub world_from_body: UnitQuaternion<f64>,
-    pub body_rate_radps: Vector3<f64>,
-}
 
 /// The four marker points of one camera frame, in pixels (any order), or `None` when the
 /// camera or the extractor could not find all four.
@@ -291,7 +283,7 @@ struct Tick {
 
 impl Tick {
     /// The optical axis (= tool axis) in the world.
-    fn optical_axis(&self, arm: &crate::kinematics::ArmGeometry) -> Vector3<f64> {
+    fn optical_axis(&self, arm: &aerotouch_model::kinematics::ArmGeometry) -> Vector3<f64> {
         let (r_bc, _) = arm.camera_in_body(&self.theta);
         self.r_ib * r_bc * Vector3::z()
     }
@@ -480,7 +472,7 @@ impl ControlLoop {
         if dropped.is_some() {
             self.commands_rejected += 1;
         }
-        let hover = cfg.position.nominal_mass_kg * crate::position::GRAVITY_MPS2 / cfg.position.max_thrust_n;
+        let hover = cfg.position.nominal_mass_kg * aerotouch_model::GRAVITY_MPS2 / cfg.position.max_thrust_n;
         LoopOutput {
             setpoint: AttitudeSetpoint {
                 world_from_body: UnitQuaternion::identity(),
@@ -1220,7 +1212,7 @@ mod tests {
         bad.state.position_m.x = f64::NAN;
         let out = agent.update(&bad, 0.005);
         assert_eq!(out.setpoint.world_from_body, UnitQuaternion::identity());
-        assert!((out.setpoint.thrust - 2.8 * crate::position::GRAVITY_MPS2 / 60.0).abs() < 1e-12);
+        assert!((out.setpoint.thrust - 2.8 * aerotouch_model::GRAVITY_MPS2 / 60.0).abs() < 1e-12);
         assert_eq!(out.telemetry.inputs_rejected, 1);
         // The first good estimate initializes the setpoint where the vehicle is.
         let out = agent.update(&input(&cfg, 1, 0.0, None), 0.005);

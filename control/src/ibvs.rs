@@ -94,7 +94,7 @@ impl Ibvs {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::{rot_x, rot_y, rot_z};
+    use aerotouch_model::geometry::{rot_x, rot_y, rot_z};
     use nalgebra::Vector2;
 
     /// Four markers (side 0.14 m) on a plane; camera starts rotated 15°/−12°/8° and offset,

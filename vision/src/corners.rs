@@ -2,8 +2,8 @@
 
 use super::board::{BoardSpec, ARUCO_CELLS, ARUCO_DICTIONARY};
 use super::{Candidate, LossReason, VisionConfig, VisionError};
-use crate::camera::CameraIntrinsics;
-use crate::image::GrayImage;
+use aerotouch_model::camera::CameraIntrinsics;
+use aerotouch_model::image::GrayImage;
 use nalgebra::Vector2;
 use opencv::boxed_ref::BoxedRef;
 use opencv::core::{self, Mat, Point2f, Ptr, Rect, Size, TermCriteria, Vector};
@@ -86,7 +86,7 @@ fn refine(mat: &BoxedRef<'_, Mat>, points: &mut [Vector2<f64>], win: i32) -> ope
 pub(super) fn find_grid(
     cfg: &VisionConfig,
     board: &BoardSpec,
-    k: &crate::camera::CameraIntrinsics,
+    k: &aerotouch_model::camera::CameraIntrinsics,
     mat: &BoxedRef<'_, Mat>,
     image: &GrayImage,
     prev: Option<&[Candidate; 4]>,

@@ -1,8 +1,8 @@
-//! The control tick allocates nothing (DESIGN.md: no allocation per tick), checked with a
+//! The control tick allocates nothing (docs/design.md: no allocation per tick), checked with a
 //! counting global allocator while the loop runs through hover, align, approach and track.
 #![allow(unsafe_code)] // a GlobalAlloc impl is unsafe by definition; it only counts.
 
-use aerotouch_onboard::{ControlLoop, ControllerConfig, LoopInput, PointObservation, VehicleState};
+use aerotouch_control::{ControlLoop, ControllerConfig, LoopInput, PointObservation, VehicleState};
 use aerotouch_proto::{ForceProfile, Mode, ModeCommand};
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use std::alloc::{GlobalAlloc, Layout, System};

@@ -1,7 +1,7 @@
 //! Camera sources behind one trait: a V4L2 camera through OpenCV's `VideoCapture`, a
 //! directory of image files, and (in `aerotouch-sim`) the simulator's renderer.
 
-use crate::image::GrayImage;
+use aerotouch_model::image::GrayImage;
 use opencv::core::{Mat, MatTraitConst, MatTraitConstManual};
 use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc, videoio};
