@@ -72,7 +72,7 @@ pub struct FilterConfig {
     pub variant: FilterVariant,
     pub offset: OffsetTerm,
     pub stiffness: StiffnessSign,
-    /// Integration step bound (REFERENCE: Δt ≤ 5 ms).
+    /// Integration step bound (docs/control-law.md: Δt ≤ 5 ms).
     pub max_step_s: f64,
     /// Time constant of the dirty derivative ḟ̂ used inside sat_ε.
     pub force_rate_tau_s: f64,

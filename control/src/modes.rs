@@ -32,7 +32,7 @@ use serde::{Deserialize, Serialize};
 pub struct ModesConfig {
     /// Camera depth s_z,d to align at and retreat to, m.
     pub standoff_m: f64,
-    /// ṡ_z,d during approach (REFERENCE: ≤ 5 cm/s), m/s.
+    /// ṡ_z,d during approach (docs/control-law.md: ≤ 5 cm/s), m/s.
     pub approach_speed_mps: f64,
     /// The last stretch of the approach: once s_z,d is within `touchdown_zone_m` of the
     /// expected contact depth l_cee it moves at `touchdown_speed_mps` (a guarded move).
