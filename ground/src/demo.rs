@@ -8,6 +8,7 @@
 //! for the vehicle's hardware) connects to the agent. Losing the ground does not cut the
 //! agent from its camera and sensors.
 
+use aerotouch_link::tracing::warn;
 use anyhow::{bail, Context, Result};
 use std::io::{BufRead, BufReader};
 use std::net::{TcpListener, UdpSocket};
@@ -158,8 +159,13 @@ impl Vehicle {
         } else {
             Command::new(exe)
         };
+        let log_format = aerotouch_link::logging::format();
         let mut child = cmd
             .args(args)
+            .env(
+                aerotouch_link::logging::FORMAT_ENV,
+                aerotouch_link::logging::format_env_value(log_format),
+            )
             .stdin(Stdio::piped())
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
@@ -223,7 +229,7 @@ impl Vehicle {
                 match p.child.try_wait() {
                     Ok(Some(_)) | Err(_) => break,
                     Ok(None) if start.elapsed() > timeout => {
-                        eprintln!("aerotouch-ground: {} did not stop in time, killing it", p.name);
+                        warn!(process = p.name, "{} did not stop in time, killing it", p.name);
                         let _ = p.child.kill();
                         let _ = p.child.wait();
                         break;

@@ -4,6 +4,7 @@
 //! lockstep runner scores its trace (the paper's M, μ, σ over t0 + start .. t0 + end).
 
 use crate::station::{wait_for, Row, Source, Station};
+use aerotouch_link::tracing::warn;
 use aerotouch_link::unix_now_s;
 use aerotouch_proto::message::{LatencyStats, SimTruth, StateTelemetry};
 use aerotouch_proto::metrics::{Metrics, MetricsAccumulator};
@@ -132,7 +133,10 @@ pub fn fly(
                 .collect::<BTreeMap<_, _>>()
         })
         .unwrap_or_else(|e| {
-            eprintln!("aerotouch-ground: could not read the agent's gains: {e:#}");
+            warn!(
+                vehicle = station.keys.vehicle().as_str(),
+                "could not read the agent's gains: {e:#}"
+            );
             BTreeMap::new()
         });
     let filter = match (gains.get("lambda2"), gains.get("lambda3")) {
@@ -230,7 +234,7 @@ pub fn fly(
     );
     station.record(false);
     if let Err(e) = back {
-        eprintln!("aerotouch-ground: {e:#}");
+        warn!(vehicle = station.keys.vehicle().as_str(), "{e:#}");
     }
     if stop.load(std::sync::atomic::Ordering::Relaxed) {
         bail!("interrupted");

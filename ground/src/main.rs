@@ -23,6 +23,9 @@ use std::time::{Duration, Instant};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Log events as JSON lines on stderr (one object per event); `RUST_LOG` filters them.
+    #[arg(long, global = true)]
+    log_json: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -749,6 +752,7 @@ fn interactive_loop(
 
 fn main() {
     let cli = Cli::parse();
+    aerotouch_link::logging::init(aerotouch_link::logging::LogFormat::json(cli.log_json));
     let result = match &cli.command {
         Command::Profile(args) => profile_command(args),
         Command::Demo(args) => demo_command(args),

@@ -8,6 +8,7 @@
 
 use crate::station::{Source, Station, Update};
 use crate::viewer::GeometryWatch;
+use aerotouch_link::tracing::{error, info};
 use aerotouch_proto::message::{FeaturesTelemetry, StateTelemetry};
 use aerotouch_proto::{ForceProfile, Mode, ModeCommand};
 use aerotouch_viz::Throttle;
@@ -114,9 +115,17 @@ struct Shared {
 }
 
 impl Shared {
+    /// An event for the panel's list, and the same event in the log.
     fn event(&self, text: String) {
         let now = aerotouch_link::unix_now_s();
         if let Ok(mut s) = self.snapshot.lock() {
+            let mode = s.latest.as_ref().map_or("unknown", |(_, t)| t.mode.as_str());
+            info!(
+                vehicle = self.station.keys.vehicle().as_str(),
+                mode,
+                panel = true,
+                "{text}"
+            );
             s.events.push_back((now, text.clone()));
             while s.events.len() > EVENTS_KEPT {
                 s.events.pop_front();
@@ -245,7 +254,7 @@ impl Panel {
                 let listener = match tokio::net::TcpListener::from_std(listener) {
                     Ok(l) => l,
                     Err(e) => {
-                        eprintln!("aerotouch-ground: panel: {e}");
+                        error!("panel: {e}");
                         return;
                     }
                 };
@@ -253,7 +262,7 @@ impl Panel {
                     let _ = shutdown_rx.await;
                 });
                 if let Err(e) = served.await {
-                    eprintln!("aerotouch-ground: panel: {e}");
+                    error!("panel: {e}");
                 }
             });
         })?);

@@ -3,6 +3,7 @@
 //! the f_d stream (a thread publishing C⁴ samples at a fixed rate from a profile, a CSV
 //! table or live input through the shaper), and the telemetry it records.
 
+use aerotouch_link::tracing::{info, warn};
 use aerotouch_link::zenoh::sample::SampleKind;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Outlet, Ticker};
@@ -233,6 +234,7 @@ impl Station {
         }
         {
             let (alive, taps) = (onboard_alive.clone(), taps.clone());
+            let vehicle = keys.vehicle().as_str().to_string();
             subs.push(
                 session
                     .liveliness()
@@ -242,8 +244,10 @@ impl Station {
                         let up = s.kind() == SampleKind::Put;
                         if alive.swap(up, Ordering::Relaxed) != up {
                             taps.send(&Update::Agent(up));
-                            eprintln!(
-                                "aerotouch-ground: vehicle agent {}",
+                            info!(
+                                vehicle,
+                                agent = up,
+                                "vehicle agent {}",
                                 if up { "connected" } else { "gone" }
                             );
                         }
@@ -266,9 +270,10 @@ impl Station {
         let streamer = {
             let (source, stop, oneshot, last) =
                 (source.clone(), stop_stream.clone(), oneshot.clone(), last_jet.clone());
+            let vehicle = keys.vehicle().as_str().to_string();
             std::thread::Builder::new()
                 .name("f_d stream".into())
-                .spawn(move || stream_loop(force_out, &source, &oneshot, &last, &stop))?
+                .spawn(move || stream_loop(force_out, &vehicle, &source, &oneshot, &last, &stop))?
         };
         Ok(Station {
             keys,
@@ -467,7 +472,7 @@ where
             Ok(env) => on_message(env),
             Err(e) => {
                 if rejected.fetch_add(1, Ordering::Relaxed) < 5 {
-                    eprintln!("aerotouch-ground: rejected a message on {key}: {e}");
+                    warn!(key = %key, error = %e, "rejected a message on {key}: {e}");
                 }
             }
         })
@@ -477,6 +482,7 @@ where
 
 fn stream_loop(
     mut out: Outlet,
+    vehicle: &str,
     source: &Mutex<Source>,
     oneshot: &Mutex<Vec<ForceCommand>>,
     last_jet: &Mutex<Option<Jet>>,
@@ -490,7 +496,7 @@ fn stream_loop(
         let pending: Vec<ForceCommand> = oneshot.lock().map(|mut g| std::mem::take(&mut *g)).unwrap_or_default();
         for cmd in pending {
             if let Err(e) = out.put(&cmd) {
-                eprintln!("aerotouch-ground: {e:#}");
+                warn!(vehicle, "f_d stream: {e:#}");
             }
         }
         let jet = source.lock().ok().and_then(|mut s| s.jet(now, now - last));
@@ -504,7 +510,7 @@ fn stream_loop(
                 hold_s: SAMPLE_HOLD_S,
             };
             if let Err(e) = out.put(&cmd) {
-                eprintln!("aerotouch-ground: {e:#}");
+                warn!(vehicle, "f_d stream: {e:#}");
             }
         }
     }

@@ -3,6 +3,7 @@
 //! (arm, camera) comes from the agent's parameters, asked once it is connected.
 
 use crate::station::{Station, Update};
+use aerotouch_link::tracing::{info, warn};
 use aerotouch_viz::scene::Geometry;
 use aerotouch_viz::{Clock, Recorder, Sink, State};
 use anyhow::Result;
@@ -55,11 +56,11 @@ impl Viewer {
                     }
                 }
                 if let Err(e) = recorder.flush() {
-                    eprintln!("aerotouch-ground: {e:#}");
+                    warn!("rerun: {e:#}");
                 }
                 let l = recorder.logged;
-                eprintln!(
-                    "aerotouch-ground: rerun: logged {} series rows, {} scenes, {} feature sets, {} images ({} errors)",
+                info!(
+                    "rerun: logged {} series rows, {} scenes, {} feature sets, {} images ({} errors)",
                     l.series, l.scenes, l.features, l.images, l.errors
                 );
             })?
@@ -97,7 +98,7 @@ impl GeometryWatch {
                 Some(g)
             }
             Err(e) => {
-                eprintln!("aerotouch-ground: no vehicle geometry yet: {e}");
+                warn!("no vehicle geometry yet: {e}");
                 None
             }
         }

@@ -12,6 +12,9 @@ use zenoh::Wait;
 
 pub use zenoh;
 
+pub mod logging;
+pub use tracing;
+
 /// Seconds since the Unix epoch: the time base of every stamp on the wire (one host, or
 /// hosts kept in step by NTP/PTP).
 pub fn unix_now_s() -> f64 {

@@ -21,6 +21,9 @@ use std::path::PathBuf;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Log events as JSON lines on stderr (one object per event); `RUST_LOG` filters them.
+    #[arg(long, global = true)]
+    log_json: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -300,6 +303,7 @@ fn features(args: &FeaturesArgs) -> Result<i32> {
 
 fn main() {
     let cli = Cli::parse();
+    aerotouch_link::logging::init(aerotouch_link::logging::LogFormat::json(cli.log_json));
     let result = match &cli.command {
         Command::Run(args) => run(args),
         Command::Config { config } => load_config(config.as_ref()).and_then(|c| {

@@ -20,6 +20,9 @@ use std::time::Instant;
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+    /// Log events as JSON lines on stderr (one object per event); `RUST_LOG` filters them.
+    #[arg(long, global = true)]
+    pub log_json: bool,
 }
 
 #[derive(Debug, Subcommand)]

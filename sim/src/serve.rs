@@ -17,6 +17,7 @@
 use crate::scenario;
 use crate::world::World;
 use aerotouch_fc::{self as fc, FcIds, FcRequest};
+use aerotouch_link::tracing::{error, info, warn};
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Outlet};
 use aerotouch_proto::keys::{Keys, VehicleId};
@@ -142,7 +143,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
             .map_err(|e| anyhow!(e))?
     };
     let _fault_sub = {
-        let (slot, rejected) = (faults.clone(), rejected_zenoh.clone());
+        let (slot, rejected, vehicle) = (faults.clone(), rejected_zenoh.clone(), args.vehicle.clone());
         session
             .declare_subscriber(keys.sim_fault())
             .callback(move |s| match decode_sample::<SimFault>(&s) {
@@ -151,12 +152,12 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                         let f = env.body;
                         g.fc_silent = f.fc_silent.or(g.fc_silent);
                         g.camera_off = f.camera_off.or(g.camera_off);
-                        eprintln!("aerotouch-sim: fault injected: {f:?}");
+                        warn!(vehicle = %vehicle, fault = ?f, "fault injected: {f:?}");
                     }
                 }
                 Err(e) => {
                     rejected.fetch_add(1, Ordering::Relaxed);
-                    eprintln!("aerotouch-sim: rejected sim/fault message: {e}");
+                    warn!(vehicle = %vehicle, error = %e, "rejected sim/fault message: {e}");
                 }
             })
             .wait()
@@ -202,8 +203,9 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
         })?;
     }
     let mut frames_dropped = 0u64;
-    eprintln!(
-        "aerotouch-sim: serving {} (run {}, seed {}) as vehicle {}; flight controller on udp {}",
+    info!(
+        vehicle = %args.vehicle,
+        "serving {} (run {}, seed {}) as vehicle {}; flight controller on udp {}",
         set.name,
         spec.label,
         spec.seed,
@@ -220,7 +222,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 Ok(x) => x,
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
                 Err(e) => {
-                    eprintln!("aerotouch-sim: MAVLink socket: {e}");
+                    error!(vehicle = %args.vehicle, "MAVLink socket: {e}");
                     break;
                 }
             };
@@ -232,7 +234,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 continue;
             };
             if side.peer != Some(from) {
-                eprintln!("aerotouch-sim: companion computer at {from}");
+                info!(vehicle = %args.vehicle, "companion computer at {from}");
                 side.peer = Some(from);
             }
             let reply = match fc::request(&msg, &fc_ids) {
@@ -249,7 +251,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 }
                 Some(FcRequest::Arm(arm)) => {
                     side.armed = arm;
-                    eprintln!("aerotouch-sim: {}", if arm { "armed" } else { "disarmed" });
+                    info!(vehicle = %args.vehicle, "{}", if arm { "armed" } else { "disarmed" });
                     Some(fc::command_ack(
                         mavlink::dialects::common::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
                         true,
@@ -261,7 +263,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                         .last_setpoint
                         .is_some_and(|t| t.elapsed() < Duration::from_millis(500));
                     if streaming && !side.offboard {
-                        eprintln!("aerotouch-sim: offboard mode");
+                        info!(vehicle = %args.vehicle, "offboard mode");
                     }
                     side.offboard |= streaming;
                     Some(fc::command_ack(
@@ -280,7 +282,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
         }
         if !flying && side.armed && side.offboard {
             flying = true;
-            eprintln!("aerotouch-sim: flying at {:.2} s", world.time_s());
+            info!(vehicle = %args.vehicle, "flying at {:.2} s", world.time_s());
         }
         // Physics up to the wall clock.
         let target = started.elapsed().as_secs_f64();
@@ -359,8 +361,9 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
         if args.status_every > 0.0 && last_status.elapsed().as_secs_f64() >= args.status_every {
             last_status = Instant::now();
             let truth = world.truth();
-            eprintln!(
-                "aerotouch-sim: t {:.1} s | {} | setpoints {} | force {:.2} N | at ({:.3}, {:.3}, {:.3}) m, yaw {:.1}° | frames {} (dropped {}) | behind by up to {:.1} ms (longest pass {:.1} ms, sleep {:.1} ms; frame put {:.1} ms) | rejected {}",
+            info!(
+                vehicle = %args.vehicle,
+                "t {:.1} s | {} | setpoints {} | force {:.2} N | at ({:.3}, {:.3}, {:.3}) m, yaw {:.1}° | frames {} (dropped {}) | behind by up to {:.1} ms (longest pass {:.1} ms, sleep {:.1} ms; frame put {:.1} ms) | rejected {}",
                 world.time_s(),
                 match (side.peer.is_some(), flying) {
                     (false, _) => "no companion yet",
@@ -389,7 +392,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
         std::thread::sleep(Duration::from_micros(500));
         max_sleep_s = max_sleep_s.max(slept.elapsed().as_secs_f64());
     }
-    eprintln!("aerotouch-sim: stopped at {:.1} s", world.time_s());
+    info!(vehicle = %args.vehicle, "stopped at {:.1} s", world.time_s());
     Ok(0)
 }
 

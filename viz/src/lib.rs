@@ -372,7 +372,7 @@ impl Recorder {
     fn error(&mut self, e: &anyhow::Error) {
         self.logged.errors += 1;
         if self.logged.errors <= 3 {
-            eprintln!("rerun: {e:#}");
+            tracing::warn!("rerun: {e:#}");
         }
     }
 

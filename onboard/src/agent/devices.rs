@@ -3,6 +3,8 @@
 //! [`FrameSource`] like the V4L2 camera; the flight controller is MAVLink over UDP for
 //! real and for the simulator alike ([`super::mavlink_udp`]).
 
+use super::context::LogContext;
+use aerotouch_link::tracing::warn;
 use aerotouch_link::zenoh::handlers::RingChannelHandler;
 use aerotouch_link::zenoh::sample::Sample;
 use aerotouch_link::zenoh::Wait;
@@ -38,25 +40,36 @@ pub trait Servos: Send {
     fn command(&mut self, target_rad: &Vector2<f64>) -> Result<()>;
 }
 
-/// Messages from a simulated device that could not be used (counted, never applied).
-#[derive(Debug, Default)]
-pub struct Rejects(AtomicU64);
+/// Messages from a simulated device (or the ground) that could not be used: counted,
+/// never applied.
+#[derive(Debug)]
+pub struct Rejects {
+    n: AtomicU64,
+    context: Arc<LogContext>,
+}
 
 impl Rejects {
+    pub fn new(context: Arc<LogContext>) -> Self {
+        Rejects {
+            n: AtomicU64::new(0),
+            context,
+        }
+    }
+
     pub fn count(&self) -> u64 {
-        self.0.load(Ordering::Relaxed)
+        self.n.load(Ordering::Relaxed)
     }
 
     /// Counts one, and logs the first few in full, then every thousandth.
     pub fn add(&self, what: &str, e: &dyn std::fmt::Display) {
-        let n = self.0.fetch_add(1, Ordering::Relaxed);
+        let n = self.n.fetch_add(1, Ordering::Relaxed);
         if n < 5 || n % 1000 == 0 {
-            eprintln!("aerotouch-onboard: rejected {what} message #{}: {e}", n + 1);
+            let c = &self.context;
+            warn!(vehicle = c.vehicle(), mode = c.mode(), what, count = n + 1, error = %e, "rejected {what} message #{}: {e}", n + 1);
         }
     }
 }
 
-/// Keeps the newest decoded message of a subscription.
 type Slot<T> = Arc<Mutex<Option<T>>>;
 
 fn subscribe_latest<T, F>(

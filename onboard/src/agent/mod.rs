@@ -10,6 +10,7 @@
 //!   the commands, read the devices, supervise, one loop update, send the setpoint and the
 //!   joint targets, publish `telemetry/state`.
 
+pub mod context;
 pub mod devices;
 pub mod mavlink_udp;
 pub mod params;
@@ -20,6 +21,7 @@ use aerotouch_control::fc_link::FcStatus;
 use aerotouch_control::supervisor::{Links, Supervisor, SupervisorConfig};
 use aerotouch_control::ControllerConfig;
 use aerotouch_fc::FcIds;
+use aerotouch_link::tracing::{error, info, warn};
 use aerotouch_link::zenoh::sample::SampleKind;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{unix_now_s, LinkConfig, Outlet, Ticker};
@@ -36,6 +38,7 @@ use aerotouch_proto::{ForceProfile, Mode};
 use aerotouch_vision::source::{FrameSource, SourceError};
 use aerotouch_vision::{Extraction, Extractor, LossReason};
 use anyhow::{anyhow, Context, Result};
+use context::LogContext;
 use devices::{ForceSensor, Rejects, Servos, Stamped};
 use mavlink_udp::FlightController;
 use nalgebra::{Vector2, Vector3};
@@ -194,8 +197,9 @@ enum Inbound {
 }
 
 /// The agent's counters shared with Zenoh callbacks.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct Shared {
+    context: Arc<LogContext>,
     /// Messages that did not decode, or did not fit in the command queue.
     rejects: Rejects,
     ground_alive: AtomicBool,
@@ -207,6 +211,17 @@ struct Shared {
 }
 
 impl Shared {
+    fn new(context: Arc<LogContext>) -> Self {
+        Shared {
+            rejects: Rejects::new(context.clone()),
+            context,
+            ground_alive: AtomicBool::new(false),
+            frames: AtomicU64::new(0),
+            frames_lost: AtomicU64::new(0),
+            frames_lost_by: std::array::from_fn(|_| AtomicU64::new(0)),
+        }
+    }
+
     /// "jump 25, at_border 4": the reasons frames were lost, most frequent first.
     fn loss_reasons(&self) -> String {
         let mut by: Vec<(&str, u64)> = LossReason::ALL
@@ -229,8 +244,9 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
     cfg.validate().map_err(|e| anyhow!("configuration: {e}"))?;
     let keys = links.keys.clone();
     let session = links.zenoh.open()?;
-    let shared = Arc::new(Shared::default());
-    let rejects = Arc::new(Rejects::default());
+    let context = Arc::new(LogContext::new(keys.vehicle().as_str()));
+    let shared = Arc::new(Shared::new(context.clone()));
+    let rejects = Arc::new(Rejects::new(context.clone()));
     // Bounded: a flood of commands is dropped (and counted) in the callback, never queued
     // in front of the control thread.
     let (tx, rx) = mpsc::sync_channel::<(Inbound, f64)>(COMMAND_QUEUE);
@@ -299,7 +315,14 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             .callback(move |sample| {
                 let alive = sample.kind() == SampleKind::Put;
                 shared.ground_alive.store(alive, Ordering::Relaxed);
-                eprintln!("aerotouch-onboard: ground {}", if alive { "connected" } else { "gone" });
+                let c = &shared.context;
+                info!(
+                    vehicle = c.vehicle(),
+                    mode = c.mode(),
+                    ground = alive,
+                    "ground {}",
+                    if alive { "connected" } else { "gone" }
+                );
             })
             .wait()
             .map_err(|e| anyhow!(e))?
@@ -374,8 +397,12 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
     let mut tick: u64 = 0;
     let mut last_status = unix_now_s();
     let started = unix_now_s();
-    eprintln!(
-        "aerotouch-onboard: vehicle {} up; flight controller {} (MAVLink 2/UDP), control {} Hz",
+    info!(
+        vehicle = context.vehicle(),
+        mode = context.mode(),
+        flight_controller = %links.fc_peer,
+        control_hz = agent_cfg.agent.control_hz,
+        "vehicle {} up; flight controller {} (MAVLink 2/UDP), control {} Hz",
         keys.vehicle(),
         links.fc_peer,
         agent_cfg.agent.control_hz
@@ -409,17 +436,23 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             if let Err(e) = result {
                 let n = supervisor.commands_refused;
                 if n <= 5 || n % 500 == 0 {
-                    eprintln!("aerotouch-onboard: refused command #{n}: {e}");
+                    warn!(vehicle = context.vehicle(), mode = mode.as_str(), refused = n, error = %e, "refused command #{n}: {e}");
                 }
             }
         }
         // The supervisor sees the loop's mode as of the last tick.
         let decision = supervisor.tick(now, mode, t0, &link_state);
         if let Some(why) = decision.tripped {
-            eprintln!("aerotouch-onboard: supervisor took over at {now:.3}: {}", why.as_str());
+            warn!(
+                vehicle = context.vehicle(),
+                mode = mode.as_str(),
+                trip = why.as_str(),
+                "supervisor took over at {now:.3}: {}",
+                why.as_str()
+            );
         }
         if let Some(why) = &decision.refused {
-            eprintln!("aerotouch-onboard: refused the waiting command: {why}");
+            warn!(vehicle = context.vehicle(), mode = mode.as_str(), error = %why, "refused the waiting command: {why}");
         }
         fc.request_flight(decision.request_flight);
         let observation = latest.lock().ok().and_then(|mut g| g.take());
@@ -468,11 +501,12 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             force_ref: Some(decision.force_ref),
         };
         let out = control.update(&input, dt);
+        context.set_mode(out.telemetry.mode);
         if let Err(e) = fc.send_setpoint(&out.setpoint, now) {
-            eprintln!("aerotouch-onboard: {e:#}");
+            error!(vehicle = context.vehicle(), mode = context.mode(), "{e:#}");
         }
         if let Err(e) = servos.command(&out.joint_target_rad) {
-            eprintln!("aerotouch-onboard: {e:#}");
+            error!(vehicle = context.vehicle(), mode = context.mode(), "{e:#}");
         }
         if let Some(o) = &observation {
             let sent = unix_now_s();
@@ -486,8 +520,13 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                 TransitionReason::FeatureLoss => format!("; frames lost so far: {}", shared.loss_reasons()),
                 _ => String::new(),
             };
-            eprintln!(
-                "aerotouch-onboard: {} → {} ({}) at {:.3}{why}",
+            info!(
+                vehicle = context.vehicle(),
+                mode = tr.to.as_str(),
+                from = tr.from.as_str(),
+                to = tr.to.as_str(),
+                reason = tr.reason.as_str(),
+                "{} → {} ({}) at {:.3}{why}",
                 tr.from,
                 tr.to,
                 tr.reason.as_str(),
@@ -506,7 +545,11 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             );
             let bytes = aerotouch_proto::wire::encode("onboard", tick, unix_now_s(), &reply);
             if let Err(e) = query.reply(keys.cmd_params(), bytes).wait() {
-                eprintln!("aerotouch-onboard: parameter reply: {e}");
+                warn!(
+                    vehicle = context.vehicle(),
+                    mode = context.mode(),
+                    "parameter reply: {e}"
+                );
             }
         }
         let telemetry_due = now - last_telemetry_s >= telemetry_period_s - 1e-4;
@@ -577,7 +620,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             // The state and joints are null when unusable; the loop's outputs are finite
             // (its input rules replace what is not).
             if let Err(e) = state_out.put(&body) {
-                eprintln!("aerotouch-onboard: {e:#}");
+                warn!(vehicle = context.vehicle(), mode = context.mode(), "{e:#}");
             }
         }
         if links.status_every_s > 0.0 && now - last_status >= links.status_every_s {
@@ -597,8 +640,10 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             } else {
                 format!("{lost} ({})", shared.loss_reasons())
             };
-            eprintln!(
-                "aerotouch-onboard: {} f {:.2} N f_d {:.2} N | fc {} | ground {} | frames {} lost {} | refused {} rejected {}",
+            info!(
+                vehicle = context.vehicle(),
+                mode = out.telemetry.mode.as_str(),
+                "{} f {:.2} N f_d {:.2} N | fc {} | ground {} | frames {} lost {} | refused {} rejected {}",
                 out.telemetry.mode,
                 out.telemetry.force_n,
                 out.telemetry.f_d_n,
@@ -614,7 +659,12 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         tick += 1;
     }
     let _ = camera.join();
-    eprintln!("aerotouch-onboard: stopped after {:.1} s", unix_now_s() - started);
+    info!(
+        vehicle = context.vehicle(),
+        mode = context.mode(),
+        "stopped after {:.1} s",
+        unix_now_s() - started
+    );
     Ok(())
 }
 
@@ -757,7 +807,8 @@ fn camera_loop(
             Err(SourceError::Frame { .. }) => continue,
             // The subscription itself failed: say so, and do not spin.
             Err(e) => {
-                eprintln!("aerotouch-onboard: camera: {e}");
+                let c = &shared.context;
+                error!(vehicle = c.vehicle(), mode = c.mode(), "camera: {e}");
                 std::thread::sleep(Duration::from_millis(200));
                 continue;
             }
@@ -819,7 +870,7 @@ mod tests {
     /// the table but counted like the others, nothing for reasons that did not occur.
     #[test]
     fn loss_reasons_are_counted_by_name() {
-        let shared = Shared::default();
+        let shared = Shared::new(Arc::new(LogContext::new("v1")));
         assert_eq!(shared.loss_reasons(), "");
         let at = |r: LossReason| LossReason::ALL.iter().position(|x| *x == r).expect("listed");
         shared.frames_lost_by[at(LossReason::AtBorder)].fetch_add(1, Ordering::Relaxed);
