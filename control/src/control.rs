@@ -22,7 +22,7 @@ use crate::position::{PositionController, PositionInput};
 use aerotouch_model::geometry::{euler_from_rotation, euler_rates};
 use aerotouch_model::kinematics::{body_velocity, solve_rates};
 use aerotouch_model::{AttitudeSetpoint, VehicleState};
-use aerotouch_proto::{ForceProfile, Jet, Mode, ModeCommand, ProfileError, TransitionReason};
+use aerotouch_proto::{Jet, Mode, ModeCommand, TransitionReason};
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
 
 /// The four marker points of one camera frame, in pixels (any order), or `None` when the
@@ -50,10 +50,10 @@ pub struct LoopInput {
     pub command: Option<ModeCommand>,
     /// The operator's yaw-rate command, rad/s.
     pub yaw_rate_cmd_radps: f64,
-    /// The desired force now, streamed live (the agent's supervisor puts the ground's
-    /// stream here): it replaces the loop's own profile, which then never ends a track.
-    /// `None`: the profile given at construction, from t0.
-    pub force_ref: Option<Jet>,
+    /// The desired force now and its derivatives: the supervisor's reference (the
+    /// ground's stream, a profile from t0, or a ramp-down). The loop flies it in track; one
+    /// that is not finite or outside [0, the force limit] is replaced by the last good one.
+    pub force_ref: Jet,
 }
 
 /// Why the latest frame gave no features.
@@ -164,8 +164,6 @@ pub struct LoopOutput {
 pub enum LoopError {
     #[error(transparent)]
     Config(#[from] ConfigError),
-    #[error("force profile: {0}")]
-    Profile(#[from] ProfileError),
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -178,7 +176,6 @@ struct BlindRetreat {
 #[derive(Debug, Clone)]
 pub struct ControlLoop {
     cfg: ControllerConfig,
-    profile: ForceProfile,
     modes: ModeMachine,
     ibvs: Ibvs,
     position: PositionController,
@@ -300,11 +297,9 @@ struct Servo {
 }
 
 impl ControlLoop {
-    /// Validates the configuration and the profile (force range up to the force limit,
-    /// Theorem 1's z_f,d > 0 with this λ1, ends flat).
-    pub fn new(cfg: ControllerConfig, profile: ForceProfile) -> Result<Self, LoopError> {
+    /// Validates the configuration.
+    pub fn new(cfg: ControllerConfig) -> Result<Self, LoopError> {
         cfg.validate()?;
-        profile.validate(0.0, cfg.modes.force_limit_n, cfg.gains.lambda1)?;
         Ok(ControlLoop {
             modes: ModeMachine::new(cfg.modes),
             ibvs: Ibvs::new(),
@@ -323,7 +318,6 @@ impl ControlLoop {
             guard: InputGuard::default(),
             last_force_sample_s: f64::NAN,
             last_output: None,
-            profile,
             cfg,
         })
     }
@@ -379,16 +373,15 @@ impl ControlLoop {
                 input.frame = None;
             }
         }
-        if let Some(jet) = input.force_ref {
-            let limit = self.cfg.modes.force_limit_n;
-            if jet.0.iter().all(|x| x.is_finite()) && (0.0..=limit).contains(&jet.value()) {
-                g.force_ref = Some(jet);
-            } else {
-                // The supervisor checks the stream; this is the last line: a bad sample
-                // is replaced by the last good one.
-                bad = true;
-                input.force_ref = g.force_ref;
-            }
+        let jet = input.force_ref;
+        let limit = self.cfg.modes.force_limit_n;
+        if jet.0.iter().all(|x| x.is_finite()) && (0.0..=limit).contains(&jet.value()) {
+            g.force_ref = Some(jet);
+        } else {
+            // The supervisor checks the reference; this is the last line: a bad one is
+            // replaced by the last good one (nothing good yet: no force).
+            bad = true;
+            input.force_ref = g.force_ref.unwrap_or(Jet::constant(0.0));
         }
         if input.joint_angles_rad.iter().all(|x| x.is_finite()) {
             g.joints_rad = Some(input.joint_angles_rad);
@@ -533,7 +526,7 @@ impl ControlLoop {
             self.blind = Some(BlindRetreat::along(&tick.optical_axis(&cfg.arm)));
         }
         let jet = match (step.mode, self.t0_s) {
-            (Mode::Track, Some(t0)) => Some(input.force_ref.unwrap_or_else(|| self.profile.eval(input.time_s - t0))),
+            (Mode::Track, Some(_)) => Some(input.force_ref),
             _ => None,
         };
         let servo = self.servo(step.mode, &tick, input, jet, &mut sp, dt);
@@ -670,10 +663,6 @@ impl ControlLoop {
                 aligned,
                 force_n: input.force_n,
                 force_fresh,
-                profile_done: input.force_ref.is_none()
-                    && self
-                        .t0_s
-                        .is_some_and(|t0| input.time_s - t0 >= self.profile.duration_s()),
                 retreat_done,
                 approach_exhausted: mode == Mode::Approach
                     && self.s_t_des.z < cfg.arm.l_cee() - cfg.modes.approach_overtravel_m,
@@ -829,7 +818,7 @@ impl ControlLoop {
                     self.s_t_des = fs.s_t(self.c_scale);
                 }
                 self.t0_s = Some(input.time_s);
-                let start = input.force_ref.unwrap_or_else(|| self.profile.eval(0.0));
+                let start = input.force_ref;
                 self.filter = Some(ImpedanceFilter::start(
                     cfg.filter_params(),
                     &FilterInput {
@@ -978,6 +967,9 @@ mod tests {
         }
     }
 
+    /// The desired force the tests fly (the supervisor's reference), N.
+    const REFERENCE_N: f64 = 2.0;
+
     fn input(cfg: &ControllerConfig, k: u32, force_n: f64, command: Option<ModeCommand>) -> LoopInput {
         let t = f64::from(k) * 0.005;
         LoopInput {
@@ -992,7 +984,7 @@ mod tests {
             }),
             command,
             yaw_rate_cmd_radps: 0.0,
-            force_ref: None,
+            force_ref: Jet::constant(REFERENCE_N),
         }
     }
 
@@ -1000,7 +992,7 @@ mod tests {
     /// it aligns at once; a 1 N force from tick 1000 is the contact).
     fn in_track() -> (ControlLoop, u32) {
         let cfg = ControllerConfig::default();
-        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        let mut agent = ControlLoop::new(cfg).expect("valid");
         for k in 0..1200 {
             let force = if k >= 1000 { 1.0 } else { 0.0 };
             let out = agent.update(&input(&cfg, k, force, (k == 1).then_some(ModeCommand::Align)), 0.005);
@@ -1020,11 +1012,7 @@ mod tests {
         let step_at_entry = |blend_s: f64| {
             let mut cfg = ControllerConfig::default();
             cfg.modes.touchdown_blend_s = blend_s;
-            let profile = ForceProfile::Constant {
-                force_n: 2.0,
-                duration_s: 30.0,
-            };
-            let mut agent = ControlLoop::new(cfg, profile).expect("valid");
+            let mut agent = ControlLoop::new(cfg).expect("valid");
             let mut before = f64::NAN;
             for k in 0..1400 {
                 let force = if k >= 1000 { 0.4 } else { 0.0 };
@@ -1096,7 +1084,7 @@ mod tests {
         let m = cfg.modes;
         assert!(m.touchdown_speed_mps < m.approach_speed_mps);
         let zone_edge = cfg.arm.l_cee() + m.touchdown_zone_m;
-        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        let mut agent = ControlLoop::new(cfg).expect("valid");
         let (mut fast, mut slow, mut before) = (0, 0, f64::NAN);
         for k in 0..6000 {
             let t = agent
@@ -1124,16 +1112,16 @@ mod tests {
             && out.telemetry.p_d_m.iter().all(|x| x.is_finite())
     }
 
-    /// Given a live reference, the loop flies it instead of its profile (and a profile's end
-    /// does not end the track); a non-finite or out-of-range one is counted and the last
-    /// good one flown.
+    /// Given a reference, the loop flies it for as long as it comes (the track's end is the
+    /// supervisor's); a non-finite or out-of-range one is counted and the last good one
+    /// flown.
     #[test]
-    fn a_live_reference_replaces_the_profile() {
+    fn the_reference_is_flown_and_a_bad_one_replaced() {
         let (mut agent, k0) = in_track();
         let cfg = *agent.config();
-        let live = |f: f64| Some(Jet([f, 0.1, 0.0, 0.0, 0.0]));
+        let live = |f: f64| Jet([f, 0.1, 0.0, 0.0, 0.0]);
         let mut k = k0;
-        // Past the profile's 30 s: still tracking the live value.
+        // 35 s: still tracking the reference.
         for _ in 0..7000 {
             let mut i = input(&cfg, k, 1.0, None);
             i.force_ref = live(1.25);
@@ -1207,7 +1195,7 @@ mod tests {
     #[test]
     fn no_state_estimate_yet_means_a_level_hover_command() {
         let cfg = ControllerConfig::default();
-        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        let mut agent = ControlLoop::new(cfg).expect("valid");
         let mut bad = input(&cfg, 0, 0.0, None);
         bad.state.position_m.x = f64::NAN;
         let out = agent.update(&bad, 0.005);
@@ -1223,7 +1211,7 @@ mod tests {
     #[test]
     fn bad_time_steps_are_cut_and_counted() {
         let cfg = ControllerConfig::default();
-        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        let mut agent = ControlLoop::new(cfg).expect("valid");
         for (k, dt) in [(0, 0.005), (1, f64::NAN), (2, -1.0), (3, 5.0), (4, f64::INFINITY)] {
             let out = agent.update(&input(&cfg, k, 0.0, None), dt);
             assert!(finite(&out));
@@ -1282,7 +1270,7 @@ mod tests {
     #[test]
     fn impossible_frames_and_yaw_commands_are_rejected() {
         let cfg = ControllerConfig::default();
-        let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+        let mut agent = ControlLoop::new(cfg).expect("valid");
         let mut i = input(&cfg, 0, 0.0, None);
         for t in [f64::NAN, 1.0] {
             i.frame = Some(PointObservation {

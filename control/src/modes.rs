@@ -13,7 +13,7 @@
 //! | approach | hover | `Hold` command; features lost |
 //! | approach | retreat | contact with the features lost |
 //! | approach | retreat | `Retreat` command; past the expected contact depth (`NoContact`); sensor fault |
-//! | track | retreat | `Retreat`/`Hold` command; profile done (auto-advance); over force; features lost; detached longer than allowed; sensor fault |
+//! | track | retreat | `Retreat`/`Hold` command (the supervisor's too: a profile's end, after its ramp-down); over force; features lost; detached longer than allowed; sensor fault |
 //! | align | hover | sensor fault (force or state estimate unusable for `input_timeout_s`) |
 //! | hover, retreat | — | sensor fault: `Align`/`Approach` refused (`SensorFault`) |
 //! | retreat | hover | stand-off reached; `Hold` once out of contact (refused while touching: `InContact`) |
@@ -117,8 +117,6 @@ pub struct ModeInputs {
     /// new samples count towards the contact and release debounces, so one noisy sample
     /// that a late sensor stream holds for several ticks is not a contact.
     pub force_fresh: bool,
-    /// The force profile has finished.
-    pub profile_done: bool,
     /// The retreat has reached the stand-off (or its blind distance).
     pub retreat_done: bool,
     /// The approach passed the expected contact depth without touching.
@@ -320,7 +318,6 @@ impl ModeMachine {
                 match cmd {
                     Some(C::Retreat | C::Hold) => (Some((Retreat, R::Commanded)), None),
                     Some(c @ (C::Align | C::Approach)) => (None, Some(not_applicable(c))),
-                    None if p.auto_advance && input.profile_done => (Some((Retreat, R::ProfileDone)), None),
                     None => (None, None),
                 }
             }
@@ -508,34 +505,9 @@ mod tests {
         );
         run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 0.05);
         assert_eq!(m.mode(), Mode::Track);
-        expect(
-            run(
-                &mut m,
-                ModeInputs {
-                    force_n: 1.0,
-                    profile_done: true,
-                    ..ok()
-                },
-                DT,
-            ),
-            Mode::Track,
-            Mode::Retreat,
-            TransitionReason::ProfileDone,
-        );
-        // Without auto-advance a finished profile keeps tracking its last value.
-        let mut m = machine_in(Mode::Track);
-        assert_eq!(
-            run(
-                &mut m,
-                ModeInputs {
-                    force_n: 1.0,
-                    profile_done: true,
-                    ..ok()
-                },
-                1.0
-            ),
-            None
-        );
+        // The track's end is the supervisor's (a profile's end is a ramp-down, then a
+        // retreat command): the machine keeps tracking.
+        assert_eq!(run(&mut m, ModeInputs { force_n: 1.0, ..ok() }, 40.0), None);
     }
 
     #[test]

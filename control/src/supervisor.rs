@@ -69,6 +69,53 @@ impl Default for SupervisorConfig {
     }
 }
 
+impl SupervisorConfig {
+    /// Every setting in its range (`force_limit_n` and `lambda1` are the controller's);
+    /// the error names the key (`supervisor.…`).
+    pub fn validate(&self, force_limit_n: f64, lambda1: f64) -> Result<(), String> {
+        let s = self;
+        let checks = [
+            (
+                "supervisor.max_hold_s",
+                s.max_hold_s,
+                s.max_hold_s > 0.0 && s.max_hold_s <= 2.0,
+                "in (0, 2]",
+            ),
+            (
+                "supervisor.max_command_rate_hz",
+                s.max_command_rate_hz,
+                s.max_command_rate_hz > 0.0,
+                "> 0",
+            ),
+            ("supervisor.max_jump_n", s.max_jump_n, s.max_jump_n > 0.0, "> 0"),
+            (
+                "supervisor.standby_force_n",
+                s.standby_force_n,
+                s.standby_force_n > 0.0 && s.standby_force_n <= force_limit_n,
+                "in (0, the force limit]",
+            ),
+            (
+                "supervisor.release_force_n",
+                s.release_force_n,
+                s.release_force_n > 0.0 && s.release_force_n <= s.standby_force_n,
+                "in (0, standby_force_n]",
+            ),
+            (
+                "supervisor.ramp_tau_s",
+                s.ramp_tau_s,
+                s.ramp_tau_s * lambda1 > 1.0 && s.ramp_tau_s <= 2.0,
+                "in (1/lambda1, 2]",
+            ),
+        ];
+        for (name, value, ok, want) in checks {
+            if !(ok && value.is_finite()) {
+                return Err(format!("{name} = {value}: must be {want}"));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Where the force reference comes from.
 #[derive(Debug, Clone, PartialEq)]
 enum Source {

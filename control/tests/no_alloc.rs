@@ -3,7 +3,7 @@
 #![allow(unsafe_code)] // a GlobalAlloc impl is unsafe by definition; it only counts.
 
 use aerotouch_control::{ControlLoop, ControllerConfig, LoopInput, PointObservation, VehicleState};
-use aerotouch_proto::{ForceProfile, Mode, ModeCommand};
+use aerotouch_proto::{Jet, Mode, ModeCommand};
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -31,7 +31,7 @@ static GLOBAL: Counting = Counting;
 #[test]
 fn a_control_tick_does_not_allocate() {
     let cfg = ControllerConfig::default();
-    let mut agent = ControlLoop::new(cfg, ForceProfile::paper_sine(30.0)).expect("valid");
+    let mut agent = ControlLoop::new(cfg).expect("valid");
     // A square-on view of the 0.14 m marker square at the stand-off depth.
     let depth = cfg.modes.standoff_m;
     let h = 0.07;
@@ -61,7 +61,7 @@ fn a_control_tick_does_not_allocate() {
             }),
             command: (k == 10).then_some(ModeCommand::Align),
             yaw_rate_cmd_radps: 0.0,
-            force_ref: None,
+            force_ref: Jet::constant(2.0),
         };
         let out = agent.update(&input, dt);
         let mode = out.telemetry.mode;

@@ -56,6 +56,7 @@ pub fn json_report(set: &ScenarioSet, results: &[RunResult], wall_s: f64) -> Val
                 "metrics": metrics_json(&r.metrics),
                 "metrics_true": metrics_json(&r.metrics_true),
                 "events": r.events,
+                "supervisor_trips": r.trips,
                 "counters": r.counters,
                 "sim_s": r.sim_s,
                 "wall_s": r.wall_s,

@@ -22,7 +22,7 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 19] = [
+const SCENARIOS: [&str; 20] = [
     "reproducibility-markers",
     "reproducibility-grid",
     "reproducibility-paper-loop",
@@ -36,6 +36,7 @@ const SCENARIOS: [&str; 19] = [
     "comparison-trapezoid",
     "lambda3-sweep",
     "recontact",
+    "supervisor-stream-loss",
     "sensitivity-position",
     "sensitivity-stiffness",
     "sensitivity-friction",
@@ -565,6 +566,61 @@ fn recontact_note(md: &mut String, set: &ScenarioSet, r: &RunResult) {
     };
 }
 
+/// The supervisor's part of each run: when it took over, the ramp-down it flew, and the
+/// detachment after it (from the run's trips, events and trace).
+fn supervisor_table(md: &mut String, runs: &[RunResult]) {
+    let _ = writeln!(
+        md,
+        "| run | true μ [N] | outcome | took over (τ, s) | f_d at the trip → its peak → at the retreat [N] | ramp [s] | largest true \\|e_f\\| in the ramp [N] | tool off the surface (τ, s) |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
+    for r in runs {
+        let (Some(t0), Some(trip)) = (r.t0_s, r.trips.first()) else {
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | none | | | | |",
+                r.label,
+                r.metrics_true
+                    .map_or("–".into(), |m| format!("{:.3}", m.mean_abs_error_n)),
+                r.outcome.label()
+            );
+            continue;
+        };
+        let retreat = r
+            .events
+            .iter()
+            .find(|e| e.from == aerotouch_proto::Mode::Track && e.t_s >= trip.t_s);
+        let ramp: Vec<&crate::runner::TraceRow> = r
+            .trace
+            .iter()
+            .filter(|row| row.t_s >= trip.t_s && retreat.is_none_or(|e| row.t_s < e.t_s))
+            .collect();
+        let f_at = |row: Option<&&crate::runner::TraceRow>| row.map_or("-".into(), |row| format!("{:.2}", row.f_d_n));
+        let worst = ramp
+            .iter()
+            .map(|row| (row.f_d_n - row.f_true_n).abs())
+            .fold(None, |m: Option<f64>, e| Some(m.map_or(e, |m| m.max(e))));
+        let off = retreat.and_then(|e| r.trace.iter().find(|row| row.t_s >= e.t_s && row.f_true_n <= 0.0));
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {:.2} ({}) | {} → {:.2} → {} | {} | {} | {} |",
+            r.label,
+            r.metrics_true
+                .map_or("–".into(), |m| format!("{:.3}", m.mean_abs_error_n)),
+            r.outcome.label(),
+            trip.t_s - t0,
+            trip.trip.as_str(),
+            f_at(ramp.first()),
+            ramp.iter().map(|row| row.f_d_n).fold(f64::NAN, f64::max),
+            f_at(ramp.last()),
+            retreat.map_or("-".into(), |e| format!("{:.2}", e.t_s - trip.t_s)),
+            worst.map_or("-".into(), |w| format!("{w:.3}")),
+            off.map_or("-".into(), |row| format!("{:.2}", row.t_s - t0)),
+        );
+    }
+    let _ = writeln!(md);
+}
+
 /// Builds every file of the page: path relative to the page's directory → contents.
 pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
     let mut files = BTreeMap::new();
@@ -847,6 +903,29 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
             recontact_note(&mut md, set, r);
             let _ = writeln!(md, "![recontact](results/recontact.svg)\n");
         }
+    }
+
+    {
+        let (set, rs) = &sets["supervisor-stream-loss"];
+        heading(&mut md, "The supervisor in the loop: a lost f_d stream", set);
+        let lost = set.runs.iter().find(|r| r.scenario.reference.stop_after_s.is_some());
+        window_note(&mut md, set);
+        let _ =
+            writeln!(
+            md,
+            "Every run on this page flies through the agent's supervisor, as on the vehicle: the scenario's profile \
+             reaches it as a profile command (every other section) or, here, also as the ground's 50 Hz stream of \
+             samples (each held at most {} s). With the stream cut, the supervisor waits out the last sample's hold, \
+             ramps f_d from where it is to the release force with the C⁴ shaper (stage time constant {} s), then \
+             commands the retreat; a profile's end (the profile-command rows) is ramped down the same way. \
+             The lost-stream runs are scored on t0 + {} s to t0 + {} s, before the cut.\n",
+            set.runs[0].scenario.reference.hold_s.min(set.runs[0].scenario.supervisor.max_hold_s),
+            set.runs[0].scenario.supervisor.ramp_tau_s,
+            lost.map_or(f64::NAN, |r| r.scenario.window.start_s),
+            lost.map_or(f64::NAN, |r| r.scenario.window.end_s),
+        );
+        group_table(&mut md, rs);
+        supervisor_table(&mut md, rs);
     }
 
     {

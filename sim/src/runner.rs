@@ -1,18 +1,26 @@
 //! The lockstep runner: world and agent advance together on one simulated clock.
 //!
-//! Per physics step: the world samples its sensors; on control ticks the agent's
-//! [`ControlLoop`] reads them (and any operator command due) and commands the flight
-//! controller and the servos; then the world integrates one step. No wall clock is read
+//! Per physics step: the world samples its sensors; on control ticks the agent's core
+//! ([`AgentCore::tick`]: the supervisor, then the control loop, as on the vehicle) reads
+//! them, with what the ground sends (the scenario's profile as a profile command or a
+//! stream, and the operator's commands due), and commands the flight controller and the
+//! servos; then the world integrates one step. No wall clock is read
 //! except to report how long the run took, so a seed fixes the whole trace.
 
 use crate::metrics::{Metrics, MetricsAccumulator};
+use crate::scenario::ReferenceKind;
 use crate::scenario::RunSpec;
 use crate::sensors::{CameraFrame, FrameContent};
 use crate::world::World;
+use aerotouch_control::agent_core::{AgentCore, Inbound, Readings, Stamped, DEFAULT_STATE_TIMEOUT_S};
 use aerotouch_control::config::Gains;
 use aerotouch_control::control::LoopError;
+use aerotouch_control::fc_link::FcStatus;
 use aerotouch_control::filter::{FilterVariant, OffsetTerm};
-use aerotouch_control::{ControlLoop, LoopInput, PointObservation};
+use aerotouch_control::supervisor::{Links, Trip};
+use aerotouch_control::PointObservation;
+use aerotouch_proto::message::ForceCommand;
+use aerotouch_proto::{Jet, ModeCommand};
 use aerotouch_proto::{Mode, TransitionReason};
 use aerotouch_vision::{Extraction, Extractor, VisionError};
 use serde::Serialize;
@@ -53,6 +61,13 @@ pub struct Event {
     pub from: Mode,
     pub to: Mode,
     pub reason: TransitionReason,
+}
+
+/// The supervisor taking over, for the run's event log.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TripEvent {
+    pub t_s: f64,
+    pub trip: Trip,
 }
 
 /// How the run ended, judged on the metric window.
@@ -122,6 +137,8 @@ pub struct RunResult {
     pub metrics_true: Option<Metrics>,
     pub outcome: Outcome,
     pub events: Vec<Event>,
+    /// When the supervisor took over, and why.
+    pub trips: Vec<TripEvent>,
     pub counters: Counters,
     pub trace: Vec<TraceRow>,
     pub sim_s: f64,
@@ -162,12 +179,101 @@ pub struct KeptFrame {
     pub image: Option<(u32, u32, Vec<u8>)>,
 }
 
+/// The ground's side of a lockstep run: the scenario's profile sent as `aerotouch-ground`
+/// sends it, through the agent's supervisor.
+#[derive(Debug)]
+struct Ground {
+    reference: crate::scenario::Reference,
+    profile: aerotouch_proto::ForceProfile,
+    /// Profile: sent once, at the start.
+    profile_sent: bool,
+    /// Stream: the next sample's time, first contact, and whether the task is over.
+    next_sample_s: f64,
+    contact_s: Option<f64>,
+    done: bool,
+}
+
+impl Ground {
+    fn new(sc: &crate::scenario::Scenario) -> Self {
+        Ground {
+            reference: sc.reference,
+            profile: sc.profile.clone(),
+            profile_sent: false,
+            next_sample_s: 0.0,
+            contact_s: None,
+            done: false,
+        }
+    }
+
+    /// What the ground sends at `t`, the agent's mode as of its last tick being `mode`.
+    fn send(&mut self, t: f64, mode: Mode, out: &mut Vec<Inbound>) {
+        let force = |command| Inbound::Force {
+            command,
+            stamp_s: t,
+            received_s: t,
+            restarted: false,
+        };
+        match self.reference.kind {
+            ReferenceKind::Profile => {
+                if !self.profile_sent {
+                    self.profile_sent = true;
+                    out.push(force(ForceCommand::Profile {
+                        profile: self.profile.clone(),
+                    }));
+                }
+            }
+            ReferenceKind::Stream => {
+                if self.done {
+                    return;
+                }
+                if mode == Mode::Track && self.contact_s.is_none() {
+                    self.contact_s = Some(t);
+                }
+                let tau = self.contact_s.map(|c| t - c);
+                if tau.is_some_and(|tau| tau >= self.profile.duration_s()) {
+                    // As `fly` ends a task: retreat, and the stream stops.
+                    self.done = true;
+                    out.push(Inbound::Mode {
+                        command: ModeCommand::Retreat,
+                        received_s: t,
+                    });
+                    return;
+                }
+                let stopped = match (tau, self.reference.stop_after_s) {
+                    (Some(tau), Some(stop)) => tau >= stop,
+                    _ => false,
+                };
+                if stopped || t < self.next_sample_s - 1e-9 {
+                    return;
+                }
+                self.next_sample_s += 1.0 / self.reference.stream_hz;
+                // The profile's start value until contact, then the profile from contact.
+                let jet = match tau {
+                    None => Jet::constant(self.profile.eval(0.0).value()),
+                    Some(tau) => self.profile.eval(tau),
+                };
+                out.push(force(ForceCommand::Sample {
+                    jet: jet.0,
+                    hold_s: self.reference.hold_s,
+                }));
+            }
+        }
+    }
+}
+
+/// A reading taken at `time_s`.
+fn at<T>(time_s: f64, value: T) -> Option<Stamped<T>> {
+    Some(Stamped { time_s, value })
+}
+
 /// Runs one scenario run to its end. `progress(fraction)` is called about 100 times.
 pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -> Result<RunResult, RunError> {
     let started = Instant::now();
     let sc = &spec.scenario;
     let mut world = World::new(sc.world.clone(), spec.seed)?;
-    let mut agent = ControlLoop::new(sc.controller, sc.profile.clone())?;
+    let mut agent = AgentCore::new(sc.controller, sc.supervisor, DEFAULT_STATE_TIMEOUT_S)?;
+    let mut ground = Ground::new(sc);
+    let mut inbound = Vec::with_capacity(4);
     // OpenCV on one thread per run: runs go in parallel already, and the result must not
     // depend on the machine's core count. The setting is process-wide, and OpenCV's TBB
     // backend rebuilds its task arena on every call: two runs setting it at once crashed
@@ -186,6 +292,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
     let ticks = (total_steps / control_every + 1) as usize;
     let mut trace = Vec::with_capacity(ticks);
     let mut events = Vec::new();
+    let mut trips = Vec::new();
     let mut tick_ns = Vec::with_capacity(if options.time_ticks { ticks } else { 0 });
     let window_ticks = ((sc.window.end_s - sc.window.start_s) * sc.control_hz) as usize + 2;
     let mut measured = MetricsAccumulator::new(control_dt, window_ticks);
@@ -203,36 +310,49 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
         world.sense();
         let t = world.time_s();
         if k % control_every == 0 {
-            let command = match commands.get(next_command) {
-                Some(c) if c.at_s <= t + 1e-9 => {
-                    next_command += 1;
-                    Some(c.command)
-                }
-                _ => None,
-            };
-            let input = LoopInput {
-                time_s: t,
-                state: world.estimate(),
-                joint_angles_rad: world.joint_encoders_rad(),
-                force_n: world.force_reading_n(),
-                force_sample_s: world.force_sampled_s(),
+            // What the ground sends this tick: the reference, then an operator's command.
+            inbound.clear();
+            ground.send(t, agent.mode(), &mut inbound);
+            if let Some(c) = commands.get(next_command).filter(|c| c.at_s <= t + 1e-9) {
+                next_command += 1;
+                inbound.push(Inbound::Mode {
+                    command: c.command,
+                    received_s: t,
+                });
+            }
+            let state = world.estimate();
+            let readings = Readings {
+                attitude: at(t, (state.world_from_body, state.body_rate_radps)),
+                position: at(t, (state.position_m, state.velocity_mps)),
+                joints: at(t, world.joint_encoders_rad()),
+                force: Some(Stamped {
+                    time_s: world.force_sampled_s(),
+                    value: world.force_reading_n(),
+                }),
                 frame: match world.take_frame() {
                     Some(frame) => Some(vision.observe(frame, &mut world)?),
                     None => None,
                 },
-                command,
-                yaw_rate_cmd_radps: 0.0,
-                force_ref: None,
+                // The lockstep world's links never fail; its faults are the sensors'.
+                links: Links {
+                    ground_alive: true,
+                    flight_controller: FcStatus::Alive { age_s: 0.0 },
+                    fc_ready: true,
+                },
             };
             let tick_start = options.time_ticks.then(Instant::now);
-            let out = agent.update(&input, control_dt);
+            let tick = agent.tick(t, control_dt, &readings, &inbound);
+            let out = tick.output;
+            if let Some(trip) = tick.decision.tripped {
+                trips.push(TripEvent { t_s: t, trip });
+            }
             if let Some(start) = tick_start {
                 tick_ns.push(start.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32);
             }
             world.command(out.setpoint, out.joint_target_rad);
             let tel = &out.telemetry;
             counters.frames_invalid = tel.frames_invalid;
-            counters.commands_rejected = tel.commands_rejected;
+            counters.commands_rejected = tel.commands_rejected + agent.supervisor().commands_refused;
             counters.inputs_rejected = tel.inputs_rejected;
             if let Some(tr) = tel.transition {
                 events.push(Event {
@@ -322,6 +442,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
         metrics_true: truth_acc.finish(),
         outcome,
         events,
+        trips,
         counters,
         trace,
         sim_s,

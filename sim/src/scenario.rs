@@ -11,6 +11,7 @@
 //! Unknown keys anywhere are errors.
 
 use crate::config::WorldConfig;
+use aerotouch_control::supervisor::SupervisorConfig;
 use aerotouch_control::ControllerConfig;
 use aerotouch_proto::{ForceProfile, ModeCommand};
 use serde::{Deserialize, Serialize};
@@ -45,6 +46,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
     ),
     ("sensitivity-tilt", include_str!("../scenarios/sensitivity-tilt.toml")),
     ("long-press", include_str!("../scenarios/long-press.toml")),
+    (
+        "supervisor-stream-loss",
+        include_str!("../scenarios/supervisor-stream-loss.toml"),
+    ),
     ("error-sources", include_str!("../scenarios/error-sources.toml")),
     (
         "sensitivity-friction",
@@ -120,8 +125,49 @@ pub struct Scenario {
     /// The operator's commands (with `controller.modes.auto_advance` one `align` runs
     /// the whole task).
     pub commands: Vec<TimedCommand>,
+    /// How the profile reaches the agent.
+    pub reference: Reference,
     pub world: WorldConfig,
     pub controller: ControllerConfig,
+    /// The agent's safety supervisor, in front of the loop as on the vehicle.
+    pub supervisor: SupervisorConfig,
+}
+
+/// How the scenario's profile reaches the agent: through its supervisor, as the ground
+/// sends it (`[reference]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Reference {
+    pub kind: ReferenceKind,
+    /// Stream: samples per second.
+    pub stream_hz: f64,
+    /// Stream: how long the agent may hold each sample, s (capped by
+    /// `supervisor.max_hold_s`).
+    pub hold_s: f64,
+    /// Stream: the stream stops (a lost link) this long after first contact, s.
+    pub stop_after_s: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReferenceKind {
+    /// One profile command at the start; the supervisor flies it from contact and ends
+    /// the track with a ramp-down at its end.
+    Profile,
+    /// As `aerotouch-ground fly` streams it: samples of the profile's start value from
+    /// the start, of the profile from first contact, then a `retreat` at its end.
+    Stream,
+}
+
+impl Default for Reference {
+    fn default() -> Self {
+        Reference {
+            kind: ReferenceKind::Profile,
+            stream_hz: 50.0,
+            hold_s: 0.25,
+            stop_after_s: None,
+        }
+    }
 }
 
 impl Default for Scenario {
@@ -139,8 +185,10 @@ impl Default for Scenario {
                 at_s: 1.0,
                 command: ModeCommand::Align,
             }],
+            reference: Reference::default(),
             world: WorldConfig::default(),
             controller: ControllerConfig::default(),
+            supervisor: SupervisorConfig::default(),
         }
     }
 }
@@ -308,7 +356,10 @@ pub fn parse(text: &str, origin: &str, seed: Option<u64>) -> Result<ScenarioSet,
 /// Checks what the world and the controller do not check themselves.
 fn validate(s: &Scenario) -> Result<(), String> {
     s.world.validate().map_err(|e| e.to_string())?;
-    aerotouch_control::ControlLoop::new(s.controller, s.profile.clone()).map_err(|e| e.to_string())?;
+    aerotouch_control::ControlLoop::new(s.controller).map_err(|e| e.to_string())?;
+    s.profile
+        .validate(0.0, s.controller.modes.force_limit_n, s.controller.gains.lambda1)
+        .map_err(|e| format!("profile: {e}"))?;
     let (world_cam, agent_cam) = (&s.world.camera.intrinsics, &s.controller.camera);
     if (world_cam.width_px, world_cam.height_px) != (agent_cam.width_px, agent_cam.height_px) {
         return Err(format!(
@@ -316,6 +367,25 @@ fn validate(s: &Scenario) -> Result<(), String> {
              calibration must be for the camera's image size",
             agent_cam.width_px, agent_cam.height_px, world_cam.width_px, world_cam.height_px
         ));
+    }
+    s.supervisor
+        .validate(s.controller.modes.force_limit_n, s.controller.gains.lambda1)?;
+    let r = &s.reference;
+    if !(r.stream_hz.is_finite() && r.stream_hz > 0.0 && r.stream_hz <= s.control_hz) {
+        return Err(format!(
+            "reference.stream_hz = {} must be in (0, control_hz = {}]",
+            r.stream_hz, s.control_hz
+        ));
+    }
+    if !(r.hold_s.is_finite() && r.hold_s > 0.0) {
+        return Err(format!("reference.hold_s = {} must be > 0", r.hold_s));
+    }
+    if let Some(stop) = r.stop_after_s {
+        if !(stop.is_finite() && stop >= 0.0) || r.kind != ReferenceKind::Stream {
+            return Err(format!(
+                "reference.stop_after_s = {stop} needs kind = \"stream\" and a time ≥ 0 s"
+            ));
+        }
     }
     if !(s.duration_s.is_finite() && s.duration_s > 0.0 && s.duration_s <= 3600.0) {
         return Err(format!("duration_s = {} must be in (0, 3600] s", s.duration_s));

@@ -1,5 +1,6 @@
 //! The whole loop in lockstep: the agent's laws against the simulated world.
 
+use aerotouch_control::supervisor::Trip;
 use aerotouch_proto::metrics::Metrics;
 use aerotouch_proto::{Mode, TransitionReason};
 use aerotouch_sim::report::write_trace_csv;
@@ -75,10 +76,13 @@ fn reproducibility_run_keeps_contact_and_tracks() {
             (Mode::Hover, Mode::Align, TransitionReason::Commanded),
             (Mode::Align, Mode::Approach, TransitionReason::Aligned),
             (Mode::Approach, Mode::Track, TransitionReason::Contact),
-            (Mode::Track, Mode::Retreat, TransitionReason::ProfileDone),
+            // The supervisor's retreat, after the profile's end and the ramp-down.
+            (Mode::Track, Mode::Retreat, TransitionReason::Commanded),
             (Mode::Retreat, Mode::Hover, TransitionReason::RetreatDone),
         ]
     );
+    let trips: Vec<Trip> = r.trips.iter().map(|t| t.trip).collect();
+    assert_eq!(trips, vec![Trip::ProfileDone]);
     let truth = r.metrics_true.expect("metrics");
     assert_eq!(truth.contact_lost_s, 0.0);
     assert!(truth.max_abs_error_n < 1.44, "M_true = {}", truth.max_abs_error_n);
@@ -443,4 +447,73 @@ fn risate_beats_the_baseline_on_a_sliding_board() {
     );
     let nominal = (mu("nominal: baseline"), mu("nominal: RISATE l3=0.1"));
     assert!((nominal.1 - nominal.0).abs() < 0.3 * nominal.0, "nominal: {nominal:?}");
+}
+
+/// The supervisor in lockstep, as on the vehicle: the ground's stream cut 12 s after
+/// contact is held for the sample's hold time, then f_d ramps down to the release force
+/// (continuing its jet: a rise of at most its rate over the shaper's stages, then a fall),
+/// and a retreat ends the track; the tool stays on the surface through the
+/// ramp, and the run repeats bit for bit.
+#[test]
+fn a_lost_stream_ramps_down_then_retreats() {
+    let set = scenario::load("supervisor-stream-loss", None).expect("built in");
+    let mut spec = named(&set, "stream lost at 12 s #1").clone();
+    spec.scenario.world.camera.mode = aerotouch_sim::config::CameraMode::Points;
+    let r = simulate(&spec);
+    let t0 = r.t0_s.expect("contact");
+    let trip = *r.trips.first().expect("the supervisor took over");
+    assert_eq!(trip.trip, Trip::StreamLost);
+    let sc = &spec.scenario;
+    let hold = sc.reference.hold_s.min(sc.supervisor.max_hold_s);
+    let cut = sc.reference.stop_after_s.expect("a cut");
+    // The last sample went out up to one stream period before the cut.
+    let late = trip.t_s - t0 - (cut + hold);
+    assert!(
+        (-1.0 / sc.reference.stream_hz - 0.01..0.01).contains(&late),
+        "tripped {late:.3} s after cut + hold"
+    );
+    let retreat = r.events.iter().find(|e| e.from == Mode::Track).expect("left track");
+    assert_eq!(
+        (retreat.to, retreat.reason),
+        (Mode::Retreat, TransitionReason::Commanded)
+    );
+    let ramp: Vec<_> = r
+        .trace
+        .iter()
+        .filter(|row| row.t_s >= trip.t_s && row.t_s < retreat.t_s)
+        .collect();
+    let duration = retreat.t_s - trip.t_s;
+    assert!((0.5..4.0).contains(&duration), "ramp of {duration:.2} s");
+    // The ramp continues the reference's jet (C⁴): a rising f_d rises on for a moment,
+    // by at most its rate over the shaper's five stages, then falls without rising again.
+    // The held jet's rate is the profile's near the cut (the last sample, carried on by
+    // its Taylor polynomial for the hold).
+    let rate = (0..=100)
+        .map(|i| sc.profile.eval(cut - 0.1 + f64::from(i) * (hold + 0.1) / 100.0).rate())
+        .fold(0.0, f64::max);
+    let (peak_at, peak) =
+        ramp.iter().enumerate().fold(
+            (0, f64::MIN),
+            |best, (i, row)| if row.f_d_n > best.1 { (i, row.f_d_n) } else { best },
+        );
+    let bound = ramp[0].f_d_n + rate.max(0.0) * 5.0 * sc.supervisor.ramp_tau_s;
+    assert!(
+        peak <= bound + 1e-6,
+        "peak {peak:.3} N over {bound:.3} N (rate {rate:.3} N/s)"
+    );
+    for w in ramp[peak_at..].windows(2) {
+        assert!(w[1].f_d_n <= w[0].f_d_n + 1e-9, "f_d rose again at {:.3} s", w[1].t_s);
+    }
+    let last = ramp.last().expect("ramp");
+    assert!(
+        (last.f_d_n - sc.supervisor.release_force_n).abs() < 0.02,
+        "{}",
+        last.f_d_n
+    );
+    assert!(
+        ramp.iter().all(|row| row.f_true_n > 0.0),
+        "the tool left the surface during the ramp"
+    );
+    assert_eq!(r.outcome, Outcome::Ok, "scored before the cut: {:?}", reasons(&r));
+    assert_eq!(csv(&r), csv(&simulate(&spec)));
 }

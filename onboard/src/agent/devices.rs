@@ -20,11 +20,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// A value with the time it was measured (the shared clock, s).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Stamped<T> {
-    pub time_s: f64,
-    pub value: T,
-}
+pub use aerotouch_control::agent_core::Stamped;
 
 /// The wrist force sensor.
 pub trait ForceSensor: Send {

@@ -16,9 +16,10 @@ pub mod mavlink_udp;
 pub mod params;
 pub mod stats;
 
-use aerotouch_control::control::{ControlLoop, LoopInput, LoopOutput, PointObservation};
+use aerotouch_control::agent_core::{AgentCore, Inbound as CoreInbound, Readings, TickOut};
+use aerotouch_control::control::PointObservation;
 use aerotouch_control::fc_link::FcStatus;
-use aerotouch_control::supervisor::{Links, Supervisor, SupervisorConfig};
+use aerotouch_control::supervisor::{Links, SupervisorConfig};
 use aerotouch_control::ControllerConfig;
 use aerotouch_fc::FcIds;
 use aerotouch_link::tracing::{error, info, warn};
@@ -26,7 +27,6 @@ use aerotouch_link::zenoh::sample::SampleKind;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{unix_now_s, LinkConfig, Outlet, Ticker};
 use aerotouch_model::board::BoardSpec;
-use aerotouch_model::VehicleState;
 use aerotouch_proto::keys::Keys;
 use aerotouch_proto::message::{
     AgentCounters, FeaturesTelemetry, ForceCommand, LatencyStats, LinkHealth, ModeRequest, ParamReply, ParamRequest,
@@ -34,14 +34,13 @@ use aerotouch_proto::message::{
 };
 use aerotouch_proto::mode::TransitionReason;
 use aerotouch_proto::wire::{decode, FrameHeader, SeqTracker};
-use aerotouch_proto::{ForceProfile, Mode};
+use aerotouch_proto::Mode;
 use aerotouch_vision::source::{FrameSource, SourceError};
 use aerotouch_vision::{Extraction, Extractor, LossReason};
 use anyhow::{anyhow, Context, Result};
 use context::LogContext;
-use devices::{ForceSensor, Rejects, Servos, Stamped};
+use devices::{ForceSensor, Rejects, Servos};
 use mavlink_udp::FlightController;
-use nalgebra::{Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 use stats::LatencyWindow;
 use std::collections::BTreeMap;
@@ -84,7 +83,7 @@ impl Default for RuntimeConfig {
             control_hz: 200.0,
             telemetry_hz: 100.0,
             image_hz: 2.0,
-            state_timeout_s: 0.05,
+            state_timeout_s: aerotouch_control::agent_core::DEFAULT_STATE_TIMEOUT_S,
             heartbeat_timeout_s: 1.5,
         }
     }
@@ -94,8 +93,9 @@ impl AgentConfig {
     pub fn validate(&self) -> Result<(), String> {
         self.controller.validate().map_err(|e| e.to_string())?;
         self.board.validate("board").map_err(|e| e.to_string())?;
+        self.supervisor
+            .validate(self.controller.modes.force_limit_n, self.controller.gains.lambda1)?;
         let a = &self.agent;
-        let s = &self.supervisor;
         let checks = [
             (
                 "agent.control_hz",
@@ -126,37 +126,6 @@ impl AgentConfig {
                 a.heartbeat_timeout_s,
                 a.heartbeat_timeout_s >= 0.5,
                 "≥ 0.5",
-            ),
-            (
-                "supervisor.max_hold_s",
-                s.max_hold_s,
-                s.max_hold_s > 0.0 && s.max_hold_s <= 2.0,
-                "in (0, 2]",
-            ),
-            (
-                "supervisor.max_command_rate_hz",
-                s.max_command_rate_hz,
-                s.max_command_rate_hz > 0.0,
-                "> 0",
-            ),
-            ("supervisor.max_jump_n", s.max_jump_n, s.max_jump_n > 0.0, "> 0"),
-            (
-                "supervisor.standby_force_n",
-                s.standby_force_n,
-                s.standby_force_n > 0.0 && s.standby_force_n <= self.controller.modes.force_limit_n,
-                "in (0, the force limit]",
-            ),
-            (
-                "supervisor.release_force_n",
-                s.release_force_n,
-                s.release_force_n > 0.0 && s.release_force_n <= s.standby_force_n,
-                "in (0, standby_force_n]",
-            ),
-            (
-                "supervisor.ramp_tau_s",
-                s.ramp_tau_s,
-                s.ramp_tau_s * self.controller.gains.lambda1 > 1.0 && s.ramp_tau_s <= 2.0,
-                "in (1/lambda1, 2]",
             ),
         ];
         for (name, value, ok, want) in checks {
@@ -375,12 +344,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
 
     let mut state_out = Outlet::new(&session, &keys.telemetry_state(), "onboard", false)?;
     let mut agent_cfg = cfg;
-    let mut control = new_loop(&agent_cfg)?;
-    let mut supervisor = Supervisor::new(
-        agent_cfg.supervisor,
-        agent_cfg.controller.modes.force_limit_n,
-        agent_cfg.controller.gains.lambda1,
-    );
+    let mut core = new_core(&agent_cfg)?;
+    let mut inbound: Vec<CoreInbound> = Vec::with_capacity(COMMAND_QUEUE);
     let mut ticker = Ticker::new(agent_cfg.agent.control_hz);
     let telemetry_period_s = 1.0 / agent_cfg.agent.telemetry_hz;
     let mut last_telemetry_s = f64::NEG_INFINITY;
@@ -389,7 +354,6 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
     let mut f_d_latency = LatencyWindow::new(500);
     let mut frame_latency = LatencyWindow::new(500);
     let mut capture_latency = LatencyWindow::new(500);
-    let mut last: Option<LoopOutput> = None;
     let mut last_now = unix_now_s();
     let mut last_ground_msg_s: Option<f64> = None;
     let mut last_force_cmd_s: Option<f64> = None;
@@ -420,28 +384,57 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             flight_controller: fc_status,
             fc_ready: view.armed && view.offboard,
         };
-        let mode = last.as_ref().map_or(Mode::Hover, |o| o.telemetry.mode);
-        let t0 = last.as_ref().and_then(|o| o.telemetry.t0_s);
+        let mode = core.mode();
         // Commands in arrival order.
+        inbound.clear();
         while let Ok((msg, recv_s)) = rx.try_recv() {
             last_ground_msg_s = Some(recv_s);
-            let result = match &msg {
-                Inbound::Force(cmd, stamp_s, restarted) => {
+            inbound.push(match msg {
+                Inbound::Force(command, stamp_s, restarted) => {
                     f_d_latency.push_s(recv_s - stamp_s);
                     last_force_cmd_s = Some(recv_s);
-                    supervisor.force_command(cmd, *stamp_s, recv_s, *restarted)
+                    CoreInbound::Force {
+                        command,
+                        stamp_s,
+                        received_s: recv_s,
+                        restarted,
+                    }
                 }
-                Inbound::Mode(req) => supervisor.mode_command(req.command, &link_state, recv_s),
-            };
-            if let Err(e) = result {
-                let n = supervisor.commands_refused;
-                if n <= 5 || n % 500 == 0 {
-                    warn!(vehicle = context.vehicle(), mode = mode.as_str(), refused = n, error = %e, "refused command #{n}: {e}");
-                }
+                Inbound::Mode(req) => CoreInbound::Mode {
+                    command: req.command,
+                    received_s: recv_s,
+                },
+            });
+        }
+        let observation = latest.lock().ok().and_then(|mut g| g.take());
+        if let Some(o) = &observation {
+            last_frame_s = Some(o.arrived_s);
+        }
+        let readings = Readings {
+            attitude: view
+                .attitude
+                .map(|(time_s, q, w)| devices::Stamped { time_s, value: (q, w) }),
+            position: view
+                .position
+                .map(|(time_s, p, v)| devices::Stamped { time_s, value: (p, v) }),
+            joints: servos.joints(),
+            force: force_sensor.latest(),
+            frame: observation.as_ref().map(|o| o.obs),
+            links: link_state,
+        };
+        let TickOut {
+            output: out,
+            decision,
+            input,
+            refused_now,
+            last_refusal,
+        } = core.tick(now, dt, &readings, &inbound);
+        if let Some(e) = &last_refusal {
+            let n = core.supervisor().commands_refused;
+            if n <= 5 || (n % 500) < u64::from(refused_now) {
+                warn!(vehicle = context.vehicle(), mode = mode.as_str(), refused = n, error = %e, "refused command #{n}: {e}");
             }
         }
-        // The supervisor sees the loop's mode as of the last tick.
-        let decision = supervisor.tick(now, mode, t0, &link_state);
         if let Some(why) = decision.tripped {
             warn!(
                 vehicle = context.vehicle(),
@@ -455,52 +448,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
             warn!(vehicle = context.vehicle(), mode = mode.as_str(), error = %why, "refused the waiting command: {why}");
         }
         fc.request_flight(decision.request_flight);
-        let observation = latest.lock().ok().and_then(|mut g| g.take());
-        if let Some(o) = &observation {
-            last_frame_s = Some(o.arrived_s);
-        }
-        let timeout = agent_cfg.agent.state_timeout_s;
-        // Arrival times (attitude, position) and device stamps: too old, or stamped more
-        // than the timeout ahead of our clock (a sender whose clock is off), is not used.
-        let fresh = |t: f64| (now - t).abs() <= timeout;
-        let state = match (view.attitude, view.position) {
-            (Some((ta, q, w)), Some((tp, p, v))) if fresh(ta) && fresh(tp) => VehicleState {
-                position_m: p,
-                velocity_mps: v,
-                world_from_body: q,
-                body_rate_radps: w,
-            },
-            // Unknown or stale: the loop holds, then levels (its own input rules).
-            _ => VehicleState {
-                position_m: Vector3::repeat(f64::NAN),
-                velocity_mps: Vector3::zeros(),
-                world_from_body: nalgebra::UnitQuaternion::identity(),
-                body_rate_radps: Vector3::zeros(),
-            },
-        };
-        let have_state = state.position_m.iter().all(|v| v.is_finite());
-        let force = force_sensor.latest();
-        let joints = servos.joints();
-        // A device reading older than the state timeout is not used either.
-        let stale = |s: Option<f64>| s.is_none_or(|t| !fresh(t));
-        let input = LoopInput {
-            time_s: now,
-            state,
-            joint_angles_rad: match joints {
-                Some(Stamped { time_s, value }) if !stale(Some(time_s)) => value,
-                _ => Vector2::repeat(f64::NAN),
-            },
-            force_n: match force {
-                Some(Stamped { time_s, value }) if !stale(Some(time_s)) => value,
-                _ => f64::NAN,
-            },
-            force_sample_s: force.map_or(f64::NAN, |s| s.time_s),
-            frame: observation.map(|o| o.obs),
-            command: decision.command,
-            yaw_rate_cmd_radps: 0.0,
-            force_ref: Some(decision.force_ref),
-        };
-        let out = control.update(&input, dt);
+        let have_state = input.state.position_m.iter().all(|v| v.is_finite());
         context.set_mode(out.telemetry.mode);
         if let Err(e) = fc.send_setpoint(&out.setpoint, now) {
             error!(vehicle = context.vehicle(), mode = context.mode(), "{e:#}");
@@ -536,13 +484,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         // Parameter queries, answered between ticks.
         // One per tick: a flood of queries cannot delay the setpoints.
         if let Ok(Some(query)) = params.try_recv() {
-            let reply = answer_params(
-                &query,
-                &mut agent_cfg,
-                out.telemetry.mode,
-                &mut control,
-                &mut supervisor,
-            );
+            let reply = answer_params(&query, &mut agent_cfg, out.telemetry.mode, &mut core);
             let bytes = aerotouch_proto::wire::encode("onboard", tick, unix_now_s(), &reply);
             if let Err(e) = query.reply(keys.cmd_params(), bytes).wait() {
                 warn!(
@@ -606,7 +548,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                     frames_lost: shared.frames_lost.load(Ordering::Relaxed),
                     frames_invalid: tel.frames_invalid,
                     inputs_rejected: tel.inputs_rejected,
-                    commands_rejected: tel.commands_rejected + supervisor.commands_refused,
+                    commands_rejected: tel.commands_rejected + core.supervisor().commands_refused,
                     messages_rejected: shared.rejects.count() + rejects.count() + view.rejected,
                 },
                 safing: decision.safing.map(|t| t.as_str().to_string()),
@@ -651,11 +593,10 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                 if link_state.ground_alive { "ok" } else { "none" },
                 shared.frames.load(Ordering::Relaxed),
                 lost_text,
-                supervisor.commands_refused + out.telemetry.commands_rejected,
+                core.supervisor().commands_refused + out.telemetry.commands_rejected,
                 shared.rejects.count() + rejects.count(),
             );
         }
-        last = Some(out);
         tick += 1;
     }
     let _ = camera.join();
@@ -668,22 +609,16 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
     Ok(())
 }
 
-/// The loop for a configuration. The agent flies the supervisor's reference
-/// (`LoopInput::force_ref`); the loop's own profile is only the placeholder it is built with.
-fn new_loop(cfg: &AgentConfig) -> Result<ControlLoop> {
-    let placeholder = ForceProfile::Constant {
-        force_n: cfg.supervisor.standby_force_n,
-        duration_s: 1.0,
-    };
-    ControlLoop::new(cfg.controller, placeholder).map_err(|e| anyhow!("controller: {e}"))
+/// The supervisor and the loop for a configuration.
+fn new_core(cfg: &AgentConfig) -> Result<AgentCore> {
+    AgentCore::new(cfg.controller, cfg.supervisor, cfg.agent.state_timeout_s).map_err(|e| anyhow!("controller: {e}"))
 }
 
 fn answer_params(
     query: &aerotouch_link::zenoh::query::Query,
     cfg: &mut AgentConfig,
     mode: Mode,
-    control: &mut ControlLoop,
-    supervisor: &mut Supervisor,
+    core: &mut AgentCore,
 ) -> ParamReply {
     let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
     let mut rejected = BTreeMap::new();
@@ -747,15 +682,9 @@ fn answer_params(
                 };
             }
             match params::apply(cfg, &values) {
-                Ok(new) => match new_loop(&new) {
-                    Ok(l) => {
-                        // In hover nothing is integrated that matters: start afresh.
-                        *control = l;
-                        supervisor.reconfigure(
-                            new.supervisor,
-                            new.controller.modes.force_limit_n,
-                            new.controller.gains.lambda1,
-                        );
+                Ok(new) => match core.reconfigure(new.controller, new.supervisor, new.agent.state_timeout_s) {
+                    Ok(()) => {
+                        // In hover nothing is integrated that matters: the loop starts afresh.
                         *cfg = new;
                         let now = params::flatten(cfg);
                         ParamReply {
