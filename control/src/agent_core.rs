@@ -315,7 +315,7 @@ mod tests {
         // The good sample is the reference, and the mode command reached the loop.
         assert_eq!(out.input.force_ref, Jet::constant(1.5));
         assert_eq!(out.input.command, Some(ModeCommand::Align));
-        assert_eq!(out.decision.source, "stream");
+        assert_eq!(out.decision.source, aerotouch_proto::mode::FdSource::Stream);
         assert_eq!(c.mode(), out.output.telemetry.mode);
     }
 

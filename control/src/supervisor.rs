@@ -25,6 +25,7 @@
 
 use crate::fc_link::FcStatus;
 use aerotouch_proto::message::{ForceCommand, ForceLimits};
+pub use aerotouch_proto::mode::{FdSource, Trip};
 use aerotouch_proto::shaping::C4Shaper;
 use aerotouch_proto::{ForceProfile, Jet, Mode, ModeCommand};
 use serde::{Deserialize, Serialize};
@@ -132,44 +133,13 @@ enum Source {
 }
 
 impl Source {
-    fn name(&self) -> &'static str {
+    fn name(&self) -> FdSource {
         match self {
-            Source::Standby => "standby",
-            Source::Stream { .. } => "stream",
-            Source::Profile { .. } => "profile",
-            Source::RampDown { .. } => "ramp_down",
-            Source::Latched { .. } => "latched",
-        }
-    }
-}
-
-/// What made the supervisor take over.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Trip {
-    /// No new sample within its hold time.
-    StreamLost,
-    /// The ground's liveliness token went away.
-    GroundLost,
-    /// The operator's `stop`.
-    Stopped,
-    /// The flight controller's heartbeat stopped.
-    FlightControllerLost,
-    /// The flight controller left offboard mode or disarmed (a pilot took over).
-    FlightControllerLeftOffboard,
-    /// A profile ran to its end.
-    ProfileDone,
-}
-
-impl Trip {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Trip::StreamLost => "stream_lost",
-            Trip::GroundLost => "ground_lost",
-            Trip::Stopped => "stopped",
-            Trip::FlightControllerLost => "flight_controller_lost",
-            Trip::FlightControllerLeftOffboard => "flight_controller_left_offboard",
-            Trip::ProfileDone => "profile_done",
+            Source::Standby => FdSource::Standby,
+            Source::Stream { .. } => FdSource::Stream,
+            Source::Profile { .. } => FdSource::Profile,
+            Source::RampDown { .. } => FdSource::RampDown,
+            Source::Latched { .. } => FdSource::Latched,
         }
     }
 }
@@ -223,8 +193,8 @@ pub struct Decision {
     pub refused: Option<Refusal>,
     /// Ramping down or latched, and why.
     pub safing: Option<Trip>,
-    /// Where the reference comes from: standby, stream, profile, ramp_down, latched.
-    pub source: &'static str,
+    /// Where the reference comes from.
+    pub source: FdSource,
 }
 
 /// How many recent samples the stamp → clock offset is the smallest lag of (5 s at 50 Hz).
@@ -701,7 +671,7 @@ mod tests {
         // Contact all the same (the hold came a tick late): the track is ended at once.
         let d = s.tick(0.01, Mode::Track, Some(0.01), &links());
         assert_eq!(d.command, Some(ModeCommand::Retreat));
-        assert_eq!(d.source, "latched");
+        assert_eq!(d.source, FdSource::Latched);
     }
 
     #[test]
@@ -732,7 +702,7 @@ mod tests {
             .expect("stop is never rate-limited");
         let d = s.tick(0.035, Mode::Track, Some(0.0), &links());
         assert_eq!(d.safing, Some(Trip::Stopped));
-        assert_eq!(d.source, "ramp_down");
+        assert_eq!(d.source, FdSource::RampDown);
     }
 
     #[test]

@@ -5,6 +5,7 @@ use aerotouch_ground::station::Station;
 use aerotouch_ground::viewer::Viewer;
 use aerotouch_link::LinkConfig;
 use aerotouch_proto::keys::{Keys, VehicleId};
+use aerotouch_proto::profile::defaults;
 use aerotouch_proto::shaping::C4Shaper;
 use aerotouch_proto::{ForceProfile, ModeCommand};
 use aerotouch_viz::Sink;
@@ -193,20 +194,20 @@ struct PlanArgs {
     #[arg(long, default_value = "sine")]
     profile: String,
     /// How long to stream it, s (sine, constant, ramp).
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = defaults::DURATION_S)]
     duration: f64,
     /// sine: mean − amplitude·cos(2π t / period).
     #[command(flatten)]
     wave: Wave,
     /// constant: the force, N.
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = defaults::FORCE_N)]
     force: f64,
     /// ramp: from, to (N) over `--ramp` seconds.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = defaults::FROM_N)]
     from: f64,
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = defaults::TO_N)]
     to: f64,
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = defaults::RAMP_S)]
     ramp: f64,
     /// csv: a file of `t_s,f_n` rows (targets, shaped to C⁴ with `--tau`).
     #[arg(long)]
@@ -359,11 +360,11 @@ struct ProfileArgs {
 /// The raised cosine both paper profiles are made of.
 #[derive(Debug, clap::Args)]
 struct Wave {
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = defaults::MEAN_N)]
     mean: f64,
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = defaults::AMPLITUDE_N)]
     amplitude: f64,
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = defaults::PERIOD_S)]
     period: f64,
 }
 
@@ -373,16 +374,16 @@ enum Kind {
     Sine {
         #[command(flatten)]
         wave: Wave,
-        #[arg(long, default_value_t = 30.0)]
+        #[arg(long, default_value_t = defaults::DURATION_S)]
         duration: f64,
     },
     /// The paper's smoothed trapezoid, made C⁴ by degree-9 blends of `blend` seconds.
     Trapezoid {
         #[command(flatten)]
         wave: Wave,
-        #[arg(long, default_value_t = 10.0)]
+        #[arg(long, default_value_t = defaults::HOLD_S)]
         hold: f64,
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = defaults::BLEND_S)]
         blend: f64,
     },
     /// A constant force.
@@ -733,7 +734,7 @@ fn interactive_loop(
                     if s.in_contact { "yes" } else { "no" },
                     if s.features_fresh { "ok" } else { "none" },
                     if s.link.fc_armed && s.link.fc_offboard { "offboard" } else { "not ready" },
-                    s.safing.as_ref().map_or(String::new(), |w| format!("SAFING ({w})  ")),
+                    s.safing.map_or(String::new(), |w| format!("SAFING ({})  ", w.as_str())),
                     s.counters.frames,
                     s.counters.frames_lost,
                     s.counters.commands_rejected,

@@ -236,6 +236,7 @@ impl Panel {
                 "/api/history",
                 get(|State(sh): State<Arc<Shared>>| async move { Json(sh.history()) }),
             )
+            .route("/api/profiles", get(|| async { Json(profile_defaults()) }))
             .route("/api/params", get(get_params).post(set_params))
             .route("/api/ws", get(ws))
             .route("/api/mode", post(mode))
@@ -559,78 +560,57 @@ async fn mode(State(sh): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) ->
 #[serde(deny_unknown_fields)]
 struct Empty {}
 
-#[derive(Debug, Deserialize)]
-#[serde(tag = "profile", rename_all = "snake_case", deny_unknown_fields)]
-enum ProfileBody {
-    Sine {
-        mean_n: Option<f64>,
-        amplitude_n: Option<f64>,
-        period_s: Option<f64>,
-        duration_s: Option<f64>,
-    },
-    Trapezoid {
-        mean_n: Option<f64>,
-        amplitude_n: Option<f64>,
-        period_s: Option<f64>,
-        hold_s: Option<f64>,
-        blend_s: Option<f64>,
-    },
-    Constant {
-        force_n: Option<f64>,
-        duration_s: Option<f64>,
-    },
-    Ramp {
-        from_n: Option<f64>,
-        to_n: Option<f64>,
-        ramp_s: Option<f64>,
-        duration_s: Option<f64>,
-    },
+/// A profile command: `profile` names the kind, any of its fields may follow; a field left
+/// out is the operator default's (`ForceProfile::operator_defaults`, as `GET /api/profiles`
+/// shows them).
+#[derive(Debug)]
+struct ProfileBody(ForceProfile);
+
+impl<'de> Deserialize<'de> for ProfileBody {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let mut fields = serde_json::Map::<String, Value>::deserialize(d)?;
+        let kind = match fields.remove("profile") {
+            Some(Value::String(k)) => k,
+            _ => return Err(D::Error::custom("missing `profile` (sine, trapezoid, constant, ramp)")),
+        };
+        let default = ForceProfile::operator_default(&kind)
+            .ok_or_else(|| D::Error::custom(format!("unknown profile `{kind}` (sine, trapezoid, constant, ramp)")))?;
+        let Ok(Value::Object(mut merged)) = serde_json::to_value(&default) else {
+            return Err(D::Error::custom("the default profile does not serialize"));
+        };
+        for (name, value) in fields {
+            if name == "kind" || !merged.contains_key(&name) {
+                let known: Vec<&str> = merged.keys().filter(|k| *k != "kind").map(String::as_str).collect();
+                return Err(D::Error::custom(format!(
+                    "unknown field `{name}` of a {kind} profile (its fields: {})",
+                    known.join(", ")
+                )));
+            }
+            merged.insert(name, value);
+        }
+        serde_json::from_value(Value::Object(merged))
+            .map(ProfileBody)
+            .map_err(D::Error::custom)
+    }
 }
 
 impl ProfileBody {
     fn profile(&self) -> ForceProfile {
-        match *self {
-            ProfileBody::Sine {
-                mean_n,
-                amplitude_n,
-                period_s,
-                duration_s,
-            } => ForceProfile::Sine {
-                mean_n: mean_n.unwrap_or(2.0),
-                amplitude_n: amplitude_n.unwrap_or(1.0),
-                period_s: period_s.unwrap_or(10.0),
-                duration_s: duration_s.unwrap_or(30.0),
-            },
-            ProfileBody::Trapezoid {
-                mean_n,
-                amplitude_n,
-                period_s,
-                hold_s,
-                blend_s,
-            } => ForceProfile::Trapezoid {
-                mean_n: mean_n.unwrap_or(2.0),
-                amplitude_n: amplitude_n.unwrap_or(1.0),
-                period_s: period_s.unwrap_or(10.0),
-                hold_s: hold_s.unwrap_or(10.0),
-                blend_s: blend_s.unwrap_or(1.0),
-            },
-            ProfileBody::Constant { force_n, duration_s } => ForceProfile::Constant {
-                force_n: force_n.unwrap_or(2.0),
-                duration_s: duration_s.unwrap_or(30.0),
-            },
-            ProfileBody::Ramp {
-                from_n,
-                to_n,
-                ramp_s,
-                duration_s,
-            } => ForceProfile::Ramp {
-                from_n: from_n.unwrap_or(1.0),
-                to_n: to_n.unwrap_or(3.0),
-                ramp_s: ramp_s.unwrap_or(5.0),
-                duration_s: duration_s.unwrap_or(30.0),
-            },
+        self.0.clone()
+    }
+}
+
+/// The operator's profiles and their defaults: kind → field → value.
+fn profile_defaults() -> Value {
+    let mut out = serde_json::Map::new();
+    for p in ForceProfile::operator_defaults() {
+        if let Ok(Value::Object(mut fields)) = serde_json::to_value(&p) {
+            fields.remove("kind");
+            out.insert(p.kind().to_string(), Value::Object(fields));
         }
     }
+    Value::Object(out)
 }
 
 async fn profile_start(State(sh): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -> Response {
@@ -837,8 +817,24 @@ mod tests {
                 duration_s: 30.0
             }
         );
-        assert!(serde_json::from_str::<ProfileBody>(r#"{"profile": "sine", "speed": 6}"#).is_err());
+        let e = serde_json::from_str::<ProfileBody>(r#"{"profile": "sine", "speed": 6}"#).unwrap_err();
+        assert!(
+            e.to_string().contains("amplitude_n, duration_s, mean_n, period_s"),
+            "{e}"
+        );
+        assert!(serde_json::from_str::<ProfileBody>(r#"{"profile": "sine", "kind": "ramp"}"#).is_err());
+        assert!(serde_json::from_str::<ProfileBody>(r#"{"profile": "sine", "period_s": "6"}"#).is_err());
         assert!(serde_json::from_str::<ProfileBody>(r#"{"profile": "square"}"#).is_err());
+        assert!(serde_json::from_str::<ProfileBody>(r#"{"period_s": 6}"#).is_err());
+        // What the form is built from: every kind a body may name, with its defaults.
+        let defaults = profile_defaults();
+        for p in ForceProfile::operator_defaults() {
+            let fields = defaults[p.kind()].clone();
+            let mut body = fields.as_object().expect("fields").clone();
+            body.insert("profile".into(), p.kind().into());
+            let b: ProfileBody = serde_json::from_value(Value::Object(body)).expect("the defaults parse");
+            assert_eq!(b.profile(), p);
+        }
         assert!(serde_json::from_str::<ModeBody>(r#"{"command": "land"}"#).is_err());
     }
 

@@ -11,6 +11,7 @@ use aerotouch_proto::keys::Keys;
 use aerotouch_proto::message::{
     FeaturesTelemetry, ForceCommand, ModeRequest, ParamReply, ParamRequest, SimTruth, StateTelemetry,
 };
+use aerotouch_proto::mode::FdSource;
 use aerotouch_proto::shaping::C4Shaper;
 use aerotouch_proto::wire::{Envelope, FrameHeader, Kind, Sender};
 use aerotouch_proto::{ForceProfile, Jet, ModeCommand};
@@ -354,10 +355,10 @@ impl Station {
     /// the next mode command). Commands that stream f_d are refused then, rather than
     /// streamed into the void.
     pub fn agent_latched(&self) -> Option<String> {
-        self.latest().filter(|s| s.f_d_source == "latched").map(|s| {
+        self.latest().filter(|s| s.f_d_source == FdSource::Latched).map(|s| {
             format!(
                 "the agent is latched after `{}`: it takes f_d again after the next mode command (align, approach)",
-                s.safing.as_deref().unwrap_or("a trip")
+                s.safing.map_or("a trip", |t| t.as_str())
             )
         })
     }

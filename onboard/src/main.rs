@@ -105,6 +105,8 @@ fn run(args: &RunArgs) -> Result<i32> {
             fc_bind: args.fc_bind,
             status_every_s: args.status_every,
         },
+        // No drivers for real devices yet: the simulator's, over Zenoh.
+        &aerotouch_onboard::agent::devices::SimDevices::new(),
         stop,
     )?;
     Ok(0)

@@ -1,6 +1,7 @@
 //! The message bodies (each goes on the wire in a [`crate::wire::Envelope`]; the keys
 //! are in [`crate::keys`]). Angles in radians, SI units; the names say the unit.
 
+use crate::mode::{FdSource, Trip};
 use crate::profile::ForceProfile;
 use crate::validate::{ensure, finite, Invalid};
 use crate::wire::Kind;
@@ -174,10 +175,10 @@ pub struct StateTelemetry {
     /// The supervisor has taken over (ramping down or latched), and why: `stream_lost`,
     /// `ground_lost`, `stopped`, `flight_controller_lost`, `flight_controller_left_offboard`,
     /// `profile_done`.
-    pub safing: Option<String>,
+    pub safing: Option<Trip>,
     /// Where the agent's f_d comes from: `standby`, `stream`, `profile`, `ramp_down`,
     /// `latched`.
-    pub f_d_source: String,
+    pub f_d_source: FdSource,
     pub latency: LatencyStats,
 }
 

@@ -123,9 +123,95 @@ impl TransitionReason {
     }
 }
 
+/// What made the agent's supervisor take over (`StateTelemetry::safing`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trip {
+    /// No new sample within its hold time.
+    StreamLost,
+    /// The ground's liveliness token went away.
+    GroundLost,
+    /// The operator's `stop`.
+    Stopped,
+    /// The flight controller's heartbeat stopped.
+    FlightControllerLost,
+    /// The flight controller left offboard mode or disarmed (a pilot took over).
+    FlightControllerLeftOffboard,
+    /// A profile ran to its end.
+    ProfileDone,
+}
+
+impl Trip {
+    pub const ALL: [Trip; 6] = [
+        Trip::StreamLost,
+        Trip::GroundLost,
+        Trip::Stopped,
+        Trip::FlightControllerLost,
+        Trip::FlightControllerLeftOffboard,
+        Trip::ProfileDone,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Trip::StreamLost => "stream_lost",
+            Trip::GroundLost => "ground_lost",
+            Trip::Stopped => "stopped",
+            Trip::FlightControllerLost => "flight_controller_lost",
+            Trip::FlightControllerLeftOffboard => "flight_controller_left_offboard",
+            Trip::ProfileDone => "profile_done",
+        }
+    }
+}
+
+/// Where the agent's f_d comes from (`StateTelemetry::f_d_source`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FdSource {
+    /// Nothing yet: the supervisor's standby force.
+    Standby,
+    /// The ground's stream of samples.
+    Stream,
+    /// A whole profile, flown from first contact.
+    Profile,
+    /// The supervisor ramping f_d down to the release force (then a retreat).
+    RampDown,
+    /// After a trip: held until the operator's next mode command.
+    Latched,
+}
+
+impl FdSource {
+    pub const ALL: [FdSource; 5] = [
+        FdSource::Standby,
+        FdSource::Stream,
+        FdSource::Profile,
+        FdSource::RampDown,
+        FdSource::Latched,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FdSource::Standby => "standby",
+            FdSource::Stream => "stream",
+            FdSource::Profile => "profile",
+            FdSource::RampDown => "ramp_down",
+            FdSource::Latched => "latched",
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn trips_and_sources_are_named_as_on_the_wire() {
+        for t in Trip::ALL {
+            assert_eq!(serde_json::to_string(&t).expect("json"), format!("\"{}\"", t.as_str()));
+        }
+        for f in FdSource::ALL {
+            assert_eq!(serde_json::to_string(&f).expect("json"), format!("\"{}\"", f.as_str()));
+        }
+    }
 
     #[test]
     fn names_are_stable_and_round_trip() {

@@ -205,6 +205,22 @@ pub enum ForceProfile {
     },
 }
 
+/// The numbers of [`ForceProfile::operator_defaults`]: the paper's f_sine and trapezoid
+/// (Table I: mean 2 N, amplitude 1 N, period 10 s, a 10 s hold), 30 s of it, a 2 N
+/// constant and a 1 → 3 N ramp over 5 s.
+pub mod defaults {
+    pub const MEAN_N: f64 = 2.0;
+    pub const AMPLITUDE_N: f64 = 1.0;
+    pub const PERIOD_S: f64 = 10.0;
+    pub const HOLD_S: f64 = 10.0;
+    pub const BLEND_S: f64 = 1.0;
+    pub const DURATION_S: f64 = 30.0;
+    pub const FORCE_N: f64 = 2.0;
+    pub const FROM_N: f64 = 1.0;
+    pub const TO_N: f64 = 3.0;
+    pub const RAMP_S: f64 = 5.0;
+}
+
 /// Why a profile cannot be flown.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ProfileError {
@@ -227,20 +243,58 @@ impl ForceProfile {
     /// The paper's f_sine(t) = 2 − cos(π t / 5) N, for `duration_s`.
     pub fn paper_sine(duration_s: f64) -> Self {
         ForceProfile::Sine {
-            mean_n: 2.0,
-            amplitude_n: 1.0,
-            period_s: 10.0,
+            mean_n: defaults::MEAN_N,
+            amplitude_n: defaults::AMPLITUDE_N,
+            period_s: defaults::PERIOD_S,
             duration_s,
+        }
+    }
+
+    /// The profiles an operator picks from, with the values they start from (the paper's
+    /// f_sine and trapezoid, a constant, a ramp): `aerotouch-ground`'s options, the web
+    /// panel's form (its server's `GET /api/profiles`) and the fields a panel command
+    /// leaves out all come from here.
+    pub fn operator_defaults() -> [ForceProfile; 4] {
+        use defaults::*;
+        [
+            ForceProfile::paper_sine(DURATION_S),
+            ForceProfile::paper_trapezoid(BLEND_S),
+            ForceProfile::Constant {
+                force_n: FORCE_N,
+                duration_s: DURATION_S,
+            },
+            ForceProfile::Ramp {
+                from_n: FROM_N,
+                to_n: TO_N,
+                ramp_s: RAMP_S,
+                duration_s: DURATION_S,
+            },
+        ]
+    }
+
+    /// The operator default of a kind (`sine`, `trapezoid`, `constant`, `ramp`).
+    pub fn operator_default(kind: &str) -> Option<ForceProfile> {
+        Self::operator_defaults().into_iter().find(|p| p.kind() == kind)
+    }
+
+    /// The profile's `kind` as in its files and messages.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ForceProfile::Constant { .. } => "constant",
+            ForceProfile::Ramp { .. } => "ramp",
+            ForceProfile::Sine { .. } => "sine",
+            ForceProfile::Trapezoid { .. } => "trapezoid",
+            ForceProfile::Chirp { .. } => "chirp",
         }
     }
 
     /// The paper's smoothed trapezoid with a C⁴ blend of `blend_s`.
     pub fn paper_trapezoid(blend_s: f64) -> Self {
         ForceProfile::Trapezoid {
-            mean_n: 2.0,
-            amplitude_n: 1.0,
-            period_s: 10.0,
-            hold_s: 10.0,
+            mean_n: defaults::MEAN_N,
+            amplitude_n: defaults::AMPLITUDE_N,
+            period_s: defaults::PERIOD_S,
+            hold_s: defaults::HOLD_S,
             blend_s,
         }
     }
@@ -427,6 +481,22 @@ impl ForceProfile {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_operator_defaults_are_named_by_their_kind_and_valid() {
+        let kinds: Vec<&str> = ForceProfile::operator_defaults()
+            .iter()
+            .map(ForceProfile::kind)
+            .collect();
+        assert_eq!(kinds, ["sine", "trapezoid", "constant", "ramp"]);
+        for p in ForceProfile::operator_defaults() {
+            let json = serde_json::to_value(&p).expect("json");
+            assert_eq!(json["kind"], p.kind());
+            assert_eq!(ForceProfile::operator_default(p.kind()), Some(p.clone()));
+            p.validate(0.0, 8.0, 60.0).expect("valid");
+        }
+        assert_eq!(ForceProfile::operator_default("csv"), None);
+    }
 
     fn all_profiles() -> Vec<ForceProfile> {
         vec![

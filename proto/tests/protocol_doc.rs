@@ -65,7 +65,7 @@ fn the_protocol_page_names_every_field() {
         link: LinkHealth::default(),
         counters: AgentCounters::default(),
         safing: None,
-        f_d_source: "standby".into(),
+        f_d_source: aerotouch_proto::mode::FdSource::Standby,
         latency: LatencyStats::default(),
     };
     let features = FeaturesTelemetry {

@@ -2,6 +2,7 @@
 //! message can be wrong is a decode error, never a wrong value.
 
 use aerotouch_proto::message::*;
+use aerotouch_proto::mode::{FdSource, Trip};
 use aerotouch_proto::wire::{
     decode, encode, DecodeError, Envelope, FrameHeader, Kind, Sender, SeqTracker, FRAME_HEADER_BYTES,
     MAX_MESSAGE_BYTES, SCHEMA_VERSION,
@@ -107,8 +108,8 @@ fn state(g: &mut Gen) -> StateTelemetry {
             commands_rejected: g.next(),
             messages_rejected: g.next(),
         },
-        safing: g.bool().then(|| g.name()),
-        f_d_source: g.name(),
+        safing: g.bool().then(|| Trip::ALL[(g.next() % 6) as usize]),
+        f_d_source: FdSource::ALL[(g.next() % 5) as usize],
         latency: LatencyStats {
             f_d_ms: g.bool().then(|| g.arr()),
             frame_to_setpoint_ms: g.bool().then(|| g.arr()),

@@ -11,6 +11,7 @@ use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Role};
 use aerotouch_proto::keys::{Keys, VehicleId};
 use aerotouch_proto::message::{ParamReply, ParamRequest, SimFault, StateTelemetry};
+use aerotouch_proto::mode::{FdSource, Trip};
 use aerotouch_proto::wire::Sender;
 use aerotouch_proto::Mode;
 use std::collections::BTreeMap;
@@ -242,7 +243,7 @@ fn losing_the_ground_ramps_down_detaches_and_waits_for_a_new_command() {
     let killed = unix_now_s();
     ground.kill();
     let noticed = w.wait_for("the agent to notice", Duration::from_secs(5), &v, |s| {
-        s.safing.as_deref() == Some("ground_lost")
+        s.safing == Some(Trip::GroundLost)
     });
     let hover = w.wait_for("hover after the retreat", Duration::from_secs(30), &v, |s| {
         s.mode == Mode::Hover
@@ -334,7 +335,7 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
         .expect("put");
     let left = w.wait_for("leaving track", Duration::from_secs(5), &v, |s| s.mode != Mode::Track);
     let lost = w.wait_for("flight controller lost", Duration::from_secs(5), &v, |s| {
-        s.safing.as_deref() == Some("flight_controller_lost")
+        s.safing == Some(Trip::FlightControllerLost)
     });
     eprintln!(
         "flight controller silenced: track left after {:.0} ms (stale state), heartbeat loss declared after {:.0} ms",
@@ -450,8 +451,8 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
     );
     // Nothing applied: still hovering, no stream taken, the flight controller left alone.
     assert_eq!(
-        (after.mode, after.f_d_source.as_str()),
-        (Mode::Hover, "standby"),
+        (after.mode, after.f_d_source),
+        (Mode::Hover, FdSource::Standby),
         "{after:?}"
     );
     assert!(!after.link.fc_armed, "armed without an operator's command");
@@ -467,7 +468,7 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
         ),
     );
     w.wait_for("the good sample taken", Duration::from_secs(3), &v, |s| {
-        s.f_d_source == "stream"
+        s.f_d_source == FdSource::Stream
     });
     assert!(
         v.onboard.log().contains("rejected cmd/force message"),

@@ -55,9 +55,11 @@ fn lockstep_recording_reads_back_with_rerun_sdk() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("Rerun recording in"));
     let report = check_rrd(&rrd, "lockstep", 30.0);
-    // 25 Hz series over the whole run: the run is 46.9 s of simulated time.
-    let f = report["entities"]["plots/force/f"].as_u64().expect("count");
-    assert!((1000..=1250).contains(&f), "{report}");
+    // 25 Hz series over the whole run (about 50 s of simulated time: the profile, the
+    // supervisor's ramp-down at its end, the retreat).
+    let f = report["entities"]["plots/force/f"].as_u64().expect("count") as f64;
+    let span = report["span_s"].as_f64().expect("span");
+    assert!((f - 25.0 * span).abs() <= 0.02 * 25.0 * span + 2.0, "{report}");
 
     // The lockstep runner writes files only.
     let out = run_with_deadline(

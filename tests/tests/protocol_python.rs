@@ -60,7 +60,7 @@ fn python_decodes_messages_and_frames_with_the_standard_library() {
         },
         counters: AgentCounters::default(),
         safing: None,
-        f_d_source: "standby".into(),
+        f_d_source: aerotouch_proto::mode::FdSource::Standby,
         latency: LatencyStats::default(),
     };
     sender.encode(&state, 1.0); // seq 0

@@ -21,13 +21,9 @@
   const RECONNECT_MAX_MS = 8000;
   const TOKEN_KEY = 'aerotouch.token';
 
-  // Profile parameters and their defaults (docs/panel.md, "Profile parameters").
-  const PROFILES = {
-    sine: { mean_n: 2, amplitude_n: 1, period_s: 10, duration_s: 30 },
-    trapezoid: { mean_n: 2, amplitude_n: 1, period_s: 10, hold_s: 10, blend_s: 1 },
-    constant: { force_n: 2, duration_s: 30 },
-    ramp: { from_n: 1, to_n: 3, ramp_s: 5, duration_s: 30 },
-  };
+  // Profile kinds, their parameters and defaults: the server's (GET /api/profiles, one
+  // set for the panel, its server and the ground's command line).
+  let profiles = {};
 
   const COLOURS = {
     force: '#4fc3f7',
@@ -596,9 +592,24 @@
     }
   }
 
-  function setupProfileForm() {
+  async function setupProfileForm() {
+    try {
+      const response = await fetch('/api/profiles');
+      if (!response.ok) throw new Error(`HTTP ${response.status}`);
+      profiles = await response.json();
+    } catch (e) {
+      showStatus(`profiles: ${e.message}`, 'error');
+      return;
+    }
+    const select = $('profile-kind');
+    select.replaceChildren(...Object.keys(profiles).map((kind) => {
+      const option = document.createElement('option');
+      option.value = kind;
+      option.textContent = kind;
+      return option;
+    }));
     const box = $('profile-params');
-    for (const [kind, defaults] of Object.entries(PROFILES)) {
+    for (const [kind, defaults] of Object.entries(profiles)) {
       const group = document.createElement('span');
       group.className = 'row';
       group.dataset.kind = kind;
@@ -624,7 +635,7 @@
       e.preventDefault();
       const kind = $('profile-kind').value;
       const body = { profile: kind };
-      for (const name of Object.keys(PROFILES[kind])) {
+      for (const name of Object.keys(profiles[kind] || {})) {
         const text = $(`profile-${kind}-${name}`).value.trim();
         if (text === '') continue; // left empty: the server's default
         const value = Number(text);

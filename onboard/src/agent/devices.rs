@@ -10,6 +10,7 @@ use aerotouch_link::zenoh::sample::Sample;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, Outlet};
 use aerotouch_model::image::GrayImage;
+use aerotouch_proto::keys::Keys;
 use aerotouch_proto::message::{ArmCommand, ArmState, ForceSample};
 use aerotouch_proto::wire::FrameHeader;
 use aerotouch_vision::source::{Frame, FrameSource, SourceError};
@@ -34,6 +35,64 @@ pub trait Servos: Send {
     fn joints(&mut self) -> Option<Stamped<Vector2<f64>>>;
     /// Sends joint targets, rad.
     fn command(&mut self, target_rad: &Vector2<f64>) -> Result<()>;
+}
+
+/// The vehicle's devices as the agent uses them, each behind the trait a real driver
+/// implements (a V4L2 camera is `aerotouch_vision::source::V4l2Camera`).
+pub struct Devices {
+    pub camera: Box<dyn FrameSource + Send>,
+    pub force: Box<dyn ForceSensor>,
+    pub servos: Box<dyn Servos>,
+}
+
+impl std::fmt::Debug for Devices {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Devices")
+            .field("camera", &self.camera.describe())
+            .finish_non_exhaustive()
+    }
+}
+
+/// Opens the devices once the agent's Zenoh session is up (the simulator's talk over it);
+/// what they send that cannot be used is counted in `rejects`.
+pub trait DeviceSet {
+    fn open(&self, session: &aerotouch_link::zenoh::Session, keys: &Keys, rejects: &Arc<Rejects>) -> Result<Devices>;
+}
+
+/// The simulated vehicle's devices over Zenoh (`aerotouch-sim serve`): camera frames,
+/// force samples, the arm's state and commands.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SimDevices {
+    /// How long the camera waits for a frame before it reports none.
+    pub frame_timeout: Duration,
+}
+
+impl SimDevices {
+    pub fn new() -> Self {
+        SimDevices {
+            frame_timeout: Duration::from_millis(250),
+        }
+    }
+}
+
+impl DeviceSet for SimDevices {
+    fn open(&self, session: &aerotouch_link::zenoh::Session, keys: &Keys, rejects: &Arc<Rejects>) -> Result<Devices> {
+        Ok(Devices {
+            camera: Box::new(ZenohCamera::new(
+                session,
+                &keys.sim_camera(),
+                self.frame_timeout,
+                rejects,
+            )?),
+            force: Box::new(SimForceSensor::new(session, &keys.sim_force(), rejects)?),
+            servos: Box::new(SimServos::new(
+                session,
+                &keys.sim_arm_state(),
+                &keys.sim_arm_cmd(),
+                rejects,
+            )?),
+        })
+    }
 }
 
 /// Messages from a simulated device (or the ground) that could not be used: counted,

@@ -39,7 +39,7 @@ use aerotouch_vision::source::{FrameSource, SourceError};
 use aerotouch_vision::{Extraction, Extractor, LossReason};
 use anyhow::{anyhow, Context, Result};
 use context::LogContext;
-use devices::{ForceSensor, Rejects, Servos};
+use devices::Rejects;
 use mavlink_udp::FlightController;
 use serde::{Deserialize, Serialize};
 use stats::LatencyWindow;
@@ -208,8 +208,9 @@ impl Shared {
     }
 }
 
-/// Runs the agent until `stop` is set. Errors only for what prevents starting.
-pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result<()> {
+/// Runs the agent until `stop` is set, with the devices `devices` opens (the simulator's:
+/// [`devices::SimDevices`]). Errors only for what prevents starting.
+pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet, stop: Arc<AtomicBool>) -> Result<()> {
     cfg.validate().map_err(|e| anyhow!("configuration: {e}"))?;
     let keys = links.keys.clone();
     let session = links.zenoh.open()?;
@@ -302,8 +303,11 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
         .wait()
         .map_err(|e| anyhow!(e))?;
 
-    let mut force_sensor = devices::SimForceSensor::new(&session, &keys.sim_force(), &rejects)?;
-    let mut servos = devices::SimServos::new(&session, &keys.sim_arm_state(), &keys.sim_arm_cmd(), &rejects)?;
+    let devices::Devices {
+        camera,
+        force: mut force_sensor,
+        mut servos,
+    } = devices.open(&session, &keys, &rejects)?;
     let mut fc = mavlink_udp::MavlinkUdp::open(
         links.fc_bind,
         links.fc_peer,
@@ -316,7 +320,6 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
     let latest: Arc<Mutex<Option<Observation>>> = Arc::new(Mutex::new(None));
     let (wake_tx, wake_rx) = mpsc::sync_channel::<()>(1);
     let camera = {
-        let camera = devices::ZenohCamera::new(&session, &keys.sim_camera(), Duration::from_millis(250), &rejects)?;
         let features = Outlet::new(&session, &keys.telemetry_features(), "onboard", false)?;
         let image = Outlet::new(&session, &keys.telemetry_image(), "onboard", false)?;
         let extractor = Extractor::new(cfg.controller.vision, cfg.board, cfg.controller.camera)
@@ -551,8 +554,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, stop: Arc<AtomicBool>) -> Result
                     commands_rejected: tel.commands_rejected + core.supervisor().commands_refused,
                     messages_rejected: shared.rejects.count() + rejects.count() + view.rejected,
                 },
-                safing: decision.safing.map(|t| t.as_str().to_string()),
-                f_d_source: decision.source.to_string(),
+                safing: decision.safing,
+                f_d_source: decision.source,
                 latency: LatencyStats {
                     f_d_ms: f_d_latency.p50_p99(),
                     frame_to_setpoint_ms: frame_latency.p50_p99(),
@@ -714,7 +717,7 @@ fn answer_params(
 
 #[allow(clippy::too_many_arguments)]
 fn camera_loop(
-    mut camera: devices::ZenohCamera,
+    mut camera: Box<dyn FrameSource + Send>,
     mut extractor: Extractor,
     mut features: Outlet,
     image: Outlet,
