@@ -48,7 +48,9 @@ pub struct SupervisorConfig {
     pub standby_force_n: f64,
     /// The ramp-down ends here, then the agent detaches.
     pub release_force_n: f64,
-    /// The ramp-down shaper's stage time constant (five stages: about 5τ to get there).
+    /// The ramp-down shaper's stage time constant. Five stages in cascade: half-way after
+    /// about 5τ, within the retreat's 0.01 N after 11–13τ (3.4–3.8 s at 0.3 s, measured on
+    /// the results page's `supervisor-stream-loss`).
     pub ramp_tau_s: f64,
     /// How long `align`/`approach` wait for the flight controller to be armed in offboard.
     pub arm_timeout_s: f64,

@@ -230,6 +230,14 @@ impl Ground {
                     self.contact_s = Some(t);
                 }
                 let tau = self.contact_s.map(|c| t - c);
+                // A cut link sends nothing more, its retreat at the end included.
+                let cut = match (tau, self.reference.stop_after_s) {
+                    (Some(tau), Some(stop)) => tau >= stop,
+                    _ => false,
+                };
+                if cut {
+                    return;
+                }
                 if tau.is_some_and(|tau| tau >= self.profile.duration_s()) {
                     // As `fly` ends a task: retreat, and the stream stops.
                     self.done = true;
@@ -239,11 +247,7 @@ impl Ground {
                     });
                     return;
                 }
-                let stopped = match (tau, self.reference.stop_after_s) {
-                    (Some(tau), Some(stop)) => tau >= stop,
-                    _ => false,
-                };
-                if stopped || t < self.next_sample_s - 1e-9 {
+                if t < self.next_sample_s - 1e-9 {
                     return;
                 }
                 self.next_sample_s += 1.0 / self.reference.stream_hz;
