@@ -122,10 +122,6 @@ impl AgentCore {
         &self.supervisor
     }
 
-    pub fn control(&self) -> &ControlLoop {
-        &self.control
-    }
-
     /// The loop's mode as of the last tick.
     pub fn mode(&self) -> Mode {
         self.mode

@@ -595,12 +595,6 @@ impl<'de> Deserialize<'de> for ProfileBody {
     }
 }
 
-impl ProfileBody {
-    fn profile(&self) -> ForceProfile {
-        self.0.clone()
-    }
-}
-
 /// The operator's profiles and their defaults: kind → field → value.
 fn profile_defaults() -> Value {
     let mut out = serde_json::Map::new();
@@ -614,22 +608,27 @@ fn profile_defaults() -> Value {
 }
 
 async fn profile_start(State(sh): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -> Response {
-    command(sh, &headers, "profile start", &body, |sh, b: ProfileBody| {
-        not_latched(sh)?;
-        let profile = b.profile();
-        let summary = crate::check(&profile, sh.limits.max_force_n, sh.limits.lambda1)
-            .map_err(|e| Refusal::Bad(format!("the profile would be refused: {e}")))?;
-        sh.station.set_source(Source::Profile {
-            profile: profile.clone(),
-            start_s: aerotouch_link::unix_now_s(),
-        });
-        Ok(json!({
-            "event": format!("profile started: {}", describe(&profile)),
-            "duration_s": summary.duration_s,
-            "min_n": summary.min_n,
-            "max_n": summary.max_n,
-        }))
-    })
+    command(
+        sh,
+        &headers,
+        "profile start",
+        &body,
+        |sh, ProfileBody(profile): ProfileBody| {
+            not_latched(sh)?;
+            let summary = crate::check(&profile, sh.limits.max_force_n, sh.limits.lambda1)
+                .map_err(|e| Refusal::Bad(format!("the profile would be refused: {e}")))?;
+            sh.station.set_source(Source::Profile {
+                profile: profile.clone(),
+                start_s: aerotouch_link::unix_now_s(),
+            });
+            Ok(json!({
+                "event": format!("profile started: {}", describe(&profile)),
+                "duration_s": summary.duration_s,
+                "min_n": summary.min_n,
+                "max_n": summary.max_n,
+            }))
+        },
+    )
     .await
 }
 
@@ -809,7 +808,7 @@ mod tests {
     fn profile_bodies_take_defaults_and_refuse_unknown_fields() {
         let b: ProfileBody = serde_json::from_str(r#"{"profile": "sine", "period_s": 6}"#).expect("valid");
         assert_eq!(
-            b.profile(),
+            b.0,
             ForceProfile::Sine {
                 mean_n: 2.0,
                 amplitude_n: 1.0,
@@ -833,7 +832,7 @@ mod tests {
             let mut body = fields.as_object().expect("fields").clone();
             body.insert("profile".into(), p.kind().into());
             let b: ProfileBody = serde_json::from_value(Value::Object(body)).expect("the defaults parse");
-            assert_eq!(b.profile(), p);
+            assert_eq!(b.0, p);
         }
         assert!(serde_json::from_str::<ModeBody>(r#"{"command": "land"}"#).is_err());
     }

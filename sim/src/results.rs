@@ -575,15 +575,11 @@ fn supervisor_table(md: &mut String, runs: &[RunResult]) {
     );
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
     for r in runs {
+        let mu = r
+            .metrics_true
+            .map_or("–".into(), |m| format!("{:.3}", m.mean_abs_error_n));
         let (Some(t0), Some(trip)) = (r.t0_s, r.trips.first()) else {
-            let _ = writeln!(
-                md,
-                "| {} | {} | {} | none | | | | |",
-                r.label,
-                r.metrics_true
-                    .map_or("–".into(), |m| format!("{:.3}", m.mean_abs_error_n)),
-                r.outcome.label()
-            );
+            let _ = writeln!(md, "| {} | {} | {} | none | | | | |", r.label, mu, r.outcome.label());
             continue;
         };
         let retreat = r
@@ -605,8 +601,7 @@ fn supervisor_table(md: &mut String, runs: &[RunResult]) {
             md,
             "| {} | {} | {} | {:.2} ({}) | {} → {:.2} → {} | {} | {} | {} |",
             r.label,
-            r.metrics_true
-                .map_or("–".into(), |m| format!("{:.3}", m.mean_abs_error_n)),
+            mu,
             r.outcome.label(),
             trip.t_s - t0,
             trip.trip.as_str(),
