@@ -10,6 +10,7 @@ use crate::modes::ModesConfig;
 use crate::position::PositionGains;
 use aerotouch_model::camera::CameraIntrinsics;
 use aerotouch_model::kinematics::ArmGeometry;
+use aerotouch_proto::param::{self, Group, Spec};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
@@ -54,6 +55,24 @@ impl Default for Gains {
 }
 
 impl Gains {
+    /// Units with s_z in metres, forces in newtons and m_d a pure weight (docs/control-law.md,
+    /// eq. 11): k·e_f has the units of m_d·ṡ_d.
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::positive("m_d", ""),
+        Spec::positive("b_d", "1/s"),
+        Spec::positive("k", "m/(N·s)"),
+        Spec::positive("k1", "1/s"),
+        Spec::positive("k_t1", "1/s"),
+        Spec::positive("k_t2", "1/s"),
+        Spec::positive("k_r1", "1/s"),
+        Spec::positive("k_r2", "1/s"),
+        Spec::positive("k_r3", "1/s"),
+        Spec::positive("lambda1", "1/s"),
+        Spec::non_negative("lambda2", "1/s"),
+        Spec::non_negative("lambda3", "m/s³"),
+        Spec::positive("epsilon", "N/s"),
+    ];
+
     /// Table II (force-tracking comparison); λ2 and λ3 vary per run.
     pub fn table2(lambda2: f64, lambda3: f64) -> Self {
         Gains {
@@ -78,6 +97,14 @@ pub struct FilterConfig {
     pub force_rate_tau_s: f64,
     /// Bound on |s_z,d − s_z| (anti-windup for detachments, see `filter`), m.
     pub max_lead_m: f64,
+}
+
+impl FilterConfig {
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::at_least("max_step_s", "s", 1e-4),
+        Spec::positive("force_rate_tau_s", "s"),
+        Spec::positive("max_lead_m", "m"),
+    ];
 }
 
 impl Default for FilterConfig {
@@ -107,6 +134,16 @@ pub struct IbvsConfig {
     pub free_flight_k_r: [f64; 3],
 }
 
+impl IbvsConfig {
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::positive("min_det_l_rr", ""),
+        Spec::positive("max_linear_mps", "m/s").safety(),
+        Spec::positive("max_angular_radps", "rad/s").safety(),
+        Spec::positive("free_flight_k_t", "1/s"),
+        Spec::positive("free_flight_k_r", "1/s"),
+    ];
+}
+
 impl Default for IbvsConfig {
     fn default() -> Self {
         IbvsConfig {
@@ -130,6 +167,14 @@ pub struct TargetConfig {
     pub s_r_desired: [f64; 3],
     /// s_t,d(1:2) during align and approach: where the marker centroid should sit, m.
     pub centroid_desired_m: [f64; 2],
+}
+
+impl TargetConfig {
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::positive("marker_diagonal_m", "m").fixed(),
+        Spec::finite("s_r_desired", "").fixed(),
+        Spec::finite("centroid_desired_m", "m").fixed(),
+    ];
 }
 
 impl Default for TargetConfig {
@@ -199,6 +244,13 @@ pub struct JointLimits {
     pub pitch_deg: [f64; 2],
 }
 
+impl JointLimits {
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::finite("roll_deg", "deg").fixed(),
+        Spec::finite("pitch_deg", "deg").fixed(),
+    ];
+}
+
 impl Default for JointLimits {
     fn default() -> Self {
         JointLimits {
@@ -232,6 +284,21 @@ pub struct ControllerConfig {
 pub type ConfigError = aerotouch_proto::validate::Invalid;
 
 impl ControllerConfig {
+    /// The specs of every number, by the struct that holds it (docs/protocol.md,
+    /// `param_reply`).
+    pub const PARAM_GROUPS: &'static [Group] = &[
+        ("gains", Gains::PARAMS),
+        ("filter", FilterConfig::PARAMS),
+        ("ibvs", IbvsConfig::PARAMS),
+        ("target", TargetConfig::PARAMS),
+        ("camera", CameraIntrinsics::PARAMS),
+        ("arm", ArmGeometry::PARAMS),
+        ("joints", JointLimits::PARAMS),
+        ("position", PositionGains::PARAMS),
+        ("modes", ModesConfig::PARAMS),
+        ("vision", aerotouch_model::vision::VisionConfig::PARAMS),
+    ];
+
     pub fn filter_params(&self) -> FilterParams {
         let g = &self.gains;
         FilterParams {
@@ -270,134 +337,35 @@ impl ControllerConfig {
         }
     }
 
-    /// Checks every value the loop divides by, integrates with, or relies on.
+    /// Checks every value the loop divides by, integrates with, or relies on: each number
+    /// in its spec's range, then the rules between them.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        use aerotouch_proto::validate::{ensure, finite, non_negative, positive, symmetric_range};
-        let g = &self.gains;
-        for (key, v) in [
-            ("controller.gains.m_d", g.m_d),
-            ("controller.gains.b_d", g.b_d),
-            ("controller.gains.k", g.k),
-            ("controller.gains.k1", g.k1),
-            ("controller.gains.k_t1", g.k_t1),
-            ("controller.gains.k_t2", g.k_t2),
-            ("controller.gains.k_r1", g.k_r1),
-            ("controller.gains.k_r2", g.k_r2),
-            ("controller.gains.k_r3", g.k_r3),
-            ("controller.gains.lambda1", g.lambda1),
-            ("controller.gains.epsilon", g.epsilon),
-            ("controller.filter.max_step_s", self.filter.max_step_s),
-            ("controller.filter.force_rate_tau_s", self.filter.force_rate_tau_s),
-            ("controller.filter.max_lead_m", self.filter.max_lead_m),
-            ("controller.ibvs.min_det_l_rr", self.ibvs.min_det_l_rr),
-            ("controller.ibvs.max_linear_mps", self.ibvs.max_linear_mps),
-            ("controller.ibvs.max_angular_radps", self.ibvs.max_angular_radps),
-            ("controller.target.marker_diagonal_m", self.target.marker_diagonal_m),
-        ] {
-            positive(key, &[v])?;
-        }
-        ensure(
-            self.filter.max_step_s >= 1e-4,
-            "controller.filter.max_step_s",
-            self.filter.max_step_s,
-            "must be at least 0.1 ms",
-        )?;
-        finite("controller.target.s_r_desired", &self.target.s_r_desired)?;
-        finite("controller.target.centroid_desired_m", &self.target.centroid_desired_m)?;
-        self.arm.validate("controller.arm")?;
-        non_negative("controller.gains.lambda2", &[g.lambda2])?;
-        non_negative("controller.gains.lambda3", &[g.lambda3])?;
-        positive("controller.ibvs.free_flight_k_t", &self.ibvs.free_flight_k_t)?;
-        positive("controller.ibvs.free_flight_k_r", &self.ibvs.free_flight_k_r)?;
-        self.camera.validate().map_err(|e| {
-            ConfigError::new(
-                "controller.camera",
-                e,
-                "positive focal lengths, finite centre, |distortion| < 1",
-            )
-        })?;
-        let p = &self.position;
-        positive("controller.position.kp", &p.kp)?;
-        positive("controller.position.kv", &p.kv)?;
-        for (key, v) in [
-            ("controller.position.dob_tau_s", p.dob_tau_s),
-            ("controller.position.dob_a1", p.dob_a1),
-            ("controller.position.dob_a0", p.dob_a0),
-            ("controller.position.nominal_mass_kg", p.nominal_mass_kg),
-            ("controller.position.max_thrust_n", p.max_thrust_n),
-            ("controller.position.max_tilt_deg", p.max_tilt_deg),
-            ("controller.position.max_accel_mps2", p.max_accel_mps2),
-            ("controller.position.max_speed_mps", p.max_speed_mps),
-            ("controller.position.max_position_error_m", p.max_position_error_m),
-        ] {
-            positive(key, &[v])?;
-        }
-        non_negative("controller.position.attitude_lag_s", &[p.attitude_lag_s])?;
-        non_negative(
-            "controller.position.thrust_direction_tau_s",
-            &[p.thrust_direction_tau_s],
-        )?;
-        non_negative(
-            "controller.position.yaw_stiffness_nm_per_rad",
-            &[p.yaw_stiffness_nm_per_rad],
-        )?;
-        non_negative("controller.position.max_disturbance_mps2", &[p.max_disturbance_mps2])?;
-        ensure(
-            (0.0..=1.0).contains(&p.velocity_feedforward),
-            "controller.position.velocity_feedforward",
-            p.velocity_feedforward,
-            "must be in [0, 1]",
-        )?;
-        ensure(
-            p.max_tilt_deg < 60.0,
-            "controller.position.max_tilt_deg",
-            p.max_tilt_deg,
-            "must be < 60",
-        )?;
+        use aerotouch_proto::validate::{ensure, positive, symmetric_range};
+        let prefix = "controller";
+        param::check(prefix, self, Self::PARAM_GROUPS)?;
+        let key = |k: &str| format!("{prefix}.{k}");
+        positive(&key("arm l_cee (tip x − camera x)"), &[self.arm.l_cee()])?;
         let m = &self.modes;
-        for (key, v) in [
-            ("controller.modes.standoff_m", m.standoff_m),
-            ("controller.modes.approach_speed_mps", m.approach_speed_mps),
-            ("controller.modes.touchdown_speed_mps", m.touchdown_speed_mps),
-            ("controller.modes.approach_overtravel_m", m.approach_overtravel_m),
-            ("controller.modes.retreat_speed_mps", m.retreat_speed_mps),
-            ("controller.modes.blind_retreat_m", m.blind_retreat_m),
-            ("controller.modes.contact_threshold_n", m.contact_threshold_n),
-            ("controller.modes.max_detach_s", m.max_detach_s),
-            ("controller.modes.force_limit_n", m.force_limit_n),
-            ("controller.modes.aligned_rot_tol_rad", m.aligned_rot_tol_rad),
-            ("controller.modes.aligned_trans_tol_m", m.aligned_trans_tol_m),
-            ("controller.modes.feature_timeout_s", m.feature_timeout_s),
-            ("controller.modes.input_timeout_s", m.input_timeout_s),
-        ] {
-            positive(key, &[v])?;
-        }
-        non_negative("controller.modes.contact_debounce_s", &[m.contact_debounce_s])?;
-        non_negative("controller.modes.touchdown_zone_m", &[m.touchdown_zone_m])?;
-        non_negative("controller.modes.touchdown_blend_s", &[m.touchdown_blend_s])?;
-        non_negative("controller.modes.release_threshold_n", &[m.release_threshold_n])?;
-        non_negative("controller.modes.aligned_dwell_s", &[m.aligned_dwell_s])?;
         ensure(
             m.standoff_m > self.arm.l_cee(),
-            "controller.modes.standoff_m",
+            &key("modes.standoff_m"),
             m.standoff_m,
             "must exceed l_cee (the contact depth of the camera)",
         )?;
         ensure(
             m.release_threshold_n < m.contact_threshold_n,
-            "controller.modes.release_threshold_n",
+            &key("modes.release_threshold_n"),
             m.release_threshold_n,
             "must be below controller.modes.contact_threshold_n (hysteresis)",
         )?;
         ensure(
             m.touchdown_speed_mps <= m.approach_speed_mps,
-            "controller.modes.touchdown_speed_mps",
+            &key("modes.touchdown_speed_mps"),
             m.touchdown_speed_mps,
             "must not exceed controller.modes.approach_speed_mps (the guarded approach slows down)",
         )?;
-        symmetric_range("controller.joints.roll_deg", self.joints.roll_deg)?;
-        symmetric_range("controller.joints.pitch_deg", self.joints.pitch_deg)?;
-        self.vision.validate("controller.vision")
+        symmetric_range(&key("joints.roll_deg"), self.joints.roll_deg)?;
+        symmetric_range(&key("joints.pitch_deg"), self.joints.pitch_deg)
     }
 }
 

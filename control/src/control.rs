@@ -22,6 +22,7 @@ use crate::position::{PositionController, PositionInput};
 use aerotouch_model::geometry::{euler_from_rotation, euler_rates};
 use aerotouch_model::kinematics::{body_velocity, solve_rates};
 use aerotouch_model::{AttitudeSetpoint, VehicleState};
+use aerotouch_proto::message::ControlTelemetry;
 use aerotouch_proto::{Jet, Mode, ModeCommand, TransitionReason};
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
 
@@ -65,99 +66,23 @@ pub enum FeatureIssue {
     Invalid(FeatureError),
 }
 
-/// Everything the loop did this tick, for logs, traces and the ground.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Telemetry {
-    pub time_s: f64,
-    pub mode: Mode,
+/// What happened in a tick beyond its signals, for the agent's log and the run's events.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LoopEvents {
     pub transition: Option<Transition>,
     pub rejected: Option<Rejection>,
-    /// First-contact time of the current track, s.
-    pub t0_s: Option<f64>,
-    pub force_n: f64,
-    pub force_rate_nps: f64,
-    /// f_d and ḟ_d (zero outside track).
-    pub f_d_n: f64,
-    pub f_d_rate_nps: f64,
-    /// ẑ_f in track.
-    pub z_f: Option<f64>,
-    /// s_z from the latest features.
-    pub s_z: Option<f64>,
-    pub s_z_d: f64,
-    pub s_z_d_rate: f64,
-    pub e_s_t: Option<Vector3<f64>>,
-    pub e_s_r: Option<Vector3<f64>>,
-    pub features_fresh: bool,
+    /// Why the latest frame gave no features.
     pub feature_issue: Option<FeatureIssue>,
-    pub in_contact: bool,
-    pub detached: bool,
-    pub blind_retreat: bool,
-    pub ibvs_singular: bool,
-    /// φ2 + θ2: converges to the surface tilt when aligned (paper Fig. 8a).
-    pub tool_pitch_rad: f64,
-    pub p_d_m: Vector3<f64>,
-    pub v_d_mps: Vector3<f64>,
-    pub yaw_d_rad: f64,
-    pub accel_cmd_mps2: Vector3<f64>,
-    pub disturbance_mps2: Vector3<f64>,
-    /// The s_t scale C in use (provisional before first contact).
-    pub c_scale: f64,
-    /// The force sample or the state estimate has been unusable for longer than
-    /// `input_timeout_s`.
-    pub sensor_fault: bool,
-    /// Frames with an invalid point set or an impossible capture time.
-    pub frames_invalid: u64,
-    pub commands_rejected: u64,
-    /// Ticks with any unusable input: a non-finite state, joint, force, time or yaw-rate
-    /// value, or a dt that is not finite, negative or longer than 0.1 s.
-    pub inputs_rejected: u64,
-}
-
-impl Telemetry {
-    /// Without a usable state estimate: nothing but the mode is known.
-    fn idle(time_s: f64, step: Option<&ModeStep>, mode: Mode, c_scale: f64, counters: [u64; 3]) -> Self {
-        Telemetry {
-            time_s,
-            mode,
-            transition: step.and_then(|s| s.transition),
-            rejected: step.and_then(|s| s.rejected),
-            t0_s: None,
-            force_n: 0.0,
-            force_rate_nps: 0.0,
-            f_d_n: 0.0,
-            f_d_rate_nps: 0.0,
-            z_f: None,
-            s_z: None,
-            s_z_d: 0.0,
-            s_z_d_rate: 0.0,
-            e_s_t: None,
-            e_s_r: None,
-            features_fresh: false,
-            feature_issue: None,
-            in_contact: false,
-            detached: false,
-            blind_retreat: false,
-            ibvs_singular: false,
-            tool_pitch_rad: 0.0,
-            p_d_m: Vector3::zeros(),
-            v_d_mps: Vector3::zeros(),
-            yaw_d_rad: 0.0,
-            accel_cmd_mps2: Vector3::zeros(),
-            disturbance_mps2: Vector3::zeros(),
-            c_scale,
-            sensor_fault: step.is_some(),
-            frames_invalid: counters[0],
-            commands_rejected: counters[1],
-            inputs_rejected: counters[2],
-        }
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopOutput {
     pub setpoint: AttitudeSetpoint,
     pub joint_target_rad: Vector2<f64>,
-    pub telemetry: Telemetry,
+    /// Every signal of the tick: the one telemetry record (proto's), formatted only at the
+    /// edges.
+    pub telemetry: ControlTelemetry,
+    pub events: LoopEvents,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -431,10 +356,6 @@ impl ControlLoop {
         Checked::Hold { time_s: input.time_s }
     }
 
-    fn counters(&self) -> [u64; 3] {
-        [self.frames_invalid, self.commands_rejected, self.guard.rejected]
-    }
-
     /// No usable state estimate: level at hover thrust, arm at rest. After a loss the mode
     /// machine still runs (a sensor fault ends what may touch) and everything integrated is
     /// dropped, so the loop starts over where the vehicle is once the estimate returns.
@@ -472,9 +393,19 @@ impl ControlLoop {
                 thrust: hover.clamp(0.0, 1.0),
             },
             joint_target_rad: Vector2::zeros(),
-            telemetry: Telemetry {
+            telemetry: ControlTelemetry {
+                thrust: hover.clamp(0.0, 1.0),
+                c_scale: self.c_scale,
+                sensor_fault: step.is_some(),
+                frames_invalid: self.frames_invalid,
+                commands_rejected: self.commands_rejected,
+                inputs_rejected: self.guard.rejected,
+                ..ControlTelemetry::at_rest(time_s, self.modes.mode())
+            },
+            events: LoopEvents {
+                transition: step.and_then(|s| s.transition),
                 rejected: dropped.or(step.and_then(|s| s.rejected)),
-                ..Telemetry::idle(time_s, step.as_ref(), self.modes.mode(), self.c_scale, self.counters())
+                feature_issue: None,
             },
         }
     }
@@ -493,17 +424,17 @@ impl ControlLoop {
                     return self.without_state(raw, time_s, dt, false);
                 };
                 // A command in a state dropout is not acted on: say so.
-                held.telemetry.transition = None;
-                held.telemetry.rejected = raw.command.map(|_| Rejection::SensorFault);
+                held.events = LoopEvents {
+                    rejected: raw.command.map(|_| Rejection::SensorFault),
+                    ..LoopEvents::default()
+                };
                 if raw.command.is_some() {
                     self.commands_rejected += 1;
                 }
                 held.telemetry.time_s = time_s;
-                [
-                    held.telemetry.frames_invalid,
-                    held.telemetry.commands_rejected,
-                    held.telemetry.inputs_rejected,
-                ] = self.counters();
+                held.telemetry.frames_invalid = self.frames_invalid;
+                held.telemetry.commands_rejected = self.commands_rejected;
+                held.telemetry.inputs_rejected = self.guard.rejected;
                 return held;
             }
         };
@@ -563,11 +494,9 @@ impl ControlLoop {
         let out = LoopOutput {
             setpoint: pos.setpoint,
             joint_target_rad: joint_target,
-            telemetry: Telemetry {
+            telemetry: ControlTelemetry {
                 time_s: input.time_s,
                 mode: step.mode,
-                transition: step.transition,
-                rejected: step.rejected,
                 t0_s: self.t0_s,
                 force_n: input.force_n,
                 force_rate_nps: tick.force_rate,
@@ -577,25 +506,31 @@ impl ControlLoop {
                 s_z: tick.features.map(|fs| fs.s_t(self.c_scale).z),
                 s_z_d: self.s_t_des.z,
                 s_z_d_rate: servo.s_z_d_rate,
-                e_s_t: servo.ibvs.map(|o| o.e_s_t),
-                e_s_r: servo.ibvs.map(|o| o.e_s_r),
+                e_s_t: servo.ibvs.map(|o| o.e_s_t.into()),
+                e_s_r: servo.ibvs.map(|o| o.e_s_r.into()),
                 features_fresh: tick.fresh,
-                feature_issue,
                 in_contact: step.in_contact,
                 detached: step.detached,
                 blind_retreat: self.blind.is_some(),
                 ibvs_singular: servo.ibvs.is_some_and(|o| o.singular),
                 tool_pitch_rad: tick.euler.y + tick.theta.y,
-                p_d_m: sp.p_d,
-                v_d_mps: v_world,
+                p_d_m: sp.p_d.into(),
+                v_d_mps: v_world.into(),
                 yaw_d_rad: sp.yaw_d,
-                accel_cmd_mps2: pos.accel_cmd_mps2,
-                disturbance_mps2: pos.disturbance_mps2,
+                accel_cmd_mps2: pos.accel_cmd_mps2.into(),
+                disturbance_mps2: pos.disturbance_mps2.into(),
+                thrust: pos.setpoint.thrust,
+                joint_target_rad: joint_target.into(),
                 c_scale: self.c_scale,
                 sensor_fault,
                 frames_invalid: self.frames_invalid,
                 commands_rejected: self.commands_rejected,
                 inputs_rejected: self.guard.rejected,
+            },
+            events: LoopEvents {
+                transition: step.transition,
+                rejected: step.rejected,
+                feature_issue,
             },
         };
         self.last_output = Some(out);
@@ -1017,7 +952,7 @@ mod tests {
             for k in 0..1400 {
                 let force = if k >= 1000 { 0.4 } else { 0.0 };
                 let out = agent.update(&input(&cfg, k, force, (k == 1).then_some(ModeCommand::Align)), 0.005);
-                let a = out.telemetry.accel_cmd_mps2.x;
+                let a = out.telemetry.accel_cmd_mps2[0];
                 if out.telemetry.mode == Mode::Track {
                     return a - before;
                 }
@@ -1172,7 +1107,7 @@ mod tests {
         let mut fault = None;
         for k in k0..k0 + 100 {
             let out = agent.update(&input(&cfg, k, f64::NAN, None), 0.005);
-            if let Some(t) = out.telemetry.transition {
+            if let Some(t) = out.events.transition {
                 fault = Some((k - k0, t));
                 break;
             }
@@ -1204,7 +1139,7 @@ mod tests {
         assert_eq!(out.telemetry.inputs_rejected, 1);
         // The first good estimate initializes the setpoint where the vehicle is.
         let out = agent.update(&input(&cfg, 1, 0.0, None), 0.005);
-        assert_eq!(out.telemetry.p_d_m, hover_state().position_m);
+        assert_eq!(Vector3::from(out.telemetry.p_d_m), hover_state().position_m);
     }
 
     /// Unusable time steps are counted and integrate nothing absurd.
@@ -1218,7 +1153,7 @@ mod tests {
         }
         let out = agent.update(&input(&cfg, 5, 0.0, None), 0.005);
         assert_eq!(out.telemetry.inputs_rejected, 4);
-        assert!((out.telemetry.p_d_m - hover_state().position_m).norm() < 1e-9);
+        assert!((Vector3::from(out.telemetry.p_d_m) - hover_state().position_m).norm() < 1e-9);
     }
 
     /// Given a state estimate that goes bad in track, then for up to the input timeout the
@@ -1235,14 +1170,14 @@ mod tests {
         let held = agent.update(&bad, 0.005);
         assert_eq!(held.setpoint, before.setpoint);
         assert_eq!(held.joint_target_rad, before.joint_target_rad);
-        assert_eq!(held.telemetry.rejected, Some(Rejection::SensorFault));
+        assert_eq!(held.events.rejected, Some(Rejection::SensorFault));
         assert_eq!(held.telemetry.mode, Mode::Track);
         let mut transition = None;
         for k in k0 + 2..k0 + 60 {
             bad.time_s = f64::from(k) * 0.005;
             bad.command = None;
             let out = agent.update(&bad, 0.005);
-            transition = transition.or(out.telemetry.transition);
+            transition = transition.or(out.events.transition);
             if out.telemetry.sensor_fault {
                 assert_eq!(out.setpoint.world_from_body, UnitQuaternion::identity());
             }
@@ -1259,7 +1194,7 @@ mod tests {
         let out = agent.update(&good, 0.005);
         assert!(!out.telemetry.sensor_fault && finite(&out));
         assert!(
-            (out.telemetry.p_d_m - moved.position_m).norm() < 0.01,
+            (Vector3::from(out.telemetry.p_d_m) - moved.position_m).norm() < 0.01,
             "{:?}",
             out.telemetry.p_d_m
         );

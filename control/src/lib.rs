@@ -22,4 +22,4 @@ pub mod supervisor;
 
 pub use aerotouch_model::{AttitudeSetpoint, VehicleState, GRAVITY_MPS2};
 pub use config::ControllerConfig;
-pub use control::{ControlLoop, LoopInput, LoopOutput, PointObservation, Telemetry};
+pub use control::{ControlLoop, LoopEvents, LoopInput, LoopOutput, PointObservation};

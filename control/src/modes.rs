@@ -22,6 +22,7 @@
 //! Theorem 1 (z_f,d > 0), drives the tool back onto the surface. Over-force is checked
 //! in every mode that can touch (approach, track) and wins over everything else.
 
+use aerotouch_proto::param::Spec;
 use aerotouch_proto::{Mode, ModeCommand, TransitionReason};
 use serde::{Deserialize, Serialize};
 
@@ -75,6 +76,31 @@ pub struct ModesConfig {
     pub input_timeout_s: f64,
     /// Advance align → approach and track → retreat without operator commands.
     pub auto_advance: bool,
+}
+
+impl ModesConfig {
+    /// The safety limits: the force limit, the speeds into the surface, and how long the
+    /// machine tolerates a detachment, stale features or unusable inputs.
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::positive("standoff_m", "m"),
+        Spec::positive("approach_speed_mps", "m/s").safety(),
+        Spec::non_negative("touchdown_zone_m", "m"),
+        Spec::positive("touchdown_speed_mps", "m/s").safety(),
+        Spec::non_negative("touchdown_blend_s", "s"),
+        Spec::positive("approach_overtravel_m", "m").safety(),
+        Spec::positive("retreat_speed_mps", "m/s"),
+        Spec::positive("blind_retreat_m", "m"),
+        Spec::positive("contact_threshold_n", "N"),
+        Spec::non_negative("contact_debounce_s", "s"),
+        Spec::non_negative("release_threshold_n", "N"),
+        Spec::positive("max_detach_s", "s").safety(),
+        Spec::positive("force_limit_n", "N").safety(),
+        Spec::positive("aligned_rot_tol_rad", "rad"),
+        Spec::positive("aligned_trans_tol_m", "m"),
+        Spec::non_negative("aligned_dwell_s", "s"),
+        Spec::positive("feature_timeout_s", "s").safety(),
+        Spec::positive("input_timeout_s", "s").safety(),
+    ];
 }
 
 impl Default for ModesConfig {

@@ -43,6 +43,7 @@
 //! gains alone, and the tip's friction helps hold it.
 
 use aerotouch_model::{AttitudeSetpoint, GRAVITY_MPS2};
+use aerotouch_proto::param::Spec;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -88,6 +89,30 @@ pub struct PositionGains {
     /// The loop keeps p_d within this distance of the vehicle (no wind-up when the vehicle
     /// cannot follow), m.
     pub max_position_error_m: f64,
+}
+
+impl PositionGains {
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::positive("kp", "1/s²"),
+        Spec::positive("kv", "1/s"),
+        Spec::within("velocity_feedforward", "", 0.0, 1.0),
+        Spec::positive("dob_tau_s", "s"),
+        Spec::positive("dob_a1", ""),
+        Spec::positive("dob_a0", ""),
+        Spec::non_negative("attitude_lag_s", "s"),
+        Spec::non_negative("thrust_direction_tau_s", "s"),
+        Spec::non_negative("yaw_stiffness_nm_per_rad", "N·m/rad"),
+        Spec::non_negative("max_disturbance_mps2", "m/s²"),
+        Spec::positive("nominal_mass_kg", "kg"),
+        Spec::positive("max_thrust_n", "N"),
+        Spec::within("max_tilt_deg", "deg", 0.0, 60.0)
+            .open_below()
+            .open_above()
+            .safety(),
+        Spec::positive("max_accel_mps2", "m/s²").safety(),
+        Spec::positive("max_speed_mps", "m/s").safety(),
+        Spec::positive("max_position_error_m", "m").safety(),
+    ];
 }
 
 impl Default for PositionGains {

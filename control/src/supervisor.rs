@@ -26,6 +26,7 @@
 use crate::fc_link::FcStatus;
 use aerotouch_proto::message::{ForceCommand, ForceLimits};
 pub use aerotouch_proto::mode::{FdSource, Trip};
+use aerotouch_proto::param::Spec;
 use aerotouch_proto::shaping::C4Shaper;
 use aerotouch_proto::{ForceProfile, Jet, Mode, ModeCommand};
 use serde::{Deserialize, Serialize};
@@ -73,45 +74,46 @@ impl Default for SupervisorConfig {
 }
 
 impl SupervisorConfig {
-    /// Every setting in its range (`force_limit_n` and `lambda1` are the controller's);
-    /// the error names the key (`supervisor.…`).
+    /// The bounds on what the ground may send, and the standby force, are safety limits.
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::within("max_hold_s", "s", 0.0, 2.0).open_below().safety(),
+        Spec::positive("max_command_rate_hz", "Hz").safety(),
+        Spec::positive("max_derivatives", "N/sⁿ, n = 1…4").safety(),
+        Spec::positive("max_jump_n", "N").safety(),
+        Spec::positive("max_rate_jump_nps", "N/s").safety(),
+        Spec::positive("standby_force_n", "N").safety(),
+        Spec::positive("release_force_n", "N"),
+        Spec::within("ramp_tau_s", "s", 0.0, 2.0).open_below(),
+        Spec::positive("arm_timeout_s", "s"),
+    ];
+
+    /// Every setting in its spec's range, then the rules between them (`force_limit_n`
+    /// and `lambda1` are the controller's); the error names the key (`supervisor.…`).
     pub fn validate(&self, force_limit_n: f64, lambda1: f64) -> Result<(), String> {
+        aerotouch_proto::param::check("supervisor", self, &[("", Self::PARAMS)]).map_err(|e| e.to_string())?;
         let s = self;
         let checks = [
             (
-                "supervisor.max_hold_s",
-                s.max_hold_s,
-                s.max_hold_s > 0.0 && s.max_hold_s <= 2.0,
-                "in (0, 2]",
-            ),
-            (
-                "supervisor.max_command_rate_hz",
-                s.max_command_rate_hz,
-                s.max_command_rate_hz > 0.0,
-                "> 0",
-            ),
-            ("supervisor.max_jump_n", s.max_jump_n, s.max_jump_n > 0.0, "> 0"),
-            (
                 "supervisor.standby_force_n",
                 s.standby_force_n,
-                s.standby_force_n > 0.0 && s.standby_force_n <= force_limit_n,
-                "in (0, the force limit]",
+                s.standby_force_n <= force_limit_n,
+                "at most the force limit (controller.modes.force_limit_n)",
             ),
             (
                 "supervisor.release_force_n",
                 s.release_force_n,
-                s.release_force_n > 0.0 && s.release_force_n <= s.standby_force_n,
-                "in (0, standby_force_n]",
+                s.release_force_n <= s.standby_force_n,
+                "at most standby_force_n",
             ),
             (
                 "supervisor.ramp_tau_s",
                 s.ramp_tau_s,
-                s.ramp_tau_s * lambda1 > 1.0 && s.ramp_tau_s <= 2.0,
-                "in (1/lambda1, 2]",
+                s.ramp_tau_s * lambda1 > 1.0,
+                "above 1/lambda1 (controller.gains.lambda1)",
             ),
         ];
         for (name, value, ok, want) in checks {
-            if !(ok && value.is_finite()) {
+            if !ok {
                 return Err(format!("{name} = {value}: must be {want}"));
             }
         }

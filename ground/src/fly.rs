@@ -3,10 +3,10 @@
 //! the profile from first contact, retreat, and score it from the telemetry as the
 //! lockstep runner scores its trace (the paper's M, μ, σ over t0 + start .. t0 + end).
 
-use crate::station::{wait_for, Row, Source, Station};
+use crate::station::{wait_for, Source, Station};
 use aerotouch_link::tracing::warn;
 use aerotouch_link::unix_now_s;
-use aerotouch_proto::message::{LatencyStats, SimTruth, StateTelemetry};
+use aerotouch_proto::message::{ControlTelemetry, LatencyStats, SimTruth, StateTelemetry};
 use aerotouch_proto::metrics::{Metrics, MetricsAccumulator};
 use aerotouch_proto::shaping::C4Shaper;
 use aerotouch_proto::{ForceProfile, Mode, ModeCommand};
@@ -104,7 +104,7 @@ pub struct ModeEvent {
 /// for offboard mode and arming itself once told to align).
 fn ready(s: &Option<StateTelemetry>) -> bool {
     s.as_ref().is_some_and(|s| {
-        s.features_fresh && s.position_m.is_some() && s.link.flight_controller_age_s.is_some_and(|a| a < 1.5)
+        s.control.features_fresh && s.position_m.is_some() && s.link.flight_controller_age_s.is_some_and(|a| a < 1.5)
     })
 }
 
@@ -153,16 +153,16 @@ pub fn fly(
     let mut last_mode = Mode::Hover;
     let mut note_mode = |s: &Option<StateTelemetry>, events: &mut Vec<ModeEvent>| {
         if let Some(s) = s {
-            if s.mode != last_mode {
-                last_mode = s.mode;
+            if s.control.mode != last_mode {
+                last_mode = s.control.mode;
                 events.push(ModeEvent {
                     t_s: unix_now_s() - commanded,
-                    mode: s.mode,
+                    mode: s.control.mode,
                 });
                 let why = s.mode_reason.map_or(String::new(), |r| format!(" ({})", r.as_str()));
                 eprintln!(
                     "aerotouch-ground: mode {}{why} at {:.2} s",
-                    s.mode,
+                    s.control.mode,
                     unix_now_s() - commanded
                 );
             }
@@ -171,7 +171,7 @@ pub fn fly(
     let contact = wait_for("contact (mode track)", opts.contact_timeout, stop, health, || {
         let s = station.latest();
         note_mode(&s, &mut events);
-        s.is_some_and(|s| s.mode == Mode::Track)
+        s.is_some_and(|s| s.control.mode == Mode::Track)
     });
     if let Err(e) = contact {
         let _ = station.mode(ModeCommand::Retreat);
@@ -190,11 +190,11 @@ pub fn fly(
         note_mode(&s, &mut events);
         let now = unix_now_s();
         if let Some(s) = &s {
-            if s.mode != Mode::Track {
+            if s.control.mode != Mode::Track {
                 left_track = Some(now - started);
                 eprintln!(
                     "aerotouch-ground: the agent left track ({}) at τ = {:.2} s",
-                    s.mode,
+                    s.control.mode,
                     now - started
                 );
                 break;
@@ -204,9 +204,9 @@ pub fn fly(
                 eprintln!(
                     "aerotouch-ground: τ {:5.1} / {duration:.0} s  f {:5.2} N  f_d {:5.2} N  s_z {}  f_d latency p50/p99 {}",
                     now - started,
-                    s.force_n,
-                    s.f_d_n,
-                    s.s_z.map_or("-".into(), |z| format!("{z:.3}")),
+                    s.control.force_n,
+                    s.control.f_d_n,
+                    s.control.s_z.map_or("-".into(), |z| format!("{z:.3}")),
                     s.latency.f_d_ms.map_or("-".into(), |l| format!("{:.2}/{:.2} ms", l[0], l[1]))
                 );
             }
@@ -229,7 +229,7 @@ pub fn fly(
         || {
             let s = station.latest();
             note_mode(&s, &mut events);
-            s.is_some_and(|s| s.mode == Mode::Hover)
+            s.is_some_and(|s| s.control.mode == Mode::Hover)
         },
     );
     station.record(false);
@@ -271,12 +271,12 @@ pub fn fly(
 /// The paper's metrics over the window on the telemetry (measured force) and on the
 /// simulator's truth nearest in time to each row (when it published truth).
 pub fn score(
-    rows: &[Row],
+    rows: &[ControlTelemetry],
     truth: &[SimTruth],
     t0: f64,
     window_s: (f64, f64),
 ) -> (Option<Metrics>, Option<Metrics>, usize, usize) {
-    let in_window: Vec<&Row> = rows
+    let in_window: Vec<&ControlTelemetry> = rows
         .iter()
         .filter(|r| r.time_s >= t0 + window_s.0 - 1e-9 && r.time_s <= t0 + window_s.1 + 1e-9)
         .collect();
@@ -313,15 +313,13 @@ mod tests {
 
     #[test]
     fn scoring_takes_the_window_and_pairs_truth_by_time() {
-        let rows: Vec<Row> = (0..3000)
+        let rows: Vec<ControlTelemetry> = (0..3000)
             .map(|k| {
                 let t = 100.0 + f64::from(k) * 0.01;
-                Row {
-                    time_s: t,
-                    mode: Mode::Track,
+                ControlTelemetry {
                     f_d_n: 2.0,
                     force_n: if k % 2 == 0 { 1.5 } else { 2.5 },
-                    detached: false,
+                    ..ControlTelemetry::at_rest(t, Mode::Track)
                 }
             })
             .collect();

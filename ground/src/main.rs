@@ -727,12 +727,12 @@ fn interactive_loop(
             match station.latest() {
                 Some(s) => eprintln!(
                     "{:<8} f {:5.2} N  f_d {:5.2} N  s_z {}  contact {}  features {}  fc {}  {}frames {} lost {}  refused {} rejected {}",
-                    s.mode.as_str(),
-                    s.force_n,
-                    s.f_d_n,
-                    s.s_z.map_or("  -  ".into(), |z| format!("{z:.3}")),
-                    if s.in_contact { "yes" } else { "no" },
-                    if s.features_fresh { "ok" } else { "none" },
+                    s.control.mode.as_str(),
+                    s.control.force_n,
+                    s.control.f_d_n,
+                    s.control.s_z.map_or("  -  ".into(), |z| format!("{z:.3}")),
+                    if s.control.in_contact { "yes" } else { "no" },
+                    if s.control.features_fresh { "ok" } else { "none" },
                     if s.link.fc_armed && s.link.fc_offboard { "offboard" } else { "not ready" },
                     s.safing.map_or(String::new(), |w| format!("SAFING ({})  ", w.as_str())),
                     s.counters.frames,

@@ -119,7 +119,7 @@ impl Shared {
     fn event(&self, text: String) {
         let now = aerotouch_link::unix_now_s();
         if let Ok(mut s) = self.snapshot.lock() {
-            let mode = s.latest.as_ref().map_or("unknown", |(_, t)| t.mode.as_str());
+            let mode = s.latest.as_ref().map_or("unknown", |(_, t)| t.control.mode.as_str());
             info!(
                 vehicle = self.station.keys.vehicle().as_str(),
                 mode,
@@ -307,22 +307,22 @@ fn hub(sh: &Shared, updates: &std::sync::mpsc::Receiver<Update>, stop: &AtomicBo
                 if let Some(g) = geometry.poll(&sh.station) {
                     camera = Some(g.camera);
                 }
-                if last_mode != Some(body.mode) {
+                if last_mode != Some(body.control.mode) {
                     if let Some(from) = last_mode {
                         let why = body.mode_reason.map_or(String::new(), |r| format!(" ({})", r.as_str()));
-                        sh.event(format!("mode {} → {}{why}", from.as_str(), body.mode.as_str()));
+                        sh.event(format!("mode {} → {}{why}", from.as_str(), body.control.mode.as_str()));
                     }
-                    last_mode = Some(body.mode);
+                    last_mode = Some(body.control.mode);
                 }
                 if let Ok(mut s) = sh.snapshot.lock() {
                     s.agent_connected = true;
                     if row.ready(stamp_s) {
                         s.history.push_back(HistoryRow {
                             t: stamp_s,
-                            f: body.force_n,
-                            f_d: body.f_d_n,
-                            s_z: body.s_z,
-                            s_z_d: body.s_z_d,
+                            f: body.control.force_n,
+                            f_d: body.control.f_d_n,
+                            s_z: body.control.s_z,
+                            s_z_d: body.control.s_z_d,
                         });
                         while s.history.front().is_some_and(|r| r.t < stamp_s - HISTORY_S) {
                             s.history.pop_front();
@@ -346,7 +346,7 @@ fn hub(sh: &Shared, updates: &std::sync::mpsc::Receiver<Update>, stop: &AtomicBo
                 if f.desired_px.is_none() {
                     let latest = sh.snapshot.lock().ok().and_then(|s| s.latest.clone());
                     if let (Some(points), Some(cam), Some((_, st))) = (f.points_px, camera, latest) {
-                        if let (Some(z), Some(e)) = (st.s_z, st.e_s_t) {
+                        if let (Some(z), Some(e)) = (st.control.s_z, st.control.e_s_t) {
                             f.desired_px = aerotouch_viz::scene::desired_points_px(&points, z, e, &cam);
                         }
                     }
@@ -683,7 +683,7 @@ async fn estop(State(sh): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -
     command(sh, &headers, "E-STOP", &body, |sh, _: Empty| {
         sh.station.stop_force();
         // Out of contact a stop has nothing to ramp down: hold where it is.
-        let mode = sh.station.latest().map(|s| s.mode);
+        let mode = sh.station.latest().map(|s| s.control.mode);
         if matches!(mode, Some(Mode::Align | Mode::Approach)) {
             sh.station.mode(ModeCommand::Hold)?;
         }
@@ -695,7 +695,7 @@ async fn estop(State(sh): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -
 async fn get_params(State(sh): State<Arc<Shared>>) -> Response {
     let result = tokio::task::spawn_blocking(move || sh.station.get_params(&[], Duration::from_secs(1))).await;
     match result {
-        Ok(Ok(r)) => reply(StatusCode::OK, json!({"values": r.values})),
+        Ok(Ok(r)) => reply(StatusCode::OK, json!({"values": r.values, "specs": r.specs})),
         Ok(Err(e)) => reply(
             StatusCode::GATEWAY_TIMEOUT,
             json!({"ok": false, "error": format!("{e:#}")}),

@@ -9,7 +9,7 @@ use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Outlet, Ticker};
 use aerotouch_proto::keys::Keys;
 use aerotouch_proto::message::{
-    FeaturesTelemetry, ForceCommand, ModeRequest, ParamReply, ParamRequest, SimTruth, StateTelemetry,
+    ControlTelemetry, FeaturesTelemetry, ForceCommand, ModeRequest, ParamReply, ParamRequest, SimTruth, StateTelemetry,
 };
 use aerotouch_proto::mode::FdSource;
 use aerotouch_proto::shaping::C4Shaper;
@@ -65,16 +65,6 @@ impl Source {
     }
 }
 
-/// One telemetry row kept for scoring.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Row {
-    pub time_s: f64,
-    pub mode: aerotouch_proto::Mode,
-    pub f_d_n: f64,
-    pub force_n: f64,
-    pub detached: bool,
-}
-
 /// What the station hears from the vehicle, for its observers (the Rerun recorder, the
 /// web panel): see [`Station::tap`].
 #[derive(Debug, Clone)]
@@ -119,7 +109,8 @@ impl Taps {
 struct Telemetry {
     latest: Option<StateTelemetry>,
     received: u64,
-    rows: Vec<Row>,
+    /// The loop's records while recording, for scoring.
+    rows: Vec<ControlTelemetry>,
     truth: Vec<SimTruth>,
     recording: bool,
 }
@@ -171,13 +162,7 @@ impl Station {
                     if let Ok(mut g) = t.lock() {
                         g.received += 1;
                         if g.recording {
-                            g.rows.push(Row {
-                                time_s: b.time_s,
-                                mode: b.mode,
-                                f_d_n: b.f_d_n,
-                                force_n: b.force_n,
-                                detached: b.detached,
-                            });
+                            g.rows.push(b.control);
                         }
                         g.latest = Some(b.clone());
                     }
@@ -368,7 +353,7 @@ impl Station {
     /// from the f_d the agent last reported), so the agent sees one smooth signal. False if
     /// refused (out of range).
     pub fn live_target(&self, target_n: f64, tau_s: f64, lambda1: f64, max_force_n: f64) -> Result<bool> {
-        let from_n = self.latest().map_or(target_n, |s| s.f_d_n.max(0.0));
+        let from_n = self.latest().map_or(target_n, |s| s.control.f_d_n.max(0.0));
         let mut src = self.source.lock().map_err(|_| anyhow!("stream state poisoned"))?;
         if let Source::Shaped(s) = &mut *src {
             return Ok(s.set_target(target_n));
@@ -405,7 +390,7 @@ impl Station {
     }
 
     /// The rows and truth recorded so far.
-    pub fn recorded(&self) -> (Vec<Row>, Vec<SimTruth>) {
+    pub fn recorded(&self) -> (Vec<ControlTelemetry>, Vec<SimTruth>) {
         self.telemetry
             .lock()
             .map(|g| (g.rows.clone(), g.truth.clone()))

@@ -6,7 +6,8 @@
 //! top-right, bottom-right. The simulator draws this board; the extractor looks for it.
 //! The ArUco dictionary its markers come from is OpenCV's, in `aerotouch-vision`.
 
-use aerotouch_proto::validate::{ensure, positive, Invalid};
+use aerotouch_proto::param::{self, Spec};
+use aerotouch_proto::validate::{ensure, Invalid};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -67,6 +68,15 @@ impl Default for BoardSpec {
 pub const ARUCO_CELLS: usize = 6;
 
 impl BoardSpec {
+    /// The ink's albedo below 0.7: the print must be clearly darker than the board.
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::positive("marker_spacing_m", "m").fixed(),
+        Spec::positive("marker_radius_m", "m").fixed(),
+        Spec::positive("grid_square_m", "m").fixed(),
+        Spec::positive("aruco_side_m", "m").fixed(),
+        Spec::within("ink_albedo", "", 0.0, 0.7).open_above().fixed(),
+    ];
+
     /// The four feature points in board coordinates, eq. 6's order.
     pub fn feature_points_m(&self) -> [[f64; 2]; 4] {
         let [w, h] = self.marker_spacing_m;
@@ -87,16 +97,7 @@ impl BoardSpec {
     /// Checks every value; `prefix` names the table in errors (`world.board`).
     pub fn validate(&self, prefix: &str) -> Result<(), Invalid> {
         let key = |k: &str| format!("{prefix}.{k}");
-        positive(&key("marker_spacing_m"), &self.marker_spacing_m)?;
-        positive(&key("marker_radius_m"), &[self.marker_radius_m])?;
-        positive(&key("grid_square_m"), &[self.grid_square_m])?;
-        positive(&key("aruco_side_m"), &[self.aruco_side_m])?;
-        ensure(
-            (0.0..0.7).contains(&self.ink_albedo),
-            &key("ink_albedo"),
-            self.ink_albedo,
-            "must be in [0, 0.7): the print must be clearly darker than the board",
-        )?;
+        param::check(prefix, self, &[("", Self::PARAMS)])?;
         let min_side = self.marker_spacing_m[0].min(self.marker_spacing_m[1]);
         match self.kind {
             BoardKind::Markers => ensure(

@@ -5,6 +5,7 @@
 //! are x = X/Z, y = Y/Z; pixels are u = fx·x_d + cx, v = fy·y_d + cy where (x_d, y_d) is
 //! the distorted normalized point.
 
+use aerotouch_proto::param::Spec;
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
@@ -48,6 +49,21 @@ impl Default for CameraIntrinsics {
 }
 
 impl CameraIntrinsics {
+    /// Distortion coefficients below 1 in magnitude: beyond that the model folds over
+    /// inside the image.
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::at_least("width_px", "px", 1.0).fixed(),
+        Spec::at_least("height_px", "px", 1.0).fixed(),
+        Spec::positive("fx_px", "px").fixed(),
+        Spec::positive("fy_px", "px").fixed(),
+        Spec::finite("cx_px", "px").fixed(),
+        Spec::finite("cy_px", "px").fixed(),
+        Spec::within("k1", "", -1.0, 1.0).open_below().open_above().fixed(),
+        Spec::within("k2", "", -1.0, 1.0).open_below().open_above().fixed(),
+        Spec::within("p1", "", -1.0, 1.0).open_below().open_above().fixed(),
+        Spec::within("p2", "", -1.0, 1.0).open_below().open_above().fixed(),
+    ];
+
     /// Applies the lens distortion to a normalized point.
     pub fn distort(&self, p: &Vector2<f64>) -> Vector2<f64> {
         let (x, y) = (p.x, p.y);
@@ -94,23 +110,10 @@ impl CameraIntrinsics {
             && px.y <= f64::from(self.height_px) - 1.0 - margin_px
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        let ok = self.width_px > 0
-            && self.height_px > 0
-            && self.fx_px.is_finite()
-            && self.fx_px > 0.0
-            && self.fy_px.is_finite()
-            && self.fy_px > 0.0
-            && self.cx_px.is_finite()
-            && self.cy_px.is_finite()
-            && [self.k1, self.k2, self.p1, self.p2]
-                .iter()
-                .all(|k| k.is_finite() && k.abs() < 1.0);
-        if ok {
-            Ok(())
-        } else {
-            Err(format!("invalid camera intrinsics {self:?}"))
-        }
+    /// Every value in its spec's range; `prefix` names the table in errors
+    /// (`world.camera.intrinsics.fx_px`).
+    pub fn validate(&self, prefix: &str) -> Result<(), aerotouch_proto::validate::Invalid> {
+        aerotouch_proto::param::check(prefix, self, &[("", Self::PARAMS)])
     }
 }
 

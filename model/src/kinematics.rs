@@ -9,6 +9,7 @@
 //! camera frame, J_t,bc the camera translational Jacobian in the body frame.
 
 use crate::geometry::{euler_rate_matrix, q_rp, q_y, rot_x, rot_y, skew};
+use aerotouch_proto::param::Spec;
 use nalgebra::{Matrix3, Matrix3x2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -43,13 +44,16 @@ pub fn camera_in_tool_rotation() -> Matrix3<f64> {
 }
 
 impl ArmGeometry {
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::finite("base_in_body_m", "m").fixed(),
+        Spec::finite("camera_in_tool_m", "m").fixed(),
+        Spec::finite("tip_in_tool_m", "m").fixed(),
+    ];
+
     /// Finite coordinates, and the tool tip ahead of the camera along the tool.
     pub fn validate(&self, key: &str) -> Result<(), aerotouch_proto::validate::Invalid> {
-        use aerotouch_proto::validate::{finite, positive};
-        finite(&format!("{key}.base_in_body_m"), &self.base_in_body_m)?;
-        finite(&format!("{key}.camera_in_tool_m"), &self.camera_in_tool_m)?;
-        finite(&format!("{key}.tip_in_tool_m"), &self.tip_in_tool_m)?;
-        positive(&format!("{key} l_cee (tip x − camera x)"), &[self.l_cee()])
+        aerotouch_proto::param::check(key, self, &[("", Self::PARAMS)])?;
+        aerotouch_proto::validate::positive(&format!("{key} l_cee (tip x − camera x)"), &[self.l_cee()])
     }
 
     pub fn p_ba(&self) -> Vector3<f64> {

@@ -1,6 +1,7 @@
 //! The feature extractor's thresholds, as data: the controller's configuration carries
 //! them (`[controller.vision]`); the extractor that applies them is `aerotouch-vision`.
 
+use aerotouch_proto::param::Spec;
 use serde::{Deserialize, Serialize};
 
 /// Extraction thresholds: `[controller.vision]` in a scenario file.
@@ -41,26 +42,17 @@ impl Default for VisionConfig {
 }
 
 impl VisionConfig {
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::positive("max_jump_px", "px").fixed(),
+        Spec::positive("min_contrast_dn", "DN").fixed(),
+        Spec::positive("min_marker_area_px", "px²").fixed(),
+        Spec::within("min_axis_ratio", "", 0.0, 1.0).open_below().fixed(),
+        Spec::positive("max_outline_residual_px", "px").fixed(),
+        Spec::positive("max_area_error", "").fixed(),
+        Spec::within("corner_window_px", "px", 2.0, 20.0).fixed(),
+    ];
+
     pub fn validate(&self, prefix: &str) -> Result<(), aerotouch_proto::validate::Invalid> {
-        use aerotouch_proto::validate::{ensure, positive};
-        let key = |k: &str| format!("{prefix}.{k}");
-        positive(&key("max_jump_px"), &[self.max_jump_px])?;
-        positive(&key("min_contrast_dn"), &[self.min_contrast_dn])?;
-        positive(&key("min_marker_area_px"), &[self.min_marker_area_px])?;
-        ensure(
-            self.min_axis_ratio > 0.0 && self.min_axis_ratio <= 1.0,
-            &key("min_axis_ratio"),
-            self.min_axis_ratio,
-            "must be in (0, 1]",
-        )?;
-        positive(&key("max_outline_residual_px"), &[self.max_outline_residual_px])?;
-        positive(&key("max_area_error"), &[self.max_area_error])?;
-        ensure(
-            (2..=20).contains(&self.corner_window_px),
-            &key("corner_window_px"),
-            self.corner_window_px,
-            "must be in 2..=20",
-        )?;
-        Ok(())
+        aerotouch_proto::param::check(prefix, self, &[("", Self::PARAMS)])
     }
 }

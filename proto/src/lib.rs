@@ -5,12 +5,14 @@
 //! messages ([`message`]), their encoding on the wire ([`wire`]: JSON in an envelope with
 //! schema version, sender, sequence number and sender time; binary camera frames) and
 //! the Zenoh key expressions ([`keys`]), and the paper's tracking metrics ([`metrics`]),
-//! which the lockstep runner and the ground station both compute. docs/protocol.md is the written schema.
+//! which the lockstep runner and the ground station both compute, and the configurations'
+//! parameter specs ([`param`]). docs/protocol.md is the written schema.
 
 pub mod keys;
 pub mod message;
 pub mod metrics;
 pub mod mode;
+pub mod param;
 pub mod profile;
 pub mod shaping;
 pub mod validate;

@@ -102,9 +102,12 @@ impl Kind for ParamRequest {
 pub struct ParamReply {
     /// The values now in effect (of the names asked for, or set).
     pub values: BTreeMap<String, f64>,
-    /// Names refused, with why (unknown, out of range); a set with any refusal applies
-    /// nothing.
+    /// Names refused, with why (unknown, fixed while running, out of range, above a safety
+    /// limit's ceiling); a set with any refusal applies nothing.
     pub rejected: BTreeMap<String, String>,
+    /// The spec of each name in `values`: unit, range, live, ceiling.
+    #[serde(default)]
+    pub specs: BTreeMap<String, crate::param::ParamSpec>,
 }
 
 impl Kind for ParamReply {
@@ -137,25 +140,116 @@ pub struct AgentCounters {
     pub messages_rejected: u64,
 }
 
+/// The control loop's record of one tick: every signal it computes, in SI units and
+/// radians (world ENU). One record from the law to every edge: the loop fills it, the agent
+/// publishes it (in [`StateTelemetry::control`]), the lockstep trace keeps one per tick, and
+/// only the edges format it (the trace's CSV and SVG in degrees, the Rerun recorder, the
+/// panel). A new signal is a field here, its value in the loop, and its formatters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlTelemetry {
+    /// The loop's time (the injected clock), s.
+    pub time_s: f64,
+    pub mode: Mode,
+    /// First-contact time of the current track, s.
+    pub t0_s: Option<f64>,
+    /// Measured force along the tool and its filtered rate ḟ̂.
+    pub force_n: f64,
+    pub force_rate_nps: f64,
+    /// f_d and ḟ_d (zero outside track).
+    pub f_d_n: f64,
+    pub f_d_rate_nps: f64,
+    /// ẑ_f in track.
+    pub z_f: Option<f64>,
+    /// s_z from the latest features (depth-like, m); null without features.
+    pub s_z: Option<f64>,
+    /// s_z,d and ṡ_z,d.
+    pub s_z_d: f64,
+    pub s_z_d_rate: f64,
+    /// e_s,t and e_s,r; null without features.
+    pub e_s_t: Option<[f64; 3]>,
+    pub e_s_r: Option<[f64; 3]>,
+    pub features_fresh: bool,
+    pub in_contact: bool,
+    pub detached: bool,
+    /// Retreating along the optical axis without features.
+    pub blind_retreat: bool,
+    /// L_rr is singular: ω_d held.
+    pub ibvs_singular: bool,
+    /// φ2 + θ2 as the loop measures it: converges to the surface tilt when aligned (paper
+    /// Fig. 8a).
+    pub tool_pitch_rad: f64,
+    /// The desired position p_Ib,d, its velocity and the desired yaw.
+    pub p_d_m: [f64; 3],
+    pub v_d_mps: [f64; 3],
+    pub yaw_d_rad: f64,
+    /// The position controller's commanded acceleration and disturbance estimate.
+    pub accel_cmd_mps2: [f64; 3],
+    pub disturbance_mps2: [f64; 3],
+    /// The normalized thrust sent and the arm's joint targets (θ1 roll, θ2 pitch).
+    pub thrust: f64,
+    pub joint_target_rad: [f64; 2],
+    /// The s_t scale C in use (provisional before first contact).
+    pub c_scale: f64,
+    /// The force sample or the state estimate has been unusable for longer than the input
+    /// timeout.
+    pub sensor_fault: bool,
+    /// Frames with an invalid point set or an impossible capture time.
+    pub frames_invalid: u64,
+    /// Mode commands the loop refused.
+    pub commands_rejected: u64,
+    /// Ticks with any unusable input: a non-finite state, joint, force, time or yaw-rate
+    /// value, or a dt that is not finite, negative or longer than 0.1 s.
+    pub inputs_rejected: u64,
+}
+
+impl ControlTelemetry {
+    /// A tick that knows nothing but its time and mode: every signal at rest.
+    pub fn at_rest(time_s: f64, mode: Mode) -> Self {
+        ControlTelemetry {
+            time_s,
+            mode,
+            t0_s: None,
+            force_n: 0.0,
+            force_rate_nps: 0.0,
+            f_d_n: 0.0,
+            f_d_rate_nps: 0.0,
+            z_f: None,
+            s_z: None,
+            s_z_d: 0.0,
+            s_z_d_rate: 0.0,
+            e_s_t: None,
+            e_s_r: None,
+            features_fresh: false,
+            in_contact: false,
+            detached: false,
+            blind_retreat: false,
+            ibvs_singular: false,
+            tool_pitch_rad: 0.0,
+            p_d_m: [0.0; 3],
+            v_d_mps: [0.0; 3],
+            yaw_d_rad: 0.0,
+            accel_cmd_mps2: [0.0; 3],
+            disturbance_mps2: [0.0; 3],
+            thrust: 0.0,
+            joint_target_rad: [0.0; 2],
+            c_scale: 0.0,
+            sensor_fault: false,
+            frames_invalid: 0,
+            commands_rejected: 0,
+            inputs_rejected: 0,
+        }
+    }
+}
+
 /// onboard → ground, `telemetry/state`, at the telemetry rate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StateTelemetry {
-    /// The agent's loop time, s.
-    pub time_s: f64,
-    pub mode: Mode,
+    /// The loop's record of its latest tick (its time is the agent's loop time).
+    pub control: ControlTelemetry,
     /// Why the agent entered its current mode (null before its first transition).
     pub mode_reason: Option<TransitionReason>,
-    /// Measured and desired force along the tool, N.
-    pub force_n: f64,
-    pub f_d_n: f64,
-    /// s_z and s_z,d (depth-like, m); s_z is `None` without features.
-    pub s_z: Option<f64>,
-    pub s_z_d: f64,
-    pub e_s_t: Option<[f64; 3]>,
-    pub e_s_r: Option<[f64; 3]>,
-    /// φ2 + θ2: the tool's pitch, rad.
-    pub tool_pitch_rad: f64,
     /// The vehicle's state estimate: world ENU position and velocity, attitude (w, x, y,
     /// z); null while the agent has none that is fresh.
     pub position_m: Option<[f64; 3]>,
@@ -163,13 +257,6 @@ pub struct StateTelemetry {
     pub attitude_wxyz: Option<[f64; 4]>,
     /// The servos' reading; null while there is none.
     pub joints_rad: Option<[f64; 2]>,
-    /// The desired position p_Ib,d and the normalized thrust sent.
-    pub position_setpoint_m: [f64; 3],
-    pub thrust: f64,
-    pub in_contact: bool,
-    pub detached: bool,
-    pub sensor_fault: bool,
-    pub features_fresh: bool,
     pub link: LinkHealth,
     pub counters: AgentCounters,
     /// The supervisor has taken over (ramping down or latched), and why: `stream_lost`,

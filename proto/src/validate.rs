@@ -7,15 +7,15 @@
 pub struct Invalid {
     pub key: String,
     pub value: String,
-    pub expected: &'static str,
+    pub expected: String,
 }
 
 impl Invalid {
-    pub fn new(key: impl Into<String>, value: impl std::fmt::Display, expected: &'static str) -> Self {
+    pub fn new(key: impl Into<String>, value: impl std::fmt::Display, expected: impl Into<String>) -> Self {
         Invalid {
             key: key.into(),
             value: value.to_string(),
-            expected,
+            expected: expected.into(),
         }
     }
 }

@@ -1,7 +1,7 @@
 //! The encoding on the wire (docs/protocol.md is its written form).
 //!
 //! **JSON messages.** Every message is one UTF-8 JSON object, an [`Envelope`]:
-//! `{"schema": 1, "kind": "state", "sender": "onboard", "seq": 42, "stamp_s": 1765612345.25,
+//! `{"schema": 2, "kind": "state", "sender": "onboard", "seq": 42, "stamp_s": 1765612345.25,
 //! "body": {...}}`: the schema version, what the body is, who sent it, the sender's
 //! sequence number (from 0, +1 per message on that key) and the sender's clock (Unix time,
 //! seconds). Python decodes it with `json.loads`. Decoding checks the version, the kind,
@@ -15,7 +15,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// The version of every message shape in this crate. A receiver rejects other versions.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// The largest JSON message a receiver accepts, bytes.
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024;

@@ -42,26 +42,12 @@ fn the_protocol_page_names_every_key_and_kind() {
 fn the_protocol_page_names_every_field() {
     let doc = include_str!("../../docs/protocol.md");
     let state = StateTelemetry {
-        time_s: 0.0,
-        mode: aerotouch_proto::Mode::Hover,
+        control: ControlTelemetry::at_rest(0.0, aerotouch_proto::Mode::Hover),
         mode_reason: None,
-        force_n: 0.0,
-        f_d_n: 0.0,
-        s_z: None,
-        s_z_d: 0.0,
-        e_s_t: None,
-        e_s_r: None,
-        tool_pitch_rad: 0.0,
         position_m: None,
         velocity_mps: None,
         attitude_wxyz: None,
         joints_rad: None,
-        position_setpoint_m: [0.0; 3],
-        thrust: 0.0,
-        in_contact: false,
-        detached: false,
-        sensor_fault: false,
-        features_fresh: false,
         link: LinkHealth::default(),
         counters: AgentCounters::default(),
         safing: None,
@@ -76,6 +62,7 @@ fn the_protocol_page_names_every_field() {
     };
     let bodies = [
         serde_json::to_value(&state).expect("json"),
+        serde_json::to_value(state.control).expect("json"),
         serde_json::to_value(state.link).expect("json"),
         serde_json::to_value(state.counters).expect("json"),
         serde_json::to_value(state.latency).expect("json"),

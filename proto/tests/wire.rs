@@ -70,28 +70,50 @@ impl Gen {
     }
 }
 
-fn state(g: &mut Gen) -> StateTelemetry {
-    StateTelemetry {
+fn control(g: &mut Gen) -> ControlTelemetry {
+    ControlTelemetry {
         time_s: g.f64(),
         mode: g.mode(),
-        mode_reason: g.bool().then_some(TransitionReason::FeatureLoss),
+        t0_s: g.opt(),
         force_n: g.f64(),
+        force_rate_nps: g.f64(),
         f_d_n: g.f64(),
+        f_d_rate_nps: g.f64(),
+        z_f: g.opt(),
         s_z: g.opt(),
         s_z_d: g.f64(),
+        s_z_d_rate: g.f64(),
         e_s_t: g.bool().then(|| g.arr()),
         e_s_r: g.bool().then(|| g.arr()),
+        features_fresh: g.bool(),
+        in_contact: g.bool(),
+        detached: g.bool(),
+        blind_retreat: g.bool(),
+        ibvs_singular: g.bool(),
         tool_pitch_rad: g.f64(),
+        p_d_m: g.arr(),
+        v_d_mps: g.arr(),
+        yaw_d_rad: g.f64(),
+        accel_cmd_mps2: g.arr(),
+        disturbance_mps2: g.arr(),
+        thrust: g.f64(),
+        joint_target_rad: g.arr(),
+        c_scale: g.f64(),
+        sensor_fault: g.bool(),
+        frames_invalid: g.next(),
+        commands_rejected: g.next(),
+        inputs_rejected: g.next(),
+    }
+}
+
+fn state(g: &mut Gen) -> StateTelemetry {
+    StateTelemetry {
+        control: control(g),
+        mode_reason: g.bool().then_some(TransitionReason::FeatureLoss),
         position_m: g.bool().then(|| g.arr()),
         velocity_mps: g.bool().then(|| g.arr()),
         attitude_wxyz: g.bool().then(|| g.arr()),
         joints_rad: g.bool().then(|| g.arr()),
-        position_setpoint_m: g.arr(),
-        thrust: g.f64(),
-        in_contact: g.bool(),
-        detached: g.bool(),
-        sensor_fault: g.bool(),
-        features_fresh: g.bool(),
         link: LinkHealth {
             flight_controller_age_s: g.opt(),
             ground_age_s: g.opt(),
@@ -173,7 +195,29 @@ fn every_message_round_trips() {
         let values: BTreeMap<String, f64> = (0..g.next() % 4).map(|_| (g.name(), g.f64())).collect();
         round_trip(ParamRequest::Set { values: values.clone() }, &mut g);
         let rejected = (0..g.next() % 3).map(|_| (g.name(), g.name())).collect();
-        round_trip(ParamReply { values, rejected }, &mut g);
+        let specs = values
+            .keys()
+            .map(|k| {
+                let spec = aerotouch_proto::param::ParamSpec {
+                    unit: g.name(),
+                    min: (g.next() % 2 == 0).then(|| g.f64()),
+                    min_exclusive: g.next() % 2 == 0,
+                    max: (g.next() % 2 == 0).then(|| g.f64()),
+                    max_exclusive: g.next() % 2 == 0,
+                    live: g.next() % 2 == 0,
+                    ceiling: (g.next() % 2 == 0).then(|| g.f64()),
+                };
+                (k.clone(), spec)
+            })
+            .collect();
+        round_trip(
+            ParamReply {
+                values,
+                rejected,
+                specs,
+            },
+            &mut g,
+        );
         round_trip(
             ForceSample {
                 time_s: g.f64(),
@@ -252,7 +296,11 @@ fn wrong_messages_are_errors() {
         f(&mut v);
         decode_value::<ModeRequest>(&v)
     };
-    assert_eq!(with(&|v| v["schema"] = 2.into()), Err(DecodeError::Schema { got: 2 }));
+    let other = SCHEMA_VERSION + 1;
+    assert_eq!(
+        with(&|v| v["schema"] = other.into()),
+        Err(DecodeError::Schema { got: other })
+    );
     assert!(matches!(
         with(&|v| v["kind"] = "state".into()),
         Err(DecodeError::WrongKind { .. })

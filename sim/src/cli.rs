@@ -334,7 +334,7 @@ fn write_file(path: &Path, text: &str) -> Result<()> {
 /// points, mode changes): the
 /// file itself for one run, `<stem>-<label>.rrd` beside it for several.
 pub fn write_recordings(path: &Path, set: &ScenarioSet, results: &[RunResult]) -> Result<Vec<PathBuf>> {
-    use aerotouch_viz::{Clock, Recorder, Sink, State};
+    use aerotouch_viz::{Clock, Pose, Recorder, Sink, State};
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
@@ -371,26 +371,18 @@ pub fn write_recordings(path: &Path, set: &ScenarioSet, results: &[RunResult]) -
         // the e_s,t of its time.
         let mut frames = r.frames.iter().peekable();
         for row in &r.trace {
-            while let Some(f) = frames.next_if(|f| f.capture_time_s <= row.t_s) {
+            while let Some(f) = frames.next_if(|f| f.capture_time_s <= row.control.time_s) {
                 log_frame(&mut recorder, f);
             }
-            let [roll, pitch, yaw] = row.euler_deg.map(f64::to_radians);
+            let [roll, pitch, yaw] = row.truth.rpy_rad;
             let q = nalgebra::UnitQuaternion::from_euler_angles(roll, pitch, yaw);
             recorder.state(&State {
-                time_s: row.t_s,
-                mode: row.mode,
-                force_n: row.f_meas_n,
-                f_d_n: row.f_d_n,
-                s_z: row.s_z,
-                s_z_d: row.s_z_d,
-                e_s_t: row.e_s_t,
-                e_s_r: row.e_s_r,
-                tool_pitch_rad: row.tool_pitch_deg.to_radians(),
-                position_m: Some(row.p_m),
-                attitude_wxyz: Some([q.w, q.i, q.j, q.k]),
-                joints_rad: Some(row.theta_deg.map(f64::to_radians)),
-                position_setpoint_m: row.p_d_m,
-                in_contact: row.in_contact,
+                control: row.control,
+                pose: Pose {
+                    position_m: Some(row.truth.position_m),
+                    attitude_wxyz: Some([q.w, q.i, q.j, q.k]),
+                    joints_rad: Some(row.truth.joints_rad),
+                },
             });
         }
         for f in frames {

@@ -649,13 +649,7 @@ impl WorldConfig {
         }
         self.board.validate("world.board")?;
         let c = &self.camera;
-        c.intrinsics.validate().map_err(|e| {
-            WorldConfigError::new(
-                "world.camera.intrinsics",
-                e,
-                "positive focal lengths, finite centre, |distortion| < 1",
-            )
-        })?;
+        c.intrinsics.validate("world.camera.intrinsics")?;
         non_negative("world.camera.latency_s", &[c.latency_s])?;
         ensure(
             c.latency_s <= 1.0,

@@ -111,7 +111,8 @@ fn opt(v: Option<f64>) -> String {
     v.map(|x| format!("{x:.6}")).unwrap_or_default()
 }
 
-/// The trace as CSV; `t_rel_s` is the time from first contact (empty before any).
+/// The trace as CSV; `t_rel_s` is the time from first contact (empty before any). Angles
+/// in degrees here (for reading); the trace holds radians.
 pub fn write_trace_csv(run: &RunResult, mut w: impl Write) -> io::Result<()> {
     writeln!(
         w,
@@ -120,7 +121,7 @@ pub fn write_trace_csv(run: &RunResult, mut w: impl Write) -> io::Result<()> {
          accel_cmd_x,accel_cmd_y,accel_cmd_z,dist_x,dist_y,dist_z,camera_depth_m,penetration_m,in_contact,features_fresh"
     )?;
     for r in &run.trace {
-        let rel = run.t0_s.map(|t0| r.t_s - t0);
+        let rel = run.t0_s.map(|t0| r.control.time_s - t0);
         let e3 = |e: Option<[f64; 3]>| match e {
             Some([a, b, c]) => format!("{a:.6},{b:.6},{c:.6}"),
             None => ",,".into(),
@@ -128,39 +129,39 @@ pub fn write_trace_csv(run: &RunResult, mut w: impl Write) -> io::Result<()> {
         writeln!(
             w,
             "{:.3},{},{},{:.4},{:.4},{:.4},{},{:.6},{},{},{:.3},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{},{}",
-            r.t_s,
+            r.control.time_s,
             opt(rel),
-            r.mode,
-            r.f_d_n,
-            r.f_meas_n,
-            r.f_true_n,
-            opt(r.s_z),
-            r.s_z_d,
-            e3(r.e_s_t),
-            e3(r.e_s_r),
-            r.tool_pitch_deg,
-            r.p_d_m[0],
-            r.p_d_m[1],
-            r.p_d_m[2],
-            r.p_m[0],
-            r.p_m[1],
-            r.p_m[2],
-            r.euler_deg[0],
-            r.euler_deg[1],
-            r.euler_deg[2],
-            r.theta_deg[0],
-            r.theta_deg[1],
-            r.thrust,
-            r.accel_cmd_mps2[0],
-            r.accel_cmd_mps2[1],
-            r.accel_cmd_mps2[2],
-            r.disturbance_mps2[0],
-            r.disturbance_mps2[1],
-            r.disturbance_mps2[2],
-            r.camera_depth_m,
-            r.penetration_m,
-            u8::from(r.in_contact),
-            u8::from(r.features_fresh)
+            r.control.mode,
+            r.control.f_d_n,
+            r.control.force_n,
+            r.truth.force_n,
+            opt(r.control.s_z),
+            r.control.s_z_d,
+            e3(r.control.e_s_t),
+            e3(r.control.e_s_r),
+            r.truth.tool_pitch_rad.to_degrees(),
+            r.control.p_d_m[0],
+            r.control.p_d_m[1],
+            r.control.p_d_m[2],
+            r.truth.position_m[0],
+            r.truth.position_m[1],
+            r.truth.position_m[2],
+            r.truth.rpy_rad[0].to_degrees(),
+            r.truth.rpy_rad[1].to_degrees(),
+            r.truth.rpy_rad[2].to_degrees(),
+            r.truth.joints_rad[0].to_degrees(),
+            r.truth.joints_rad[1].to_degrees(),
+            r.control.thrust,
+            r.control.accel_cmd_mps2[0],
+            r.control.accel_cmd_mps2[1],
+            r.control.accel_cmd_mps2[2],
+            r.control.disturbance_mps2[0],
+            r.control.disturbance_mps2[1],
+            r.control.disturbance_mps2[2],
+            r.truth.camera_depth_m,
+            r.truth.penetration_m,
+            u8::from(r.control.in_contact),
+            u8::from(r.control.features_fresh)
         )?;
     }
     Ok(())
@@ -177,32 +178,34 @@ fn contact_rows(run: &RunResult) -> (f64, Vec<&TraceRow>) {
     let rows = run
         .trace
         .iter()
-        .filter(|r| r.t_s >= t0 - 2.0 && r.t_s <= end + 2.0)
+        .filter(|r| r.control.time_s >= t0 - 2.0 && r.control.time_s <= end + 2.0)
         .collect();
     (t0, rows)
 }
 
 fn series(rows: &[&TraceRow], t0: f64, f: impl Fn(&TraceRow) -> Option<f64>) -> Vec<(f64, f64)> {
-    rows.iter().map(|r| (r.t_s - t0, f(r).unwrap_or(f64::NAN))).collect()
+    rows.iter()
+        .map(|r| (r.control.time_s - t0, f(r).unwrap_or(f64::NAN)))
+        .collect()
 }
 
 /// One run, as the paper's Fig. 8: force, s_z, feature errors and the tool pitch.
 pub fn run_figure(scenario: &str, run: &RunResult, tilt_deg: f64) -> Figure {
     let (t0, rows) = contact_rows(run);
-    let in_track = |r: &TraceRow| r.mode == aerotouch_proto::Mode::Track;
-    let f_d = series(&rows, t0, |r| in_track(r).then_some(r.f_d_n));
+    let in_track = |r: &TraceRow| r.control.mode == aerotouch_proto::Mode::Track;
+    let f_d = series(&rows, t0, |r| in_track(r).then_some(r.control.f_d_n));
     let mut panels = vec![
         Panel::new("force [N]")
-            .with(Series::new("f measured", "#9a9a9a", series(&rows, t0, |r| Some(r.f_meas_n))).width(0.8))
+            .with(Series::new("f measured", "#9a9a9a", series(&rows, t0, |r| Some(r.control.force_n))).width(0.8))
             .with(Series::new(
                 "f true",
                 PALETTE[0],
-                series(&rows, t0, |r| Some(r.f_true_n)),
+                series(&rows, t0, |r| Some(r.truth.force_n)),
             ))
             .with(Series::new("f_d", "#000000", f_d).dashed()),
         Panel::new("s_z [m]")
-            .with(Series::new("s_z", PALETTE[0], series(&rows, t0, |r| r.s_z)))
-            .with(Series::new("s_z,d", PALETTE[1], series(&rows, t0, |r| Some(r.s_z_d))).dashed()),
+            .with(Series::new("s_z", PALETTE[0], series(&rows, t0, |r| r.control.s_z)))
+            .with(Series::new("s_z,d", PALETTE[1], series(&rows, t0, |r| Some(r.control.s_z_d))).dashed()),
     ];
     let mut e_t = Panel::new("e_s,t");
     let mut e_r = Panel::new("e_s,r [rad]");
@@ -210,12 +213,12 @@ pub fn run_figure(scenario: &str, run: &RunResult, tilt_deg: f64) -> Figure {
         e_t = e_t.with(Series::new(
             format!("e_s,t{name}"),
             PALETTE[i],
-            series(&rows, t0, |r| r.e_s_t.map(|e| e[i])),
+            series(&rows, t0, |r| r.control.e_s_t.map(|e| e[i])),
         ));
         e_r = e_r.with(Series::new(
             format!("e_s,r{name}"),
             PALETTE[i],
-            series(&rows, t0, |r| r.e_s_r.map(|e| e[i])),
+            series(&rows, t0, |r| r.control.e_s_r.map(|e| e[i])),
         ));
     }
     panels.push(e_t);
@@ -225,7 +228,7 @@ pub fn run_figure(scenario: &str, run: &RunResult, tilt_deg: f64) -> Figure {
             .with(Series::new(
                 "φ2+θ2",
                 PALETTE[0],
-                series(&rows, t0, |r| Some(r.tool_pitch_deg)),
+                series(&rows, t0, |r| Some(r.truth.tool_pitch_rad.to_degrees())),
             ))
             .with(Series::new("surface tilt", "#000000", series(&rows, t0, |_| Some(tilt_deg))).dashed()),
     );
@@ -255,18 +258,20 @@ pub fn overlay_figure(scenario: &str, runs: &[RunResult], true_force: bool) -> F
             (true, _) => String::new(),
             (false, _) => run.label.clone(),
         };
-        let f = series(&rows, t0, |r| Some(if true_force { r.f_true_n } else { r.f_meas_n }));
+        let f = series(&rows, t0, |r| {
+            Some(if true_force { r.truth.force_n } else { r.control.force_n })
+        });
         force = force.with(
             Series::new(label.clone(), color, f)
                 .width(if many { 0.8 } else { 1.2 })
                 .opacity(if many { 0.6 } else { 1.0 }),
         );
-        s_z = s_z.with(Series::new(label, color, series(&rows, t0, |r| Some(r.s_z_d))).width(0.8));
+        s_z = s_z.with(Series::new(label, color, series(&rows, t0, |r| Some(r.control.s_z_d))).width(0.8));
     }
     if let Some(first) = runs.first() {
         let (t0, rows) = contact_rows(first);
         let f_d = series(&rows, t0, |r| {
-            (r.mode == aerotouch_proto::Mode::Track).then_some(r.f_d_n)
+            (r.control.mode == aerotouch_proto::Mode::Track).then_some(r.control.f_d_n)
         });
         force = force.with(Series::new("f_d", "#000000", f_d).dashed().width(1.6));
     }

@@ -26,22 +26,25 @@ impl ResponsePoint {
 /// Fits the rows with `start_s ≤ t < end_s` at `frequency_hz`: `None` without rows or
 /// without any f_d at that frequency.
 pub fn fit(rows: &[TraceRow], frequency_hz: f64, start_s: f64, end_s: f64) -> Option<ResponsePoint> {
-    let window: Vec<&TraceRow> = rows.iter().filter(|r| r.t_s >= start_s && r.t_s < end_s).collect();
+    let window: Vec<&TraceRow> = rows
+        .iter()
+        .filter(|r| r.control.time_s >= start_s && r.control.time_s < end_s)
+        .collect();
     if window.is_empty() {
         return None;
     }
     let n = window.len() as f64;
     let mean = |f: &dyn Fn(&TraceRow) -> f64| window.iter().map(|r| f(r)).sum::<f64>() / n;
-    let (f_mean, d_mean) = (mean(&|r| r.f_true_n), mean(&|r| r.f_d_n));
+    let (f_mean, d_mean) = (mean(&|r| r.truth.force_n), mean(&|r| r.control.f_d_n));
     let w = 2.0 * PI * frequency_hz;
     let bin = |f: &dyn Fn(&TraceRow) -> f64, m: f64| {
         window.iter().fold((0.0, 0.0), |(re, im), r| {
-            let (s, c) = (w * r.t_s).sin_cos();
+            let (s, c) = (w * r.control.time_s).sin_cos();
             (re + (f(r) - m) * c, im - (f(r) - m) * s)
         })
     };
-    let (fr, fi) = bin(&|r| r.f_true_n, f_mean);
-    let (dr, di) = bin(&|r| r.f_d_n, d_mean);
+    let (fr, fi) = bin(&|r| r.truth.force_n, f_mean);
+    let (dr, di) = bin(&|r| r.control.f_d_n, d_mean);
     let d_abs = dr.hypot(di);
     if d_abs < 1e-9 * n {
         return None;
@@ -89,7 +92,10 @@ pub fn split_error(
     band_hz: (f64, f64),
 ) -> Option<ErrorSplit> {
     let at_profile = fit(rows, frequency_hz, start_s, end_s)?;
-    let window: Vec<&TraceRow> = rows.iter().filter(|r| r.t_s >= start_s && r.t_s < end_s).collect();
+    let window: Vec<&TraceRow> = rows
+        .iter()
+        .filter(|r| r.control.time_s >= start_s && r.control.time_s < end_s)
+        .collect();
     let n = window.len() as f64;
     let w = 2.0 * PI * frequency_hz;
     // Least squares of f on [1, cos ωt, sin ωt] (the window need not hold whole periods).
@@ -97,18 +103,25 @@ pub fn split_error(
     let mut ata = nalgebra::Matrix3::<f64>::zeros();
     let mut atb = nalgebra::Vector3::<f64>::zeros();
     for r in &window {
-        let b = nalgebra::Vector3::from(basis(r.t_s));
+        let b = nalgebra::Vector3::from(basis(r.control.time_s));
         ata += b * b.transpose();
-        atb += b * r.f_true_n;
+        atb += b * r.truth.force_n;
     }
     let c = ata.lu().solve(&atb)?;
     let fitted = |t: f64| nalgebra::Vector3::from(basis(t)).dot(&c);
-    let rest: Vec<f64> = window.iter().map(|r| r.f_true_n - fitted(r.t_s)).collect();
-    let mu_profile_n = window.iter().map(|r| (r.f_d_n - fitted(r.t_s)).abs()).sum::<f64>() / n;
+    let rest: Vec<f64> = window
+        .iter()
+        .map(|r| r.truth.force_n - fitted(r.control.time_s))
+        .collect();
+    let mu_profile_n = window
+        .iter()
+        .map(|r| (r.control.f_d_n - fitted(r.control.time_s)).abs())
+        .sum::<f64>()
+        / n;
     let mu_rest_n = rest.iter().map(|x| x.abs()).sum::<f64>() / n;
     let mean_rest = rest.iter().sum::<f64>() / n;
     let variance = rest.iter().map(|x| (x - mean_rest).powi(2)).sum::<f64>();
-    let span_s = window.last()?.t_s - window.first()?.t_s;
+    let span_s = window.last()?.control.time_s - window.first()?.control.time_s;
     let step_s = span_s / (n - 1.0).max(1.0);
     let length_s = span_s + step_s;
     // Parseval on the grid k/T: a one-sided bin k holds 2|R_k|²/N of Σ(x − x̄)².
@@ -118,7 +131,7 @@ pub fn split_error(
         .map(|k| {
             let wk = 2.0 * PI * k as f64 / length_s;
             let (re, im) = window.iter().zip(&rest).fold((0.0, 0.0), |(re, im), (r, x)| {
-                let (s, c) = (wk * (r.t_s - window[0].t_s)).sin_cos();
+                let (s, c) = (wk * (r.control.time_s - window[0].control.time_s)).sin_cos();
                 (re + (x - mean_rest) * c, im - (x - mean_rest) * s)
             });
             2.0 * (re * re + im * im) / n
@@ -177,31 +190,28 @@ fn first_crossing(points: &[ResponsePoint], beyond: impl Fn(f64) -> bool, level_
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::runner::TruthRow;
+    use aerotouch_proto::message::ControlTelemetry;
     use aerotouch_proto::Mode;
 
     fn row(t_s: f64, f_d_n: f64, f_true_n: f64) -> TraceRow {
         TraceRow {
-            t_s,
-            mode: Mode::Track,
-            f_d_n,
-            f_meas_n: f_true_n,
-            f_true_n,
-            s_z: None,
-            s_z_d: 0.0,
-            e_s_t: None,
-            e_s_r: None,
-            tool_pitch_deg: 0.0,
-            p_d_m: [0.0; 3],
-            p_m: [0.0; 3],
-            euler_deg: [0.0; 3],
-            theta_deg: [0.0; 2],
-            thrust: 0.0,
-            accel_cmd_mps2: [0.0; 3],
-            disturbance_mps2: [0.0; 3],
-            camera_depth_m: 0.0,
-            penetration_m: 0.0,
-            in_contact: true,
-            features_fresh: true,
+            control: ControlTelemetry {
+                f_d_n,
+                force_n: f_true_n,
+                in_contact: true,
+                features_fresh: true,
+                ..ControlTelemetry::at_rest(t_s, Mode::Track)
+            },
+            truth: TruthRow {
+                force_n: f_true_n,
+                position_m: [0.0; 3],
+                rpy_rad: [0.0; 3],
+                joints_rad: [0.0; 2],
+                tool_pitch_rad: 0.0,
+                camera_depth_m: 0.0,
+                penetration_m: 0.0,
+            },
         }
     }
 

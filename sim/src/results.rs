@@ -174,17 +174,20 @@ fn depth_swing(run: &RunResult, within_s: Option<(f64, f64)>) -> Option<f64> {
     let t0 = run.t0_s.unwrap_or(0.0);
     run.trace
         .iter()
-        .filter(|r| r.mode == aerotouch_proto::Mode::Track)
-        .filter(|r| within_s.is_none_or(|(a, b)| r.t_s >= t0 + a && r.t_s < t0 + b))
-        .filter_map(|r| r.s_z.map(|s_z| (r.s_z_d - s_z).abs()))
+        .filter(|r| r.control.mode == aerotouch_proto::Mode::Track)
+        .filter(|r| within_s.is_none_or(|(a, b)| r.control.time_s >= t0 + a && r.control.time_s < t0 + b))
+        .filter_map(|r| r.control.s_z.map(|s_z| (r.control.s_z_d - s_z).abs()))
         .reduce(f64::max)
 }
 
 /// The largest true force and the largest f_d of the track phase.
 fn track_peaks(run: &RunResult) -> Option<(f64, f64)> {
-    let track = run.trace.iter().filter(|r| r.mode == aerotouch_proto::Mode::Track);
+    let track = run
+        .trace
+        .iter()
+        .filter(|r| r.control.mode == aerotouch_proto::Mode::Track);
     let (f, fd) = track.fold((f64::NEG_INFINITY, f64::NEG_INFINITY), |(f, fd), r| {
-        (f.max(r.f_true_n), fd.max(r.f_d_n))
+        (f.max(r.truth.force_n), fd.max(r.control.f_d_n))
     });
     (f.is_finite() && fd.is_finite()).then_some((f, fd))
 }
@@ -589,14 +592,19 @@ fn supervisor_table(md: &mut String, runs: &[RunResult]) {
         let ramp: Vec<&crate::runner::TraceRow> = r
             .trace
             .iter()
-            .filter(|row| row.t_s >= trip.t_s && retreat.is_none_or(|e| row.t_s < e.t_s))
+            .filter(|row| row.control.time_s >= trip.t_s && retreat.is_none_or(|e| row.control.time_s < e.t_s))
             .collect();
-        let f_at = |row: Option<&&crate::runner::TraceRow>| row.map_or("-".into(), |row| format!("{:.2}", row.f_d_n));
+        let f_at =
+            |row: Option<&&crate::runner::TraceRow>| row.map_or("-".into(), |row| format!("{:.2}", row.control.f_d_n));
         let worst = ramp
             .iter()
-            .map(|row| (row.f_d_n - row.f_true_n).abs())
+            .map(|row| (row.control.f_d_n - row.truth.force_n).abs())
             .fold(None, |m: Option<f64>, e| Some(m.map_or(e, |m| m.max(e))));
-        let off = retreat.and_then(|e| r.trace.iter().find(|row| row.t_s >= e.t_s && row.f_true_n <= 0.0));
+        let off = retreat.and_then(|e| {
+            r.trace
+                .iter()
+                .find(|row| row.control.time_s >= e.t_s && row.truth.force_n <= 0.0)
+        });
         let _ = writeln!(
             md,
             "| {} | {} | {} | {:.2} ({}) | {} → {:.2} → {} | {} | {} | {} |",
@@ -606,11 +614,11 @@ fn supervisor_table(md: &mut String, runs: &[RunResult]) {
             trip.t_s - t0,
             trip.trip.as_str(),
             f_at(ramp.first()),
-            ramp.iter().map(|row| row.f_d_n).fold(f64::NAN, f64::max),
+            ramp.iter().map(|row| row.control.f_d_n).fold(f64::NAN, f64::max),
             f_at(ramp.last()),
             retreat.map_or("-".into(), |e| format!("{:.2}", e.t_s - trip.t_s)),
             worst.map_or("-".into(), |w| format!("{w:.3}")),
-            off.map_or("-".into(), |row| format!("{:.2}", row.t_s - t0)),
+            off.map_or("-".into(), |row| format!("{:.2}", row.control.time_s - t0)),
         );
     }
     let _ = writeln!(md);

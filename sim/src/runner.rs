@@ -19,39 +19,35 @@ use aerotouch_control::fc_link::FcStatus;
 use aerotouch_control::filter::{FilterVariant, OffsetTerm};
 use aerotouch_control::supervisor::{Links, Trip};
 use aerotouch_control::PointObservation;
-use aerotouch_proto::message::ForceCommand;
+use aerotouch_proto::message::{ControlTelemetry, ForceCommand};
 use aerotouch_proto::{Jet, ModeCommand};
 use aerotouch_proto::{Mode, TransitionReason};
 use aerotouch_vision::{Extraction, Extractor, VisionError};
 use serde::Serialize;
 use std::time::Instant;
 
-/// One row of the trace, at the control rate. Angles in degrees here (for reading).
+/// One row of the trace, at the control rate: the loop's record, as the agent publishes
+/// it, and the world's truth beside it. SI units and radians; the trace's CSV and SVG
+/// writers convert to degrees.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TraceRow {
-    pub t_s: f64,
-    pub mode: Mode,
-    pub f_d_n: f64,
-    pub f_meas_n: f64,
-    pub f_true_n: f64,
-    pub s_z: Option<f64>,
-    pub s_z_d: f64,
-    pub e_s_t: Option<[f64; 3]>,
-    pub e_s_r: Option<[f64; 3]>,
-    /// True φ2 + θ2.
-    pub tool_pitch_deg: f64,
-    pub p_d_m: [f64; 3],
-    pub p_m: [f64; 3],
-    pub euler_deg: [f64; 3],
-    pub theta_deg: [f64; 2],
-    pub thrust: f64,
-    /// The position controller's commanded acceleration and disturbance estimate, world.
-    pub accel_cmd_mps2: [f64; 3],
-    pub disturbance_mps2: [f64; 3],
+    pub control: ControlTelemetry,
+    pub truth: TruthRow,
+}
+
+/// What the world knows and the loop does not, per trace row.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TruthRow {
+    /// The noise-free force along the tool.
+    pub force_n: f64,
+    pub position_m: [f64; 3],
+    /// The body's roll, pitch and yaw, rad.
+    pub rpy_rad: [f64; 3],
+    pub joints_rad: [f64; 2],
+    /// φ2 + θ2.
+    pub tool_pitch_rad: f64,
     pub camera_depth_m: f64,
     pub penetration_m: f64,
-    pub in_contact: bool,
-    pub features_fresh: bool,
 }
 
 /// A mode change, for the run's event log.
@@ -358,7 +354,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
             counters.frames_invalid = tel.frames_invalid;
             counters.commands_rejected = tel.commands_rejected + agent.supervisor().commands_refused;
             counters.inputs_rejected = tel.inputs_rejected;
-            if let Some(tr) = tel.transition {
+            if let Some(tr) = out.events.transition {
                 events.push(Event {
                     t_s: t,
                     from: tr.from,
@@ -388,30 +384,16 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
             }
             let (roll, pitch, yaw) = truth.body.world_from_body.euler_angles();
             trace.push(TraceRow {
-                t_s: t,
-                mode: tel.mode,
-                f_d_n: tel.f_d_n,
-                f_meas_n: tel.force_n,
-                f_true_n: truth.axial_force_n,
-                s_z: tel.s_z,
-                s_z_d: tel.s_z_d,
-                e_s_t: tel.e_s_t.map(|e| [e.x, e.y, e.z]),
-                e_s_r: tel.e_s_r.map(|e| [e.x, e.y, e.z]),
-                tool_pitch_deg: (pitch + truth.joint_angles_rad.y).to_degrees(),
-                p_d_m: tel.p_d_m.into(),
-                p_m: truth.body.position_m.into(),
-                euler_deg: [roll.to_degrees(), pitch.to_degrees(), yaw.to_degrees()],
-                theta_deg: [
-                    truth.joint_angles_rad.x.to_degrees(),
-                    truth.joint_angles_rad.y.to_degrees(),
-                ],
-                thrust: out.setpoint.thrust,
-                accel_cmd_mps2: tel.accel_cmd_mps2.into(),
-                disturbance_mps2: tel.disturbance_mps2.into(),
-                camera_depth_m: truth.camera_depth_m,
-                penetration_m: truth.contact.penetration_m,
-                in_contact: tel.in_contact,
-                features_fresh: tel.features_fresh,
+                control: *tel,
+                truth: TruthRow {
+                    force_n: truth.axial_force_n,
+                    position_m: truth.body.position_m.into(),
+                    rpy_rad: [roll, pitch, yaw],
+                    joints_rad: truth.joint_angles_rad.into(),
+                    tool_pitch_rad: pitch + truth.joint_angles_rad.y,
+                    camera_depth_m: truth.camera_depth_m,
+                    penetration_m: truth.contact.penetration_m,
+                },
             });
         }
         if finished_at.is_some_and(|f| t >= f + sc.settle_s) {

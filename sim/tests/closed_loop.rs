@@ -92,8 +92,8 @@ fn reproducibility_run_keeps_contact_and_tracks() {
     let pitches: Vec<f64> = r
         .trace
         .iter()
-        .filter(|row| row.t_s > t0 + 5.0 && row.t_s < t0 + 25.0)
-        .map(|row| row.tool_pitch_deg)
+        .filter(|row| row.control.time_s > t0 + 5.0 && row.control.time_s < t0 + 25.0)
+        .map(|row| row.truth.tool_pitch_rad.to_degrees())
         .collect();
     let mean = pitches.iter().sum::<f64>() / pitches.len() as f64;
     assert!((mean + 6.0).abs() < 0.3, "mean φ2+θ2 = {mean}°");
@@ -188,14 +188,18 @@ fn gust_detaches_and_the_filter_recontacts() {
     let gust = s.scenario.world.disturbances[0];
     let r = simulate(&s);
     assert_eq!(r.outcome, Outcome::Ok, "{:?}", reasons(&r));
-    let after: Vec<_> = r.trace.iter().filter(|row| row.t_s >= gust.start_s).collect();
+    let after: Vec<_> = r
+        .trace
+        .iter()
+        .filter(|row| row.control.time_s >= gust.start_s)
+        .collect();
     let off = after
         .iter()
-        .position(|row| row.f_true_n == 0.0)
+        .position(|row| row.truth.force_n == 0.0)
         .expect("the gust detaches the tool");
     let back = after[off..]
         .iter()
-        .position(|row| row.f_true_n > 0.5)
+        .position(|row| row.truth.force_n > 0.5)
         .expect("the tool comes back");
     let off_s = (back as f64) / s.scenario.control_hz;
     assert!(
@@ -204,7 +208,7 @@ fn gust_detaches_and_the_filter_recontacts() {
     );
     assert!(after
         .iter()
-        .all(|row| row.f_true_n < s.scenario.controller.modes.force_limit_n));
+        .all(|row| row.truth.force_n < s.scenario.controller.modes.force_limit_n));
 }
 
 /// Losing the features in contact: retreat at once (blind, along the optical axis), the
@@ -265,20 +269,20 @@ fn feature_loss_retreats(s: &RunSpec) {
     let contact_after = r
         .trace
         .iter()
-        .filter(|row| row.t_s > loss.t_s + 2.0 && row.f_true_n > 0.0)
+        .filter(|row| row.control.time_s > loss.t_s + 2.0 && row.truth.force_n > 0.0)
         .count();
     assert_eq!(contact_after, 0, "the tool must leave the surface and stay off");
     let peak_after = r
         .trace
         .iter()
-        .filter(|row| row.t_s > loss.t_s)
-        .map(|row| row.f_true_n)
+        .filter(|row| row.control.time_s > loss.t_s)
+        .map(|row| row.truth.force_n)
         .fold(0.0, f64::max);
     let at_loss = r
         .trace
         .iter()
-        .find(|row| row.t_s >= loss.t_s)
-        .map_or(0.0, |row| row.f_true_n);
+        .find(|row| row.control.time_s >= loss.t_s)
+        .map_or(0.0, |row| row.truth.force_n);
     assert!(
         peak_after < at_loss + 0.5,
         "retreating must not push harder: {peak_after} N after {at_loss} N"
@@ -316,12 +320,12 @@ fn over_force_retreats() {
     let first_over = r
         .trace
         .iter()
-        .find(|row| row.f_meas_n > limit)
+        .find(|row| row.control.force_n > limit)
         .expect("a sample over the limit");
     assert!(
-        over.t_s - first_over.t_s < 1e-9,
+        over.t_s - first_over.control.time_s < 1e-9,
         "reacted {} s late",
-        over.t_s - first_over.t_s
+        over.t_s - first_over.control.time_s
     );
     assert!(
         r.events.iter().all(|e| !(e.to == Mode::Track && e.t_s > over.t_s)),
@@ -331,8 +335,8 @@ fn over_force_retreats() {
     assert!(r
         .trace
         .iter()
-        .filter(|row| row.t_s > end)
-        .all(|row| row.f_true_n == 0.0));
+        .filter(|row| row.control.time_s > end)
+        .all(|row| row.truth.force_n == 0.0));
 }
 
 /// No surface where the agent expects one: the approach gives up and retreats.
@@ -410,8 +414,8 @@ fn operator_retreat_ends_the_task() {
     assert!(r
         .trace
         .iter()
-        .filter(|row| row.t_s > 23.0)
-        .all(|row| row.f_true_n == 0.0));
+        .filter(|row| row.control.time_s > 23.0)
+        .all(|row| row.truth.force_n == 0.0));
     assert_eq!(
         r.counters.commands_rejected, 1,
         "approach from hover needs an align first"
@@ -419,8 +423,8 @@ fn operator_retreat_ends_the_task() {
     assert!(r
         .trace
         .iter()
-        .filter(|row| row.t_s > 30.0)
-        .all(|row| row.mode == Mode::Hover));
+        .filter(|row| row.control.time_s > 30.0)
+        .all(|row| row.control.mode == Mode::Hover));
     assert!(matches!(
         r.outcome,
         Outcome::Aborted {
@@ -480,7 +484,7 @@ fn a_lost_stream_ramps_down_then_retreats() {
     let ramp: Vec<_> = r
         .trace
         .iter()
-        .filter(|row| row.t_s >= trip.t_s && row.t_s < retreat.t_s)
+        .filter(|row| row.control.time_s >= trip.t_s && row.control.time_s < retreat.t_s)
         .collect();
     let duration = retreat.t_s - trip.t_s;
     assert!((0.5..4.0).contains(&duration), "ramp of {duration:.2} s");
@@ -491,27 +495,33 @@ fn a_lost_stream_ramps_down_then_retreats() {
     let rate = (0..=100)
         .map(|i| sc.profile.eval(cut - 0.1 + f64::from(i) * (hold + 0.1) / 100.0).rate())
         .fold(0.0, f64::max);
-    let (peak_at, peak) =
-        ramp.iter().enumerate().fold(
-            (0, f64::MIN),
-            |best, (i, row)| if row.f_d_n > best.1 { (i, row.f_d_n) } else { best },
-        );
-    let bound = ramp[0].f_d_n + rate.max(0.0) * 5.0 * sc.supervisor.ramp_tau_s;
+    let (peak_at, peak) = ramp.iter().enumerate().fold((0, f64::MIN), |best, (i, row)| {
+        if row.control.f_d_n > best.1 {
+            (i, row.control.f_d_n)
+        } else {
+            best
+        }
+    });
+    let bound = ramp[0].control.f_d_n + rate.max(0.0) * 5.0 * sc.supervisor.ramp_tau_s;
     assert!(
         peak <= bound + 1e-6,
         "peak {peak:.3} N over {bound:.3} N (rate {rate:.3} N/s)"
     );
     for w in ramp[peak_at..].windows(2) {
-        assert!(w[1].f_d_n <= w[0].f_d_n + 1e-9, "f_d rose again at {:.3} s", w[1].t_s);
+        assert!(
+            w[1].control.f_d_n <= w[0].control.f_d_n + 1e-9,
+            "f_d rose again at {:.3} s",
+            w[1].control.time_s
+        );
     }
     let last = ramp.last().expect("ramp");
     assert!(
-        (last.f_d_n - sc.supervisor.release_force_n).abs() < 0.02,
+        (last.control.f_d_n - sc.supervisor.release_force_n).abs() < 0.02,
         "{}",
-        last.f_d_n
+        last.control.f_d_n
     );
     assert!(
-        ramp.iter().all(|row| row.f_true_n > 0.0),
+        ramp.iter().all(|row| row.truth.force_n > 0.0),
         "the tool left the surface during the ramp"
     );
     assert_eq!(r.outcome, Outcome::Ok, "scored before the cut: {:?}", reasons(&r));

@@ -185,7 +185,7 @@ impl Watcher {
 }
 
 fn ready(s: &StateTelemetry) -> bool {
-    s.features_fresh && s.position_m.is_some() && s.link.flight_controller_age_s.is_some()
+    s.control.features_fresh && s.position_m.is_some() && s.link.flight_controller_age_s.is_some()
 }
 
 /// Sine through contact, as a user flies it: the ground's `fly` writes the metrics.
@@ -238,7 +238,7 @@ fn losing_the_ground_ramps_down_detaches_and_waits_for_a_new_command() {
     let v = Vehicle::start("e2e-ground-loss");
     let w = Watcher::new(&v);
     let mut ground = v.ground("fly", &["--profile", "sine", "--duration", "60"]);
-    let in_track = w.wait_for("track", Duration::from_secs(90), &v, |s| s.mode == Mode::Track);
+    let in_track = w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
     std::thread::sleep(Duration::from_secs(3));
     let killed = unix_now_s();
     ground.kill();
@@ -246,7 +246,7 @@ fn losing_the_ground_ramps_down_detaches_and_waits_for_a_new_command() {
         s.safing == Some(Trip::GroundLost)
     });
     let hover = w.wait_for("hover after the retreat", Duration::from_secs(30), &v, |s| {
-        s.mode == Mode::Hover
+        s.control.mode == Mode::Hover
     });
     let rows = w.since(killed);
     // While still tracking after the loss, f_d is ramped down to the release force with
@@ -254,8 +254,8 @@ fn losing_the_ground_ramps_down_detaches_and_waits_for_a_new_command() {
     // (ḟ·τ), then only falls.
     let ramp: Vec<f64> = rows
         .iter()
-        .filter(|(t, s)| *t >= noticed && s.mode == Mode::Track)
-        .map(|(_, s)| s.f_d_n)
+        .filter(|(t, s)| *t >= noticed && s.control.mode == Mode::Track)
+        .map(|(_, s)| s.control.f_d_n)
         .collect();
     assert!(ramp.len() > 20, "a ramp, not a jump: {} rows", ramp.len());
     let peak = ramp
@@ -270,7 +270,10 @@ fn losing_the_ground_ramps_down_detaches_and_waits_for_a_new_command() {
     );
     let last = *ramp.last().expect("rows");
     assert!((0.25..=0.4).contains(&last), "ramped down to {last} N");
-    let left = rows.iter().find(|(_, s)| s.mode == Mode::Retreat).expect("a retreat");
+    let left = rows
+        .iter()
+        .find(|(_, s)| s.control.mode == Mode::Retreat)
+        .expect("a retreat");
     eprintln!(
         "ground killed {:.1} s into track; loss noticed after {:.0} ms; ramp-down {:.2} s; hover {:.1} s after the kill",
         killed - in_track,
@@ -282,7 +285,7 @@ fn losing_the_ground_ramps_down_detaches_and_waits_for_a_new_command() {
     // It does not resume on its own.
     std::thread::sleep(Duration::from_secs(3));
     assert!(
-        w.since(hover).iter().all(|(_, s)| s.mode == Mode::Hover),
+        w.since(hover).iter().all(|(_, s)| s.control.mode == Mode::Hover),
         "it moved without a command"
     );
     // A new ground reconnects and is obeyed.
@@ -298,12 +301,12 @@ fn losing_the_ground_ramps_down_detaches_and_waits_for_a_new_command() {
     }
     std::thread::sleep(Duration::from_secs(1));
     assert!(
-        w.since(hover).iter().all(|(_, s)| s.mode == Mode::Hover),
+        w.since(hover).iter().all(|(_, s)| s.control.mode == Mode::Hover),
         "it moved when the ground came back"
     );
     station.send_line("align");
     w.wait_for("align from the new ground", Duration::from_secs(10), &v, |s| {
-        s.mode == Mode::Align
+        s.control.mode == Mode::Align
     });
     w.wait_for("the latch cleared", Duration::from_secs(5), &v, |s| s.safing.is_none());
     station.send_line("quit");
@@ -318,7 +321,7 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     let v = Vehicle::start("e2e-fc-loss");
     let w = Watcher::new(&v);
     let _ground = v.ground("fly", &["--profile", "sine", "--duration", "60"]);
-    w.wait_for("track", Duration::from_secs(90), &v, |s| s.mode == Mode::Track);
+    w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
     std::thread::sleep(Duration::from_secs(2));
     let fault = w.publisher(&v.keys.sim_fault());
     let mut sender = Sender::new("test");
@@ -333,7 +336,9 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
         ))
         .wait()
         .expect("put");
-    let left = w.wait_for("leaving track", Duration::from_secs(5), &v, |s| s.mode != Mode::Track);
+    let left = w.wait_for("leaving track", Duration::from_secs(5), &v, |s| {
+        s.control.mode != Mode::Track
+    });
     let lost = w.wait_for("flight controller lost", Duration::from_secs(5), &v, |s| {
         s.safing == Some(Trip::FlightControllerLost)
     });
@@ -346,7 +351,7 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     assert!(lost - silenced < 3.0);
     let after = w.since(left);
     assert!(
-        after.iter().all(|(_, s)| s.mode != Mode::Track),
+        after.iter().all(|(_, s)| s.control.mode != Mode::Track),
         "tracked on without a flight controller"
     );
     // Align is refused while it is lost.
@@ -372,7 +377,7 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     std::thread::sleep(Duration::from_millis(500));
     assert!(w
         .latest()
-        .is_some_and(|s| s.mode != Mode::Align && s.mode != Mode::Track));
+        .is_some_and(|s| s.control.mode != Mode::Align && s.control.mode != Mode::Track));
 }
 
 /// Garbage and out-of-range commands from a raw Zenoh client: each rejected and counted,
@@ -396,24 +401,34 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
             .into_bytes()
     };
     // Malformed: each a decode error (counted as messages_rejected).
+    const CURRENT: u32 = aerotouch_proto::wire::SCHEMA_VERSION;
+    const WRONG: u32 = CURRENT + 1;
     let malformed: Vec<(&aerotouch_link::zenoh::pubsub::Publisher<'static>, Vec<u8>)> = vec![
         (&force, b"not json".to_vec()),
         (&force, vec![0xff, 0x00, 0x13]),
         (
             &force,
-            envelope("force", r#"{"type":"sample","jet":[1,0,0,0,0],"hold_s":0.2}"#, 2),
+            envelope("force", r#"{"type":"sample","jet":[1,0,0,0,0],"hold_s":0.2}"#, WRONG),
         ),
-        (&force, envelope("mode", r#"{"command":"align"}"#, 1)),
+        (&force, envelope("mode", r#"{"command":"align"}"#, CURRENT)),
         (
             &force,
-            envelope("force", r#"{"type":"sample","jet":[null,0,0,0,0],"hold_s":0.2}"#, 1),
+            envelope(
+                "force",
+                r#"{"type":"sample","jet":[null,0,0,0,0],"hold_s":0.2}"#,
+                CURRENT,
+            ),
         ),
         (
             &force,
-            envelope("force", r#"{"type":"sample","jet":[1,0,0,0,0],"hold_s":0.2,"x":1}"#, 1),
+            envelope(
+                "force",
+                r#"{"type":"sample","jet":[1,0,0,0,0],"hold_s":0.2,"x":1}"#,
+                CURRENT,
+            ),
         ),
         (&force, vec![b' '; 100 * 1024]),
-        (&mode, envelope("mode", r#"{"command":"fly_away"}"#, 1)),
+        (&mode, envelope("mode", r#"{"command":"fly_away"}"#, CURRENT)),
         (&mode, b"{}".to_vec()),
     ];
     for (p, bytes) in &malformed {
@@ -451,7 +466,7 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
     );
     // Nothing applied: still hovering, no stream taken, the flight controller left alone.
     assert_eq!(
-        (after.mode, after.f_d_source),
+        (after.control.mode, after.f_d_source),
         (Mode::Hover, FdSource::Standby),
         "{after:?}"
     );
@@ -500,6 +515,25 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
         names: vec!["controller.gains.m_d".into()],
     });
     assert_eq!(got.values.get("controller.gains.m_d"), Some(&2.0), "{got:?}");
+    assert!(got.specs["controller.gains.m_d"].live, "{got:?}");
+    // A safety limit cannot be raised over the link (in hover, in range, a valid config).
+    let up = query(&ParamRequest::Set {
+        values: BTreeMap::from([("controller.modes.force_limit_n".to_string(), 30.0)]),
+    });
+    assert!(
+        up.values.is_empty() && up.rejected["controller.modes.force_limit_n"].contains("safety limit"),
+        "{up:?}"
+    );
+    let limit = query(&ParamRequest::Get {
+        names: vec!["controller.modes.force_limit_n".into()],
+    });
+    assert_eq!(
+        limit.values["controller.modes.force_limit_n"],
+        limit.specs["controller.modes.force_limit_n"]
+            .ceiling
+            .expect("a ceiling"),
+        "{limit:?}"
+    );
     // Still alive and well.
     let t = unix_now_s();
     w.wait_for("telemetry after all that", Duration::from_secs(2), &v, |_| {

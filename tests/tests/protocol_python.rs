@@ -2,8 +2,10 @@
 //! aerotouch sends: the contract of docs/protocol.md, checked against a real interpreter.
 
 use aerotouch_e2e::{run_with_deadline, TempDir};
-use aerotouch_proto::message::{AgentCounters, FeaturesTelemetry, LatencyStats, LinkHealth, StateTelemetry};
-use aerotouch_proto::wire::{FrameHeader, Sender};
+use aerotouch_proto::message::{
+    AgentCounters, ControlTelemetry, FeaturesTelemetry, LatencyStats, LinkHealth, StateTelemetry,
+};
+use aerotouch_proto::wire::{FrameHeader, Sender, SCHEMA_VERSION};
 use aerotouch_proto::{Mode, TransitionReason};
 use std::process::Command;
 use std::time::Duration;
@@ -18,8 +20,8 @@ pixels = frame[40:]
 assert magic == b"ATFR" and len(pixels) == w * h, (magic, len(pixels), w, h)
 print(json.dumps({
     "schema": state["schema"], "kind": state["kind"], "seq": state["seq"],
-    "mode": state["body"]["mode"], "force_n": state["body"]["force_n"],
-    "s_z": state["body"]["s_z"], "ground_age_s": state["body"]["link"]["ground_age_s"],
+    "mode": state["body"]["control"]["mode"], "force_n": state["body"]["control"]["force_n"],
+    "s_z": state["body"]["control"]["s_z"], "ground_age_s": state["body"]["link"]["ground_age_s"],
     "points": features["body"]["points_px"], "loss": features["body"]["loss"],
     "frame": [schema, fmt, w, h, seq, stamp, capture, pixels[5]],
 }))
@@ -30,26 +32,24 @@ fn python_decodes_messages_and_frames_with_the_standard_library() {
     let dir = TempDir::new("protocol-python");
     let mut sender = Sender::new("onboard");
     let state = StateTelemetry {
-        time_s: 12.5,
-        mode: Mode::Track,
+        control: ControlTelemetry {
+            force_n: 2.0625,
+            f_d_n: 2.1,
+            s_z: None,
+            s_z_d: 0.31,
+            e_s_t: Some([0.001, -0.002, 0.0]),
+            tool_pitch_rad: -0.1047,
+            p_d_m: [0.35, 0.0, 1.5],
+            thrust: 0.47,
+            in_contact: true,
+            features_fresh: true,
+            ..ControlTelemetry::at_rest(12.5, Mode::Track)
+        },
         mode_reason: Some(TransitionReason::Contact),
-        force_n: 2.0625,
-        f_d_n: 2.1,
-        s_z: None,
-        s_z_d: 0.31,
-        e_s_t: Some([0.001, -0.002, 0.0]),
-        e_s_r: None,
-        tool_pitch_rad: -0.1047,
         position_m: Some([0.3, 0.0, 1.5]),
         velocity_mps: Some([0.0; 3]),
         attitude_wxyz: Some([1.0, 0.0, 0.0, 0.0]),
         joints_rad: Some([0.0, -0.1]),
-        position_setpoint_m: [0.35, 0.0, 1.5],
-        thrust: 0.47,
-        in_contact: true,
-        detached: false,
-        sensor_fault: false,
-        features_fresh: true,
         link: LinkHealth {
             flight_controller_age_s: Some(0.01),
             ground_age_s: Some(0.25),
@@ -97,9 +97,9 @@ fn python_decodes_messages_and_frames_with_the_standard_library() {
     assert_eq!(
         got,
         serde_json::json!({
-            "schema": 1, "kind": "state", "seq": 1, "mode": "track", "force_n": 2.0625,
+            "schema": SCHEMA_VERSION, "kind": "state", "seq": 1, "mode": "track", "force_n": 2.0625,
             "s_z": null, "ground_age_s": 0.25, "points": null, "loss": "at_border",
-            "frame": [1, 1, 4, 3, 77, 3.5, 12.45, 5],
+            "frame": [SCHEMA_VERSION, 1, 4, 3, 77, 3.5, 12.45, 5],
         })
     );
 }

@@ -189,7 +189,9 @@ impl Extractor {
         board
             .validate("board")
             .map_err(|e| VisionError::Config(e.to_string()))?;
-        intrinsics.validate().map_err(VisionError::Config)?;
+        intrinsics
+            .validate("intrinsics")
+            .map_err(|e| VisionError::Config(e.to_string()))?;
         let aruco = match board.kind {
             BoardKind::Aruco => Some(corners::Aruco::new()?),
             _ => None,

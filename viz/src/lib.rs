@@ -22,7 +22,7 @@
 
 pub mod scene;
 
-use aerotouch_proto::message::{FeaturesTelemetry, StateTelemetry};
+use aerotouch_proto::message::{ControlTelemetry, FeaturesTelemetry, StateTelemetry};
 use aerotouch_proto::Mode;
 use anyhow::{anyhow, bail, Context, Result};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -124,43 +124,31 @@ pub fn blueprint() -> rerun::blueprint::Blueprint {
     rerun::blueprint::Blueprint::new(Horizontal::new([left.into(), right.into()]).with_column_shares([1.0, 1.0]))
 }
 
-/// What one telemetry sample shows: the live agent's [`StateTelemetry`], or a lockstep
-/// trace row.
+/// What one telemetry sample shows: the loop's record, and the vehicle's pose (the live
+/// agent's estimate from its [`StateTelemetry`], or a lockstep run's truth).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct State {
-    pub time_s: f64,
-    pub mode: Mode,
-    pub force_n: f64,
-    pub f_d_n: f64,
-    pub s_z: Option<f64>,
-    pub s_z_d: f64,
-    pub e_s_t: Option<[f64; 3]>,
-    pub e_s_r: Option<[f64; 3]>,
-    pub tool_pitch_rad: f64,
+    pub control: ControlTelemetry,
+    pub pose: Pose,
+}
+
+/// Where the vehicle and its arm are; each part null while unknown.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose {
     pub position_m: Option<[f64; 3]>,
     pub attitude_wxyz: Option<[f64; 4]>,
     pub joints_rad: Option<[f64; 2]>,
-    pub position_setpoint_m: [f64; 3],
-    pub in_contact: bool,
 }
 
 impl From<&StateTelemetry> for State {
     fn from(s: &StateTelemetry) -> Self {
         State {
-            time_s: s.time_s,
-            mode: s.mode,
-            force_n: s.force_n,
-            f_d_n: s.f_d_n,
-            s_z: s.s_z,
-            s_z_d: s.s_z_d,
-            e_s_t: s.e_s_t,
-            e_s_r: s.e_s_r,
-            tool_pitch_rad: s.tool_pitch_rad,
-            position_m: s.position_m,
-            attitude_wxyz: s.attitude_wxyz,
-            joints_rad: s.joints_rad,
-            position_setpoint_m: s.position_setpoint_m,
-            in_contact: s.in_contact,
+            control: s.control,
+            pose: Pose {
+                position_m: s.position_m,
+                attitude_wxyz: s.attitude_wxyz,
+                joints_rad: s.joints_rad,
+            },
         }
     }
 }
@@ -378,22 +366,22 @@ impl Recorder {
 
     /// One telemetry sample (throttled).
     pub fn state(&mut self, s: &State) {
-        if let (Some(z), Some(e)) = (s.s_z, s.e_s_t) {
+        if let (Some(z), Some(e)) = (s.control.s_z, s.control.e_s_t) {
             self.latest = Some((z, e));
         }
-        let series = self.series.ready(s.time_s);
-        let scene = self.scene.ready(s.time_s);
-        let mode_changed = self.last_mode != Some(s.mode);
+        let series = self.series.ready(s.control.time_s);
+        let scene = self.scene.ready(s.control.time_s);
+        let mode_changed = self.last_mode != Some(s.control.mode);
         if !(series || scene || mode_changed) {
             return;
         }
-        self.set_time(s.time_s);
+        self.set_time(s.control.time_s);
         if mode_changed {
             let text = match self.last_mode {
-                Some(from) => format!("{} → {}", from.as_str(), s.mode.as_str()),
-                None => format!("mode {}", s.mode.as_str()),
+                Some(from) => format!("{} → {}", from.as_str(), s.control.mode.as_str()),
+                None => format!("mode {}", s.control.mode.as_str()),
             };
-            self.last_mode = Some(s.mode);
+            self.last_mode = Some(s.control.mode);
             if let Err(e) = self.rec.log("events", &rerun::TextLog::new(text)) {
                 self.error(&e.into());
             }
@@ -412,13 +400,13 @@ impl Recorder {
 
     fn log_series(&mut self, s: &State) -> Result<()> {
         let r = &self.rec;
-        r.log("plots/force/f", &rerun::Scalars::single(s.force_n))?;
-        r.log("plots/force/f_d", &rerun::Scalars::single(s.f_d_n))?;
-        if let Some(z) = s.s_z {
+        r.log("plots/force/f", &rerun::Scalars::single(s.control.force_n))?;
+        r.log("plots/force/f_d", &rerun::Scalars::single(s.control.f_d_n))?;
+        if let Some(z) = s.control.s_z {
             r.log("plots/depth/s_z", &rerun::Scalars::single(z))?;
         }
-        r.log("plots/depth/s_z_d", &rerun::Scalars::single(s.s_z_d))?;
-        for (group, e) in [("e_s_t", s.e_s_t), ("e_s_r", s.e_s_r)] {
+        r.log("plots/depth/s_z_d", &rerun::Scalars::single(s.control.s_z_d))?;
+        for (group, e) in [("e_s_t", s.control.e_s_t), ("e_s_r", s.control.e_s_r)] {
             if let Some(e) = e {
                 for (axis, v) in ["x", "y", "z"].iter().zip(e) {
                     r.log(format!("plots/error/{group}/{axis}"), &rerun::Scalars::single(v))?;
@@ -427,9 +415,9 @@ impl Recorder {
         }
         r.log(
             "plots/tool_pitch_deg",
-            &rerun::Scalars::single(s.tool_pitch_rad.to_degrees()),
+            &rerun::Scalars::single(s.control.tool_pitch_rad.to_degrees()),
         )?;
-        let index = Mode::ALL.iter().position(|m| *m == s.mode).unwrap_or(0);
+        let index = Mode::ALL.iter().position(|m| *m == s.control.mode).unwrap_or(0);
         r.log("plots/mode", &rerun::Scalars::single(index as f64))?;
         self.logged.series += 1;
         Ok(())
@@ -437,7 +425,7 @@ impl Recorder {
 
     fn log_scene(&mut self, s: &State) -> Result<()> {
         let r = &self.rec;
-        let (Some(p), Some(q)) = (s.position_m, s.attitude_wxyz) else {
+        let (Some(p), Some(q)) = (s.pose.position_m, s.pose.attitude_wxyz) else {
             return Ok(());
         };
         let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
@@ -448,12 +436,12 @@ impl Recorder {
                 rerun::Quaternion::from_xyzw([q.i as f32, q.j as f32, q.k as f32, q.w as f32]),
             ),
         )?;
-        let sp = s.position_setpoint_m;
+        let sp = s.control.p_d_m;
         r.log(
             "world/setpoint",
             &rerun::Points3D::update_fields().with_positions([(sp[0] as f32, sp[1] as f32, sp[2] as f32)]),
         )?;
-        if let (Some(g), Some(joints)) = (self.geometry, s.joints_rad) {
+        if let (Some(g), Some(joints)) = (self.geometry, s.pose.joints_rad) {
             let base = Vector3::from(g.base_in_body_m);
             let tip = g.tip_in_body(joints);
             r.log(
@@ -473,13 +461,13 @@ impl Recorder {
             r.log(
                 "world/vehicle/force",
                 &rerun::Arrows3D::update_fields()
-                    .with_vectors([arrow(s.force_n.max(0.0))])
+                    .with_vectors([arrow(s.control.force_n.max(0.0))])
                     .with_origins([f32x3(&tip)]),
             )?;
             r.log(
                 "world/vehicle/f_d",
                 &rerun::Arrows3D::update_fields()
-                    .with_vectors([arrow(s.f_d_n.max(0.0))])
+                    .with_vectors([arrow(s.control.f_d_n.max(0.0))])
                     .with_origins([f32x3(&(tip + Vector3::new(0.0, 0.0, 0.01)))]),
             )?;
             let (r_bc, p_bc) = g.camera_in_body(joints);
@@ -703,20 +691,22 @@ mod tests {
         for i in 0..100 {
             let t = i as f64 * 0.01;
             r.state(&State {
-                time_s: t,
-                mode: if i < 50 { Mode::Align } else { Mode::Track },
-                force_n: 1.0,
-                f_d_n: 1.0,
-                s_z: Some(0.3),
-                s_z_d: 0.3,
-                e_s_t: Some([0.0; 3]),
-                e_s_r: Some([0.0; 3]),
-                tool_pitch_rad: 0.0,
-                position_m: Some([0.0, 0.0, 1.0]),
-                attitude_wxyz: Some([1.0, 0.0, 0.0, 0.0]),
-                joints_rad: Some([0.0, 0.0]),
-                position_setpoint_m: [0.0, 0.0, 1.0],
-                in_contact: i >= 50,
+                control: ControlTelemetry {
+                    force_n: 1.0,
+                    f_d_n: 1.0,
+                    s_z: Some(0.3),
+                    s_z_d: 0.3,
+                    e_s_t: Some([0.0; 3]),
+                    e_s_r: Some([0.0; 3]),
+                    p_d_m: [0.0, 0.0, 1.0],
+                    in_contact: i >= 50,
+                    ..ControlTelemetry::at_rest(t, if i < 50 { Mode::Align } else { Mode::Track })
+                },
+                pose: Pose {
+                    position_m: Some([0.0, 0.0, 1.0]),
+                    attitude_wxyz: Some([1.0, 0.0, 0.0, 0.0]),
+                    joints_rad: Some([0.0, 0.0]),
+                },
             });
         }
         // 1 s at 100 Hz: 25 series rows plus the mode change's, 10 scenes.

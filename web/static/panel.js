@@ -257,10 +257,11 @@
     // uPlot needs x ascending: a sample not newer than the last one is not plotted.
     if (n > 0 && stampS <= series.t[n - 1]) return;
     series.t.push(stampS);
-    series.f.push(telemetry.force_n);
-    series.fd.push(telemetry.f_d_n);
-    series.sz.push(telemetry.s_z);   // null: a gap
-    series.szd.push(telemetry.s_z_d);
+    const control = telemetry.control;
+    series.f.push(control.force_n);
+    series.fd.push(control.f_d_n);
+    series.sz.push(control.s_z);   // null: a gap
+    series.szd.push(control.s_z_d);
     dirty.plots = true;
   }
 
@@ -484,17 +485,19 @@
 
     const tel = view.lastState && view.lastState.telemetry;
     if (tel) {
-      setCell('st-force', `${fixed(tel.force_n, 2)} N`);
-      setCell('st-fd', `${fixed(tel.f_d_n, 2)} N`);
-      setCell('st-sz', `${fixed(tel.s_z, 3)} / ${fixed(tel.s_z_d, 3)} m`);
-      setCell('st-pitch', `${fixed(tel.tool_pitch_rad, 3)} rad`);
+      // The loop's record (docs/protocol.md, `control`), then the agent's own fields.
+      const c = tel.control;
+      setCell('st-force', `${fixed(c.force_n, 2)} N`);
+      setCell('st-fd', `${fixed(c.f_d_n, 2)} N`);
+      setCell('st-sz', `${fixed(c.s_z, 3)} / ${fixed(c.s_z_d, 3)} m`);
+      setCell('st-pitch', `${fixed(c.tool_pitch_rad, 3)} rad`);
       setCell('st-position', Array.isArray(tel.position_m)
         ? tel.position_m.map((v) => fixed(v, 2)).join(', ') : '—');
-      setCell('st-thrust', fixed(tel.thrust, 3));
-      setCell('st-contact', `${yesNo(tel.in_contact)} / ${yesNo(tel.detached)}`,
-        tel.detached ? 'warn' : '');
-      setCell('st-features-fresh', yesNo(tel.features_fresh), tel.features_fresh ? '' : 'warn');
-      setCell('st-sensor-fault', yesNo(tel.sensor_fault), tel.sensor_fault ? 'bad' : '');
+      setCell('st-thrust', fixed(c.thrust, 3));
+      setCell('st-contact', `${yesNo(c.in_contact)} / ${yesNo(c.detached)}`,
+        c.detached ? 'warn' : '');
+      setCell('st-features-fresh', yesNo(c.features_fresh), c.features_fresh ? '' : 'warn');
+      setCell('st-sensor-fault', yesNo(c.sensor_fault), c.sensor_fault ? 'bad' : '');
       const link = tel.link || {};
       ageCell('st-age-fc', link.flight_controller_age_s);
       ageCell('st-age-ground', link.ground_age_s);
@@ -533,7 +536,7 @@
     const ageMs = view.lastStateAtMs === null ? null : Date.now() - view.lastStateAtMs;
     const stale = ageMs === null || ageMs > TELEMETRY_STALE_MS;
     const mode = $('mode');
-    setText(mode, tel ? tel.mode : '—');
+    setText(mode, tel ? tel.control.mode : '—');
     mode.classList.toggle('stale', stale);
     const safing = $('safing');
     setText(safing, tel && tel.safing ? tel.safing : 'none');
@@ -701,12 +704,26 @@
   // ---- Parameters -------------------------------------------------------------------
 
   // Parameters are numbers (docs/protocol.md, `param_reply`): name → the value the agent
-  // last reported.
+  // last reported, and name → its spec (unit, range, live, ceiling), as the agent declares
+  // them. The live ones can be set (the agent checks again, and refuses all outside
+  // hover); the others are shown read-only.
   let params = {};
+  let specs = {};
 
-  // What the agent lets an operator set (docs/protocol.md, `param_request`); the others
-  // are shown read-only. The agent checks again, and refuses all outside hover.
-  const SETTABLE = /^(controller\.(gains|filter|ibvs|position|modes)|supervisor)\./;
+  const settable = (name) => Boolean(specs[name] && specs[name].live);
+
+  // A spec's range in words: `> 0`, `in (0, 2]`, `≤ 8 (safety ceiling)`.
+  function describeSpec(spec) {
+    if (!spec) return '';
+    const lo = spec.min === null ? null : `${spec.min_exclusive ? '(' : '['}${spec.min}`;
+    const hi = spec.max === null ? null : `${spec.max}${spec.max_exclusive ? ')' : ']'}`;
+    let range = 'any finite value';
+    if (lo !== null && hi !== null) range = `in ${lo}, ${hi}`;
+    else if (lo !== null) range = `${spec.min_exclusive ? '>' : '≥'} ${spec.min}`;
+    else if (hi !== null) range = `${spec.max_exclusive ? '<' : '≤'} ${spec.max}`;
+    const ceiling = spec.ceiling === null ? '' : `; safety limit: at most ${spec.ceiling} over the link`;
+    return `${range}${spec.unit ? ` ${spec.unit}` : ''}${ceiling}`;
+  }
 
   // The input's text as a number, or undefined if it is not one.
   function parseParam(text) {
@@ -726,7 +743,7 @@
     const body = $('params-table').tBodies[0];
     // The ones an operator can set first, each group by name.
     const names = Object.keys(params).sort((a, b) =>
-      (SETTABLE.test(b) - SETTABLE.test(a)) || (a < b ? -1 : a > b ? 1 : 0));
+      (settable(b) - settable(a)) || (a < b ? -1 : a > b ? 1 : 0));
     body.replaceChildren(...names.map((name) => {
       const tr = document.createElement('tr');
       tr.dataset.name = name;
@@ -737,11 +754,13 @@
         nameCell.append(i < parts.length - 1 ? `${part}.` : part);
         if (i < parts.length - 1) nameCell.append(document.createElement('wbr'));
       });
+      const spec = specs[name];
       const valueCell = tr.insertCell();
-      if (SETTABLE.test(name)) {
+      if (settable(name)) {
         const input = document.createElement('input');
         input.value = String(params[name]);
         input.spellcheck = false;
+        input.title = describeSpec(spec);
         input.addEventListener('input', () => {
           tr.classList.toggle('changed', parseParam(input.value) !== params[name]);
         });
@@ -749,14 +768,22 @@
       } else {
         valueCell.textContent = String(params[name]);
         valueCell.className = 'fixed';
-        valueCell.title = 'fixed at start-up: the agent does not take it over the link';
+        valueCell.title = `fixed at start-up: the agent does not take it over the link (${describeSpec(spec)})`;
+      }
+      const unitCell = tr.insertCell();
+      unitCell.className = 'unit';
+      unitCell.textContent = spec ? spec.unit : '';
+      if (spec && spec.ceiling !== null) {
+        tr.classList.add('safety');
+        unitCell.title = describeSpec(spec);
       }
       tr.insertCell().className = 'why';
       return tr;
     }));
     filterParams();
-    const settable = Object.keys(params).filter((name) => SETTABLE.test(name)).length;
-    setText($('params-info'), `${Object.keys(params).length} parameters, ${settable} settable`);
+    const live = Object.keys(params).filter(settable).length;
+    const safety = Object.keys(params).filter((name) => specs[name] && specs[name].ceiling !== null).length;
+    setText($('params-info'), `${Object.keys(params).length} parameters, ${live} settable, ${safety} safety limits`);
   }
 
   async function loadParams() {
@@ -770,6 +797,7 @@
       }
       const answer = await response.json();
       params = answer.values || {};
+      specs = answer.specs || {};
       showParams();
     } catch (err) {
       setText($('params-info'), `no answer: ${err.message}`);

@@ -104,12 +104,12 @@ function readPanel() {
     thumbnails: panel.thumbnails,
     plotPoints: panel.plotPoints,
     stamp_s: state ? state.stamp_s : null,
-    mode: tel ? tel.mode : null,
-    f_d_n: tel ? tel.f_d_n : null,
-    force_n: tel ? tel.force_n : null,
+    mode: tel ? tel.control.mode : null,
+    f_d_n: tel ? tel.control.f_d_n : null,
+    force_n: tel ? tel.control.force_n : null,
     safing: tel ? tel.safing : null,
     f_d_source: tel ? tel.f_d_source : null,
-    features_fresh: tel ? tel.features_fresh : null,
+    features_fresh: tel ? tel.control.features_fresh : null,
     unauthorized: state && state.ground ? state.ground.unauthorized : null,
   };
 }
@@ -275,6 +275,46 @@ async function main() {
         const last = sampler.latest();
         return last.count - first.count >= 20 && last.plotPoints > 0;
       }, () => `${sampler.latest().count - first.count} messages, ${sampler.latest().plotPoints} plot points`);
+    });
+
+    await step('params', 'the parameter table follows the agent\'s specs; a safety limit cannot be raised', async () => {
+      await waitFor('the vehicle in hover', 30000, () => mode() === 'hover', () => `mode ${mode()}`);
+      const info = () => page.textContent('#params-info');
+      const counts = /^(\d+) parameters, (\d+) settable, (\d+) safety limits$/;
+      let reloadedMs = Date.now();
+      await waitFor('the agent\'s parameters in the table', 20000, async () => {
+        if (counts.test((await info()).trim())) return true;
+        if (Date.now() - reloadedMs > 3000) {
+          await page.click('#params-reload');
+          reloadedMs = Date.now();
+        }
+        return false;
+      }, () => 'no table yet');
+      const [, total, live, safety] = (await info()).trim().match(counts).map(Number);
+      result.params = { total, live, safety };
+      if (!(live > 0 && live < total && safety > 0 && safety < live)) {
+        throw new StepFailed(`counts do not look like the agent's specs: ${(await info()).trim()}`);
+      }
+      const row = (name) => `#params-table tr[data-name="${name}"]`;
+      const limit = row('controller.modes.force_limit_n');
+      if ((await page.textContent(`${limit} td.unit`)).trim() !== 'N') {
+        throw new StepFailed('force_limit_n has no unit N');
+      }
+      if (await page.$(`${row('agent.control_hz')} input`)) {
+        throw new StepFailed('agent.control_hz (fixed at start-up) has an input');
+      }
+      const before = await page.inputValue(`${limit} input`);
+      await page.fill(`${limit} input`, '30');
+      const status = await clickCommand(page, '#params-apply', '/api/params');
+      await page.waitForSelector(`${limit}.refused`, { timeout: 3000 })
+        .catch(() => { throw new StepFailed(`force limit 30 N: answered ${status}, row not marked refused`); });
+      const why = (await page.textContent(`${limit} td.why`)).trim();
+      if (status !== 400 || !why.includes('safety limit')) {
+        throw new StepFailed(`force limit 30 N: answered ${status}, "${why}"`);
+      }
+      await page.click('#params-reload');
+      await waitFor('the table reloaded with the limit unchanged', 5000, async () =>
+        (await page.inputValue(`${limit} input`)) === before);
     });
 
     await step('c', 'align and approach from the panel until the vehicle tracks', async () => {

@@ -33,6 +33,7 @@ use aerotouch_proto::message::{
     StateTelemetry,
 };
 use aerotouch_proto::mode::TransitionReason;
+use aerotouch_proto::param::{self, Spec};
 use aerotouch_proto::wire::{decode, FrameHeader, SeqTracker};
 use aerotouch_proto::Mode;
 use aerotouch_vision::source::{FrameSource, SourceError};
@@ -89,49 +90,44 @@ impl Default for RuntimeConfig {
     }
 }
 
+impl RuntimeConfig {
+    /// PX4 needs setpoints at 50 Hz or more in offboard; it sends heartbeats at 1 Hz.
+    pub const PARAMS: &'static [Spec] = &[
+        Spec::within("control_hz", "Hz", 50.0, 1000.0).fixed(),
+        Spec::positive("telemetry_hz", "Hz").fixed(),
+        Spec::within("image_hz", "Hz", 0.0, 30.0).fixed(),
+        Spec::within("state_timeout_s", "s", 0.0, 1.0).open_below().fixed(),
+        Spec::at_least("heartbeat_timeout_s", "s", 0.5).fixed(),
+    ];
+}
+
 impl AgentConfig {
+    /// The specs of every number, by full name (`controller.gains.lambda3`).
+    pub fn param_specs() -> BTreeMap<String, Spec> {
+        let mut specs = param::by_name("controller", ControllerConfig::PARAM_GROUPS);
+        specs.extend(param::by_name(
+            "",
+            &[
+                ("agent", RuntimeConfig::PARAMS),
+                ("board", BoardSpec::PARAMS),
+                ("supervisor", SupervisorConfig::PARAMS),
+            ],
+        ));
+        specs
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         self.controller.validate().map_err(|e| e.to_string())?;
         self.board.validate("board").map_err(|e| e.to_string())?;
         self.supervisor
             .validate(self.controller.modes.force_limit_n, self.controller.gains.lambda1)?;
+        param::check("agent", &self.agent, &[("", RuntimeConfig::PARAMS)]).map_err(|e| e.to_string())?;
         let a = &self.agent;
-        let checks = [
-            (
-                "agent.control_hz",
-                a.control_hz,
-                a.control_hz >= 50.0 && a.control_hz <= 1000.0,
-                "in [50, 1000] (PX4 needs ≥ 50 Hz in offboard)",
-            ),
-            (
-                "agent.telemetry_hz",
-                a.telemetry_hz,
-                a.telemetry_hz > 0.0 && a.telemetry_hz <= a.control_hz,
-                "in (0, control_hz]",
-            ),
-            (
-                "agent.image_hz",
-                a.image_hz,
-                (0.0..=30.0).contains(&a.image_hz),
-                "in [0, 30]",
-            ),
-            (
-                "agent.state_timeout_s",
-                a.state_timeout_s,
-                a.state_timeout_s > 0.0 && a.state_timeout_s <= 1.0,
-                "in (0, 1]",
-            ),
-            (
-                "agent.heartbeat_timeout_s",
-                a.heartbeat_timeout_s,
-                a.heartbeat_timeout_s >= 0.5,
-                "≥ 0.5",
-            ),
-        ];
-        for (name, value, ok, want) in checks {
-            if !(ok && value.is_finite()) {
-                return Err(format!("{name} = {value}: must be {want}"));
-            }
+        if a.telemetry_hz > a.control_hz {
+            return Err(format!(
+                "agent.telemetry_hz = {}: must be at most agent.control_hz",
+                a.telemetry_hz
+            ));
         }
         Ok(())
     }
@@ -347,6 +343,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
 
     let mut state_out = Outlet::new(&session, &keys.telemetry_state(), "onboard", false)?;
     let mut agent_cfg = cfg;
+    // The safety limits' ceilings are the values the agent starts with.
+    let catalog = params::Catalog::new(&agent_cfg);
     let mut core = new_core(&agent_cfg)?;
     let mut inbound: Vec<CoreInbound> = Vec::with_capacity(COMMAND_QUEUE);
     let mut ticker = Ticker::new(agent_cfg.agent.control_hz);
@@ -464,7 +462,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
             frame_latency.push_s(sent - o.arrived_s);
             capture_latency.push_s(sent - o.obs.capture_time_s);
         }
-        if let Some(tr) = out.telemetry.transition {
+        if let Some(tr) = out.events.transition {
             mode_reason = Some(tr.reason);
             // A feature loss says why the frames were lost (the extractor's reasons so far).
             let why = match tr.reason {
@@ -487,7 +485,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
         // Parameter queries, answered between ticks.
         // One per tick: a flood of queries cannot delay the setpoints.
         if let Ok(Some(query)) = params.try_recv() {
-            let reply = answer_params(&query, &mut agent_cfg, out.telemetry.mode, &mut core);
+            let reply = answer_params(&query, &catalog, &mut agent_cfg, out.telemetry.mode, &mut core);
             let bytes = aerotouch_proto::wire::encode("onboard", tick, unix_now_s(), &reply);
             if let Err(e) = query.reply(keys.cmd_params(), bytes).wait() {
                 warn!(
@@ -498,7 +496,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
             }
         }
         let telemetry_due = now - last_telemetry_s >= telemetry_period_s - 1e-4;
-        if telemetry_due || out.telemetry.transition.is_some() || decision.tripped.is_some() {
+        if telemetry_due || out.events.transition.is_some() || decision.tripped.is_some() {
             // On a grid of telemetry periods, so jitter in the ticks (and the extra tick
             // per camera frame) does not thin the stream out: a tick 9.9 ms after the last
             // sample would otherwise wait for the next, 15 ms after it. Far behind (a
@@ -511,16 +509,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
             let age = |t: Option<f64>| t.map(|t| now - t);
             let tel = &out.telemetry;
             let body = StateTelemetry {
-                time_s: now,
-                mode: tel.mode,
+                control: *tel,
                 mode_reason,
-                force_n: tel.force_n,
-                f_d_n: tel.f_d_n,
-                s_z: tel.s_z,
-                s_z_d: tel.s_z_d,
-                e_s_t: tel.e_s_t.map(Into::into),
-                e_s_r: tel.e_s_r.map(Into::into),
-                tool_pitch_rad: tel.tool_pitch_rad,
                 position_m: have_state.then(|| input.state.position_m.into()),
                 velocity_mps: have_state.then(|| input.state.velocity_mps.into()),
                 attitude_wxyz: have_state.then(|| {
@@ -532,12 +522,6 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                     .iter()
                     .all(|v| v.is_finite())
                     .then(|| input.joint_angles_rad.into()),
-                position_setpoint_m: tel.p_d_m.into(),
-                thrust: out.setpoint.thrust,
-                in_contact: tel.in_contact,
-                detached: tel.detached,
-                sensor_fault: tel.sensor_fault,
-                features_fresh: tel.features_fresh,
                 link: LinkHealth {
                     flight_controller_age_s: age(view.last_heartbeat_s),
                     ground_age_s: age(last_ground_msg_s),
@@ -619,99 +603,37 @@ fn new_core(cfg: &AgentConfig) -> Result<AgentCore> {
 
 fn answer_params(
     query: &aerotouch_link::zenoh::query::Query,
+    catalog: &params::Catalog,
     cfg: &mut AgentConfig,
     mode: Mode,
     core: &mut AgentCore,
 ) -> ParamReply {
     let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-    let mut rejected = BTreeMap::new();
     let request = match decode::<ParamRequest>(&bytes) {
         Ok(env) => env.body,
         Err(e) => {
-            rejected.insert("*".to_string(), e.to_string());
             return ParamReply {
                 values: BTreeMap::new(),
-                rejected,
-            };
+                rejected: BTreeMap::from([("*".to_string(), e.to_string())]),
+                specs: BTreeMap::new(),
+            }
         }
     };
-    let all = params::flatten(cfg);
-    match request {
-        ParamRequest::Get { names } => {
-            let values = if names.is_empty() {
-                all
-            } else {
-                names
-                    .iter()
-                    .filter_map(|n| match all.get(n) {
-                        Some(v) => Some((n.clone(), *v)),
-                        None => {
-                            rejected.insert(n.clone(), "no such parameter".into());
-                            None
-                        }
-                    })
-                    .collect()
-            };
-            ParamReply { values, rejected }
+    let answer = catalog.answer(cfg, mode, &request);
+    let Some(new) = answer.applied else {
+        return answer.reply;
+    };
+    match core.reconfigure(new.controller, new.supervisor, new.agent.state_timeout_s) {
+        Ok(()) => {
+            // In hover nothing is integrated that matters: the loop starts afresh.
+            *cfg = new;
+            answer.reply
         }
-        ParamRequest::Set { values } => {
-            if mode != Mode::Hover {
-                for name in values.keys() {
-                    rejected.insert(name.clone(), format!("parameters change only in hover (now {mode})"));
-                }
-                return ParamReply {
-                    values: BTreeMap::new(),
-                    rejected,
-                };
-            }
-            let fixed: Vec<&String> = values
-                .keys()
-                .filter(|k| {
-                    !(k.starts_with("controller.gains.")
-                        || k.starts_with("controller.filter.")
-                        || k.starts_with("controller.ibvs.")
-                        || k.starts_with("controller.position.")
-                        || k.starts_with("controller.modes.")
-                        || k.starts_with("supervisor."))
-                })
-                .collect();
-            if !fixed.is_empty() {
-                for name in fixed {
-                    rejected.insert(name.clone(), "fixed while the agent runs (rates, camera, board, vision, arm): restart it with the new configuration".into());
-                }
-                return ParamReply {
-                    values: BTreeMap::new(),
-                    rejected,
-                };
-            }
-            match params::apply(cfg, &values) {
-                Ok(new) => match core.reconfigure(new.controller, new.supervisor, new.agent.state_timeout_s) {
-                    Ok(()) => {
-                        // In hover nothing is integrated that matters: the loop starts afresh.
-                        *cfg = new;
-                        let now = params::flatten(cfg);
-                        ParamReply {
-                            values: values
-                                .keys()
-                                .filter_map(|k| now.get(k).map(|v| (k.clone(), *v)))
-                                .collect(),
-                            rejected,
-                        }
-                    }
-                    Err(e) => {
-                        rejected.insert("*".into(), e.to_string());
-                        ParamReply {
-                            values: BTreeMap::new(),
-                            rejected,
-                        }
-                    }
-                },
-                Err(why) => ParamReply {
-                    values: BTreeMap::new(),
-                    rejected: why,
-                },
-            }
-        }
+        Err(e) => ParamReply {
+            values: BTreeMap::new(),
+            rejected: BTreeMap::from([("*".to_string(), e.to_string())]),
+            specs: BTreeMap::new(),
+        },
     }
 }
 
