@@ -15,7 +15,7 @@
 
 use crate::config::{ConfigError, ControllerConfig, ForcePath, YawSource};
 use crate::features::{FeatureError, FeatureSet};
-use crate::filter::{DirtyDerivative, FilterInput, ImpedanceFilter};
+use crate::filter::{DirtyDerivative, ImpedanceFilter};
 use crate::ibvs::{Ibvs, IbvsOutput, IbvsReference};
 use crate::modes::{ModeInputs, ModeMachine, ModeStep, Rejection, Transition};
 use crate::position::{PositionController, PositionInput};
@@ -23,8 +23,16 @@ use aerotouch_model::geometry::{euler_from_rotation, euler_rates};
 use aerotouch_model::kinematics::{body_velocity, solve_rates};
 use aerotouch_model::{AttitudeSetpoint, VehicleState};
 use aerotouch_proto::message::ControlTelemetry;
-use aerotouch_proto::{Jet, Mode, ModeCommand, TransitionReason};
+use aerotouch_proto::{Jet, Mode, ModeCommand};
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
+
+mod input_guard;
+pub mod modes;
+mod telemetry;
+
+use input_guard::{Checked, InputGuard};
+use modes::retreat::BlindRetreat;
+use telemetry::Done;
 
 /// The four marker points of one camera frame, in pixels (any order), or `None` when the
 /// camera or the extractor could not find all four.
@@ -91,12 +99,6 @@ pub enum LoopError {
     Config(#[from] ConfigError),
 }
 
-#[derive(Debug, Clone, Copy)]
-struct BlindRetreat {
-    direction_world: Vector3<f64>,
-    travelled_m: f64,
-}
-
 /// The onboard control loop.
 #[derive(Debug, Clone)]
 pub struct ControlLoop {
@@ -123,43 +125,6 @@ pub struct ControlLoop {
     last_output: Option<LoopOutput>,
 }
 
-/// The last usable value of each input, and how long the force and the state have been
-/// unusable.
-#[derive(Debug, Clone, Copy, Default)]
-struct InputGuard {
-    state: Option<VehicleState>,
-    state_bad_for_s: f64,
-    /// The state was lost for longer than the timeout: the loop restarts from it.
-    state_lost: bool,
-    force_n: f64,
-    force_bad_for_s: f64,
-    joints_rad: Option<Vector2<f64>>,
-    force_ref: Option<Jet>,
-    time_s: Option<f64>,
-    dt_s: f64,
-    rejected: u64,
-}
-
-/// What the guard made of one tick's input.
-// Lives on the stack for one tick; boxing the large variant would allocate every tick.
-#[allow(clippy::large_enum_variant)]
-#[derive(Debug, Clone, Copy)]
-enum Checked {
-    /// Usable (bad parts replaced by their last usable values).
-    Usable {
-        input: LoopInput,
-        dt: f64,
-        force_fault: bool,
-    },
-    /// The state estimate is unusable, but not for longer than the timeout: hold.
-    Hold { time_s: f64 },
-    /// No usable state estimate: never had one, or lost it for longer than the timeout.
-    NoState { time_s: f64, dt: f64, fault: bool },
-}
-
-/// The longest tick the loop integrates; a longer `dt` (a stalled caller) is cut to this.
-const MAX_DT_S: f64 = 0.1;
-
 /// Whether the observer may still hold a contact reaction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum SurfaceMemory {
@@ -175,12 +140,6 @@ enum SurfaceMemory {
 /// How long the tool must be off the surface before the observer forgets the contact
 /// reaction (a noisy dip to zero force must not reset it).
 const FORGET_CONTACT_AFTER_S: f64 = 0.5;
-
-/// The most the contact yaw compensation leans the yaw setpoint away from yaw_d, rad
-/// (17°): a bound on what a bad force reading can ask of the flight controller. At 3 N
-/// (S/K ≈ 3.4 with the default arm and yaw stiffness) it covers deviations up to 5°; the
-/// long presses on the results page stay within 0.3°.
-const MAX_CONTACT_YAW_LEAN_RAD: f64 = 0.3;
 
 /// The integrated references p_Ib,d, φ_d3 and θ_d2.
 #[derive(Debug, Clone, Copy)]
@@ -221,6 +180,25 @@ struct Servo {
     ibvs: Option<IbvsOutput>,
 }
 
+/// A mode's depth reference for one tick: s_z,d, ṡ_z,d, and the filter's ẑ_f in track.
+#[derive(Debug, Clone, Copy)]
+struct DepthReference {
+    s_z_d: f64,
+    rate: f64,
+    z_f: Option<f64>,
+}
+
+impl DepthReference {
+    /// s_z,d held where it is.
+    fn hold(s_z_d: f64) -> Self {
+        DepthReference {
+            s_z_d,
+            rate: 0.0,
+            z_f: None,
+        }
+    }
+}
+
 impl ControlLoop {
     /// Validates the configuration.
     pub fn new(cfg: ControllerConfig) -> Result<Self, LoopError> {
@@ -253,107 +231,6 @@ impl ControlLoop {
 
     pub fn mode(&self) -> Mode {
         self.modes.mode()
-    }
-
-    fn align_reference(cfg: &ControllerConfig) -> Vector3<f64> {
-        let c = cfg.target.centroid_desired_m;
-        Vector3::new(c[0], c[1], cfg.modes.standoff_m)
-    }
-
-    /// Checks every input on its own and replaces an unusable one by its last usable
-    /// value, counting the tick: a non-finite time by the last time + dt; a non-finite dt
-    /// by the last usable dt (a negative one by 0, a longer one by 0.1 s); joints by the
-    /// last good joints; a non-finite yaw-rate command by 0; a force by the last good force
-    /// (by 0 once it has been bad for `input_timeout_s`, which is a fault). A frame with an
-    /// impossible capture time is dropped as invalid.
-    fn check(&mut self, raw: &LoopInput, dt: f64) -> Checked {
-        let timeout = self.cfg.modes.input_timeout_s;
-        let g = &mut self.guard;
-        let mut bad = false;
-        let dt = if (0.0..=MAX_DT_S).contains(&dt) {
-            g.dt_s = dt;
-            dt
-        } else {
-            bad = true;
-            if dt.is_finite() {
-                dt.clamp(0.0, MAX_DT_S)
-            } else {
-                g.dt_s
-            }
-        };
-        let mut input = *raw;
-        if !input.time_s.is_finite() {
-            bad = true;
-            input.time_s = g.time_s.map_or(0.0, |t| t + dt);
-        }
-        g.time_s = Some(input.time_s);
-        if !input.yaw_rate_cmd_radps.is_finite() {
-            bad = true;
-            input.yaw_rate_cmd_radps = 0.0;
-        }
-        if let Some(frame) = input.frame {
-            let t = frame.capture_time_s;
-            if !t.is_finite() || t > input.time_s + 1e-9 {
-                self.frames_invalid += 1;
-                input.frame = None;
-            }
-        }
-        let jet = input.force_ref;
-        let limit = self.cfg.modes.force_limit_n;
-        if jet.0.iter().all(|x| x.is_finite()) && (0.0..=limit).contains(&jet.value()) {
-            g.force_ref = Some(jet);
-        } else {
-            // The supervisor checks the reference; this is the last line: a bad one is
-            // replaced by the last good one (nothing good yet: no force).
-            bad = true;
-            input.force_ref = g.force_ref.unwrap_or(Jet::constant(0.0));
-        }
-        if input.joint_angles_rad.iter().all(|x| x.is_finite()) {
-            g.joints_rad = Some(input.joint_angles_rad);
-        } else {
-            bad = true;
-            input.joint_angles_rad = g.joints_rad.unwrap_or_else(Vector2::zeros);
-        }
-        if input.force_n.is_finite() {
-            g.force_n = input.force_n;
-            g.force_bad_for_s = 0.0;
-        } else {
-            bad = true;
-            g.force_bad_for_s += dt;
-            input.force_n = g.force_n;
-        }
-        let force_fault = g.force_bad_for_s > timeout;
-        if force_fault {
-            input.force_n = 0.0;
-        }
-        let s = &input.state;
-        let state_ok = s.position_m.iter().all(|x| x.is_finite())
-            && s.velocity_mps.iter().all(|x| x.is_finite())
-            && s.body_rate_radps.iter().all(|x| x.is_finite())
-            && s.world_from_body
-                .coords
-                .iter()
-                .all(|x| x.is_finite() && x.abs() <= 1.0 + 1e-6);
-        bad |= !state_ok;
-        if bad {
-            g.rejected += 1;
-        }
-        if state_ok {
-            g.state = Some(input.state);
-            g.state_bad_for_s = 0.0;
-            return Checked::Usable { input, dt, force_fault };
-        }
-        g.state_bad_for_s += dt;
-        if g.state.is_none() || g.state_bad_for_s > timeout {
-            g.state = None;
-            let fault = std::mem::replace(&mut g.state_lost, true) || g.state_bad_for_s > timeout;
-            return Checked::NoState {
-                time_s: input.time_s,
-                dt,
-                fault,
-            };
-        }
-        Checked::Hold { time_s: input.time_s }
     }
 
     /// No usable state estimate: level at hover thrust, arm at rest. After a loss the mode
@@ -393,15 +270,7 @@ impl ControlLoop {
                 thrust: hover.clamp(0.0, 1.0),
             },
             joint_target_rad: Vector2::zeros(),
-            telemetry: ControlTelemetry {
-                thrust: hover.clamp(0.0, 1.0),
-                c_scale: self.c_scale,
-                sensor_fault: step.is_some(),
-                frames_invalid: self.frames_invalid,
-                commands_rejected: self.commands_rejected,
-                inputs_rejected: self.guard.rejected,
-                ..ControlTelemetry::at_rest(time_s, self.modes.mode())
-            },
+            telemetry: self.record_without_state(time_s, hover.clamp(0.0, 1.0), step.is_some()),
             events: LoopEvents {
                 transition: step.and_then(|s| s.transition),
                 rejected: dropped.or(step.and_then(|s| s.rejected)),
@@ -410,12 +279,22 @@ impl ControlLoop {
         }
     }
 
-    /// One control tick of `dt` seconds.
+    /// One control tick of `dt` seconds:
+    /// 1. the input guard (`input_guard.rs`): each input checked, an unusable one replaced
+    ///    or, without a state estimate, the tick held or levelled;
+    /// 2. the features of a new frame, and what the tick derives (attitude, rates, freshness);
+    /// 3. the mode machine, fed each mode's guard, and the entry action of a mode entered
+    ///    (`modes/<mode>.rs`);
+    /// 4. the mode's reference s_z,d (the RISATE filter in track) → IBVS → eq. 13;
+    /// 5. the integrated setpoints → the position controller (with track's contact terms) →
+    ///    attitude and thrust, and the arm's joint targets;
+    /// 6. the tick's record (`telemetry.rs`).
     pub fn update(&mut self, raw: &LoopInput, dt: f64) -> LoopOutput {
         let cfg = self.cfg;
         // NaN stamps (no sample) differ from everything, so they count as new.
         let force_fresh = raw.force_sample_s != self.last_force_sample_s;
         self.last_force_sample_s = raw.force_sample_s;
+        // 1. The input guard.
         let (clean, dt, force_fault) = match self.check(raw, dt) {
             Checked::Usable { input, dt, force_fault } => (input, dt, force_fault),
             Checked::NoState { time_s, dt, fault } => return self.without_state(raw, time_s, dt, fault),
@@ -431,16 +310,14 @@ impl ControlLoop {
                 if raw.command.is_some() {
                     self.commands_rejected += 1;
                 }
-                held.telemetry.time_s = time_s;
-                held.telemetry.frames_invalid = self.frames_invalid;
-                held.telemetry.commands_rejected = self.commands_rejected;
-                held.telemetry.inputs_rejected = self.guard.rejected;
+                self.restamp(&mut held.telemetry, time_s);
                 return held;
             }
         };
         self.guard.state_lost = false;
         let sensor_fault = force_fault;
         let input = &clean;
+        // 2. Features and what the tick derives.
         let feature_issue = self.ingest(input);
         let tick = self.derive(input, dt);
         let mut sp = *self.setpoint.get_or_insert(Setpoints {
@@ -448,20 +325,23 @@ impl ControlLoop {
             yaw_d: tick.euler.z,
             theta2_d: tick.theta.y,
         });
+        // 3. The mode machine and the entry action of the mode entered.
         let step = self.decide(&tick, input, force_fresh, sensor_fault, dt);
         if let Some(t) = step.transition {
             self.enter(&t, &tick, input, &mut sp);
         }
         self.remember_surface(&step, &tick, input, dt);
-        if step.mode == Mode::Retreat && !tick.fresh && self.blind.is_none() {
-            self.blind = Some(BlindRetreat::along(&tick.optical_axis(&cfg.arm)));
+        if step.mode == Mode::Retreat {
+            self.retreat_without_features(&tick);
         }
+        // 4. The mode's reference → IBVS → eq. 13.
         let jet = match (step.mode, self.t0_s) {
             (Mode::Track, Some(_)) => Some(input.force_ref),
             _ => None,
         };
         let servo = self.servo(step.mode, &tick, input, jet, &mut sp, dt);
 
+        // 5. Integrated setpoints → position controller; joint targets.
         sp.yaw_d += servo.yaw_rate * dt;
         let pitch_limits = cfg.joints.pitch_deg.map(f64::to_radians);
         sp.theta2_d = sp.theta2_d.clamp(pitch_limits[0], pitch_limits[1]);
@@ -491,42 +371,23 @@ impl ControlLoop {
         let roll_limits = cfg.joints.roll_deg.map(f64::to_radians);
         let joint_target = Vector2::new((-tick.euler.x).clamp(roll_limits[0], roll_limits[1]), sp.theta2_d);
 
+        // 6. The record.
+        let telemetry = self.record(&Done {
+            input,
+            tick: &tick,
+            step: &step,
+            jet,
+            servo: &servo,
+            sp: &sp,
+            v_world,
+            pos: &pos,
+            joint_target,
+            sensor_fault,
+        });
         let out = LoopOutput {
             setpoint: pos.setpoint,
             joint_target_rad: joint_target,
-            telemetry: ControlTelemetry {
-                time_s: input.time_s,
-                mode: step.mode,
-                t0_s: self.t0_s,
-                force_n: input.force_n,
-                force_rate_nps: tick.force_rate,
-                f_d_n: jet.map_or(0.0, |j| j.value()),
-                f_d_rate_nps: jet.map_or(0.0, |j| j.rate()),
-                z_f: servo.z_f,
-                s_z: tick.features.map(|fs| fs.s_t(self.c_scale).z),
-                s_z_d: self.s_t_des.z,
-                s_z_d_rate: servo.s_z_d_rate,
-                e_s_t: servo.ibvs.map(|o| o.e_s_t.into()),
-                e_s_r: servo.ibvs.map(|o| o.e_s_r.into()),
-                features_fresh: tick.fresh,
-                in_contact: step.in_contact,
-                detached: step.detached,
-                blind_retreat: self.blind.is_some(),
-                ibvs_singular: servo.ibvs.is_some_and(|o| o.singular),
-                tool_pitch_rad: tick.euler.y + tick.theta.y,
-                p_d_m: sp.p_d.into(),
-                v_d_mps: v_world.into(),
-                yaw_d_rad: sp.yaw_d,
-                accel_cmd_mps2: pos.accel_cmd_mps2.into(),
-                disturbance_mps2: pos.disturbance_mps2.into(),
-                thrust: pos.setpoint.thrust,
-                joint_target_rad: joint_target.into(),
-                c_scale: self.c_scale,
-                sensor_fault,
-                frames_invalid: self.frames_invalid,
-                commands_rejected: self.commands_rejected,
-                inputs_rejected: self.guard.rejected,
-            },
+            telemetry,
             events: LoopEvents {
                 transition: step.transition,
                 rejected: step.rejected,
@@ -571,36 +432,18 @@ impl ControlLoop {
         }
     }
 
-    /// The mode machine's inputs, and its step.
+    /// The mode machine's inputs (each mode's guard is in its file), and its step.
     fn decide(&mut self, tick: &Tick, input: &LoopInput, force_fresh: bool, sensor_fault: bool, dt: f64) -> ModeStep {
-        let cfg = &self.cfg;
         let mode = self.modes.mode();
-        let s_r_des = Vector3::from(cfg.target.s_r_desired);
-        let aligned = mode == Mode::Align
-            && tick.features.is_some_and(|fs| {
-                (s_r_des - fs.s_r).amax() < cfg.modes.aligned_rot_tol_rad
-                    && (self.s_t_des - fs.s_t(self.c_scale)).amax() < cfg.modes.aligned_trans_tol_m
-            });
-        let retreat_done = mode == Mode::Retreat
-            && match self.blind {
-                Some(b) => b.travelled_m >= cfg.modes.blind_retreat_m,
-                None => {
-                    tick.fresh
-                        && tick
-                            .features
-                            .is_some_and(|fs| fs.s_t(self.c_scale).z >= cfg.modes.standoff_m - 0.01)
-                }
-            };
         let step = self.modes.update(
             &ModeInputs {
                 command: input.command,
                 features_fresh: tick.fresh,
-                aligned,
+                aligned: mode == Mode::Align && self.aligned(tick),
                 force_n: input.force_n,
                 force_fresh,
-                retreat_done,
-                approach_exhausted: mode == Mode::Approach
-                    && self.s_t_des.z < cfg.arm.l_cee() - cfg.modes.approach_overtravel_m,
+                retreat_done: mode == Mode::Retreat && self.retreat_done(tick),
+                approach_exhausted: mode == Mode::Approach && self.approach_exhausted(),
                 sensor_fault,
             },
             dt,
@@ -646,49 +489,18 @@ impl ControlLoop {
             },
             ..Servo::default()
         };
-        match (mode, self.blind.as_mut(), tick.features) {
-            (Mode::Retreat, Some(b), _) => {
-                out.v_world = b.direction_world * cfg.modes.retreat_speed_mps;
-                b.travelled_m += cfg.modes.retreat_speed_mps * dt;
-                // Keep the tool's pitch in the world while the vehicle levels out (θ1 = −φ1
-                // does the same for roll): the tip backs off along its axis instead of
-                // scraping over the surface.
-                sp.theta2_d -= tick.euler_rate.y * dt;
-            }
-            (Mode::Align | Mode::Approach | Mode::Track | Mode::Retreat, None, Some(fs)) if tick.fresh => {
+        match (mode, self.blind.is_some(), tick.features) {
+            (Mode::Retreat, true, _) => self.blind_retreat(tick, sp, dt, &mut out),
+            (Mode::Align | Mode::Approach | Mode::Track | Mode::Retreat, false, Some(fs)) if tick.fresh => {
                 let s_z = fs.s_t(self.c_scale).z;
-                let (s_z_d, rate) = match mode {
-                    Mode::Approach => {
-                        let speed = if self.s_t_des.z > cfg.arm.l_cee() + cfg.modes.touchdown_zone_m {
-                            cfg.modes.approach_speed_mps
-                        } else {
-                            cfg.modes.touchdown_speed_mps
-                        };
-                        (self.s_t_des.z - speed * dt, -speed)
-                    }
-                    Mode::Track => match (self.filter.as_mut(), jet) {
-                        (Some(filter), Some(j)) => {
-                            let f = filter.update(
-                                &FilterInput {
-                                    force_n: input.force_n,
-                                    force_rate_est_nps: tick.force_rate,
-                                    desired_n: j.value(),
-                                    desired_rate_nps: j.rate(),
-                                    s_z,
-                                },
-                                dt,
-                            );
-                            out.z_f = Some(f.z_f);
-                            (f.s_d, f.s_d_rate)
-                        }
-                        _ => (self.s_t_des.z, 0.0),
-                    },
-                    Mode::Retreat if self.s_t_des.z < cfg.modes.standoff_m => (
-                        (self.s_t_des.z + cfg.modes.retreat_speed_mps * dt).min(cfg.modes.standoff_m),
-                        cfg.modes.retreat_speed_mps,
-                    ),
-                    _ => (self.s_t_des.z, 0.0),
+                let DepthReference { s_z_d, rate, z_f } = match mode {
+                    Mode::Approach => self.approach_reference(dt),
+                    Mode::Track => self.track_reference(tick, input, jet, s_z, dt),
+                    Mode::Retreat => self.retreat_reference(dt),
+                    // Align holds s_z,d at the stand-off (hover servoes nothing).
+                    Mode::Align | Mode::Hover => DepthReference::hold(self.s_t_des.z),
                 };
+                out.z_f = z_f;
                 self.s_t_des.z = s_z_d;
                 out.s_z_d_rate = rate;
                 let reference = IbvsReference {
@@ -733,121 +545,14 @@ impl ControlLoop {
         out
     }
 
-    /// Entry actions of a transition.
+    /// The entry action of the mode a transition enters (each in its mode's file).
     fn enter(&mut self, t: &Transition, tick: &Tick, input: &LoopInput, sp: &mut Setpoints) {
-        let cfg = self.cfg;
         match t.to {
-            Mode::Align => {
-                // C is provisional again until the next first contact.
-                self.ibvs.reset();
-                self.c_scale = cfg.target.marker_diagonal_m;
-                self.s_t_des = Self::align_reference(&cfg);
-                self.t0_s = None;
-            }
-            Mode::Approach => {}
-            Mode::Track => {
-                // t0: latch C so that s_z(t0) = l_cee, re-initialize s_t,d from the new
-                // s_t, start the filter with s_z,d(t0) = s_z(t0).
-                if let Some(fs) = tick.features {
-                    self.c_scale = fs.scale_for_depth(cfg.arm.l_cee());
-                    self.s_t_des = fs.s_t(self.c_scale);
-                }
-                self.t0_s = Some(input.time_s);
-                let start = input.force_ref;
-                self.filter = Some(ImpedanceFilter::start(
-                    cfg.filter_params(),
-                    &FilterInput {
-                        force_n: input.force_n,
-                        force_rate_est_nps: tick.force_rate,
-                        desired_n: start.value(),
-                        desired_rate_nps: start.rate(),
-                        s_z: self.s_t_des.z,
-                    },
-                ));
-            }
-            Mode::Retreat => {
-                // Start backing off from where the vehicle is, not from a setpoint wound
-                // into the surface, and stop compensating the contact reaction we are
-                // leaving (the observer would otherwise hold the tool on the surface).
-                sp.p_d = input.state.position_m;
-                let known = self.known_force(Mode::Retreat, input.force_n, tick);
-                self.position
-                    .forget_horizontal_disturbance(&input.state.position_m, &input.state.velocity_mps, &known);
-                self.filter = None;
-                if let Some(fs) = tick.features {
-                    self.s_t_des.z = fs.s_t(self.c_scale).z;
-                }
-                self.blind = (!tick.fresh).then(|| BlindRetreat::along(&tick.optical_axis(&cfg.arm)));
-            }
-            Mode::Hover => {
-                sp.p_d = input.state.position_m;
-                self.filter = None;
-                self.blind = None;
-            }
-        }
-        if t.reason == TransitionReason::RetreatDone {
-            self.blind = None;
-        }
-    }
-
-    /// The contact reaction as a known force for the position observer: the measured
-    /// reaction along −tool axis, so a touch is yielded to, not fought; in track with the
-    /// paper's force path zero (the observer compensates it, which is what makes the
-    /// vehicle a stiff position source at low frequency in the paper's loop).
-    fn known_force(&self, mode: Mode, force_n: f64, tick: &Tick) -> Vector3<f64> {
-        if mode == Mode::Track && self.cfg.force_path == ForcePath::Paper {
-            return Vector3::zeros();
-        }
-        -tick.optical_axis(&self.cfg.arm) * force_n
-    }
-
-    /// The yaw setpoint for the flight controller. Pressing on a surface (track, our force
-    /// path), the contact force F·(−n) on the tip's lever r turns a vehicle yawed by δψ
-    /// further, by S·δψ with S = F·((e_z × r) × (−n))_z (F·l for a tip l ahead of the centre
-    /// of mass, n the tool axis); the flight controller returns K·δψ, K =
-    /// `position.yaw_stiffness_nm_per_rad`. On this vehicle S > K from F ≈ 1 N: the yaw
-    /// buckles like a stick pushed against a wall, held back by the tip's friction and the
-    /// flight controller's rate integrator (docs/results.md, `long-press`). So
-    /// the setpoint leans against the deviation from yaw_d by (S/K)·δψ, which cancels the
-    /// contact's stiffness and leaves the flight controller's own; the lean is bounded by
-    /// `MAX_CONTACT_YAW_LEAN_RAD`.
-    fn contact_yaw_setpoint(&self, mode: Mode, tick: &Tick, force_n: f64, yaw_d: f64) -> f64 {
-        let cfg = self.cfg;
-        let k = cfg.position.yaw_stiffness_nm_per_rad;
-        if mode != Mode::Track || cfg.force_path != ForcePath::Feedforward || k <= 0.0 {
-            return yaw_d;
-        }
-        let lever = tick.r_ib * cfg.arm.tip_in_body(&tick.theta);
-        let push = -tick.optical_axis(&cfg.arm) * force_n.max(0.0);
-        let s = Vector3::z().cross(&lever).cross(&push).z;
-        let deviation = wrap_angle(tick.euler.z - yaw_d);
-        yaw_d - (s.max(0.0) / k * deviation).clamp(-MAX_CONTACT_YAW_LEAN_RAD, MAX_CONTACT_YAW_LEAN_RAD)
-    }
-
-    /// The acceleration that pushes with f_d along the tool axis (track, feed-forward force
-    /// path): n_f·(f + τ_a·ḟ)/m_n, f through the inverse of the nominal attitude lag, with
-    /// f = w·f_d rising from nothing at t0 (before track nothing is fed forward) to f_d, w the
-    /// smoothstep of (t − t0)/T over `modes.touchdown_blend_s` = T (w = 1 for T = 0).
-    fn force_feedforward(&self, mode: Mode, jet: Option<Jet>, time_s: f64, tick: &Tick) -> Vector3<f64> {
-        let p = &self.cfg.position;
-        match (mode, jet, self.cfg.force_path, self.t0_s) {
-            (Mode::Track, Some(j), ForcePath::Feedforward, Some(t0)) => {
-                let (w, w_rate) = smoothstep(time_s - t0, self.cfg.modes.touchdown_blend_s);
-                let f = w * j.value();
-                let f_rate = w * j.rate() + w_rate * j.value();
-                tick.optical_axis(&self.cfg.arm) * ((f + p.attitude_lag_s * f_rate) / p.nominal_mass_kg)
-            }
-            _ => Vector3::zeros(),
-        }
-    }
-}
-
-impl BlindRetreat {
-    /// Back off along the optical axis as it points now.
-    fn along(optical_axis_world: &Vector3<f64>) -> Self {
-        BlindRetreat {
-            direction_world: -optical_axis_world,
-            travelled_m: 0.0,
+            Mode::Hover => self.enter_hover(input, sp),
+            Mode::Align => self.enter_align(),
+            Mode::Approach => self.enter_approach(),
+            Mode::Track => self.enter_track(tick, input),
+            Mode::Retreat => self.enter_retreat(tick, input, sp),
         }
     }
 }
@@ -886,6 +591,7 @@ fn cap_norm(v: Vector3<f64>, max: f64) -> Vector3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use aerotouch_proto::TransitionReason;
 
     /// Four markers (0.14 m square) seen square-on at `depth_m`, as pixels.
     fn view(cfg: &ControllerConfig, depth_m: f64) -> [Vector2<f64>; 4] {

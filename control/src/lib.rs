@@ -16,10 +16,10 @@ pub mod fc_link;
 pub mod features;
 pub mod filter;
 pub mod ibvs;
-pub mod modes;
 pub mod position;
 pub mod supervisor;
 
 pub use aerotouch_model::{AttitudeSetpoint, VehicleState, GRAVITY_MPS2};
 pub use config::ControllerConfig;
+pub use control::modes;
 pub use control::{ControlLoop, LoopEvents, LoopInput, LoopOutput, PointObservation};

@@ -176,6 +176,9 @@ pub struct ControlTelemetry {
     pub blind_retreat: bool,
     /// L_rr is singular: ω_d held.
     pub ibvs_singular: bool,
+    /// The camera twist IBVS asks for (eq. 12: v_c in m/s, then ω_c in rad/s, camera
+    /// frame), before the loop's safety caps; null when IBVS did not run this tick.
+    pub camera_twist: Option<[f64; 6]>,
     /// φ2 + θ2 as the loop measures it: converges to the surface tilt when aligned (paper
     /// Fig. 8a).
     pub tool_pitch_rad: f64,
@@ -225,6 +228,7 @@ impl ControlTelemetry {
             detached: false,
             blind_retreat: false,
             ibvs_singular: false,
+            camera_twist: None,
             tool_pitch_rad: 0.0,
             p_d_m: [0.0; 3],
             v_d_mps: [0.0; 3],

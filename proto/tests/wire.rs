@@ -90,6 +90,7 @@ fn control(g: &mut Gen) -> ControlTelemetry {
         detached: g.bool(),
         blind_retreat: g.bool(),
         ibvs_singular: g.bool(),
+        camera_twist: g.bool().then(|| g.arr()),
         tool_pitch_rad: g.f64(),
         p_d_m: g.arr(),
         v_d_mps: g.arr(),

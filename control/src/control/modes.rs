@@ -1,8 +1,11 @@
 //! The mode state machine: hover → align → approach → track → retreat → hover.
 //!
 //! Pure: it sees booleans and the measured force, keeps its own timers from the `dt` it
-//! is given, and says which mode the loop is in and why it changed. The control loop
-//! owns what each mode *does*.
+//! is given, and says which mode the loop is in and why it changed. Each mode is in one
+//! file, `modes/<mode>.rs`: its transitions out (for the machine), and what the loop does
+//! in it (its guards, its entry actions and its reference s_z,d). This file has what all
+//! modes share: the contact debounce, the dwell timers and the safety checks that win
+//! over every mode's own rules.
 //!
 //! | from | to | when |
 //! |---|---|---|
@@ -25,6 +28,12 @@
 use aerotouch_proto::param::Spec;
 use aerotouch_proto::{Mode, ModeCommand, TransitionReason};
 use serde::{Deserialize, Serialize};
+
+pub(super) mod align;
+pub(super) mod approach;
+pub(super) mod hover;
+pub(super) mod retreat;
+pub(super) mod track;
 
 /// The modes' thresholds and speeds (`[controller.modes]`). The machine uses the
 /// thresholds; the loop uses the speeds and distances of each mode.
@@ -268,18 +277,13 @@ impl ModeMachine {
         }
     }
 
-    fn decide(&self, input: &ModeInputs) -> (Option<(Mode, TransitionReason)>, Option<Rejection>) {
+    /// Safety first (over-force in a mode that may touch, then blind sensors), then the
+    /// current mode's own transitions (its file: `modes/<mode>.rs`).
+    fn decide(&self, input: &ModeInputs) -> Decision {
         use Mode::*;
         use ModeCommand as C;
         use TransitionReason as R;
         let p = self.params;
-        let cmd = input.command;
-        let aligned = self.aligned_for_s >= p.aligned_dwell_s;
-        let not_applicable = |command| Rejection::NotApplicable {
-            mode: self.mode,
-            command,
-        };
-        // Safety first: over-force in any mode that may touch, then blind sensors.
         if matches!(self.mode, Approach | Track) && input.force_n > p.force_limit_n {
             return (Some((Retreat, R::OverForce)), None);
         }
@@ -290,77 +294,30 @@ impl ModeMachine {
                 Hover | Retreat => {}
             }
             // Only commands that stop something still apply.
-            if cmd.is_some_and(|c| !matches!(c, C::Hold | C::Retreat)) {
+            if input.command.is_some_and(|c| !matches!(c, C::Hold | C::Retreat)) {
                 return (None, Some(Rejection::SensorFault));
             }
         }
         match self.mode {
-            Hover => match cmd {
-                Some(C::Align) if input.features_fresh => (Some((Align, R::Commanded)), None),
-                Some(C::Align) => (None, Some(Rejection::NoFeatures)),
-                Some(C::Approach) => (None, Some(Rejection::NotAligned)),
-                Some(c @ C::Retreat) => (None, Some(not_applicable(c))),
-                Some(C::Hold) | None => (None, None),
-            },
-            Align => {
-                if !input.features_fresh {
-                    return (Some((Hover, R::FeatureLoss)), None);
-                }
-                match cmd {
-                    Some(C::Hold | C::Retreat) => (Some((Hover, R::Commanded)), None),
-                    Some(C::Approach) if aligned => (Some((Approach, R::Commanded)), None),
-                    Some(C::Approach) => (None, Some(Rejection::NotAligned)),
-                    Some(C::Align) => (None, None),
-                    None if p.auto_advance && aligned => (Some((Approach, R::Aligned)), None),
-                    None => (None, None),
-                }
-            }
-            Approach => {
-                // Touching without features: no scale to latch and nothing to servo on.
-                if self.in_contact && !input.features_fresh {
-                    return (Some((Retreat, R::FeatureLoss)), None);
-                }
-                if self.in_contact {
-                    return (Some((Track, R::Contact)), None);
-                }
-                if !input.features_fresh {
-                    return (Some((Hover, R::FeatureLoss)), None);
-                }
-                match cmd {
-                    Some(C::Hold) => (Some((Hover, R::Commanded)), None),
-                    Some(C::Retreat) => (Some((Retreat, R::Commanded)), None),
-                    Some(c @ C::Align) => (None, Some(not_applicable(c))),
-                    Some(C::Approach) | None if input.approach_exhausted => (Some((Retreat, R::NoContact)), None),
-                    Some(C::Approach) | None => (None, None),
-                }
-            }
-            Track => {
-                if !input.features_fresh {
-                    return (Some((Retreat, R::FeatureLoss)), None);
-                }
-                if self.detached_for_s > p.max_detach_s {
-                    return (Some((Retreat, R::ContactLost)), None);
-                }
-                match cmd {
-                    Some(C::Retreat | C::Hold) => (Some((Retreat, R::Commanded)), None),
-                    Some(c @ (C::Align | C::Approach)) => (None, Some(not_applicable(c))),
-                    None => (None, None),
-                }
-            }
-            Retreat => {
-                if input.retreat_done {
-                    return (Some((Hover, R::RetreatDone)), None);
-                }
-                match cmd {
-                    Some(C::Hold) if self.in_contact => (None, Some(Rejection::InContact)),
-                    Some(C::Hold) => (Some((Hover, R::Commanded)), None),
-                    Some(c @ (C::Align | C::Approach)) => (None, Some(not_applicable(c))),
-                    Some(C::Retreat) | None => (None, None),
-                }
-            }
+            Hover => hover::next(self, input),
+            Align => align::next(self, input),
+            Approach => approach::next(self, input),
+            Track => track::next(self, input),
+            Retreat => retreat::next(self, input),
+        }
+    }
+
+    /// A command that does not apply in the current mode.
+    fn not_applicable(&self, command: ModeCommand) -> Rejection {
+        Rejection::NotApplicable {
+            mode: self.mode,
+            command,
         }
     }
 }
+
+/// The next mode and why, or why a command was refused.
+type Decision = (Option<(Mode, TransitionReason)>, Option<Rejection>);
 
 #[cfg(test)]
 mod tests {
