@@ -117,6 +117,8 @@ struct Telemetry {
 
 pub struct Station {
     pub keys: Keys,
+    /// The `sender` of this station's commands: `ground-<random>`, new at every start.
+    pub identity: String,
     session: aerotouch_link::zenoh::Session,
     mode_out: Mutex<Outlet>,
     taps: Arc<Taps>,
@@ -133,6 +135,20 @@ pub struct Station {
     oneshot: Arc<Mutex<Vec<ForceCommand>>>,
     _token: aerotouch_link::zenoh::liveliness::LivelinessToken,
     _subs: Vec<aerotouch_link::zenoh::pubsub::Subscriber<()>>,
+}
+
+/// `ground-` and 16 hex digits from the process's randomly seeded hasher: a station
+/// restarted on the same host is another session.
+fn session_identity() -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos()),
+    );
+    h.write_u32(std::process::id());
+    format!("ground-{:016x}", h.finish())
 }
 
 impl std::fmt::Debug for Station {
@@ -247,8 +263,11 @@ impl Station {
             .declare_token(keys.alive_ground())
             .wait()
             .map_err(|e| anyhow!(e))?;
-        let mode_out = Mutex::new(Outlet::new(&session, &keys.cmd_mode(), "ground", true)?);
-        let force_out = Outlet::new(&session, &keys.cmd_force(), "ground", true)?;
+        // A new identity at every start: the agent takes a restarted sender only as a new
+        // session (docs/protocol.md, `seq`).
+        let identity = session_identity();
+        let mode_out = Mutex::new(Outlet::new(&session, &keys.cmd_mode(), &identity, true)?);
+        let force_out = Outlet::new(&session, &keys.cmd_force(), &identity, true)?;
         let source = Arc::new(Mutex::new(Source::Off));
         let stop_stream = Arc::new(AtomicBool::new(false));
         let oneshot = Arc::new(Mutex::new(Vec::new()));
@@ -262,6 +281,7 @@ impl Station {
                 .spawn(move || stream_loop(force_out, &vehicle, &source, &oneshot, &last, &stop))?
         };
         Ok(Station {
+            identity,
             keys,
             session,
             mode_out,
@@ -412,7 +432,7 @@ impl Station {
     }
 
     fn params(&self, request: &ParamRequest, timeout: Duration) -> Result<ParamReply> {
-        let bytes = Sender::new("ground").encode(request, unix_now_s());
+        let bytes = Sender::new(&self.identity).encode(request, unix_now_s());
         let replies = self
             .session
             .get(self.keys.cmd_params())

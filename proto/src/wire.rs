@@ -192,6 +192,74 @@ impl SeqTracker {
     }
 }
 
+/// What a receiver of commands takes: a message stamped within its age limit of the
+/// receiver's clock (either way; sender and receiver clocks must agree to within it, as
+/// NTP keeps them), and, from the session it is following, only a sequence number above
+/// the last one taken. A sender starts over only as a new session: a new `sender`
+/// identity (the ground's is `ground-<random>`, new at every start). The same identity at
+/// a sequence it has passed is a replay, however far back.
+#[derive(Debug, Clone, Default)]
+pub struct CommandGate {
+    session: Option<(String, u64)>,
+}
+
+/// A command the gate let through.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Admitted {
+    /// The first message of a session the gate was not following (a new stream).
+    pub new_session: bool,
+}
+
+/// Why the gate refused a command (counted, never applied).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GateError {
+    #[error(
+        "stamped {age_s:.3} s from this clock, beyond the {max_age_s} s allowed: stale or replayed (clocks apart?)"
+    )]
+    Stale { age_s: f64, max_age_s: f64 },
+    #[error(
+        "sequence {seq} from {sender} after {last}: repeated or replayed (a restarted sender needs a new identity)"
+    )]
+    Replayed { sender: String, seq: u64, last: u64 },
+}
+
+impl CommandGate {
+    /// Whether the message `sender`/`seq`, stamped `stamp_s` on its sender's clock, may be
+    /// applied at `now_s` on ours.
+    pub fn admit(
+        &mut self,
+        sender: &str,
+        seq: u64,
+        stamp_s: f64,
+        now_s: f64,
+        max_age_s: f64,
+    ) -> Result<Admitted, GateError> {
+        let age_s = now_s - stamp_s;
+        // NaN (no usable stamp) is stale too.
+        let within = age_s.abs() <= max_age_s;
+        if !within {
+            return Err(GateError::Stale { age_s, max_age_s });
+        }
+        match &mut self.session {
+            Some((current, last)) if current == sender => {
+                if seq <= *last {
+                    return Err(GateError::Replayed {
+                        sender: sender.to_string(),
+                        seq,
+                        last: *last,
+                    });
+                }
+                *last = seq;
+                Ok(Admitted { new_session: false })
+            }
+            _ => {
+                self.session = Some((sender.to_string(), seq));
+                Ok(Admitted { new_session: true })
+            }
+        }
+    }
+}
+
 /// The header of a binary camera frame, 40 bytes, little-endian:
 /// magic `ATFR`, schema (u16), pixel format (u16, 1 = 8-bit grey), width, height (u32),
 /// sequence (u64), sender time (f64, Unix s), capture time (f64, the source's clock, s).

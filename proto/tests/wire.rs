@@ -449,3 +449,60 @@ fn frames_round_trip_and_bad_frames_are_errors() {
     );
     assert!(FrameHeader::decode(&payload[..10]).is_err());
 }
+
+#[test]
+fn the_command_gate_refuses_stale_and_replayed_commands() {
+    use aerotouch_proto::wire::{Admitted, CommandGate, GateError};
+    let now = 1_765_612_345.0;
+    let mut gate = CommandGate::default();
+    // Given a session followed from sequence 5,
+    assert_eq!(
+        gate.admit("ground-a", 5, now, now, 2.0),
+        Ok(Admitted { new_session: true })
+    );
+    assert_eq!(
+        gate.admit("ground-a", 6, now + 0.1, now + 0.1, 2.0),
+        Ok(Admitted { new_session: false })
+    );
+    // a message an hour old is refused, whatever its sequence or sender;
+    assert!(matches!(
+        gate.admit("ground-a", 7, now - 3600.0, now, 2.0),
+        Err(GateError::Stale { .. })
+    ));
+    assert!(matches!(
+        gate.admit("old", 0, now - 3600.0, now, 2.0),
+        Err(GateError::Stale { .. })
+    ));
+    // so is one stamped ahead of this clock by more than the limit, and a NaN stamp;
+    assert!(matches!(
+        gate.admit("ground-a", 7, now + 5.0, now, 2.0),
+        Err(GateError::Stale { .. })
+    ));
+    assert!(matches!(
+        gate.admit("ground-a", 7, f64::NAN, now, 2.0),
+        Err(GateError::Stale { .. })
+    ));
+    // the same identity starting over at 0, or repeating a sequence, is a replay;
+    assert!(matches!(
+        gate.admit("ground-a", 0, now, now, 2.0),
+        Err(GateError::Replayed { last: 6, .. })
+    ));
+    assert!(matches!(
+        gate.admit("ground-a", 6, now, now, 2.0),
+        Err(GateError::Replayed { .. })
+    ));
+    // and a refusal leaves the session where it was.
+    assert_eq!(
+        gate.admit("ground-a", 7, now, now, 2.0),
+        Ok(Admitted { new_session: false })
+    );
+    // A new identity is a new session, from any sequence.
+    assert_eq!(
+        gate.admit("ground-b", 0, now, now, 2.0),
+        Ok(Admitted { new_session: true })
+    );
+    assert_eq!(
+        gate.admit("ground-b", 1, now, now, 2.0),
+        Ok(Admitted { new_session: false })
+    );
+}

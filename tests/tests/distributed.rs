@@ -10,10 +10,10 @@ use aerotouch_e2e::{binary, free_tcp_port, free_udp_port, serial, Proc};
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Role};
 use aerotouch_proto::keys::{Keys, VehicleId};
-use aerotouch_proto::message::{ParamReply, ParamRequest, SimFault, StateTelemetry};
+use aerotouch_proto::message::{ModeRequest, ParamReply, ParamRequest, SimFault, StateTelemetry};
 use aerotouch_proto::mode::{FdSource, Trip};
 use aerotouch_proto::wire::Sender;
-use aerotouch_proto::Mode;
+use aerotouch_proto::{Mode, ModeCommand};
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -534,6 +534,32 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
             .expect("a ceiling"),
         "{limit:?}"
     );
+    // Replayed mode commands are refused and counted, nothing applied: an hour-old align
+    // (an outsider replaying a capture), and an align repeating a sequence its sender has
+    // passed (the same identity at 0 again).
+    let before = w.latest().expect("telemetry");
+    let mut replayer = Sender::new("replayer");
+    let hold = ModeRequest {
+        command: ModeCommand::Hold,
+    };
+    let align = ModeRequest {
+        command: ModeCommand::Align,
+    };
+    put(&mode, replayer.encode(&hold, unix_now_s()));
+    put(&mode, replayer.encode(&hold, unix_now_s()));
+    put(&mode, Sender::new("old-ground").encode(&align, unix_now_s() - 3600.0));
+    put(&mode, Sender::new("replayer").encode(&align, unix_now_s()));
+    w.wait_for("the replays counted", Duration::from_secs(5), &v, |s| {
+        s.counters.messages_rejected >= before.counters.messages_rejected + 2
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    let after = w.latest().expect("telemetry");
+    assert_eq!(
+        after.counters.messages_rejected - before.counters.messages_rejected,
+        2,
+        "{after:?}"
+    );
+    assert_eq!(after.control.mode, Mode::Hover, "a replayed align was applied");
     // Still alive and well.
     let t = unix_now_s();
     w.wait_for("telemetry after all that", Duration::from_secs(2), &v, |_| {

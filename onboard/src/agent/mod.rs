@@ -34,7 +34,7 @@ use aerotouch_proto::message::{
 };
 use aerotouch_proto::mode::TransitionReason;
 use aerotouch_proto::param::{self, Spec};
-use aerotouch_proto::wire::{decode, FrameHeader, SeqTracker};
+use aerotouch_proto::wire::{decode, CommandGate, FrameHeader};
 use aerotouch_proto::Mode;
 use aerotouch_vision::source::{FrameSource, SourceError};
 use aerotouch_vision::{Extraction, Extractor, LossReason};
@@ -76,6 +76,10 @@ pub struct RuntimeConfig {
     pub state_timeout_s: f64,
     /// No flight-controller HEARTBEAT for this long: lost (PX4 sends at 1 Hz).
     pub heartbeat_timeout_s: f64,
+    /// A command (`cmd/force`, `cmd/mode`) stamped further than this from the agent's
+    /// clock, either way, is refused as stale or replayed: the ground's clock must agree
+    /// with the vehicle's to within it (NTP), s.
+    pub max_command_age_s: f64,
 }
 
 impl Default for RuntimeConfig {
@@ -86,6 +90,7 @@ impl Default for RuntimeConfig {
             image_hz: 2.0,
             state_timeout_s: aerotouch_control::agent_core::DEFAULT_STATE_TIMEOUT_S,
             heartbeat_timeout_s: 1.5,
+            max_command_age_s: 2.0,
         }
     }
 }
@@ -98,6 +103,10 @@ impl RuntimeConfig {
         Spec::within("image_hz", "Hz", 0.0, 30.0).fixed(),
         Spec::within("state_timeout_s", "s", 0.0, 1.0).open_below().fixed(),
         Spec::at_least("heartbeat_timeout_s", "s", 0.5).fixed(),
+        Spec::within("max_command_age_s", "s", 0.0, 60.0)
+            .open_below()
+            .fixed()
+            .safety(),
     ];
 }
 
@@ -217,32 +226,32 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
     // in front of the control thread.
     let (tx, rx) = mpsc::sync_channel::<(Inbound, f64)>(COMMAND_QUEUE);
 
-    // Commands: decoded in the callback, sequence-checked, counted when bad.
+    // Commands: decoded in the callback, passed through a gate (age, sequence, session),
+    // counted when bad.
+    let max_age_s = cfg.agent.max_command_age_s;
     let _force_sub = {
         let (tx, shared) = (tx.clone(), shared.clone());
-        let tracking: Mutex<(SeqTracker, Option<String>)> = Mutex::new((SeqTracker::default(), None));
+        let gate = Mutex::new(CommandGate::default());
         session
             .declare_subscriber(keys.cmd_force())
             .callback(move |sample| {
                 let now = unix_now_s();
-                match aerotouch_link::decode_sample::<ForceCommand>(&sample) {
-                    Ok(env) => {
-                        let Ok(mut guard) = tracking.lock() else { return };
-                        let (seq, sender) = &mut *guard;
-                        let new_sender = sender.as_deref() != Some(env.sender.as_str());
-                        if new_sender {
-                            *seq = SeqTracker::default();
-                            *sender = Some(env.sender.clone());
-                        }
-                        let before = seq.stats().restarts;
-                        if seq.accept(env.seq) {
-                            let restarted = new_sender || seq.stats().restarts > before;
-                            if tx
-                                .try_send((Inbound::Force(env.body, env.stamp_s, restarted), now))
-                                .is_err()
-                            {
-                                shared.rejects.add("cmd/force (queue full)", &"dropped");
-                            }
+                let admitted = aerotouch_link::decode_sample::<ForceCommand>(&sample)
+                    .map_err(|e| e.to_string())
+                    .and_then(|env| {
+                        let mut gate = gate.lock().map_err(|e| e.to_string())?;
+                        let a = gate
+                            .admit(&env.sender, env.seq, env.stamp_s, now, max_age_s)
+                            .map_err(|e| e.to_string())?;
+                        Ok((env, a))
+                    });
+                match admitted {
+                    Ok((env, a)) => {
+                        if tx
+                            .try_send((Inbound::Force(env.body, env.stamp_s, a.new_session), now))
+                            .is_err()
+                        {
+                            shared.rejects.add("cmd/force (queue full)", &"dropped");
                         }
                     }
                     Err(e) => shared.rejects.add("cmd/force", &e),
@@ -253,18 +262,28 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
     };
     let _mode_sub = {
         let (tx, shared) = (tx.clone(), shared.clone());
+        let gate = Mutex::new(CommandGate::default());
         session
             .declare_subscriber(keys.cmd_mode())
-            .callback(
-                move |sample| match aerotouch_link::decode_sample::<ModeRequest>(&sample) {
+            .callback(move |sample| {
+                let now = unix_now_s();
+                let admitted = aerotouch_link::decode_sample::<ModeRequest>(&sample)
+                    .map_err(|e| e.to_string())
+                    .and_then(|env| {
+                        let mut gate = gate.lock().map_err(|e| e.to_string())?;
+                        gate.admit(&env.sender, env.seq, env.stamp_s, now, max_age_s)
+                            .map_err(|e| e.to_string())?;
+                        Ok(env)
+                    });
+                match admitted {
                     Ok(env) => {
-                        if tx.try_send((Inbound::Mode(env.body), unix_now_s())).is_err() {
+                        if tx.try_send((Inbound::Mode(env.body), now)).is_err() {
                             shared.rejects.add("cmd/mode (queue full)", &"dropped");
                         }
                     }
                     Err(e) => shared.rejects.add("cmd/mode", &e),
-                },
-            )
+                }
+            })
             .wait()
             .map_err(|e| anyhow!(e))?
     };
