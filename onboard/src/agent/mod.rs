@@ -34,7 +34,7 @@ use aerotouch_proto::message::{
 };
 use aerotouch_proto::mode::TransitionReason;
 use aerotouch_proto::param::{self, Spec};
-use aerotouch_proto::wire::{decode, CommandGate, FrameHeader};
+use aerotouch_proto::wire::{decode, Admitted, CommandGate, FrameHeader};
 use aerotouch_proto::Mode;
 use aerotouch_vision::source::{FrameSource, SourceError};
 use aerotouch_vision::{Extraction, Extractor, LossReason};
@@ -236,16 +236,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
             .declare_subscriber(keys.cmd_force())
             .callback(move |sample| {
                 let now = unix_now_s();
-                let admitted = aerotouch_link::decode_sample::<ForceCommand>(&sample)
-                    .map_err(|e| e.to_string())
-                    .and_then(|env| {
-                        let mut gate = gate.lock().map_err(|e| e.to_string())?;
-                        let a = gate
-                            .admit(&env.sender, env.seq, env.stamp_s, now, max_age_s)
-                            .map_err(|e| e.to_string())?;
-                        Ok((env, a))
-                    });
-                match admitted {
+                match admit::<ForceCommand>(&sample, &gate, now, max_age_s) {
                     Ok((env, a)) => {
                         if tx
                             .try_send((Inbound::Force(env.body, env.stamp_s, a.new_session), now))
@@ -267,16 +258,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
             .declare_subscriber(keys.cmd_mode())
             .callback(move |sample| {
                 let now = unix_now_s();
-                let admitted = aerotouch_link::decode_sample::<ModeRequest>(&sample)
-                    .map_err(|e| e.to_string())
-                    .and_then(|env| {
-                        let mut gate = gate.lock().map_err(|e| e.to_string())?;
-                        gate.admit(&env.sender, env.seq, env.stamp_s, now, max_age_s)
-                            .map_err(|e| e.to_string())?;
-                        Ok(env)
-                    });
-                match admitted {
-                    Ok(env) => {
+                match admit::<ModeRequest>(&sample, &gate, now, max_age_s) {
+                    Ok((env, _)) => {
                         if tx.try_send((Inbound::Mode(env.body), now)).is_err() {
                             shared.rejects.add("cmd/mode (queue full)", &"dropped");
                         }
@@ -613,6 +596,21 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
         unix_now_s() - started
     );
     Ok(())
+}
+
+/// A command decoded and through its key's gate, or why not (for the reject count).
+fn admit<T: serde::de::DeserializeOwned + aerotouch_proto::wire::Kind>(
+    sample: &aerotouch_link::zenoh::sample::Sample,
+    gate: &Mutex<CommandGate>,
+    now_s: f64,
+    max_age_s: f64,
+) -> Result<(aerotouch_proto::wire::Envelope<T>, Admitted), String> {
+    let env = aerotouch_link::decode_sample::<T>(sample).map_err(|e| e.to_string())?;
+    let mut gate = gate.lock().map_err(|e| e.to_string())?;
+    let admitted = gate
+        .admit(&env.sender, env.seq, env.stamp_s, now_s, max_age_s)
+        .map_err(|e| e.to_string())?;
+    Ok((env, admitted))
 }
 
 /// The supervisor and the loop for a configuration.
