@@ -712,7 +712,7 @@
 
   const settable = (name) => Boolean(specs[name] && specs[name].live);
 
-  // A spec's range in words: `> 0`, `in (0, 2]`, `≤ 8 (safety ceiling)`.
+  // A spec's range in words: `> 0 m`, `in (0, 2] s`, `> 0 N; safety limit: at most 8 over the link`.
   function describeSpec(spec) {
     if (!spec) return '';
     const lo = spec.min === null ? null : `${spec.min_exclusive ? '(' : '['}${spec.min}`;
