@@ -94,6 +94,10 @@ struct SurfaceArgs {
     /// Also write the panel's token to this file (mode 0600).
     #[arg(long)]
     panel_token_file: Option<PathBuf>,
+    /// A host name the panel answers to, besides IP addresses and localhost (repeat for
+    /// more): a request naming any other host gets 403.
+    #[arg(long = "panel-host", value_name = "NAME")]
+    panel_hosts: Vec<String>,
     /// The panel's files (default: web/static of this source tree).
     #[arg(long)]
     web_root: Option<PathBuf>,
@@ -149,6 +153,10 @@ impl SurfaceArgs {
                         max_force_n: plan.max_force,
                         lambda1: plan.lambda1,
                         tau_s: plan.tau,
+                    },
+                    hardening: panel::Hardening {
+                        hosts: self.panel_hosts.clone(),
+                        ..panel::Hardening::default()
                     },
                 };
                 match Panel::start(station.clone(), cfg) {

@@ -4,7 +4,12 @@
 //!
 //! Threads: a hub takes what the station hears ([`Station::tap`]), keeps the snapshot and
 //! the plot history, and broadcasts to the WebSocket clients; a one-thread Tokio runtime
-//! runs axum. Commands call the station on Tokio's blocking pool.
+//! runs axum behind [`http`]'s connection guard (a cap, header and idle timeouts, Host and
+//! Origin checks, security headers). Commands call the station on Tokio's blocking pool.
+
+mod http;
+
+pub use http::Hardening;
 
 use crate::station::{Source, Station, Update};
 use crate::viewer::GeometryWatch;
@@ -15,8 +20,9 @@ use aerotouch_viz::Throttle;
 use anyhow::{anyhow, Context, Result};
 use axum::body::Bytes;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::State;
+use axum::extract::{Request, State};
 use axum::http::{HeaderMap, StatusCode};
+use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
@@ -56,6 +62,7 @@ pub struct PanelConfig {
     pub web_root: PathBuf,
     pub token: String,
     pub limits: Limits,
+    pub hardening: Hardening,
 }
 
 /// A running panel server; dropping it stops it.
@@ -110,6 +117,8 @@ struct Shared {
     token: String,
     limits: Limits,
     counters: Counters,
+    connections: Arc<http::ConnectionCounters>,
+    hosts: Vec<String>,
     snapshot: Mutex<Snapshot>,
     out: broadcast::Sender<Message>,
 }
@@ -138,7 +147,7 @@ impl Shared {
 
     fn ground(&self) -> Value {
         let (received, rejected) = self.station.telemetry_counts();
-        let c = &self.counters;
+        let (c, n) = (&self.counters, &self.connections);
         json!({
             "f_d_source": self.station.source_name(),
             "telemetry_received": received,
@@ -147,6 +156,10 @@ impl Shared {
             "commands_refused": c.refused.load(Ordering::Relaxed),
             "unauthorized": c.unauthorized.load(Ordering::Relaxed),
             "clients": c.clients.load(Ordering::Relaxed),
+            "forbidden": n.forbidden.load(Ordering::Relaxed),
+            "connections_open": n.open.load(Ordering::Relaxed),
+            "connections_refused": n.refused.load(Ordering::Relaxed),
+            "connections_timed_out": n.timed_out.load(Ordering::Relaxed),
             "updates_dropped": self.station.updates_dropped(),
         })
     }
@@ -213,6 +226,8 @@ impl Panel {
             token: cfg.token,
             limits: cfg.limits,
             counters: Counters::default(),
+            connections: Arc::default(),
+            hosts: cfg.hardening.hosts.clone(),
             snapshot: Mutex::new(Snapshot::default()),
             out,
         });
@@ -245,7 +260,10 @@ impl Panel {
             .route("/api/force", post(force))
             .route("/api/estop", post(estop))
             .fallback_service(tower_http::services::ServeDir::new(&cfg.web_root))
-            .with_state(shared);
+            .layer(axum::middleware::from_fn_with_state(shared.clone(), guard))
+            .layer(axum::middleware::from_fn(http::security_headers))
+            .with_state(shared.clone());
+        let (hardening, connections) = (cfg.hardening, shared.connections.clone());
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
@@ -259,12 +277,10 @@ impl Panel {
                         return;
                     }
                 };
-                let served = axum::serve(listener, app).with_graceful_shutdown(async {
+                http::serve(listener, app, hardening, connections, async {
                     let _ = shutdown_rx.await;
-                });
-                if let Err(e) = served.await {
-                    error!("panel: {e}");
-                }
+                })
+                .await;
             });
         })?);
         Ok(Panel {
@@ -403,6 +419,20 @@ fn thumbnail(width_px: u32, height_px: u32, pixels: &[u8]) -> Option<Vec<u8>> {
     Some(out)
 }
 
+/// Answers 403 to a request for another host or from another site's page ([`http::refusal`]).
+async fn guard(State(sh): State<Arc<Shared>>, req: Request, next: Next) -> Response {
+    if let Some(why) = http::refusal(req.headers(), &sh.hosts) {
+        sh.connections.forbidden.fetch_add(1, Ordering::Relaxed);
+        sh.event(format!(
+            "{} {} refused: {why}",
+            req.method(),
+            http::clip(req.uri().path())
+        ));
+        return http::forbidden(&why);
+    }
+    next.run(req).await
+}
+
 async fn ws(State(sh): State<Arc<Shared>>, upgrade: WebSocketUpgrade) -> Response {
     upgrade.on_upgrade(move |socket| client(socket, sh))
 }
@@ -417,8 +447,16 @@ async fn client(mut socket: WebSocket, sh: Arc<Shared>) {
         "history": sh.history(),
     });
     if socket.send(Message::Text(hello.to_string().into())).await.is_ok() {
+        // Pings keep a quiet link (no telemetry) inside the idle timeout; a browser answers them.
+        let mut ping = tokio::time::interval(http::WS_PING);
+        ping.tick().await;
         loop {
             tokio::select! {
+                _ = ping.tick() => {
+                    if socket.send(Message::Ping(Bytes::new())).await.is_err() {
+                        break;
+                    }
+                }
                 msg = rx.recv() => match msg {
                     Ok(m) => {
                         if socket.send(m).await.is_err() {

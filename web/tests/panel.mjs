@@ -192,7 +192,7 @@ async function main() {
     ok: false, failed_step: null, error: null,
     state_rate_hz: null, state_rate_window_s: null, state_rate_10s_min_hz: null,
     receive_latency_ms: null, draw_latency_ms: null, thumbnails: 0,
-    steps: {}, page_errors: [], console_errors: [],
+    steps: {}, page_errors: [], console_errors: [], csp_violations: [],
   };
   let currentStep = 'launch';
 
@@ -226,6 +226,13 @@ async function main() {
     });
   }
 
+  // Whatever the panel's Content-Security-Policy blocks, on every page of the run.
+  await context.addInitScript(() => {
+    window.aerotouchCspViolations = [];
+    document.addEventListener('securitypolicyviolation', (e) => {
+      window.aerotouchCspViolations.push(`${e.violatedDirective} blocked ${e.blockedURI || 'inline'}`);
+    });
+  });
   const page = context.pages()[0] || await context.newPage();
   watchErrors(page, 'page 1');
   const sampler = new Sampler(page);
@@ -238,6 +245,11 @@ async function main() {
       await body();
       if (result.page_errors.length > 0) {
         throw new StepFailed(`uncaught page error: ${result.page_errors.join('; ')}`);
+      }
+      const blocked = await page.evaluate(() => window.aerotouchCspViolations || []).catch(() => []);
+      if (blocked.length > 0) {
+        result.csp_violations = blocked;
+        throw new StepFailed(`the Content-Security-Policy blocked: ${blocked.join('; ')}`);
       }
     } catch (err) {
       result.steps[name] = { ok: false, duration_s: (Date.now() - started) / 1000 };
@@ -256,7 +268,11 @@ async function main() {
 
   try {
     await step('a', 'the panel loads and its WebSocket connects', async () => {
-      await page.goto(`${options.url}#token=${encodeURIComponent(options.token)}`, { waitUntil: 'load' });
+      const answer = await page.goto(`${options.url}#token=${encodeURIComponent(options.token)}`, { waitUntil: 'load' });
+      const policy = answer.headers()['content-security-policy'] || '';
+      if (!policy.includes("default-src 'self'")) {
+        throw new StepFailed(`the page came without its Content-Security-Policy (${JSON.stringify(policy)})`);
+      }
       await page.waitForSelector('#ws-status[data-state="connected"]', { timeout: 10000 })
         .catch(() => { throw new StepFailed('#ws-status did not show "connected" within 10 s'); });
       if (new URL(page.url()).hash.includes('token')) {
