@@ -15,6 +15,10 @@ use mavlink::dialects::common::{
 use mavlink::MavHeader;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
+pub mod signing;
+
+pub use signing::{FrameRefusal, Framing, Refused, SigningKey};
+
 /// Who talks to whom.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FcIds {

@@ -99,6 +99,27 @@ impl Vehicle {
         std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
         let onboard_listen = format!("tcp/127.0.0.1:{}", ports.onboard_port);
         let mavlink = format!("127.0.0.1:{}", ports.mavlink_port);
+        // A fresh MAVLink signing key for this run, shared by the agent and the simulated
+        // flight controller (`aerotouch-onboard mavlink-key`, as a user makes one).
+        let key = logs.join("mavlink.key");
+        match std::fs::remove_file(&key) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(e).with_context(|| format!("removing the last run's {}", key.display()))
+            }
+            _ => {}
+        }
+        let made = Command::new(sibling("aerotouch-onboard")?)
+            .arg("mavlink-key")
+            .arg(&key)
+            .output()
+            .context("running aerotouch-onboard mavlink-key")?;
+        if !made.status.success() {
+            bail!(
+                "aerotouch-onboard mavlink-key: {}",
+                String::from_utf8_lossy(&made.stderr).trim()
+            );
+        }
+        let key = key.display().to_string();
         let mut onboard = vec![
             "run".to_string(),
             "--vehicle".into(),
@@ -111,6 +132,8 @@ impl Vehicle {
             ports.ground_endpoint.clone(),
             "--fc".into(),
             mavlink.clone(),
+            "--fc-key".into(),
+            key.clone(),
             "--exit-on-stdin-close".into(),
         ];
         if let Some(c) = agent_config {
@@ -127,6 +150,8 @@ impl Vehicle {
             onboard_listen,
             "--mavlink".into(),
             mavlink,
+            "--mavlink-key".into(),
+            key,
             "--exit-on-stdin-close".into(),
         ];
         let raise = may_raise_priority();

@@ -38,6 +38,12 @@ enum Command {
     },
     /// Run the feature extractor on every image file in a directory (sorted by name).
     Features(FeaturesArgs),
+    /// Make a MAVLink 2 signing key: 32 random bytes as 64 hex digits in a new file (mode
+    /// 0600), for `run --fc-key` and the flight controller (PX4 takes it by SETUP_SIGNING).
+    MavlinkKey {
+        /// The file to create (an existing one is not overwritten).
+        file: PathBuf,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -58,9 +64,18 @@ struct RunArgs {
     /// The flight controller's MAVLink UDP address (PX4 SITL's onboard port is 14580).
     #[arg(long, default_value = "127.0.0.1:14580")]
     fc: std::net::SocketAddr,
-    /// The local MAVLink address (port 0: any free port).
-    #[arg(long, default_value = "0.0.0.0:0")]
-    fc_bind: std::net::SocketAddr,
+    /// The local MAVLink address (port 0: any free port). Default: the address of the
+    /// interface that routes to the flight controller (127.0.0.1 for a local one).
+    #[arg(long)]
+    fc_bind: Option<std::net::SocketAddr>,
+    /// The MAVLink 2 signing key shared with the flight controller (a file of 64 hex
+    /// digits, mode 0600; `aerotouch-onboard mavlink-key FILE` makes one). Every frame is
+    /// then signed, and unsigned, forged or replayed frames are dropped and counted.
+    #[arg(long, value_name = "FILE")]
+    fc_key: Option<PathBuf>,
+    /// This link's id in the signatures (one per physical link to the flight controller).
+    #[arg(long, default_value_t = 1)]
+    fc_link_id: u8,
     /// The agent's configuration (TOML; `aerotouch-onboard config` prints every key).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -102,7 +117,17 @@ fn run(args: &RunArgs) -> Result<i32> {
             keys: Keys::new(vehicle),
             zenoh,
             fc_peer: args.fc,
-            fc_bind: args.fc_bind,
+            fc_bind: match args.fc_bind {
+                Some(a) => a,
+                None => aerotouch_onboard::agent::mavlink_udp::bind_towards(args.fc)?,
+            },
+            fc_key: args
+                .fc_key
+                .as_deref()
+                .map(aerotouch_fc::SigningKey::load)
+                .transpose()
+                .map_err(|e| anyhow::anyhow!(e))?,
+            fc_link_id: args.fc_link_id,
             status_every_s: args.status_every,
         },
         // No drivers for real devices yet: the simulator's, over Zenoh.
@@ -313,6 +338,13 @@ fn main() {
             Ok(0)
         }),
         Command::Features(args) => features(args),
+        Command::MavlinkKey { file } => aerotouch_fc::SigningKey::generate()
+            .and_then(|k| k.save_new(file))
+            .with_context(|| format!("writing the MAVLink key {}", file.display()))
+            .map(|()| {
+                println!("{}: a new MAVLink signing key (mode 0600)", file.display());
+                0
+            }),
     };
     match result {
         Ok(code) => std::process::exit(code),

@@ -2,7 +2,9 @@
 //! agent to fly as it would fly the real one.
 //!
 //! - a flight controller on MAVLink 2 over UDP, the way PX4 SITL offers one to a companion
-//!   computer: it answers the address it hears from, streams HEARTBEAT (1 Hz), ATTITUDE and
+//!   computer: it answers the first address it hears from (another only once that one has
+//!   been silent for 3 s), signs and verifies frames as PX4 does when given a key
+//!   (`--mavlink-key`: unsigned, forged and replayed frames dropped and counted), streams HEARTBEAT (1 Hz), ATTITUDE and
 //!   LOCAL_POSITION_NED (the state estimate, at configurable rates), takes
 //!   SET_ATTITUDE_TARGET, arming and offboard mode (COMMAND_LONG, acknowledged). Until it is
 //!   armed in offboard mode the airframe stays where it starts (on its stand), while the
@@ -52,6 +54,14 @@ pub struct ServeArgs {
     /// Where the flight controller listens for its companion computer (MAVLink 2, UDP).
     #[arg(long, default_value = "127.0.0.1:14580")]
     pub mavlink: SocketAddr,
+    /// The MAVLink 2 signing key shared with the companion (64 hex digits, mode 0600), as
+    /// PX4 holds one: every frame sent is signed, unsigned, forged and replayed ones are
+    /// dropped and counted.
+    #[arg(long, value_name = "FILE")]
+    pub mavlink_key: Option<std::path::PathBuf>,
+    /// The flight controller's link id in its signatures.
+    #[arg(long, default_value_t = 0)]
+    pub mavlink_link_id: u8,
     /// ATTITUDE rate, Hz.
     #[arg(long, default_value_t = 200.0)]
     pub attitude_hz: f64,
@@ -79,7 +89,17 @@ struct FcSide {
     sequence: u8,
     setpoints: u64,
     rejected: u64,
+    /// When the companion last sent a frame we took.
+    last_heard: Option<Instant>,
+    /// Dropped: what the framing refused (on a signed link: unsigned and forged frames),
+    /// and frames from an address other than the companion's while it talks.
+    refused: fc::Refused,
+    other_address: u64,
 }
+
+/// How long the companion must have been silent before another address takes its place
+/// (an agent restarted on a new port); a live companion is never displaced.
+const COMPANION_SILENT_S: f64 = 3.0;
 
 pub fn serve_command(args: &ServeArgs) -> Result<i32> {
     let set = scenario::load(&args.scenario, args.seed)?;
@@ -173,6 +193,16 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
         target_system: 1,
         target_component: 1,
     };
+    let framing = match &args.mavlink_key {
+        Some(path) => fc::Framing::signed(
+            &fc::SigningKey::load(path).map_err(|e| anyhow!(e))?,
+            args.mavlink_link_id,
+        ),
+        None => {
+            warn!(vehicle = %args.vehicle, "MAVLink unsigned (no --mavlink-key): any sender's frames are taken");
+            fc::Framing::unsigned()
+        }
+    };
     let mut side = FcSide::default();
     let on_stand = world.truth().body;
     let mut flying = false;
@@ -229,14 +259,37 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
             if silent {
                 continue;
             }
-            let Ok((_, msg)) = fc::decode(&buf[..n]) else {
-                side.rejected += 1;
-                continue;
+            let msg = match framing.decode(&buf[..n]) {
+                Ok((_, msg)) => msg,
+                Err(why) => {
+                    side.rejected += 1;
+                    if let Some(n) = side.refused.count(why) {
+                        warn!(vehicle = %args.vehicle, from = %from, "MAVLink frame dropped: {} (#{n})", why.as_str());
+                    }
+                    continue;
+                }
             };
+            // The first companion is kept while it talks.
             if side.peer != Some(from) {
-                info!(vehicle = %args.vehicle, "companion computer at {from}");
+                let silent_s = side.last_heard.map(|t| t.elapsed().as_secs_f64());
+                if side.peer.is_some() && silent_s.is_some_and(|s| s < COMPANION_SILENT_S) {
+                    side.rejected += 1;
+                    side.other_address += 1;
+                    if side.other_address <= 5 || side.other_address % 100 == 0 {
+                        warn!(vehicle = %args.vehicle, from = %from, "MAVLink frame from {from} dropped: the companion is {} (#{})",
+                            side.peer.map_or(String::new(), |p| p.to_string()), side.other_address);
+                    }
+                    continue;
+                }
+                match (side.peer, silent_s) {
+                    (Some(old), Some(s)) => {
+                        info!(vehicle = %args.vehicle, "companion computer at {from} (the one at {old} silent for {s:.1} s)")
+                    }
+                    _ => info!(vehicle = %args.vehicle, "companion computer at {from}"),
+                }
                 side.peer = Some(from);
             }
+            side.last_heard = Some(Instant::now());
             let reply = match fc::request(&msg, &fc_ids) {
                 None | Some(FcRequest::Other) | Some(FcRequest::Heartbeat) => None,
                 Some(FcRequest::Setpoint(Some(sp))) => {
@@ -274,7 +327,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 Some(FcRequest::UnsupportedCommand(c)) => Some(fc::command_ack(c, false)),
             };
             if let Some(r) = reply {
-                send(&socket, &mut side, &fc_ids, &r);
+                send(&socket, &framing, &mut side, &fc_ids, &r);
             }
         }
         if let Some(j) = arm_cmd.lock().ok().and_then(|mut g| g.take()) {
@@ -323,15 +376,15 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 let est = world.estimate();
                 if k % heartbeat_every == 0 {
                     let m = fc::autopilot_heartbeat(side.armed, side.offboard);
-                    send(&socket, &mut side, &fc_ids, &m);
+                    send(&socket, &framing, &mut side, &fc_ids, &m);
                 }
                 if k % attitude_every == 0 {
                     let m = fc::attitude_report(ms, &est.world_from_body, &est.body_rate_radps);
-                    send(&socket, &mut side, &fc_ids, &m);
+                    send(&socket, &framing, &mut side, &fc_ids, &m);
                 }
                 if k % position_every == 0 {
                     let m = fc::local_position_report(ms, &est.position_m, &est.velocity_mps);
-                    send(&socket, &mut side, &fc_ids, &m);
+                    send(&socket, &framing, &mut side, &fc_ids, &m);
                 }
             }
             if let Some(frame) = world.take_frame() {
@@ -363,7 +416,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
             let truth = world.truth();
             info!(
                 vehicle = %args.vehicle,
-                "t {:.1} s | {} | setpoints {} | force {:.2} N | at ({:.3}, {:.3}, {:.3}) m, yaw {:.1}° | frames {} (dropped {}) | behind by up to {:.1} ms (longest pass {:.1} ms, sleep {:.1} ms; frame put {:.1} ms) | rejected {}",
+                "t {:.1} s | {} | setpoints {} | force {:.2} N | at ({:.3}, {:.3}, {:.3}) m, yaw {:.1}° | frames {} (dropped {}) | behind by up to {:.1} ms (longest pass {:.1} ms, sleep {:.1} ms; frame put {:.1} ms) | rejected {}{}",
                 world.time_s(),
                 match (side.peer.is_some(), flying) {
                     (false, _) => "no companion yet",
@@ -383,6 +436,14 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 max_sleep_s * 1e3,
                 longest_put_us.swap(0, Ordering::Relaxed) as f64 * 1e-3,
                 side.rejected + rejected_zenoh.load(Ordering::Relaxed),
+                if side.refused.unsigned + side.refused.forged + side.other_address > 0 {
+                    format!(
+                        " (MAVLink: {} unsigned, {} forged, {} from another address)",
+                        side.refused.unsigned, side.refused.forged, side.other_address
+                    )
+                } else {
+                    String::new()
+                },
             );
             max_lag_s = 0.0;
             max_pass_s = 0.0;
@@ -396,9 +457,9 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
     Ok(0)
 }
 
-fn send(socket: &UdpSocket, side: &mut FcSide, ids: &FcIds, msg: &MavMessage) {
+fn send(socket: &UdpSocket, framing: &fc::Framing, side: &mut FcSide, ids: &FcIds, msg: &MavMessage) {
     let Some(peer) = side.peer else { return };
-    let bytes = fc::encode(ids, side.sequence, msg);
+    let bytes = framing.encode(ids, side.sequence, msg);
     side.sequence = side.sequence.wrapping_add(1);
     // A full socket buffer drops a stream message, as a serial link would.
     let _ = socket.send_to(&bytes, peer);

@@ -6,7 +6,7 @@
 //!
 //! These run one at a time (a lock): each is a real-time system sharing two cores.
 
-use aerotouch_e2e::{binary, free_tcp_port, free_udp_port, serial, Proc};
+use aerotouch_e2e::{binary, free_tcp_port, free_udp_port, run_with_deadline, serial, Proc, TempDir};
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Role};
 use aerotouch_proto::keys::{Keys, VehicleId};
@@ -15,6 +15,9 @@ use aerotouch_proto::mode::{FdSource, Trip};
 use aerotouch_proto::wire::Sender;
 use aerotouch_proto::{Mode, ModeCommand};
 use std::collections::BTreeMap;
+use std::net::{SocketAddr, UdpSocket};
+use std::process::Command;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -25,13 +28,29 @@ struct Vehicle {
     onboard_endpoint: String,
     onboard: Proc,
     sim: Proc,
+    _key_dir: TempDir,
 }
 
 impl Vehicle {
     fn start(name: &str) -> Vehicle {
+        let mavlink = format!("127.0.0.1:{}", free_udp_port());
+        Vehicle::spawn(name, &mavlink, &mavlink)
+    }
+
+    /// The agent told its flight controller is at `agent_fc`, the simulator's listening at
+    /// `sim_fc` (the same address, unless something sits between them). Both sign MAVLink
+    /// with a key made for this vehicle by `aerotouch-onboard mavlink-key`, as a user would.
+    fn spawn(name: &str, agent_fc: &str, sim_fc: &str) -> Vehicle {
         let ground = format!("tcp/127.0.0.1:{}", free_tcp_port());
         let onboard_endpoint = format!("tcp/127.0.0.1:{}", free_tcp_port());
-        let mavlink = format!("127.0.0.1:{}", free_udp_port());
+        let key_dir = TempDir::new(&format!("{name}-key"));
+        let key = key_dir.path().join("fc.key");
+        let key = key.to_str().expect("utf-8 path");
+        let made = run_with_deadline(
+            Command::new(binary("aerotouch-onboard")).args(["mavlink-key", key]),
+            Duration::from_secs(30),
+        );
+        assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
         let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
         let onboard = Proc::spawn(
             "onboard",
@@ -45,7 +64,9 @@ impl Vehicle {
                 "--connect",
                 &ground,
                 "--fc",
-                &mavlink,
+                agent_fc,
+                "--fc-key",
+                key,
                 "--status-every",
                 "2",
                 "--exit-on-stdin-close",
@@ -61,7 +82,9 @@ impl Vehicle {
                 "--connect",
                 &onboard_endpoint,
                 "--mavlink",
-                &mavlink,
+                sim_fc,
+                "--mavlink-key",
+                key,
                 "--status-every",
                 "2",
                 "--exit-on-stdin-close",
@@ -73,6 +96,7 @@ impl Vehicle {
             onboard_endpoint,
             onboard,
             sim,
+            _key_dir: key_dir,
         }
     }
 
@@ -565,4 +589,187 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
     w.wait_for("telemetry after all that", Duration::from_secs(2), &v, |_| {
         unix_now_s() > t
     });
+}
+
+/// A UDP relay on the MAVLink link, where a forger on the vehicle's network would sit: it
+/// forwards both ways, keeps the flight controller's frames to replay them later, and sends
+/// frames of its own from the address each end pins (the agent's "flight controller", the
+/// simulator's "companion").
+struct Relay {
+    to_agent: UdpSocket,
+    to_fc: UdpSocket,
+    fc: SocketAddr,
+    agent: Arc<Mutex<Option<SocketAddr>>>,
+    heard_from_fc: Arc<Mutex<Vec<Vec<u8>>>>,
+    stop: Arc<AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl Relay {
+    /// Listens where the agent is told its flight controller is; forwards to `fc`.
+    fn start(fc: SocketAddr) -> (Relay, SocketAddr) {
+        let to_agent = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        let to_fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        let listen = to_agent.local_addr().expect("addr");
+        let stop = Arc::new(AtomicBool::new(false));
+        let agent = Arc::new(Mutex::new(None));
+        let heard_from_fc = Arc::new(Mutex::new(Vec::new()));
+        let mut threads = Vec::new();
+        for (from, to, toward_fc) in [
+            (
+                to_agent.try_clone().expect("clone"),
+                to_fc.try_clone().expect("clone"),
+                true,
+            ),
+            (
+                to_fc.try_clone().expect("clone"),
+                to_agent.try_clone().expect("clone"),
+                false,
+            ),
+        ] {
+            let (stop, agent, heard) = (stop.clone(), agent.clone(), heard_from_fc.clone());
+            from.set_read_timeout(Some(Duration::from_millis(100)))
+                .expect("timeout");
+            threads.push(std::thread::spawn(move || {
+                let mut buf = [0u8; 600];
+                while !stop.load(Ordering::Relaxed) {
+                    let Ok((n, src)) = from.recv_from(&mut buf) else {
+                        continue;
+                    };
+                    if toward_fc {
+                        *agent.lock().expect("lock") = Some(src);
+                        let _ = to.send_to(&buf[..n], fc);
+                    } else if let Some(a) = *agent.lock().expect("lock") {
+                        heard.lock().expect("lock").push(buf[..n].to_vec());
+                        let _ = to.send_to(&buf[..n], a);
+                    }
+                }
+            }));
+        }
+        let relay = Relay {
+            to_agent,
+            to_fc,
+            fc,
+            agent,
+            heard_from_fc,
+            stop,
+            threads,
+        };
+        (relay, listen)
+    }
+
+    /// A datagram to the agent from its flight controller's address.
+    fn forge_to_agent(&self, bytes: &[u8]) {
+        let agent = self.agent.lock().expect("lock").expect("the agent has spoken");
+        self.to_agent.send_to(bytes, agent).expect("send");
+    }
+
+    /// A datagram to the flight controller from its companion's address.
+    fn forge_to_fc(&self, bytes: &[u8]) {
+        self.to_fc.send_to(bytes, self.fc).expect("send");
+    }
+
+    /// What the flight controller sent, oldest first.
+    fn heard_from_fc(&self) -> Vec<Vec<u8>> {
+        self.heard_from_fc.lock().expect("lock").clone()
+    }
+}
+
+impl Drop for Relay {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Forged MAVLink from the addresses each end trusts, mid-contact, in both directions:
+/// unsigned frames, frames signed with another key, and replays of the flight controller's
+/// own. A disarmed heartbeat believed by the agent would end the track at once (before
+/// signing, one did in 5 ms); a zero-thrust setpoint believed by the flight controller would
+/// drop the vehicle. Every one is dropped and counted, and the vehicle keeps tracking.
+#[test]
+fn forged_mavlink_is_dropped_and_counted_and_the_track_goes_on() {
+    let _one = serial();
+    let fc: SocketAddr = format!("127.0.0.1:{}", free_udp_port()).parse().expect("addr");
+    let (relay, agent_fc) = Relay::start(fc);
+    let v = Vehicle::spawn("e2e-forged-mavlink", &agent_fc.to_string(), &fc.to_string());
+    let w = Watcher::new(&v);
+    let _ground = v.ground("fly", &["--profile", "sine", "--duration", "60"]);
+    w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
+    std::thread::sleep(Duration::from_secs(2));
+    let before = w.latest().expect("telemetry").counters.messages_rejected;
+
+    let autopilot = aerotouch_fc::FcIds {
+        system: 1,
+        component: 1,
+        target_system: 1,
+        target_component: 191,
+    };
+    let companion = aerotouch_fc::FcIds::default();
+    let wrong = aerotouch_fc::Framing::signed(&aerotouch_fc::SigningKey::generate().expect("key"), 0);
+    let disarmed = aerotouch_fc::autopilot_heartbeat(false, false);
+    let falling = aerotouch_fc::attitude_target(
+        &aerotouch_model::AttitudeSetpoint {
+            world_from_body: nalgebra::UnitQuaternion::identity(),
+            thrust: 0.0,
+        },
+        0,
+        &companion,
+    )
+    .expect("finite");
+    // Replays: the flight controller's frames of a second ago.
+    let old: Vec<Vec<u8>> = relay.heard_from_fc().into_iter().rev().skip(400).take(20).collect();
+    assert_eq!(old.len(), 20, "the relay heard too little from the flight controller");
+    let forged_at = unix_now_s();
+    for i in 0..20u8 {
+        relay.forge_to_agent(&aerotouch_fc::encode(&autopilot, i, &disarmed));
+        relay.forge_to_agent(&wrong.encode(&autopilot, i, &disarmed));
+        relay.forge_to_agent(&old[usize::from(i)]);
+        relay.forge_to_fc(&aerotouch_fc::encode(&companion, i, &falling));
+        relay.forge_to_fc(&wrong.encode(&companion, i, &falling));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let counted = w.wait_for("the 60 forged frames counted", Duration::from_secs(5), &v, |s| {
+        s.counters.messages_rejected >= before + 60
+    });
+    std::thread::sleep(Duration::from_secs(3));
+    let after = w.since(forged_at);
+    let rejected = w.latest().expect("telemetry").counters.messages_rejected - before;
+    let worst = after
+        .iter()
+        .map(|(_, s)| (s.control.force_n - s.control.f_d_n).abs())
+        .fold(0.0_f64, f64::max);
+    eprintln!(
+        "forged: 60 frames to the agent, 40 to the flight controller over 1 s; the agent counted {rejected} \
+         ({:.0} ms after the first); {} telemetry messages since, all in track: {}; largest measured |f − f_d| {worst:.2} N",
+        (counted - forged_at) * 1e3,
+        after.len(),
+        after.iter().all(|(_, s)| s.control.mode == Mode::Track),
+    );
+    assert_eq!(rejected, 60, "exactly the forged frames are refused");
+    assert!(
+        after.iter().all(|(_, s)| s.control.mode == Mode::Track),
+        "the track ended:\n{}",
+        v.logs()
+    );
+    assert!(after.len() > 100, "telemetry stalled: {}", after.len());
+    let (agent_log, sim_log) = (v.onboard.log(), v.sim.log());
+    assert!(agent_log.contains("dropped: unsigned"), "{agent_log}");
+    assert!(agent_log.contains("dropped: forged or replayed"), "{agent_log}");
+    assert!(sim_log.contains("MAVLink frame dropped: unsigned"), "{sim_log}");
+    assert!(
+        sim_log.contains("MAVLink frame dropped: forged or replayed"),
+        "{sim_log}"
+    );
+    // The simulator's status line counts them: 20 and 20.
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(
+        v.sim
+            .log()
+            .contains("(MAVLink: 20 unsigned, 20 forged, 0 from another address)"),
+        "{}",
+        v.sim.log()
+    );
 }

@@ -259,3 +259,147 @@ fn the_running_agent_streams_well_formed_mavlink_to_a_pymavlink_flight_controlle
     // it neither switches modes nor arms (a pilot in another mode is not overridden).
     assert_eq!(r["commands"], serde_json::json!([]), "{r}");
 }
+
+/// Signing against pymavlink (the reference implementation of MAVLink's signing): each side
+/// takes the other's signed frames and refuses unsigned, wrongly keyed, replayed and
+/// tampered ones.
+const SIGNED_PEER: &str = r#"
+import json, os, sys, time
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as mav
+key = bytes.fromhex(sys.argv[1])
+def signing(m, secret, link_id):
+    m.signing.secret_key = secret
+    m.signing.link_id = link_id
+    m.signing.sign_outgoing = True
+    m.signing.timestamp = int((time.time() - 1420070400) * 100000)  # 10 µs since 2015
+    return m
+# 1. Our frames, one by one: taken or refused, with the signature's link id.
+parser = mav.MAVLink(None)
+parser.robust_parsing = False
+parser.signing.secret_key = key  # no allow_unsigned_callback: unsigned is refused
+verdicts = []
+for frame in json.loads(open(sys.argv[2]).read()):
+    try:
+        got = parser.parse_buffer(bytes.fromhex(frame)) or []
+        verdicts.append([m.get_type() + (" signed link %d" % m._link_id if m._signed else " unsigned") for m in got])
+    except mav.MAVError as e:
+        verdicts.append("refused: " + str(e))
+print(json.dumps({"verdicts": verdicts, "goodsig": parser.signing.goodsig_count, "badsig": parser.signing.badsig_count}))
+# 2. What a signing PX4 sends, and what a forger would.
+class Out:
+    def __init__(self): self.frames = []
+    def write(self, b): self.frames.append(bytes(b).hex())
+out = Out()
+px4 = signing(mav.MAVLink(out, srcSystem=1, srcComponent=1), key, 0)
+px4.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+                   mav.MAV_MODE_FLAG_SAFETY_ARMED | mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6 << 16, mav.MAV_STATE_ACTIVE)
+px4.attitude_send(1000, 0.1, -0.2, 1.2, 0.01, 0.02, 0.03)
+good = list(out.frames)
+out.frames.clear()
+forger = signing(mav.MAVLink(out, srcSystem=1, srcComponent=1), bytes(32), 0)
+forger.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, mav.MAV_STATE_STANDBY)
+plain = mav.MAVLink(out, srcSystem=1, srcComponent=1)
+plain.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, mav.MAV_STATE_STANDBY)
+px4.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, mav.MAV_STATE_STANDBY)
+bent = bytearray(bytes.fromhex(out.frames[-1]))
+bent[-1] ^= 0x01  # the signature's last byte (the CRC does not cover it)
+bad = {"other key": out.frames[0], "unsigned": out.frames[1], "bent signature": bytes(bent).hex(), "replayed": good[1]}
+open(sys.argv[3], "w").write(json.dumps({"good": good, "bad": bad}))
+"#;
+
+#[test]
+fn signed_frames_pass_between_pymavlink_and_us_and_forgeries_do_not() {
+    let dir = TempDir::new("mavlink-signed");
+    let ids = FcIds::default();
+    let key = fc::SigningKey::generate().expect("key");
+    let ours = fc::Framing::signed(&key, 3);
+    let other = fc::Framing::signed(&fc::SigningKey::from_hex(&"ab".repeat(32)).expect("hex"), 3);
+    let setpoint = AttitudeSetpoint {
+        world_from_body: UnitQuaternion::from_euler_angles(0.05, -0.1, 0.4),
+        thrust: 0.47,
+    };
+    let sat = fc::attitude_target(&setpoint, 4321, &ids).expect("finite");
+    // In the order they are signed: each signature's timestamp is newer than the last.
+    let mut frames: Vec<Vec<u8>> = vec![
+        ours.encode(&ids, 0, &fc::heartbeat()),
+        ours.encode(&ids, 1, &sat),
+        ours.encode(&ids, 2, &fc::arm(&ids, true)),
+        fc::encode(&ids, 3, &fc::heartbeat()),
+        other.encode(&ids, 4, &fc::heartbeat()),
+    ];
+    let mut bent = ours.encode(&ids, 5, &fc::heartbeat());
+    let last = bent.len() - 1;
+    bent[last] ^= 0x01; // the signature's last byte (the CRC does not cover it)
+    frames.push(bent);
+    frames.push(frames[1].clone()); // a replay of the setpoint
+    let hex = |b: &[u8]| b.iter().map(|x| format!("{x:02x}")).collect::<String>();
+    let frames_path = dir.path().join("ours.json");
+    let theirs_path = dir.path().join("theirs.json");
+    std::fs::write(
+        &frames_path,
+        serde_json::to_string(&frames.iter().map(|f| hex(f)).collect::<Vec<_>>()).expect("json"),
+    )
+    .expect("write");
+    let out = run_with_deadline(
+        Command::new("python3")
+            .arg("-c")
+            .arg(SIGNED_PEER)
+            .arg(key.to_hex())
+            .arg(&frames_path)
+            .arg(&theirs_path),
+        Duration::from_secs(60),
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    eprintln!("pymavlink on our frames: {r}");
+    let v = &r["verdicts"];
+    assert_eq!(v[0], serde_json::json!(["HEARTBEAT signed link 3"]), "{r}");
+    assert_eq!(v[1], serde_json::json!(["SET_ATTITUDE_TARGET signed link 3"]), "{r}");
+    assert_eq!(v[2], serde_json::json!(["COMMAND_LONG signed link 3"]), "{r}");
+    for (i, what) in [
+        (3, "an unsigned frame"),
+        (4, "another key"),
+        (5, "a bent signature"),
+        (6, "a replay"),
+    ] {
+        assert!(
+            v[i].as_str().is_some_and(|s| s.starts_with("refused")),
+            "pymavlink took {what}: {r}"
+        );
+    }
+
+    // Theirs: a signing PX4's frames are taken, the forger's are not.
+    let theirs: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&theirs_path).expect("theirs")).expect("json");
+    let unhex = |s: &serde_json::Value| -> Vec<u8> {
+        let s = s.as_str().expect("hex");
+        (0..s.len() / 2)
+            .map(|i| u8::from_str_radix(&s[2 * i..2 * i + 2], 16).expect("hex"))
+            .collect()
+    };
+    let reader = fc::Framing::signed(&key, 0);
+    let good: Vec<FcReading> = theirs["good"]
+        .as_array()
+        .expect("good")
+        .iter()
+        .map(|f| fc::read(&reader.decode(&unhex(f)).expect("a signing PX4's frame").1))
+        .collect();
+    assert_eq!(
+        good[0],
+        FcReading::Heartbeat {
+            armed: true,
+            offboard: true
+        }
+    );
+    assert!(matches!(good[1], FcReading::Attitude { .. }), "{:?}", good[1]);
+    let bad = theirs["bad"].as_object().expect("bad");
+    for (what, expected) in [
+        ("other key", fc::FrameRefusal::Forged),
+        ("unsigned", fc::FrameRefusal::Unsigned),
+        ("bent signature", fc::FrameRefusal::Forged),
+        ("replayed", fc::FrameRefusal::Forged),
+    ] {
+        assert_eq!(reader.decode(&unhex(&bad[what])).map(|_| ()), Err(expected), "{what}");
+    }
+}

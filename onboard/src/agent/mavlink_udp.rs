@@ -6,10 +6,16 @@
 //! agent is told to ([`FlightController::request_flight`]: an operator's flight command
 //! waiting), never on its own: a pilot who switches out of offboard or disarms is not
 //! overridden. A reader thread turns what comes back from the flight controller (its
-//! system and component only) into the latest attitude, position and heartbeat.
+//! address, system and component only) into the latest attitude, position and heartbeat.
+//!
+//! With a signing key ([`fc::Framing::signed`]) every frame we send is signed, and a frame
+//! that comes back unsigned, signed with another key or replayed is dropped and counted:
+//! a forged HEARTBEAT cannot end a track.
 
+use super::context::LogContext;
 use aerotouch_control::fc_link::{FcMonitor, FcStatus};
 use aerotouch_fc::{self as fc, FcIds, FcReading};
+use aerotouch_link::tracing::warn;
 use aerotouch_link::unix_now_s;
 use aerotouch_model::AttitudeSetpoint;
 use anyhow::{Context, Result};
@@ -27,8 +33,12 @@ pub struct FcView {
     pub armed: bool,
     pub offboard: bool,
     pub last_heartbeat_s: Option<f64>,
-    /// Frames that did not parse or carried non-finite values (counted, not applied).
+    /// Frames that did not parse, came from another address, failed the signature check or
+    /// carried non-finite values (counted, not applied).
     pub rejected: u64,
+    /// Of those, the ones the framing refused (on a signed link: unsigned, and signed with
+    /// another key or replayed).
+    pub refused: fc::Refused,
     pub received: u64,
 }
 
@@ -49,6 +59,7 @@ pub struct MavlinkUdp {
     socket: UdpSocket,
     peer: SocketAddr,
     ids: FcIds,
+    framing: Arc<fc::Framing>,
     shared: Arc<Mutex<FcView>>,
     stop: Arc<AtomicBool>,
     reader: Option<std::thread::JoinHandle<()>>,
@@ -65,25 +76,34 @@ pub struct MavlinkUdp {
 }
 
 impl MavlinkUdp {
-    /// Binds `bind` (port 0: any) and talks to the flight controller at `peer`. The
-    /// heartbeat timeout declares it lost.
-    pub fn open(bind: SocketAddr, peer: SocketAddr, ids: FcIds, heartbeat_timeout_s: f64) -> Result<Self> {
+    /// Binds `bind` (port 0: any) and talks to the flight controller at `peer`, framing
+    /// (signing, verifying) with `framing`. The heartbeat timeout declares it lost.
+    pub fn open(
+        bind: SocketAddr,
+        peer: SocketAddr,
+        ids: FcIds,
+        heartbeat_timeout_s: f64,
+        framing: fc::Framing,
+        context: Arc<LogContext>,
+    ) -> Result<Self> {
         let socket = UdpSocket::bind(bind).with_context(|| format!("binding the MAVLink socket {bind}"))?;
         socket.set_read_timeout(Some(Duration::from_millis(100)))?;
         let shared = Arc::new(Mutex::new(FcView::default()));
         let stop = Arc::new(AtomicBool::new(false));
+        let framing = Arc::new(framing);
         let reader = {
             let socket = socket.try_clone()?;
-            let (shared, stop) = (shared.clone(), stop.clone());
+            let (shared, stop, framing) = (shared.clone(), stop.clone(), framing.clone());
             let fc = (ids.target_system, ids.target_component);
             std::thread::Builder::new()
                 .name("mavlink-rx".into())
-                .spawn(move || read_loop(&socket, peer, fc, &shared, &stop))?
+                .spawn(move || read_loop(&socket, peer, fc, &framing, &context, &shared, &stop))?
         };
         Ok(MavlinkUdp {
             socket,
             peer,
             ids,
+            framing,
             shared,
             stop,
             reader: Some(reader),
@@ -100,7 +120,7 @@ impl MavlinkUdp {
     }
 
     fn send(&mut self, msg: &mavlink::dialects::common::MavMessage) -> Result<()> {
-        let bytes = fc::encode(&self.ids, self.sequence, msg);
+        let bytes = self.framing.encode(&self.ids, self.sequence, msg);
         self.sequence = self.sequence.wrapping_add(1);
         self.socket
             .send_to(&bytes, self.peer)
@@ -113,7 +133,30 @@ impl MavlinkUdp {
     }
 }
 
-fn read_loop(socket: &UdpSocket, peer: SocketAddr, fc: (u8, u8), shared: &Mutex<FcView>, stop: &AtomicBool) {
+/// The local address to bind when none is given: the one the kernel routes towards the
+/// flight controller (127.0.0.1 for a local one), any port. Not every interface.
+pub fn bind_towards(peer: SocketAddr) -> Result<SocketAddr> {
+    let any: SocketAddr = if peer.is_ipv4() {
+        ([0, 0, 0, 0], 0).into()
+    } else {
+        (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
+    };
+    let probe = UdpSocket::bind(any).context("a socket to find the route to the flight controller")?;
+    probe
+        .connect(peer)
+        .with_context(|| format!("no route to the flight controller at {peer}"))?;
+    Ok(SocketAddr::new(probe.local_addr()?.ip(), 0))
+}
+
+fn read_loop(
+    socket: &UdpSocket,
+    peer: SocketAddr,
+    fc: (u8, u8),
+    framing: &fc::Framing,
+    context: &LogContext,
+    shared: &Mutex<FcView>,
+    stop: &AtomicBool,
+) {
     let mut buf = [0u8; 512];
     while !stop.load(Ordering::Relaxed) {
         let Ok((n, from)) = socket.recv_from(&mut buf) else {
@@ -126,9 +169,15 @@ fn read_loop(socket: &UdpSocket, peer: SocketAddr, fc: (u8, u8), shared: &Mutex<
             v.rejected += 1;
             continue;
         }
-        let Ok((header, msg)) = fc::decode(&buf[..n]) else {
-            v.rejected += 1;
-            continue;
+        let (header, msg) = match framing.decode(&buf[..n]) {
+            Ok(frame) => frame,
+            Err(why) => {
+                v.rejected += 1;
+                if let Some(n) = v.refused.count(why) {
+                    warn!(vehicle = context.vehicle(), mode = context.mode(), from = %from, count = n, "MAVLink frame from the flight controller's address dropped: {} (#{n})", why.as_str());
+                }
+                continue;
+            }
         };
         // The flight controller itself, not a gimbal or a camera on the same system.
         if (header.system_id, header.component_id) != (u32::from(fc.0), fc.1) {
@@ -213,6 +262,22 @@ impl Drop for MavlinkUdp {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(r) = self.reader.take() {
             let _ = r.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_bind_is_the_interface_towards_the_flight_controller() {
+        let local = bind_towards("127.0.0.1:14580".parse().expect("addr")).expect("a route");
+        assert_eq!(local, "127.0.0.1:0".parse::<SocketAddr>().expect("addr"));
+        let local6 = bind_towards("[::1]:14580".parse().expect("addr"));
+        // Where the machine has IPv6 loopback, the same rule holds.
+        if let Ok(a) = local6 {
+            assert_eq!(a, "[::1]:0".parse::<SocketAddr>().expect("addr"));
         }
     }
 }

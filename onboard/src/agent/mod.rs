@@ -21,7 +21,7 @@ use aerotouch_control::control::PointObservation;
 use aerotouch_control::fc_link::FcStatus;
 use aerotouch_control::supervisor::{Links, SupervisorConfig};
 use aerotouch_control::ControllerConfig;
-use aerotouch_fc::FcIds;
+use aerotouch_fc::{self as fc, FcIds};
 use aerotouch_link::tracing::{error, info, warn};
 use aerotouch_link::zenoh::sample::SampleKind;
 use aerotouch_link::zenoh::Wait;
@@ -150,6 +150,10 @@ pub struct AgentLinks {
     /// The flight controller's MAVLink UDP address, and the local address to bind.
     pub fc_peer: SocketAddr,
     pub fc_bind: SocketAddr,
+    /// The MAVLink signing key shared with the flight controller, and this link's id in
+    /// the signatures; without a key the link is plain MAVLink 2 (a warning says so).
+    pub fc_key: Option<fc::SigningKey>,
+    pub fc_link_id: u8,
     /// Print a status line every this many seconds (0: never).
     pub status_every_s: f64,
 }
@@ -306,11 +310,24 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
         force: mut force_sensor,
         mut servos,
     } = devices.open(&session, &keys, &rejects)?;
+    let framing = match &links.fc_key {
+        Some(key) => fc::Framing::signed(key, links.fc_link_id),
+        None => {
+            warn!(
+                vehicle = context.vehicle(),
+                mode = context.mode(),
+                "MAVLink unsigned (no --fc-key): anything that reaches the flight controller's port can command it, and a frame from its address is believed"
+            );
+            fc::Framing::unsigned()
+        }
+    };
     let mut fc = mavlink_udp::MavlinkUdp::open(
         links.fc_bind,
         links.fc_peer,
         FcIds::default(),
         cfg.agent.heartbeat_timeout_s,
+        framing,
+        context.clone(),
     )?;
 
     // The camera thread; a new observation wakes the control thread at once (the loop is
@@ -564,6 +581,14 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                     if view.offboard { " offboard" } else { "" }
                 ),
                 FcStatus::Lost { age_s } => format!("LOST {age_s:.1} s"),
+            };
+            let fc_text = if view.refused.unsigned + view.refused.forged > 0 {
+                format!(
+                    "{fc_text} (dropped {} unsigned, {} forged)",
+                    view.refused.unsigned, view.refused.forged
+                )
+            } else {
+                fc_text
             };
             let lost = shared.frames_lost.load(Ordering::Relaxed);
             let lost_text = if lost == 0 {
