@@ -198,6 +198,16 @@ impl Framing {
             }
             _ => return Err(FrameRefusal::Malformed),
         }
+        // Exactly one frame: its length from its header (10 bytes, payload, CRC, and the
+        // 13-byte signature when flagged) is the datagram's.
+        let signature = if bytes[IFLAGS_OFFSET] & IFLAG_SIGNED != 0 {
+            13
+        } else {
+            0
+        };
+        if bytes.len() != 12 + usize::from(bytes[1]) + signature {
+            return Err(FrameRefusal::Malformed);
+        }
         // The CRC first, so a damaged frame is malformed rather than forged.
         crate::decode(bytes).map_err(|_| FrameRefusal::Malformed)?;
         if bytes[IFLAGS_OFFSET] & IFLAG_SIGNED == 0 {
@@ -252,11 +262,20 @@ mod tests {
         // A later frame is.
         assert!(receiver.decode(&sender.encode(&ids, 1, &crate::heartbeat())).is_ok());
         // Another key, an unsigned frame, a changed payload byte with its CRC, garbage.
-        let other = Framing::signed(&key(8), 1);
+        // Another key, on a stream of its own (a new link id): its timestamp would pass,
+        // its signature does not.
+        let other = Framing::signed(&key(8), 9);
         assert_eq!(
             receiver.decode(&other.encode(&ids, 2, &crate::heartbeat())),
             Err(FrameRefusal::Forged)
         );
+        // A good frame with anything after it, or two frames in one datagram.
+        let mut tail = sender.encode(&ids, 3, &crate::heartbeat());
+        tail.push(0);
+        assert_eq!(receiver.decode(&tail), Err(FrameRefusal::Malformed));
+        let mut two = crate::encode(&ids, 3, &crate::heartbeat());
+        two.extend(sender.encode(&ids, 3, &crate::heartbeat()));
+        assert_eq!(receiver.decode(&two), Err(FrameRefusal::Malformed));
         assert_eq!(
             receiver.decode(&crate::encode(&ids, 3, &crate::heartbeat())),
             Err(FrameRefusal::Unsigned)

@@ -326,10 +326,17 @@ fn mavlink_targets() -> Result<Vec<Target>> {
         .enumerate()
         .map(|(i, (ids, m))| signer.encode(ids, i as u8, m))
         .collect();
+    // The flight controller's ids as the simulator has them: it takes what targets 1/1.
+    let flight_controller = FcIds {
+        system: 1,
+        component: 1,
+        target_system: 1,
+        target_component: 1,
+    };
     let read = move |framing: &Framing, bytes: &[u8]| {
         if let Ok((_, msg)) = framing.decode(bytes) {
             let _ = fc::read(&msg);
-            let _ = fc::request(&msg, &autopilot);
+            let _ = fc::request(&msg, &flight_controller);
         }
     };
     let receiver = Framing::signed(&key, 2);

@@ -44,6 +44,8 @@ pub const HISTORY_S: f64 = 60.0;
 pub const HISTORY_HZ: f64 = 50.0;
 /// Events kept for `/api/state`.
 const EVENTS_KEPT: usize = 50;
+/// The largest message a browser may send on the WebSocket.
+const WS_MAX_MESSAGE_BYTES: usize = 4096;
 /// Camera thumbnails are the frame shrunk by this factor.
 const THUMBNAIL_DIVISOR: usize = 4;
 
@@ -419,8 +421,12 @@ fn thumbnail(width_px: u32, height_px: u32, pixels: &[u8]) -> Option<Vec<u8>> {
     Some(out)
 }
 
-/// Answers 403 to a request for another host or from another site's page ([`http::refusal`]).
+/// Answers 403 to a request for another host or from another site's page
+/// ([`http::refusal`]), and 401 to a command without the token before its body is read.
 async fn guard(State(sh): State<Arc<Shared>>, req: Request, next: Next) -> Response {
+    if req.method() == axum::http::Method::POST && !authorized(req.headers(), &sh.token) {
+        return unauthorized(&sh, req.uri().path());
+    }
     if let Some(why) = http::refusal(req.headers(), &sh.hosts) {
         sh.connections.forbidden.fetch_add(1, Ordering::Relaxed);
         sh.event(format!(
@@ -434,7 +440,11 @@ async fn guard(State(sh): State<Arc<Shared>>, req: Request, next: Next) -> Respo
 }
 
 async fn ws(State(sh): State<Arc<Shared>>, upgrade: WebSocketUpgrade) -> Response {
-    upgrade.on_upgrade(move |socket| client(socket, sh))
+    // The browser sends nothing but its answers to the pings: a large message is not one.
+    upgrade
+        .max_message_size(WS_MAX_MESSAGE_BYTES)
+        .max_frame_size(WS_MAX_MESSAGE_BYTES)
+        .on_upgrade(move |socket| client(socket, sh))
 }
 
 async fn client(mut socket: WebSocket, sh: Arc<Shared>) {
@@ -505,12 +515,7 @@ where
     F: FnOnce(&Shared, B) -> Result<Value, Refusal> + Send + 'static,
 {
     if !authorized(headers, &sh.token) {
-        sh.counters.unauthorized.fetch_add(1, Ordering::Relaxed);
-        sh.event(format!("{name} refused: no or wrong token"));
-        return reply(
-            StatusCode::UNAUTHORIZED,
-            json!({"ok": false, "error": "commands need the panel token (Authorization: Bearer <token>), printed when the station starts"}),
-        );
+        return unauthorized(&sh, name);
     }
     let body = if body.iter().all(u8::is_ascii_whitespace) {
         b"{}"
@@ -565,6 +570,16 @@ where
             reply(status, body)
         }
     }
+}
+
+/// The 401 of a command without the token (or with a wrong one), counted.
+fn unauthorized(sh: &Shared, what: &str) -> Response {
+    sh.counters.unauthorized.fetch_add(1, Ordering::Relaxed);
+    sh.event(format!("{} refused: no or wrong token", http::clip(what)));
+    reply(
+        StatusCode::UNAUTHORIZED,
+        json!({"ok": false, "error": "commands need the panel token (Authorization: Bearer <token>), printed when the station starts"}),
+    )
 }
 
 /// `Authorization: Bearer <token>`, compared in constant time.

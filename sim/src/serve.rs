@@ -95,6 +95,8 @@ struct FcSide {
     /// and frames from an address other than the companion's while it talks.
     refused: fc::Refused,
     other_address: u64,
+    /// Frames from its own system and component: its own, sent back.
+    reflected: u64,
 }
 
 /// How long the companion must have been silent before another address takes its place
@@ -259,8 +261,8 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
             if silent {
                 continue;
             }
-            let msg = match framing.decode(&buf[..n]) {
-                Ok((_, msg)) => msg,
+            let (header, msg) = match framing.decode(&buf[..n]) {
+                Ok(frame) => frame,
                 Err(why) => {
                     side.rejected += 1;
                     if let Some(n) = side.refused.count(why) {
@@ -269,6 +271,16 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                     continue;
                 }
             };
+            // Its own frames sent back (signed by itself, so they verify) are not a
+            // companion: they neither pin an address nor keep one.
+            if (header.system_id, header.component_id) == (u32::from(fc_ids.system), fc_ids.component) {
+                side.rejected += 1;
+                side.reflected += 1;
+                if side.reflected <= 5 || side.reflected % 100 == 0 {
+                    warn!(vehicle = %args.vehicle, from = %from, "MAVLink frame dropped: the flight controller's own, sent back (#{})", side.reflected);
+                }
+                continue;
+            }
             // The first companion is kept while it talks.
             if side.peer != Some(from) {
                 let silent_s = side.last_heard.map(|t| t.elapsed().as_secs_f64());
@@ -436,10 +448,10 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 max_sleep_s * 1e3,
                 longest_put_us.swap(0, Ordering::Relaxed) as f64 * 1e-3,
                 side.rejected + rejected_zenoh.load(Ordering::Relaxed),
-                if side.refused.unsigned + side.refused.forged + side.other_address > 0 {
+                if side.refused.unsigned + side.refused.forged + side.other_address + side.reflected > 0 {
                     format!(
-                        " (MAVLink: {} unsigned, {} forged, {} from another address)",
-                        side.refused.unsigned, side.refused.forged, side.other_address
+                        " (MAVLink: {} unsigned, {} forged, {} from another address, {} its own sent back)",
+                        side.refused.unsigned, side.refused.forged, side.other_address, side.reflected
                     )
                 } else {
                     String::new()

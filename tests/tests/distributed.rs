@@ -686,9 +686,10 @@ impl Drop for Relay {
 
 /// Forged MAVLink from the addresses each end trusts, mid-contact, in both directions:
 /// unsigned frames, frames signed with another key, and replays of the flight controller's
-/// own. A disarmed heartbeat believed by the agent would end the track at once (before
-/// signing, one did in 5 ms); a zero-thrust setpoint believed by the flight controller would
-/// drop the vehicle. Every one is dropped and counted, and the vehicle keeps tracking.
+/// own (to the agent, and back to the flight controller itself). A disarmed heartbeat
+/// believed by the agent would end the track at once (before signing, one did in 5 ms); a
+/// zero-thrust setpoint believed by the flight controller would drop the vehicle. Every one
+/// is dropped and counted, and the vehicle keeps tracking.
 #[test]
 fn forged_mavlink_is_dropped_and_counted_and_the_track_goes_on() {
     let _one = serial();
@@ -719,8 +720,9 @@ fn forged_mavlink_is_dropped_and_counted_and_the_track_goes_on() {
         &companion,
     )
     .expect("finite");
-    // Replays: the flight controller's frames of a second ago.
-    let old: Vec<Vec<u8>> = relay.heard_from_fc().into_iter().rev().skip(400).take(20).collect();
+    // Replays: the flight controller's frames of a second ago, oldest first.
+    let mut old: Vec<Vec<u8>> = relay.heard_from_fc().into_iter().rev().skip(400).take(20).collect();
+    old.reverse();
     assert_eq!(old.len(), 20, "the relay heard too little from the flight controller");
     let forged_at = unix_now_s();
     for i in 0..20u8 {
@@ -729,6 +731,8 @@ fn forged_mavlink_is_dropped_and_counted_and_the_track_goes_on() {
         relay.forge_to_agent(&old[usize::from(i)]);
         relay.forge_to_fc(&aerotouch_fc::encode(&companion, i, &falling));
         relay.forge_to_fc(&wrong.encode(&companion, i, &falling));
+        // Its own frames sent back: signed with the key, so only their source tells.
+        relay.forge_to_fc(&old[usize::from(i)]);
         std::thread::sleep(Duration::from_millis(50));
     }
     let counted = w.wait_for("the 60 forged frames counted", Duration::from_secs(5), &v, |s| {
@@ -742,7 +746,7 @@ fn forged_mavlink_is_dropped_and_counted_and_the_track_goes_on() {
         .map(|(_, s)| (s.control.force_n - s.control.f_d_n).abs())
         .fold(0.0_f64, f64::max);
     eprintln!(
-        "forged: 60 frames to the agent, 40 to the flight controller over 1 s; the agent counted {rejected} \
+        "forged: 60 frames to the agent, 60 to the flight controller over 1 s; the agent counted {rejected} \
          ({:.0} ms after the first); {} telemetry messages since, all in track: {}; largest measured |f − f_d| {worst:.2} N",
         (counted - forged_at) * 1e3,
         after.len(),
@@ -763,12 +767,12 @@ fn forged_mavlink_is_dropped_and_counted_and_the_track_goes_on() {
         sim_log.contains("MAVLink frame dropped: forged or replayed"),
         "{sim_log}"
     );
-    // The simulator's status line counts them: 20 and 20.
+    // The simulator's status line counts them: 20, 20 and 20.
     std::thread::sleep(Duration::from_secs(2));
     assert!(
         v.sim
             .log()
-            .contains("(MAVLink: 20 unsigned, 20 forged, 0 from another address)"),
+            .contains("(MAVLink: 20 unsigned, 20 forged, 0 from another address, 20 its own sent back)"),
         "{}",
         v.sim.log()
     );

@@ -221,7 +221,14 @@ fn the_panel_refuses_other_sites_and_closes_idle_connections() {
     // whose client never answers the pings. Then 1000 silent connections on top: the cap
     // keeps what the three left, the rest are closed as they are accepted.
     let opened = Instant::now();
+    let request = format!(
+        "GET /api/state HTTP/1.1\r\nHost: {addr}\r\nX-Padding: {}\r\n\r\n",
+        "a".repeat(200)
+    );
     let mut trickle = Watched::open(&addr);
+    trickle.stream.write_all(&request.as_bytes()[..1]).expect("send");
+    let mut sent = 1;
+    let mut next_byte = Instant::now() + Duration::from_millis(500);
     let mut keepalive = Watched::open(&addr);
     keepalive
         .stream
@@ -242,12 +249,6 @@ fn the_panel_refuses_other_sites_and_closes_idle_connections() {
     let connecting = connected - opened;
     // Before any header timeout: how many of the 1000 are still open.
     let mut open_at_5s = None;
-    let request = format!(
-        "GET /api/state HTTP/1.1\r\nHost: {addr}\r\nX-Padding: {}\r\n\r\n",
-        "a".repeat(200)
-    );
-    let mut sent = 0;
-    let mut next_byte = Instant::now();
     let mut all_closed_at = None;
     while opened.elapsed() < IDLE_TIMEOUT + SLACK * 2 {
         if trickle.closed_after.is_none() && Instant::now() >= next_byte && sent < request.len() {
@@ -288,7 +289,13 @@ fn the_panel_refuses_other_sites_and_closes_idle_connections() {
     let trickled = trickle.closed_after.expect("the trickled request was never closed");
     assert!(trickled <= HEADER_TIMEOUT + SLACK, "{trickled:?}");
     assert!(sent < request.len(), "the whole request got through: {sent} bytes");
-    assert!(keepalive.closed_after.expect("the keep-alive connection stayed open") <= IDLE_TIMEOUT + SLACK);
+    // It was trickling, not silent, when it was cut off (a byte each 0.5 s for 10 s).
+    assert!(
+        sent >= 10,
+        "only {sent} bytes trickled: the connects took too long to tell"
+    );
+    // hyper's header timer runs between requests too: an idle keep-alive ends with it.
+    assert!(keepalive.closed_after.expect("the keep-alive connection stayed open") <= HEADER_TIMEOUT + SLACK);
     let deaf_after = deaf.closed_after.expect("the deaf WebSocket stayed open");
     assert!(
         deaf_after >= IDLE_TIMEOUT - SLACK && deaf_after <= IDLE_TIMEOUT + SLACK,
