@@ -123,9 +123,47 @@ struct Shared {
     hosts: Vec<String>,
     snapshot: Mutex<Snapshot>,
     out: broadcast::Sender<Message>,
+    /// When a refusal was last put in the event list, and how many have not been since.
+    refusals: Mutex<(Option<f64>, u64)>,
 }
 
 impl Shared {
+    /// A refused request: always in the log, in the event list at most once a second (a
+    /// flood of refusals would push the real events out of its 50), saying how many were
+    /// left out since the last one shown.
+    fn refusal(&self, text: String) {
+        let now = aerotouch_link::unix_now_s();
+        let left_out = self.refusals.lock().map_or(Some(0), |mut r| {
+            if r.0.is_some_and(|t| now - t < 1.0) {
+                r.1 += 1;
+                None
+            } else {
+                r.0 = Some(now);
+                Some(std::mem::take(&mut r.1))
+            }
+        });
+        match left_out {
+            Some(0) => self.event(text),
+            Some(n) => self.event(format!(
+                "{text} (and {n} more refused since the last shown; all are in the log)"
+            )),
+            None => {
+                let mode = self
+                    .snapshot
+                    .lock()
+                    .ok()
+                    .and_then(|s| s.latest.as_ref().map(|(_, t)| t.control.mode.as_str()))
+                    .unwrap_or("unknown");
+                info!(
+                    vehicle = self.station.keys.vehicle().as_str(),
+                    mode,
+                    panel = true,
+                    "{text}"
+                );
+            }
+        }
+    }
+
     /// An event for the panel's list, and the same event in the log.
     fn event(&self, text: String) {
         let now = aerotouch_link::unix_now_s();
@@ -232,6 +270,7 @@ impl Panel {
             hosts: cfg.hardening.hosts.clone(),
             snapshot: Mutex::new(Snapshot::default()),
             out,
+            refusals: Mutex::new((None, 0)),
         });
         let stop = Arc::new(AtomicBool::new(false));
         let mut threads = Vec::new();
@@ -429,7 +468,7 @@ async fn guard(State(sh): State<Arc<Shared>>, req: Request, next: Next) -> Respo
     }
     if let Some(why) = http::refusal(req.headers(), &sh.hosts) {
         sh.connections.forbidden.fetch_add(1, Ordering::Relaxed);
-        sh.event(format!(
+        sh.refusal(format!(
             "{} {} refused: {why}",
             req.method(),
             http::clip(req.uri().path())
@@ -575,7 +614,7 @@ where
 /// The 401 of a command without the token (or with a wrong one), counted.
 fn unauthorized(sh: &Shared, what: &str) -> Response {
     sh.counters.unauthorized.fetch_add(1, Ordering::Relaxed);
-    sh.event(format!("{} refused: no or wrong token", http::clip(what)));
+    sh.refusal(format!("{} refused: no or wrong token", http::clip(what)));
     reply(
         StatusCode::UNAUTHORIZED,
         json!({"ok": false, "error": "commands need the panel token (Authorization: Bearer <token>), printed when the station starts"}),

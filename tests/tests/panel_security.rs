@@ -325,6 +325,16 @@ fn the_panel_refuses_other_sites_and_closes_idle_connections() {
     );
     assert!(g["connections_timed_out"].as_u64() >= Some(1), "{g}");
     assert_eq!(g["unauthorized"].as_u64(), Some(1), "{g}");
+    // The six refusals came within about a second: the event list shows few of them, the
+    // log all (below).
+    let listed = v["events"]
+        .as_array()
+        .expect("events")
+        .iter()
+        .filter(|e| e["text"].as_str().is_some_and(|t| t.contains("refused")))
+        .count();
+    println!("refusal events listed: {listed} of 6");
+    assert!(listed < 6, "{}", v["events"]);
 
     ground.send_line("quit");
     let exit = ground.wait(Duration::from_secs(30));
@@ -333,9 +343,7 @@ fn the_panel_refuses_other_sites_and_closes_idle_connections() {
     // The token is printed once, for the operator, and in no log line.
     assert_eq!(log.matches(token.as_str()).count(), 1, "{log}");
     let logged: Vec<&str> = log.lines().filter(|l| l.starts_with('{')).collect();
-    assert!(
-        logged.iter().any(|l| l.contains("refused")),
-        "no refusal logged:\n{log}"
-    );
+    let refusals_logged = logged.iter().filter(|l| l.contains(" refused: ")).count();
+    assert!(refusals_logged >= 6, "{refusals_logged} refusals logged:\n{log}");
     assert!(logged.iter().all(|l| !l.contains(&token)), "{log}");
 }
