@@ -261,7 +261,6 @@ mod tests {
         assert_eq!(receiver.decode(&frame), Err(FrameRefusal::Forged));
         // A later frame is.
         assert!(receiver.decode(&sender.encode(&ids, 1, &crate::heartbeat())).is_ok());
-        // Another key, an unsigned frame, a changed payload byte with its CRC, garbage.
         // Another key, on a stream of its own (a new link id): its timestamp would pass,
         // its signature does not.
         let other = Framing::signed(&key(8), 9);

@@ -767,13 +767,15 @@ fn forged_mavlink_is_dropped_and_counted_and_the_track_goes_on() {
         sim_log.contains("MAVLink frame dropped: forged or replayed"),
         "{sim_log}"
     );
-    // The simulator's status line counts them: 20, 20 and 20.
-    std::thread::sleep(Duration::from_secs(2));
-    assert!(
-        v.sim
-            .log()
-            .contains("(MAVLink: 20 unsigned, 20 forged, 0 from another address, 20 its own sent back)"),
-        "{}",
-        v.sim.log()
-    );
+    // The simulator's status line (every 2 s) counts them: 20, 20 and 20.
+    let counts = "(MAVLink: 20 unsigned, 20 forged, 0 from another address, 20 its own sent back)";
+    let start = Instant::now();
+    while !v.sim.log().contains(counts) {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "no status line with {counts}:\n{}",
+            v.sim.log()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
 }

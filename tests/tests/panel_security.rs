@@ -137,14 +137,13 @@ impl Watched {
 fn the_panel_refuses_other_sites_and_closes_idle_connections() {
     let _one = serial();
     let zenoh = format!("tcp/127.0.0.1:{}", free_tcp_port());
-    let panel_port = free_tcp_port();
     let args: Vec<String> = [
         "station",
         "--log-json",
         "--listen",
         &zenoh,
         "--panel",
-        &format!("127.0.0.1:{panel_port}"),
+        "127.0.0.1:0",
         "--rerun",
         "off",
     ]
@@ -153,19 +152,21 @@ fn the_panel_refuses_other_sites_and_closes_idle_connections() {
     .collect();
     let mut ground = Proc::spawn("ground station", &binary("aerotouch-ground"), &args);
     let start = Instant::now();
-    let token = loop {
+    // The panel's line: "panel on http://ADDR/#token=TOKEN", the port the one it got.
+    let (addr, token) = loop {
         let log = ground.log();
-        if let Some(t) = log.lines().find_map(|l| {
-            l.split_once("/#token=")
-                .map(|(_, r)| r.split_whitespace().next().unwrap_or("").to_string())
+        if let Some(found) = log.lines().find_map(|l| {
+            let (_, rest) = l.split_once("panel on http://")?;
+            let (addr, rest) = rest.split_once("/#token=")?;
+            Some((addr.to_string(), rest.split_whitespace().next()?.to_string()))
         }) {
-            break t;
+            break found;
         }
         assert!(ground.exited().is_none(), "the station exited:\n{log}");
         assert!(start.elapsed() < Duration::from_secs(30), "no panel line:\n{log}");
         std::thread::sleep(Duration::from_millis(50));
     };
-    let addr = format!("127.0.0.1:{panel_port}");
+    let panel_port = addr.rsplit_once(':').map(|(_, p)| p.to_string()).expect("a port");
     let own = format!("http://{addr}");
 
     // Every answer carries the security headers, a refusal too.
