@@ -16,6 +16,27 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// New certificates for one run in `dir` (the last run's removed): a CA, the ground's and
+/// the vehicle's and its simulator's, as `aerotouch-ground keys init` makes them.
+pub fn fresh_keys(dir: &Path, vehicle: &str) -> Result<()> {
+    match std::fs::remove_dir_all(dir) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(e).with_context(|| format!("removing the last run's {}", dir.display()))
+        }
+        _ => {}
+    }
+    crate::keys::init(
+        dir,
+        &crate::keys::Request {
+            vehicles: vec![aerotouch_proto::keys::VehicleId::new(vehicle)?],
+            ground: true,
+            hosts: Vec::new(),
+            days: 2,
+        },
+    )?;
+    Ok(())
+}
+
 /// A free port on 127.0.0.1 (TCP or UDP), for this run.
 pub fn free_tcp_port() -> Result<u16> {
     Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
@@ -30,6 +51,8 @@ pub fn free_udp_port() -> Result<u16> {
 pub struct VehiclePorts {
     /// The ground's router, which the agent connects to.
     pub ground_endpoint: String,
+    /// The run's certificates ([`fresh_keys`]).
+    pub key_dir: PathBuf,
     /// The agent's router on the vehicle, which the simulator connects to.
     pub onboard_port: u16,
     /// The simulated flight controller's MAVLink UDP port.
@@ -97,7 +120,8 @@ impl Vehicle {
         agent_config: Option<&Path>,
     ) -> Result<Self> {
         std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
-        let onboard_listen = format!("tcp/127.0.0.1:{}", ports.onboard_port);
+        let onboard_listen = format!("tls/127.0.0.1:{}", ports.onboard_port);
+        let key_dir = ports.key_dir.display().to_string();
         let mavlink = format!("127.0.0.1:{}", ports.mavlink_port);
         // A fresh MAVLink signing key for this run, shared by the agent and the simulated
         // flight controller (`aerotouch-onboard mavlink-key`, as a user makes one).
@@ -134,6 +158,8 @@ impl Vehicle {
             mavlink.clone(),
             "--fc-key".into(),
             key.clone(),
+            "--keys".into(),
+            key_dir.clone(),
             "--exit-on-stdin-close".into(),
         ];
         if let Some(c) = agent_config {
@@ -152,6 +178,8 @@ impl Vehicle {
             mavlink,
             "--mavlink-key".into(),
             key,
+            "--keys".into(),
+            key_dir,
             "--exit-on-stdin-close".into(),
         ];
         let raise = may_raise_priority();

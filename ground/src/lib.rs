@@ -6,10 +6,12 @@
 //!   C⁴ ([`shaping`]);
 //! - [`station`]: the Zenoh link to one vehicle (mode commands, the f_d stream, telemetry);
 //! - [`fly`]: one profile through contact, scored; [`demo`]: the whole system on this host;
-//! - [`viewer`]: the live Rerun recording; [`panel`]: the web panel's server.
+//! - [`viewer`]: the live Rerun recording; [`panel`]: the web panel's server;
+//! - [`keys`]: the deployment's certificates (`aerotouch-ground keys`).
 
 pub mod demo;
 pub mod fly;
+pub mod keys;
 pub mod panel;
 pub mod station;
 pub mod viewer;

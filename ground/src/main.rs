@@ -41,6 +41,38 @@ enum Command {
     Fly(FlyArgs),
     /// Connect to a vehicle and command it from the terminal (type `help`).
     Station(StationArgs),
+    /// The certificates of a deployment: a CA and one per role (docs/security.md).
+    #[command(subcommand)]
+    Keys(KeysCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum KeysCommand {
+    /// Make a new CA in DIR and certificates for the ground and each vehicle (its agent
+    /// and its simulator).
+    Init(KeysArgs),
+    /// Sign more certificates with DIR's CA (a new vehicle, or one made anew).
+    Add(KeysArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct KeysArgs {
+    /// The key directory (ca.pem, ca.key, <role>.pem, <role>.key).
+    dir: PathBuf,
+    /// A vehicle: certificates `vehicle-NAME` and `sim-NAME` (repeat for more).
+    #[arg(long = "vehicle", value_name = "NAME")]
+    vehicles: Vec<String>,
+    /// A host name or IP address the routers are reached at, besides localhost and
+    /// 127.0.0.1 (repeat for more): a connecting side checks the router's certificate
+    /// names the address it dialled.
+    #[arg(long = "host", value_name = "NAME")]
+    hosts: Vec<String>,
+    /// Days the role certificates are valid (the CA: ten years).
+    #[arg(long, default_value_t = 365)]
+    days: u32,
+    /// `init`: leave out the ground's certificate; `add`: make one.
+    #[arg(long)]
+    ground: bool,
 }
 
 /// The vehicle and the Zenoh session.
@@ -52,28 +84,39 @@ struct LinkArgs {
     /// The station's Zenoh role (router: the vehicle connects to it).
     #[arg(long, default_value = "router")]
     role: aerotouch_link::Role,
-    /// Where the station listens (router or peer).
-    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    /// Where the station listens (router or peer): HOST:PORT takes tls/ with --keys,
+    /// tcp/ without; or give tls/… or tcp/….
+    #[arg(long, default_value = "127.0.0.1:7447")]
     listen: String,
     /// Endpoints to connect to (client or peer role).
     #[arg(long)]
     connect: Vec<String>,
+    #[command(flatten)]
+    security: aerotouch_link::SecurityArgs,
 }
 
 impl LinkArgs {
     fn open(&self) -> Result<Station> {
-        let keys = Keys::new(VehicleId::new(&self.vehicle)?);
+        let vehicle = VehicleId::new(&self.vehicle)?;
+        // The station's router lets through only the conversations with its vehicle.
+        let acl = (self.role == aerotouch_link::Role::Router).then(|| {
+            aerotouch_link::security::access_control(
+                aerotouch_link::security::RouterKind::Ground,
+                std::slice::from_ref(&vehicle),
+            )
+        });
         let link = LinkConfig {
             role: self.role,
             listen: if self.role == aerotouch_link::Role::Client {
                 Vec::new()
             } else {
-                vec![self.listen.clone()]
+                vec![self.security.endpoint(&self.listen)]
             },
-            connect: self.connect.clone(),
+            connect: self.connect.iter().map(|e| self.security.endpoint(e)).collect(),
             lease_ms: aerotouch_link::DEFAULT_LEASE_MS,
+            security: self.security.security(aerotouch_link::Principal::Ground, acl)?,
         };
-        Station::open(keys, &link)
+        Station::open(Keys::new(vehicle), &link)
     }
 }
 
@@ -549,6 +592,44 @@ fn write_report(path: &Option<PathBuf>, report: &Report) -> Result<()> {
     Ok(())
 }
 
+fn keys_command(command: &KeysCommand) -> Result<i32> {
+    use aerotouch_ground::keys;
+    let (args, init) = match command {
+        KeysCommand::Init(a) => (a, true),
+        KeysCommand::Add(a) => (a, false),
+    };
+    let req = keys::Request {
+        vehicles: args
+            .vehicles
+            .iter()
+            .map(|v| VehicleId::new(v))
+            .collect::<Result<_, _>>()?,
+        ground: args.ground != init,
+        hosts: args.hosts.clone(),
+        days: args.days,
+    };
+    if args.days == 0 {
+        bail!("--days must be at least 1");
+    }
+    let made = if init {
+        keys::init(&args.dir, &req)?
+    } else {
+        if req.vehicles.is_empty() && !req.ground {
+            bail!("nothing to add: give --vehicle NAME or --ground");
+        }
+        keys::add(&args.dir, &req)?
+    };
+    for path in &made {
+        println!("{}", path.display());
+    }
+    eprintln!(
+        "aerotouch-ground: {} files in {}; keep ca.key off the vehicles (a vehicle needs ca.pem, vehicle-NAME.* and sim-NAME.*)",
+        made.len(),
+        args.dir.display()
+    );
+    Ok(0)
+}
+
 fn demo_command(args: &DemoArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
     let opts = fly_options(&args.plan, 60.0)?;
@@ -557,14 +638,22 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
     } else {
         args.zenoh_port
     };
-    let listen = format!("tcp/127.0.0.1:{port}");
+    let listen = format!("tls/127.0.0.1:{port}");
     let started = Instant::now();
+    // Certificates for this run (`aerotouch-ground keys init`, as a user makes them): the
+    // links are mutual TLS and both routers enforce their access control, on loopback too.
+    let key_dir = args.logs.join("keys");
+    demo::fresh_keys(&key_dir, &args.vehicle)?;
     // The ground first: its router is what the vehicle connects to.
     let link = LinkArgs {
         vehicle: args.vehicle.clone(),
         role: aerotouch_link::Role::Router,
         listen: listen.clone(),
         connect: Vec::new(),
+        security: aerotouch_link::SecurityArgs {
+            keys: Some(key_dir.clone()),
+            ..Default::default()
+        },
     };
     let station = Arc::new(
         link.open()
@@ -573,6 +662,7 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
     let surfaces = args.surfaces.start(&station, &args.plan)?;
     let ports = demo::VehiclePorts {
         ground_endpoint: listen.clone(),
+        key_dir,
         onboard_port: demo::free_tcp_port()?,
         mavlink_port: demo::free_udp_port()?,
     };
@@ -767,6 +857,7 @@ fn main() {
         Command::Demo(args) => demo_command(args),
         Command::Fly(args) => fly_command(args),
         Command::Station(args) => station_command(args),
+        Command::Keys(command) => keys_command(command),
     };
     match result {
         Ok(code) => std::process::exit(code),

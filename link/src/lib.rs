@@ -13,6 +13,8 @@ use zenoh::Wait;
 pub use zenoh;
 
 pub mod logging;
+pub mod security;
+pub use security::{Principal, Security, SecurityArgs};
 pub use tracing;
 
 /// Seconds since the Unix epoch: the time base of every stamp on the wire (one host, or
@@ -77,7 +79,7 @@ impl std::str::FromStr for Role {
 }
 
 /// A session's configuration.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct LinkConfig {
     pub role: Role,
     /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
@@ -86,6 +88,8 @@ pub struct LinkConfig {
     pub connect: Vec<String>,
     /// The link lease: a peer silent this long is gone (its liveliness tokens with it).
     pub lease_ms: u64,
+    /// Certificates, access control, logins (none: plain TCP, loopback only).
+    pub security: Security,
 }
 
 /// The lease every aerotouch session announces: a frozen peer is declared gone within a
@@ -99,6 +103,7 @@ impl LinkConfig {
             listen: Vec::new(),
             connect: vec![connect.to_string()],
             lease_ms: DEFAULT_LEASE_MS,
+            security: Security::default(),
         }
     }
 
@@ -108,6 +113,7 @@ impl LinkConfig {
             listen: vec![listen.to_string()],
             connect: Vec::new(),
             lease_ms: DEFAULT_LEASE_MS,
+            security: Security::default(),
         }
     }
 
@@ -120,7 +126,7 @@ impl LinkConfig {
         };
         let mut set = |key: &str, value: String| {
             c.insert_json5(key, &value)
-                .map_err(|e| anyhow!("zenoh config {key} = {value}: {e}"))
+                .map_err(|e| anyhow!("zenoh config {key}: {e}"))
         };
         set("mode", format!("{role:?}"))?;
         set("listen/endpoints", json_list(&self.listen))?;
@@ -139,11 +145,23 @@ impl LinkConfig {
             "connect/retry",
             r#"{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}"#.into(),
         )?;
+        self.security.apply(&mut set)?;
         Ok(c)
     }
 
-    /// Opens the session.
+    /// Opens the session. Endpoints its security does not allow are refused (plain text
+    /// off loopback without `--insecure`, TLS without certificates); the risks it runs
+    /// are logged.
     pub fn open(&self) -> Result<zenoh::Session> {
+        for w in security::check_endpoints(&self.listen, &self.connect, &self.security)? {
+            tracing::warn!("{w}");
+        }
+        if self.role == Role::Router && self.security.tls.is_some() && self.security.acl.is_none() {
+            tracing::warn!("a router with certificates but no access control: every certified peer may send anything");
+        }
+        if self.role == Role::Router && self.security.login.is_some() && self.security.users.is_none() {
+            anyhow::bail!("a router with --zenoh-login also needs --zenoh-users: Zenoh asks everyone who connects to a router with a login for one");
+        }
         let config = self.zenoh_config()?;
         zenoh::open(config).wait().map_err(|e| anyhow!(e)).with_context(|| {
             format!(

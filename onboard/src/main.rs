@@ -30,7 +30,7 @@ struct Cli {
 enum Command {
     /// Run the agent: camera → features → control loop → flight controller, commanded
     /// from the ground over Zenoh.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// Print the agent's configuration (TOML, every key with its default, or FILE merged).
     Config {
         #[arg(long)]
@@ -51,16 +51,21 @@ struct RunArgs {
     /// The vehicle's name: its keys are under aerotouch/<vehicle>/.
     #[arg(long, default_value = "demo")]
     vehicle: String,
-    /// The ground station's Zenoh router.
-    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    /// The ground station's Zenoh router: HOST:PORT takes tls/ with --keys, tcp/ without;
+    /// or give tls/… or tcp/….
+    #[arg(long, default_value = "127.0.0.1:7447")]
     connect: String,
     /// The Zenoh role: router (the vehicle's own, which the simulator or the drivers
     /// connect to), peer or client.
     #[arg(long, default_value = "router")]
     role: aerotouch_link::Role,
     /// Where the vehicle's router listens (router or peer role).
-    #[arg(long, default_value = "tcp/127.0.0.1:7448")]
+    #[arg(long, default_value = "127.0.0.1:7448")]
     listen: String,
+    /// Zenoh security: the agent presents the `vehicle-<name>` certificate, and its router
+    /// lets through only the ground's commands and the simulator's sensors.
+    #[command(flatten)]
+    security: aerotouch_link::SecurityArgs,
     /// The flight controller's MAVLink UDP address (PX4 SITL's onboard port is 14580).
     #[arg(long, default_value = "127.0.0.1:14580")]
     fc: std::net::SocketAddr,
@@ -102,11 +107,20 @@ fn load_config(path: Option<&PathBuf>) -> Result<AgentConfig> {
 fn run(args: &RunArgs) -> Result<i32> {
     let cfg = load_config(args.config.as_ref())?;
     let vehicle = VehicleId::new(&args.vehicle)?;
-    let mut zenoh = LinkConfig::client(&args.connect);
+    let mut zenoh = LinkConfig::client(&args.security.endpoint(&args.connect));
     zenoh.role = args.role;
     if args.role != aerotouch_link::Role::Client {
-        zenoh.listen = vec![args.listen.clone()];
+        zenoh.listen = vec![args.security.endpoint(&args.listen)];
     }
+    let acl = (args.role == aerotouch_link::Role::Router).then(|| {
+        aerotouch_link::security::access_control(
+            aerotouch_link::security::RouterKind::Vehicle,
+            std::slice::from_ref(&vehicle),
+        )
+    });
+    zenoh.security = args
+        .security
+        .security(aerotouch_link::Principal::Vehicle(vehicle.clone()), acl)?;
     let stop = aerotouch_link::stop_on_signal()?;
     if args.exit_on_stdin_close {
         aerotouch_link::stop_when_stdin_closes(stop.clone())?;

@@ -46,11 +46,15 @@ pub struct ServeArgs {
     /// The vehicle's name (keys under aerotouch/<vehicle>/).
     #[arg(long, default_value = "demo")]
     pub vehicle: String,
-    /// The Zenoh router to connect to (the agent's, on the vehicle).
-    #[arg(long, default_value = "tcp/127.0.0.1:7448")]
+    /// The Zenoh router to connect to (the agent's, on the vehicle): HOST:PORT takes tls/
+    /// with --keys, tcp/ without; or give tls/… or tcp/….
+    #[arg(long, default_value = "127.0.0.1:7448")]
     pub connect: String,
     #[arg(long, default_value = "client")]
     pub role: aerotouch_link::Role,
+    /// Zenoh security: the simulator presents the `sim-<vehicle>` certificate.
+    #[command(flatten)]
+    pub security: aerotouch_link::SecurityArgs,
     /// Where the flight controller listens for its companion computer (MAVLink 2, UDP).
     #[arg(long, default_value = "127.0.0.1:14580")]
     pub mavlink: SocketAddr,
@@ -133,8 +137,11 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
     opencv::core::set_num_threads(1)?;
 
     let keys = Keys::new(VehicleId::new(&args.vehicle)?);
-    let mut link = LinkConfig::client(&args.connect);
+    let mut link = LinkConfig::client(&args.security.endpoint(&args.connect));
     link.role = args.role;
+    link.security = args
+        .security
+        .security(aerotouch_link::Principal::Sim(keys.vehicle().clone()), None)?;
     let session = link.open()?;
     let stop = aerotouch_link::stop_on_signal()?;
     if args.exit_on_stdin_close {

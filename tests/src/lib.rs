@@ -61,7 +61,11 @@ pub fn run_with_deadline(cmd: &mut Command, deadline: Duration) -> Output {
         if started.elapsed() > deadline {
             let _ = child.kill();
             let _ = child.wait();
-            panic!("{cmd:?} did not finish within {deadline:?}");
+            let said = err.join().unwrap_or_default();
+            panic!(
+                "{cmd:?} did not finish within {deadline:?}; its stderr:\n{}",
+                String::from_utf8_lossy(&said)
+            );
         }
         std::thread::sleep(Duration::from_millis(20));
     };
@@ -256,4 +260,21 @@ impl Drop for Proc {
             self.kill();
         }
     }
+}
+
+/// Makes a deployment's certificates in `dir` with `aerotouch-ground keys init DIR
+/// --vehicle NAME`, as a user would (a CA; `ground`, `vehicle-NAME`, `sim-NAME`).
+pub fn zenoh_keys(dir: &Path, vehicle: &str) {
+    let out = run_with_deadline(
+        Command::new(binary("aerotouch-ground"))
+            .args(["keys", "init"])
+            .arg(dir)
+            .args(["--vehicle", vehicle]),
+        Duration::from_secs(30),
+    );
+    assert!(
+        out.status.success(),
+        "keys init: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }

@@ -2,13 +2,17 @@
 //! (the vehicle's hardware and its flight controller on MAVLink/UDP), `aerotouch-onboard
 //! run` (the agent, the vehicle's Zenoh router) and `aerotouch-ground` (the operator's
 //! router), plus a raw Zenoh client of the test's own that watches the agent's telemetry
-//! and plays the attacker. Free ports for every run; a deadline on every wait.
+//! and plays the attacker. Zenoh over mutual TLS with certificates from `aerotouch-ground
+//! keys init` and both routers' access control, as a user deploys it; the test's client
+//! holds the ground's certificate (and the simulator's, to inject faults on the vehicle).
+//! Free ports for every run; a deadline on every wait.
 //!
 //! These run one at a time (a lock): each is a real-time system sharing two cores.
 
 use aerotouch_e2e::{binary, free_tcp_port, free_udp_port, run_with_deadline, serial, Proc, TempDir};
+use aerotouch_link::security::Identity;
 use aerotouch_link::zenoh::Wait;
-use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Role};
+use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Principal, Role, Security};
 use aerotouch_proto::keys::{Keys, VehicleId};
 use aerotouch_proto::message::{ModeRequest, ParamReply, ParamRequest, SimFault, StateTelemetry};
 use aerotouch_proto::mode::{FdSource, Trip};
@@ -28,7 +32,7 @@ struct Vehicle {
     onboard_endpoint: String,
     onboard: Proc,
     sim: Proc,
-    _key_dir: TempDir,
+    key_dir: TempDir,
 }
 
 impl Vehicle {
@@ -39,11 +43,14 @@ impl Vehicle {
 
     /// The agent told its flight controller is at `agent_fc`, the simulator's listening at
     /// `sim_fc` (the same address, unless something sits between them). Both sign MAVLink
-    /// with a key made for this vehicle by `aerotouch-onboard mavlink-key`, as a user would.
+    /// with a key made for this vehicle by `aerotouch-onboard mavlink-key`, as a user would;
+    /// Zenoh's certificates come from `aerotouch-ground keys init`.
     fn spawn(name: &str, agent_fc: &str, sim_fc: &str) -> Vehicle {
-        let ground = format!("tcp/127.0.0.1:{}", free_tcp_port());
-        let onboard_endpoint = format!("tcp/127.0.0.1:{}", free_tcp_port());
+        let ground = format!("tls/127.0.0.1:{}", free_tcp_port());
+        let onboard_endpoint = format!("tls/127.0.0.1:{}", free_tcp_port());
         let key_dir = TempDir::new(&format!("{name}-key"));
+        aerotouch_e2e::zenoh_keys(key_dir.path(), name);
+        let zenoh_keys = key_dir.path().to_str().expect("utf-8 path").to_string();
         let key = key_dir.path().join("fc.key");
         let key = key.to_str().expect("utf-8 path");
         let made = run_with_deadline(
@@ -67,6 +74,8 @@ impl Vehicle {
                 agent_fc,
                 "--fc-key",
                 key,
+                "--keys",
+                &zenoh_keys,
                 "--status-every",
                 "2",
                 "--exit-on-stdin-close",
@@ -85,6 +94,8 @@ impl Vehicle {
                 sim_fc,
                 "--mavlink-key",
                 key,
+                "--keys",
+                &zenoh_keys,
                 "--status-every",
                 "2",
                 "--exit-on-stdin-close",
@@ -96,8 +107,39 @@ impl Vehicle {
             onboard_endpoint,
             onboard,
             sim,
-            _key_dir: key_dir,
+            key_dir,
         }
+    }
+
+    /// A Zenoh client of the test's own on the vehicle's router, presenting `principal`'s
+    /// certificate.
+    fn session(&self, principal: Principal) -> aerotouch_link::zenoh::Session {
+        LinkConfig {
+            role: Role::Client,
+            listen: Vec::new(),
+            connect: vec![self.onboard_endpoint.clone()],
+            lease_ms: 1000,
+            security: Security {
+                tls: Some(Identity::from_dir(self.key_dir.path(), principal).expect("identity")),
+                ..Security::default()
+            },
+        }
+        .open()
+        .expect("test client session")
+    }
+
+    /// A publisher with the simulator's certificate: how a fault is injected on the vehicle
+    /// (the access control refuses `sim/*` from anyone else).
+    fn on_vehicle_publisher(
+        &self,
+        key: &str,
+    ) -> (
+        aerotouch_link::zenoh::Session,
+        aerotouch_link::zenoh::pubsub::Publisher<'static>,
+    ) {
+        let session = self.session(Principal::Sim(self.keys.vehicle().clone()));
+        let publisher = session.declare_publisher(key.to_string()).wait().expect("publisher");
+        (session, publisher)
     }
 
     fn logs(&self) -> String {
@@ -120,6 +162,8 @@ impl Vehicle {
             self.keys.vehicle().as_str(),
             "--listen",
             &self.ground,
+            "--keys",
+            self.key_dir.path().to_str().expect("utf-8 path"),
         ];
         all.extend_from_slice(args);
         let args: Vec<String> = all.iter().map(|x| x.to_string()).collect();
@@ -143,14 +187,7 @@ struct Watcher {
 
 impl Watcher {
     fn new(v: &Vehicle) -> Watcher {
-        let session = LinkConfig {
-            role: Role::Client,
-            listen: Vec::new(),
-            connect: vec![v.onboard_endpoint.clone()],
-            lease_ms: 1000,
-        }
-        .open()
-        .expect("test client session");
+        let session = v.session(Principal::Ground);
         let rows = Arc::new(Mutex::new(Vec::new()));
         let r = rows.clone();
         let sub = session
@@ -347,7 +384,7 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     let _ground = v.ground("fly", &["--profile", "sine", "--duration", "60"]);
     w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
     std::thread::sleep(Duration::from_secs(2));
-    let fault = w.publisher(&v.keys.sim_fault());
+    let (_on_vehicle, fault) = v.on_vehicle_publisher(&v.keys.sim_fault());
     let mut sender = Sender::new("test");
     let silenced = unix_now_s();
     fault
@@ -778,4 +815,209 @@ fn forged_mavlink_is_dropped_and_counted_and_the_track_goes_on() {
         );
         std::thread::sleep(Duration::from_millis(100));
     }
+}
+
+/// Tried as an outsider would, with a Python eclipse-zenoh client (PyPI; code nobody here
+/// wrote), against both routers while the vehicle hovers: without a certificate, with one
+/// from another CA, and with plain TCP, no session opens; with the ground's own
+/// certificate, a parameter read works but fake telemetry, a fake liveliness token, an
+/// impostor parameter service, a wide subscription, simulator faults and fake force
+/// readings all go nowhere; the simulator's certificate from off the vehicle injects
+/// nothing either. Vehicle state, parameters, mode and the simulator's faults are
+/// unchanged, and the ground's certificate still commands the vehicle.
+#[test]
+fn only_certified_peers_connect_and_each_sends_only_what_its_role_may() {
+    let _one = serial();
+    let v = Vehicle::start("e2e-acl");
+    let w = Watcher::new(&v);
+    let mut station = v.ground("station", &[]);
+    w.wait_for("the vehicle ready", Duration::from_secs(60), &v, ready);
+    // What the ground's clients see through the ground's router.
+    let ground_side = LinkConfig {
+        role: Role::Client,
+        listen: Vec::new(),
+        connect: vec![v.ground.clone()],
+        lease_ms: 1000,
+        security: Security {
+            tls: Some(Identity::from_dir(v.key_dir.path(), Principal::Ground).expect("identity")),
+            ..Security::default()
+        },
+    }
+    .open()
+    .expect("a ground client on the ground's router");
+    let via_ground: Arc<Mutex<Vec<StateTelemetry>>> = Arc::new(Mutex::new(Vec::new()));
+    let sink = via_ground.clone();
+    let _via_ground_sub = ground_side
+        .declare_subscriber(v.keys.telemetry_state())
+        .callback(move |s| {
+            if let (Ok(env), Ok(mut g)) = (decode_sample::<StateTelemetry>(&s), sink.lock()) {
+                g.push(env.body);
+            }
+        })
+        .wait()
+        .expect("subscribe");
+    let query_all = || -> Vec<Option<ParamReply>> {
+        let replies = w
+            .session
+            .get(v.keys.cmd_params())
+            .payload(Sender::new("test").encode(&ParamRequest::Get { names: Vec::new() }, unix_now_s()))
+            .timeout(Duration::from_secs(3))
+            .wait()
+            .expect("get");
+        // An impostor's reply decodes as nothing (`None`): counted, compared.
+        std::iter::from_fn(|| replies.recv().ok())
+            .map(|r| {
+                r.result()
+                    .ok()
+                    .and_then(|s| decode_sample::<ParamReply>(s).ok())
+                    .map(|e| e.body)
+            })
+            .collect::<Vec<_>>()
+    };
+    let params_before = query_all();
+    assert_eq!(params_before.len(), 1, "one parameter service: the agent's");
+    let before = w.latest().expect("telemetry");
+    let start = unix_now_s();
+
+    // The outsider's material: our CA's certificate (public), the ground's and the
+    // simulator's identities, and a ground identity from another CA.
+    let foreign = TempDir::new("e2e-acl-foreign");
+    aerotouch_e2e::zenoh_keys(foreign.path(), "e2e-acl");
+    let kd = |dir: &TempDir, name: &str| -> [String; 2] {
+        ["pem", "key"].map(|ext| dir.path().join(format!("{name}.{ext}")).display().to_string())
+    };
+    let hex = |bytes: Vec<u8>| bytes.iter().map(|b| format!("{b:02x}")).collect::<String>();
+    let mut outsider = Sender::new("outsider");
+    let payloads = serde_json::json!({
+        "get": hex(outsider.encode(&ParamRequest::Get { names: Vec::new() }, unix_now_s())),
+        "set_limit": hex(outsider.encode(&ParamRequest::Set {
+            values: BTreeMap::from([("controller.modes.force_limit_n".to_string(), 30.0)]),
+        }, unix_now_s())),
+        "align": hex(outsider.encode(&ModeRequest { command: ModeCommand::Align }, unix_now_s())),
+        "force_cmd": hex(outsider.encode(&aerotouch_proto::message::ForceCommand::Sample {
+            jet: [7.5, 0.0, 0.0, 0.0, 0.0],
+            hold_s: 0.25,
+        }, unix_now_s())),
+        "camera_off": hex(outsider.encode(&SimFault { fc_silent: None, camera_off: Some(true) }, unix_now_s())),
+        "sim_force": hex(outsider.encode(&aerotouch_proto::message::ForceSample { time_s: 0.0, force_n: 42.0 }, unix_now_s())),
+    });
+    let args = TempDir::new("e2e-acl-args");
+    let args_file = args.path().join("args.json");
+    std::fs::write(
+        &args_file,
+        serde_json::json!({
+            "routers": { "vehicle": v.onboard_endpoint, "ground": v.ground },
+            "ca": v.key_dir.path().join("ca.pem").display().to_string(),
+            "ground": kd(&v.key_dir, "ground"),
+            "sim": kd(&v.key_dir, "sim-e2e-acl"),
+            "foreign": kd(&foreign, "ground"),
+            "vehicle": "e2e-acl",
+            "payloads": payloads,
+        })
+        .to_string(),
+    )
+    .expect("args");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/py/zenoh_outsider.py");
+    let run = run_with_deadline(
+        Command::new("python3").arg(script).arg(&args_file),
+        Duration::from_secs(120),
+    );
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        run.status.success(),
+        "the outsider's script failed:\n{stderr}\n{}",
+        v.logs()
+    );
+    let got: serde_json::Value = serde_json::from_slice(&run.stdout).expect("the script's JSON");
+    eprintln!("outsider: {got:#}");
+    // Every way it got through, collected (so a run without the access control names them
+    // all), then asserted.
+    let mut through: Vec<String> = Vec::new();
+    for router in ["vehicle", "ground"] {
+        for attempt in ["plain-tcp", "no-certificate", "foreign-ca"] {
+            let r = got[format!("{router}-{attempt}")].as_str().unwrap_or("");
+            if !r.starts_with("refused") {
+                through.push(format!("{router}'s router, {attempt}: {r}"));
+            }
+        }
+        assert_eq!(
+            got[format!("{router}-ground-get-replies")],
+            1,
+            "the ground may read parameters: {got}"
+        );
+        assert_eq!(got[format!("{router}-ground-heard-telemetry")], true, "{got}");
+        let wide = &got[format!("{router}-ground-wide-subscription-samples")];
+        if wide != 0 {
+            through.push(format!(
+                "{router}'s router: a subscription to aerotouch/e2e-acl/** got {wide} samples"
+            ));
+        }
+    }
+    // Nothing applied: no fake telemetry anywhere, no fault, no fake force, the same mode
+    // and parameters, one parameter service and one vehicle alive.
+    let rows = w.since(start);
+    assert!(rows.len() > 100, "telemetry all along: {}", rows.len());
+    let fake = |s: &StateTelemetry| s.control.force_n > 40.0 || s.control.f_d_n > 40.0;
+    let n = rows.iter().filter(|(_, s)| fake(s)).count();
+    if n > 0 {
+        through.push(format!("{n} fake telemetry messages at the vehicle's router"));
+    }
+    let seen = via_ground.lock().expect("rows").clone();
+    assert!(
+        seen.len() > 100,
+        "telemetry through the ground's router: {}",
+        seen.len()
+    );
+    let n = seen.iter().filter(|s| fake(s)).count();
+    if n > 0 {
+        through.push(format!("{n} fake telemetry messages at the ground's router"));
+    }
+    let real: Vec<_> = rows.iter().map(|(_, s)| s).filter(|s| !fake(s)).collect();
+    if let Some(s) = real.iter().find(|s| !s.control.features_fresh) {
+        through.push(format!("the camera went off: {:?}", s.link));
+    }
+    if let Some(s) = real
+        .iter()
+        .find(|s| s.control.mode != before.control.mode || s.safing.is_some())
+    {
+        through.push(format!("the mode changed: {:?} {:?}", s.control.mode, s.safing));
+    }
+    if let Some(s) = real.iter().find(|s| s.control.force_n.abs() > 5.0) {
+        through.push(format!("a fake force reading: {} N", s.control.force_n));
+    }
+    let params_after = query_all();
+    if params_after != params_before {
+        through.push(format!("the parameter service changed: {} replies", params_after.len()));
+    }
+    let alive = {
+        let replies = w
+            .session
+            .liveliness()
+            .get(v.keys.alive_onboard())
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .expect("liveliness get");
+        std::iter::from_fn(|| replies.recv().ok()).count()
+    };
+    if alive != 1 {
+        through.push(format!("{alive} onboard liveliness tokens"));
+    }
+    if v.sim.log().contains("fault injected") {
+        through.push("the simulator took a fault".into());
+    }
+    let after = w.latest().expect("telemetry");
+    if after.counters.messages_rejected != before.counters.messages_rejected {
+        through.push(format!(
+            "{} messages reached the agent (and were rejected there)",
+            after.counters.messages_rejected - before.counters.messages_rejected
+        ));
+    }
+    assert!(through.is_empty(), "got through:\n{}\n{}", through.join("\n"), v.logs());
+    // The ground's certificate still commands the vehicle through both routers.
+    station.send_line("align");
+    w.wait_for("align from the station", Duration::from_secs(10), &v, |s| {
+        s.control.mode == Mode::Align
+    });
+    station.send_line("quit");
+    station.wait(Duration::from_secs(10));
 }
