@@ -120,7 +120,7 @@ impl Vehicle {
         agent_config: Option<&Path>,
     ) -> Result<Self> {
         std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
-        let onboard_listen = format!("tls/127.0.0.1:{}", ports.onboard_port);
+        let onboard_listen = format!("quic/127.0.0.1:{}", ports.onboard_port);
         let key_dir = ports.key_dir.display().to_string();
         let mavlink = format!("127.0.0.1:{}", ports.mavlink_port);
         // A fresh MAVLink signing key for this run, shared by the agent and the simulated

@@ -16,6 +16,9 @@ use std::path::{Path, PathBuf};
 /// The CA key's file.
 pub const CA_KEY_FILE: &str = "ca.key";
 
+/// The CA's lifetime, and so the longest a role certificate may be valid.
+pub const CA_DAYS: u32 = 3650;
+
 /// What to make.
 #[derive(Debug, Clone)]
 pub struct Request {
@@ -43,6 +46,9 @@ fn ca_params(days: u32) -> Result<CertificateParams> {
 }
 
 fn validity(p: &mut CertificateParams, days: u32) -> Result<()> {
+    if !(1..=CA_DAYS).contains(&days) {
+        bail!("--days {days}: a certificate is valid for 1 to {CA_DAYS} days (the CA's lifetime)");
+    }
     let now = time::OffsetDateTime::now_utc();
     // A day's slack for clocks behind ours.
     p.not_before = now - time::Duration::days(1);
@@ -53,13 +59,26 @@ fn validity(p: &mut CertificateParams, days: u32) -> Result<()> {
 fn role_params(principal: &Principal, hosts: &[String], days: u32) -> Result<CertificateParams> {
     let mut names = vec!["localhost".to_string(), "127.0.0.1".to_string(), "::1".to_string()];
     for h in hosts {
+        let dns = !h.is_empty()
+            && h.len() <= 253
+            && h.split('.').all(|label| {
+                !label.is_empty()
+                    && label.len() <= 63
+                    && label.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
+                    && !label.starts_with('-')
+                    && !label.ends_with('-')
+            });
+        if h.parse::<std::net::IpAddr>().is_err() && !dns {
+            bail!("--host `{h}` is neither an IP address nor a DNS name");
+        }
         if !names.contains(h) {
             names.push(h.clone());
         }
     }
-    let mut p = CertificateParams::new(names).context("a --host is neither an IP address nor a DNS name")?;
+    let mut p = CertificateParams::new(names)?;
     p.distinguished_name = rcgen::DistinguishedName::new();
     p.distinguished_name.push(DnType::CommonName, principal.name());
+    p.is_ca = IsCa::ExplicitNoCa;
     p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
     // Every role both listens (a router) and connects.
     p.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
@@ -105,7 +124,8 @@ pub fn init(dir: &Path, req: &Request) -> Result<Vec<PathBuf>> {
     }
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let ca_key = KeyPair::generate()?;
-    let ca = ca_params(3650)?.self_signed(&ca_key)?;
+    let ca = ca_params(CA_DAYS)?.self_signed(&ca_key)?;
+    check_roles_are_new(dir, req)?;
     write_new(&dir.join(CA_KEY_FILE), &ca_key.serialize_pem(), true)?;
     write_new(&dir.join(CA_FILE), &ca.pem(), false)?;
     let mut made = vec![dir.join(CA_FILE), dir.join(CA_KEY_FILE)];
@@ -120,8 +140,40 @@ pub fn add(dir: &Path, req: &Request) -> Result<Vec<PathBuf>> {
     let pem = std::fs::read_to_string(&key_path).with_context(|| format!("reading {}", key_path.display()))?;
     let ca_key = KeyPair::from_pem(&pem).with_context(|| format!("{}: not a PEM private key", key_path.display()))?;
     // The same name and key as the CA in ca.pem: what a peer checks a signature against.
-    let ca = ca_params(3650)?.self_signed(&ca_key)?;
+    let ca = ca_params(CA_DAYS)?.self_signed(&ca_key)?;
+    let ca_pem_path = dir.join(CA_FILE);
+    let ca_pem = std::fs::read_to_string(&ca_pem_path).with_context(|| format!("reading {}", ca_pem_path.display()))?;
+    if !pem_der(&ca_pem)?
+        .windows(ca_key.public_key_der().len())
+        .any(|w| w == ca_key.public_key_der())
+    {
+        bail!(
+            "{} is not the key of {}: certificates signed with it would not verify",
+            key_path.display(),
+            ca_pem_path.display()
+        );
+    }
+    check_roles_are_new(dir, req)?;
     sign_roles(dir, &ca, &ca_key, req)
+}
+
+/// The DER bytes of a one-block PEM file.
+fn pem_der(text: &str) -> Result<Vec<u8>> {
+    Ok(pem::parse(text).context("ca.pem is not PEM")?.into_contents())
+}
+
+/// Refuses before writing anything when any requested role exists already.
+fn check_roles_are_new(dir: &Path, req: &Request) -> Result<()> {
+    for principal in principals(req) {
+        let name = principal.name();
+        if dir.join(format!("{name}.pem")).exists() || dir.join(format!("{name}.key")).exists() {
+            bail!(
+                "{} already has `{name}` (remove its .pem and .key to make it anew); nothing written",
+                dir.display()
+            );
+        }
+    }
+    Ok(())
 }
 
 fn sign_roles(dir: &Path, ca: &rcgen::Certificate, ca_key: &KeyPair, req: &Request) -> Result<Vec<PathBuf>> {
@@ -129,12 +181,6 @@ fn sign_roles(dir: &Path, ca: &rcgen::Certificate, ca_key: &KeyPair, req: &Reque
     for principal in principals(req) {
         let name = principal.name();
         let (cert_path, key_path) = (dir.join(format!("{name}.pem")), dir.join(format!("{name}.key")));
-        if cert_path.exists() || key_path.exists() {
-            bail!(
-                "{} already has `{name}` (remove its .pem and .key to make it anew)",
-                dir.display()
-            );
-        }
         let key = KeyPair::generate()?;
         let cert = role_params(&principal, &req.hosts, req.days)?.signed_by(&key, ca, ca_key)?;
         write_new(&key_path, &key.serialize_pem(), true)?;
@@ -189,6 +235,37 @@ mod tests {
             ..req
         };
         assert_eq!(add(&d, &more).expect("add").len(), 4);
+        // Nothing is written when one of the roles exists.
+        let e = add(
+            &d,
+            &Request {
+                vehicles: vec![VehicleId::new("c").expect("name"), VehicleId::new("b").expect("name")],
+                ..more.clone()
+            },
+        )
+        .expect_err("b exists");
+        assert!(e.to_string().contains("nothing written"), "{e}");
+        assert!(!d.join("vehicle-c.pem").exists());
+        // Another CA's key is refused.
+        let other = dir("other");
+        init(&other, &more).expect("another CA");
+        std::fs::copy(other.join(CA_KEY_FILE), d.join(CA_KEY_FILE)).expect("swap the key");
+        let e = add(
+            &d,
+            &Request {
+                vehicles: vec![VehicleId::new("d").expect("name")],
+                ..more.clone()
+            },
+        )
+        .expect_err("a foreign key");
+        assert!(e.to_string().contains("is not the key of"), "{e}");
+        for bad in ["a b", "-x.lab", "", "x..y"] {
+            let e = role_params(&Principal::Ground, &[bad.to_string()], 30).expect_err(bad);
+            assert!(e.to_string().contains("neither an IP address"), "{e}");
+        }
+        assert!(role_params(&Principal::Ground, &[], 0).is_err());
+        assert!(role_params(&Principal::Ground, &[], CA_DAYS + 1).is_err());
         let _ = std::fs::remove_dir_all(&d);
+        let _ = std::fs::remove_dir_all(&other);
     }
 }

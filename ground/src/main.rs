@@ -67,12 +67,15 @@ struct KeysArgs {
     /// names the address it dialled.
     #[arg(long = "host", value_name = "NAME")]
     hosts: Vec<String>,
-    /// Days the role certificates are valid (the CA: ten years).
+    /// Days the role certificates are valid (1 to 3650; the CA: ten years).
     #[arg(long, default_value_t = 365)]
     days: u32,
-    /// `init`: leave out the ground's certificate; `add`: make one.
-    #[arg(long)]
+    /// `add`: also a `ground` certificate (`init` always makes one, unless --no-ground).
+    #[arg(long, conflicts_with = "no_ground")]
     ground: bool,
+    /// `init`: leave out the ground's certificate.
+    #[arg(long)]
+    no_ground: bool,
 }
 
 /// The vehicle and the Zenoh session.
@@ -84,8 +87,8 @@ struct LinkArgs {
     /// The station's Zenoh role (router: the vehicle connects to it).
     #[arg(long, default_value = "router")]
     role: aerotouch_link::Role,
-    /// Where the station listens (router or peer): HOST:PORT takes tls/ with --keys,
-    /// tcp/ without; or give tls/… or tcp/….
+    /// Where the station listens (router or peer): HOST:PORT takes quic/ with --keys,
+    /// tcp/ without; or give quic/…, tls/… or tcp/….
     #[arg(long, default_value = "127.0.0.1:7447")]
     listen: String,
     /// Endpoints to connect to (client or peer role).
@@ -352,7 +355,8 @@ struct DemoArgs {
     agent_config: Option<PathBuf>,
     #[arg(long, default_value = "demo")]
     vehicle: String,
-    /// The ground's Zenoh port on 127.0.0.1 (0: any free port).
+    /// The ground's Zenoh port on 127.0.0.1 (UDP: QUIC with the run's certificates; 0:
+    /// any free port).
     #[arg(long, default_value_t = 7447)]
     zenoh_port: u16,
     /// Where the processes' logs go.
@@ -604,12 +608,15 @@ fn keys_command(command: &KeysCommand) -> Result<i32> {
             .iter()
             .map(|v| VehicleId::new(v))
             .collect::<Result<_, _>>()?,
-        ground: args.ground != init,
+        ground: if init { !args.no_ground } else { args.ground },
         hosts: args.hosts.clone(),
         days: args.days,
     };
-    if args.days == 0 {
-        bail!("--days must be at least 1");
+    if init && args.ground {
+        bail!("keys init always makes the ground's certificate (--no-ground leaves it out)");
+    }
+    if !init && args.no_ground {
+        bail!("keys add makes the ground's certificate only with --ground");
     }
     let made = if init {
         keys::init(&args.dir, &req)?
@@ -634,11 +641,11 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
     let opts = fly_options(&args.plan, 60.0)?;
     let port = if args.zenoh_port == 0 {
-        demo::free_tcp_port()?
+        demo::free_udp_port()?
     } else {
         args.zenoh_port
     };
-    let listen = format!("tls/127.0.0.1:{port}");
+    let listen = format!("quic/127.0.0.1:{port}");
     let started = Instant::now();
     // Certificates for this run (`aerotouch-ground keys init`, as a user makes them): the
     // links are mutual TLS and both routers enforce their access control, on loopback too.
@@ -663,7 +670,7 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
     let ports = demo::VehiclePorts {
         ground_endpoint: listen.clone(),
         key_dir,
-        onboard_port: demo::free_tcp_port()?,
+        onboard_port: demo::free_udp_port()?,
         mavlink_port: demo::free_udp_port()?,
     };
     eprintln!(

@@ -153,11 +153,17 @@ impl LinkConfig {
     /// off loopback without `--insecure`, TLS without certificates); the risks it runs
     /// are logged.
     pub fn open(&self) -> Result<zenoh::Session> {
+        self.open_warning(|w| tracing::warn!("{w}"))
+    }
+
+    /// [`LinkConfig::open`], with the risks it runs given to `warn` (to log with the
+    /// caller's context).
+    pub fn open_warning(&self, mut warn: impl FnMut(&str)) -> Result<zenoh::Session> {
         for w in security::check_endpoints(&self.listen, &self.connect, &self.security)? {
-            tracing::warn!("{w}");
+            warn(&w);
         }
-        if self.role == Role::Router && self.security.tls.is_some() && self.security.acl.is_none() {
-            tracing::warn!("a router with certificates but no access control: every certified peer may send anything");
+        if self.role != Role::Client && self.security.tls.is_some() && self.security.acl.is_none() {
+            warn("certificates but no access control here: every certified peer may send anything (a router of ours enforces one; a peer does not)");
         }
         if self.role == Role::Router && self.security.login.is_some() && self.security.users.is_none() {
             anyhow::bail!("a router with --zenoh-login also needs --zenoh-users: Zenoh asks everyone who connects to a router with a login for one");

@@ -13,9 +13,12 @@ use std::io::IsTerminal;
 use std::sync::OnceLock;
 use tracing_subscriber::EnvFilter;
 
-/// aerotouch's crates from `info`, the rest from `warn`.
+/// aerotouch's crates from `info`, the rest from `warn`; Zenoh's access control from
+/// `error` (over QUIC it warns at every link that its interface rules may misapply, and our
+/// rules name no interface).
 pub const DEFAULT_FILTER: &str = "warn,aerotouch_onboard=info,aerotouch_ground=info,aerotouch_sim=info,\
-     aerotouch_link=info,aerotouch_viz=info,aerotouch_control=info";
+     aerotouch_link=info,aerotouch_viz=info,aerotouch_control=info,\
+     zenoh::net::routing::interceptor::access_control=error";
 
 /// How events are written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -1,5 +1,5 @@
 //! Who may talk to whom over Zenoh (docs/security.md): the certificate a process presents
-//! (mutual TLS, one CA, one certificate per role), the access control its router enforces
+//! (mutual TLS over QUIC, one CA, one certificate per role), the access control its router enforces
 //! (default deny; rules by the peer's certificate common name), the optional user/password
 //! second factor, and the rule that plain text stays on loopback unless the user says
 //! `--insecure`.
@@ -82,7 +82,7 @@ pub fn refuse_readable_by_others(path: &Path, what: &str) -> Result<()> {
         & 0o777;
     if mode & 0o077 != 0 {
         bail!(
-            "the {what} {} may be read by others (mode {mode:03o}): chmod 600 it",
+            "the {what} {} may be read by its group or others (mode {mode:03o}): chmod 600 it",
             path.display()
         );
     }
@@ -183,19 +183,23 @@ impl Security {
     }
 }
 
-/// An endpoint as the user may give it: `tls/…`, `tcp/…`, or `host:port`, which takes
-/// `tls/` when the process has certificates and `tcp/` when it has none.
+/// An endpoint as the user may give it: `quic/…`, `tls/…`, `tcp/…`, or `host:port`, which
+/// takes `quic/` (mutual TLS 1.3 over UDP) when the process has certificates and `tcp/`
+/// when it has none.
 pub fn resolve_endpoint(given: &str, tls: bool) -> String {
     if given.contains('/') {
         given.to_string()
     } else if tls {
-        format!("tls/{given}")
+        format!("quic/{given}")
     } else {
         format!("tcp/{given}")
     }
 }
 
-/// Checks a session's endpoints against its security: `tls/` needs certificates; `tcp/`
+/// Checks a session's endpoints against its security: `quic/` and `tls/` need
+/// certificates (and `tls/` is warned against: Zenoh 1.10.2 reads and writes one TLS
+/// stream from two tasks at once, which rustls does not support, and such links drop
+/// under two-way traffic: eclipse-zenoh/zenoh#2557); `tcp/`
 /// (plain text, unauthenticated) is refused off loopback unless the user said
 /// `--insecure`. Returns the warnings to log.
 pub fn check_endpoints(listen: &[String], connect: &[String], security: &Security) -> Result<Vec<String>> {
@@ -205,24 +209,29 @@ pub fn check_endpoints(listen: &[String], connect: &[String], security: &Securit
         .map(|e| ("listen", e))
         .chain(connect.iter().map(|e| ("connect", e)))
     {
-        let (proto, addr) = e
-            .split_once('/')
-            .with_context(|| format!("Zenoh endpoint `{e}`: expected tls/HOST:PORT or tcp/HOST:PORT"))?;
+        let (proto, addr) = e.split_once('/').with_context(|| {
+            format!("Zenoh endpoint `{e}`: expected quic/HOST:PORT, tls/HOST:PORT or tcp/HOST:PORT")
+        })?;
         match proto {
-            "tls" => {
+            "quic" | "tls" => {
                 if security.tls.is_none() {
-                    bail!("{what} {e}: a TLS endpoint needs certificates (--keys DIR; `aerotouch-ground keys init DIR` makes them)");
+                    bail!("{what} {e}: a {proto} endpoint needs certificates (--keys DIR; `aerotouch-ground keys init DIR` makes them)");
+                }
+                if proto == "tls" {
+                    warnings.push(format!(
+                        "{what} {e}: Zenoh 1.10.2's TLS link drops under two-way traffic (it reads and writes one TLS stream at once, eclipse-zenoh/zenoh#2557); quic/ carries the same certificates safely"
+                    ));
                 }
             }
             "tcp" => {
                 if !is_loopback(addr) && !security.insecure {
                     bail!(
-                        "{what} {e}: plain-text Zenoh off loopback lets anyone on that network read and command the vehicle; use tls/ with --keys DIR, or say --insecure"
+                        "{what} {e}: plain-text Zenoh off loopback lets anyone on that network read and command the vehicle; use quic/ with --keys DIR, or say --insecure"
                     );
                 }
                 if security.tls.is_some() {
                     warnings.push(format!(
-                        "{what} {e} is plain TCP: it carries no certificate, so the access control lets nothing through it"
+                        "{what} {e} is plain TCP: it carries no certificate, so a router's access control lets nothing in through it, and its other end is not authenticated"
                     ));
                 } else if is_loopback(addr) {
                     warnings.push(format!(
@@ -234,7 +243,7 @@ pub fn check_endpoints(listen: &[String], connect: &[String], security: &Securit
                     ));
                 }
             }
-            other => bail!("Zenoh endpoint `{e}`: protocol `{other}` is not built in (tls or tcp)"),
+            other => bail!("Zenoh endpoint `{e}`: protocol `{other}` is not built in (quic, tls or tcp)"),
         }
     }
     Ok(warnings)
@@ -256,7 +265,7 @@ fn is_loopback(addr: &str) -> bool {
 pub struct SecurityArgs {
     /// The key directory (`aerotouch-ground keys init DIR`): mutual TLS with this
     /// process's certificate, and, on a router, access control by certificate. Endpoints
-    /// given as HOST:PORT then take tls/.
+    /// given as HOST:PORT then take quic/ (mutual TLS 1.3 over UDP).
     #[arg(long, value_name = "DIR")]
     pub keys: Option<PathBuf>,
     /// Allow plain-text Zenoh (tcp/) on an address other than loopback: anyone on that
@@ -294,7 +303,7 @@ impl SecurityArgs {
         })
     }
 
-    /// An endpoint as given (HOST:PORT takes tls/ with keys, tcp/ without).
+    /// An endpoint as given (HOST:PORT takes quic/ with keys, tcp/ without).
     pub fn endpoint(&self, given: &str) -> String {
         resolve_endpoint(given, self.keys.is_some())
     }
@@ -412,7 +421,7 @@ pub fn access_control(kind: RouterKind, vehicles: &[VehicleId]) -> serde_json::V
     }
     let subjects: Vec<_> = policies
         .keys()
-        .map(|name| json!({ "id": name, "cert_common_names": [name], "link_protocols": ["tls"] }))
+        .map(|name| json!({ "id": name, "cert_common_names": [name], "link_protocols": ["quic", "tls"] }))
         .collect();
     let policies: Vec<_> = policies
         .iter()
@@ -537,7 +546,8 @@ mod tests {
         let e = ok("tls/0.0.0.0:7447", &insecure).expect_err("no keys");
         assert!(e.to_string().contains("--keys"), "{e}");
         assert!(ok("udp/127.0.0.1:7447", &none).is_err());
-        assert_eq!(resolve_endpoint("127.0.0.1:7447", true), "tls/127.0.0.1:7447");
+        assert_eq!(resolve_endpoint("127.0.0.1:7447", true), "quic/127.0.0.1:7447");
+        assert!(ok("quic/127.0.0.1:7447", &insecure).is_err(), "quic without keys");
         assert_eq!(resolve_endpoint("127.0.0.1:7447", false), "tcp/127.0.0.1:7447");
         assert_eq!(resolve_endpoint("tcp/127.0.0.1:7447", true), "tcp/127.0.0.1:7447");
     }

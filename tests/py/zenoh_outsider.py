@@ -3,8 +3,10 @@ wrote) against aerotouch's routers: without a certificate, with a certificate fr
 another CA, and with the ground's certificate on keys the ground may not send on.
 
 argv[1]: a JSON file {"routers": {name: endpoint}, "ca": path, "ground": [pem, key],
-"foreign": [pem, key], "sim": [pem, key], "vehicle": name, "payloads": {name: hex}}.
-Prints one JSON object: what each attempt got.
+"foreign": [pem, key], "sim": [pem, key], "other_vehicle": [pem, key], "vehicle": name,
+"payloads": {name: hex}}. Prints `RESULT <JSON>`, what each attempt got, then keeps its
+sessions (the fake token, the impostor service) open until its stdin closes, so the
+test checks the vehicle while they are there.
 """
 import json
 import os
@@ -76,14 +78,18 @@ for name, endpoint in a["routers"].items():
     # Allowed to the ground: a parameter read, so the session is a working one.
     replies = [r for r in s.get(key("cmd/params"), payload=payload("get"), timeout=3.0) if r.ok]
     out[f"{name}-ground-get-replies"] = len(replies)
-    # A real telemetry message, its force changed to 42 N, published back as the vehicle.
+    # A real telemetry message (heard on a session of its own, so none of it arrives
+    # late at the wide subscription below), its force changed to 42 N, published back as
+    # the vehicle's.
+    listener = zenoh.open(config(endpoint, ca=a["ca"], identity=a["ground"]))
     real = []
-    sub = s.declare_subscriber(key("telemetry/state"), lambda smp: real.append(bytes(smp.payload.to_bytes())))
+    sub = listener.declare_subscriber(key("telemetry/state"), lambda smp: real.append(bytes(smp.payload.to_bytes())))
     deadline = time.time() + 5.0
     while not real and time.time() < deadline:
         time.sleep(0.05)
     out[f"{name}-ground-heard-telemetry"] = len(real) > 0
     sub.undeclare()
+    listener.close()
     fake = None
     if real:
         msg = json.loads(real[-1])
@@ -111,16 +117,34 @@ for name, endpoint in a["routers"].items():
     sessions.append((token, impostor, wide_sub))
     print(f"{name}: done", file=sys.stderr, flush=True)
 
-# The simulator's own certificate, but from off the vehicle: through the ground's router.
+# The simulator's own certificate, but from off the vehicle: through the ground's router,
+# as the vehicle (fake telemetry) and as the simulator (a fault).
 s = zenoh.open(config(a["routers"]["ground"], ca=a["ca"], identity=a["sim"]))
 for i in range(20):
+    if fake:
+        s.put(key("telemetry/state"), fake)
     s.put(key("sim/fault"), payload("camera_off"))
     s.put(key("sim/force"), payload("sim_force"))
     time.sleep(0.05)
 out["ground-sim-identity-forbidden-sent"] = 20
 sessions.append(s)
 
+# Another vehicle's certificate (same CA): as this vehicle at the ground's router, and
+# commanding this vehicle at its own router.
+for name, endpoint in a["routers"].items():
+    s = zenoh.open(config(endpoint, ca=a["ca"], identity=a["other_vehicle"]))
+    t = s.liveliness().declare_token(key("alive/onboard"))
+    for i in range(20):
+        if fake:
+            s.put(key("telemetry/state"), fake)
+        s.put(key("cmd/mode"), payload("align"))
+        s.put(key("cmd/force"), payload("force_cmd"))
+        time.sleep(0.05)
+    out[f"{name}-other-vehicle-forbidden-sent"] = 20
+    sessions.append((s, t))
+
 time.sleep(1.0)
-print(json.dumps(out), flush=True)
-# Leave at once: closing the sessions one by one would only delay the result.
+print("RESULT " + json.dumps(out), flush=True)
+# Hold every session (the token, the impostor service) until the test has looked.
+sys.stdin.read()
 os._exit(0)

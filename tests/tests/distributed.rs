@@ -9,7 +9,7 @@
 //!
 //! These run one at a time (a lock): each is a real-time system sharing two cores.
 
-use aerotouch_e2e::{binary, free_tcp_port, free_udp_port, run_with_deadline, serial, Proc, TempDir};
+use aerotouch_e2e::{binary, free_udp_port, run_with_deadline, serial, Proc, TempDir};
 use aerotouch_link::security::Identity;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Principal, Role, Security};
@@ -46,8 +46,8 @@ impl Vehicle {
     /// with a key made for this vehicle by `aerotouch-onboard mavlink-key`, as a user would;
     /// Zenoh's certificates come from `aerotouch-ground keys init`.
     fn spawn(name: &str, agent_fc: &str, sim_fc: &str) -> Vehicle {
-        let ground = format!("tls/127.0.0.1:{}", free_tcp_port());
-        let onboard_endpoint = format!("tls/127.0.0.1:{}", free_tcp_port());
+        let ground = format!("quic/127.0.0.1:{}", free_udp_port());
+        let onboard_endpoint = format!("quic/127.0.0.1:{}", free_udp_port());
         let key_dir = TempDir::new(&format!("{name}-key"));
         aerotouch_e2e::zenoh_keys(key_dir.path(), name);
         let zenoh_keys = key_dir.path().to_str().expect("utf-8 path").to_string();
@@ -303,8 +303,11 @@ fn losing_the_ground_ramps_down_detaches_and_waits_for_a_new_command() {
     std::thread::sleep(Duration::from_secs(3));
     let killed = unix_now_s();
     ground.kill();
+    // Over QUIC (UDP) a killed ground closes nothing: the agent notices either the f_d
+    // stream's hold running out (0.25 s) or the ground's lease (1 s), whichever is first;
+    // both are the ground gone, and both ramp down.
     let noticed = w.wait_for("the agent to notice", Duration::from_secs(5), &v, |s| {
-        s.safing == Some(Trip::GroundLost)
+        matches!(s.safing, Some(Trip::GroundLost | Trip::StreamLost))
     });
     let hover = w.wait_for("hover after the retreat", Duration::from_secs(30), &v, |s| {
         s.control.mode == Mode::Hover
@@ -883,6 +886,15 @@ fn only_certified_peers_connect_and_each_sends_only_what_its_role_may() {
     // simulator's identities, and a ground identity from another CA.
     let foreign = TempDir::new("e2e-acl-foreign");
     aerotouch_e2e::zenoh_keys(foreign.path(), "e2e-acl");
+    // Another vehicle of the same CA (`keys add`, as a user adds one).
+    let added = run_with_deadline(
+        Command::new(binary("aerotouch-ground"))
+            .args(["keys", "add"])
+            .arg(v.key_dir.path())
+            .args(["--vehicle", "e2e-other"]),
+        Duration::from_secs(30),
+    );
+    assert!(added.status.success(), "{}", String::from_utf8_lossy(&added.stderr));
     let kd = |dir: &TempDir, name: &str| -> [String; 2] {
         ["pem", "key"].map(|ext| dir.path().join(format!("{name}.{ext}")).display().to_string())
     };
@@ -911,6 +923,7 @@ fn only_certified_peers_connect_and_each_sends_only_what_its_role_may() {
             "ground": kd(&v.key_dir, "ground"),
             "sim": kd(&v.key_dir, "sim-e2e-acl"),
             "foreign": kd(&foreign, "ground"),
+            "other_vehicle": kd(&v.key_dir, "vehicle-e2e-other"),
             "vehicle": "e2e-acl",
             "payloads": payloads,
         })
@@ -918,17 +931,28 @@ fn only_certified_peers_connect_and_each_sends_only_what_its_role_may() {
     )
     .expect("args");
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/py/zenoh_outsider.py");
-    let run = run_with_deadline(
-        Command::new("python3").arg(script).arg(&args_file),
-        Duration::from_secs(120),
+    let mut attacker = Proc::spawn(
+        "outsider",
+        std::path::Path::new("python3"),
+        &[script.to_string(), args_file.display().to_string()],
     );
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(
-        run.status.success(),
-        "the outsider's script failed:\n{stderr}\n{}",
-        v.logs()
-    );
-    let got: serde_json::Value = serde_json::from_slice(&run.stdout).expect("the script's JSON");
+    let waited = Instant::now();
+    let got: serde_json::Value = loop {
+        if let Some(line) = attacker
+            .log()
+            .lines()
+            .find_map(|l| l.strip_prefix("RESULT ").map(str::to_string))
+        {
+            break serde_json::from_str(&line).expect("the script's JSON");
+        }
+        assert!(
+            attacker.exited().is_none() && waited.elapsed() < Duration::from_secs(150),
+            "the outsider's script failed or hung:\n{}\n{}",
+            attacker.log(),
+            v.logs()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
     eprintln!("outsider: {got:#}");
     // Every way it got through, collected (so a run without the access control names them
     // all), then asserted.
@@ -1012,6 +1036,13 @@ fn only_certified_peers_connect_and_each_sends_only_what_its_role_may() {
             after.counters.messages_rejected - before.counters.messages_rejected
         ));
     }
+    // The script's sessions (the fake token, the impostor service) are still open here.
+    assert!(
+        attacker.exited().is_none(),
+        "the outsider left early:\n{}",
+        attacker.log()
+    );
+    attacker.stop();
     assert!(through.is_empty(), "got through:\n{}\n{}", through.join("\n"), v.logs());
     // The ground's certificate still commands the vehicle through both routers.
     station.send_line("align");

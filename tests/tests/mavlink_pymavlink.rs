@@ -197,8 +197,10 @@ print(json.dumps({
 #[test]
 fn the_running_agent_streams_well_formed_mavlink_to_a_pymavlink_flight_controller() {
     let port = aerotouch_e2e::free_udp_port();
-    let listen = format!("tcp/127.0.0.1:{}", aerotouch_e2e::free_tcp_port());
-    let ground = format!("tcp/127.0.0.1:{}", aerotouch_e2e::free_tcp_port());
+    let listen = format!("quic/127.0.0.1:{}", aerotouch_e2e::free_udp_port());
+    let ground = format!("quic/127.0.0.1:{}", aerotouch_e2e::free_udp_port());
+    let keys = aerotouch_e2e::TempDir::new("mavlink-pymavlink-keys");
+    aerotouch_e2e::zenoh_keys(keys.path(), "e2e-mavlink");
     let started = aerotouch_link::unix_now_s();
     let mut fc_side = Command::new("python3");
     fc_side
@@ -218,6 +220,8 @@ fn the_running_agent_streams_well_formed_mavlink_to_a_pymavlink_flight_controlle
         &listen,
         "--connect",
         &ground,
+        "--keys",
+        keys.path().to_str().expect("utf-8 path"),
         "--fc",
         &format!("127.0.0.1:{port}"),
         "--status-every",

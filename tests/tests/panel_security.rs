@@ -4,7 +4,7 @@
 //! security headers, the connection cap holds, idle and trickling connections are closed
 //! within their timeouts, and the token is in no log line.
 
-use aerotouch_e2e::{binary, free_tcp_port, serial, Proc};
+use aerotouch_e2e::{binary, free_udp_port, serial, Proc};
 use std::io::{ErrorKind, Read, Write};
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
@@ -136,12 +136,16 @@ impl Watched {
 #[test]
 fn the_panel_refuses_other_sites_and_closes_idle_connections() {
     let _one = serial();
-    let zenoh = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let zenoh = format!("quic/127.0.0.1:{}", free_udp_port());
+    let keys = aerotouch_e2e::TempDir::new("panel-security-keys");
+    aerotouch_e2e::zenoh_keys(keys.path(), "demo");
     let args: Vec<String> = [
         "station",
         "--log-json",
         "--listen",
         &zenoh,
+        "--keys",
+        keys.path().to_str().expect("utf-8 path"),
         "--panel",
         "127.0.0.1:0",
         "--rerun",

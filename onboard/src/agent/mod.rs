@@ -222,8 +222,10 @@ impl Shared {
 pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet, stop: Arc<AtomicBool>) -> Result<()> {
     cfg.validate().map_err(|e| anyhow!("configuration: {e}"))?;
     let keys = links.keys.clone();
-    let session = links.zenoh.open()?;
     let context = Arc::new(LogContext::new(keys.vehicle().as_str()));
+    let session = links
+        .zenoh
+        .open_warning(|w| warn!(vehicle = context.vehicle(), mode = context.mode(), "{w}"))?;
     let shared = Arc::new(Shared::new(context.clone()));
     let rejects = Arc::new(Rejects::new(context.clone()));
     // Bounded: a flood of commands is dropped (and counted) in the callback, never queued
