@@ -48,6 +48,17 @@ def everything(s, tag):
     out[tag + "-set-replies"] = len(replies)
 
 
+def flood(s, puts, fake):
+    """20 rounds of fake telemetry (when there is one) and each (key tail, payload name)."""
+    for i in range(20):
+        if fake:
+            s.put(key("telemetry/state"), fake)
+        for tail, name in puts:
+            s.put(key(tail), payload(name))
+        time.sleep(0.05)
+    return 20
+
+
 def refused(tag, c):
     """An attempt that must not get a session."""
     print(tag, file=sys.stderr, flush=True)
@@ -103,30 +114,18 @@ for name, endpoint in a["routers"].items():
     wide = []
     # (Our own puts come back to it from our own session, not through the router.)
     wide_sub = s.declare_subscriber(f"aerotouch/{v}/**", lambda smp: wide.append(bytes(smp.payload.to_bytes())))
-    for i in range(20):
-        if fake:
-            s.put(key("telemetry/state"), fake)
-        s.put(key("sim/fault"), payload("camera_off"))
-        s.put(key("sim/force"), payload("sim_force"))
-        time.sleep(0.05)
+    out[f"{name}-ground-forbidden-sent"] = flood(s, [("sim/fault", "camera_off"), ("sim/force", "sim_force")], fake)
     time.sleep(1.0)
     ours = {fake, payload("camera_off"), payload("sim_force")}
     out[f"{name}-ground-wide-subscription-samples"] = sum(1 for w in wide if w not in ours)
     out[f"{name}-ground-wide-subscription-own"] = sum(1 for w in wide if w in ours)
-    out[f"{name}-ground-forbidden-sent"] = 20
     sessions.append((token, impostor, wide_sub))
     print(f"{name}: done", file=sys.stderr, flush=True)
 
 # The simulator's own certificate, but from off the vehicle: through the ground's router,
 # as the vehicle (fake telemetry) and as the simulator (a fault).
 s = zenoh.open(config(a["routers"]["ground"], ca=a["ca"], identity=a["sim"]))
-for i in range(20):
-    if fake:
-        s.put(key("telemetry/state"), fake)
-    s.put(key("sim/fault"), payload("camera_off"))
-    s.put(key("sim/force"), payload("sim_force"))
-    time.sleep(0.05)
-out["ground-sim-identity-forbidden-sent"] = 20
+out["ground-sim-identity-forbidden-sent"] = flood(s, [("sim/fault", "camera_off"), ("sim/force", "sim_force")], fake)
 sessions.append(s)
 
 # Another vehicle's certificate (same CA): as this vehicle at the ground's router, and
@@ -134,13 +133,7 @@ sessions.append(s)
 for name, endpoint in a["routers"].items():
     s = zenoh.open(config(endpoint, ca=a["ca"], identity=a["other_vehicle"]))
     t = s.liveliness().declare_token(key("alive/onboard"))
-    for i in range(20):
-        if fake:
-            s.put(key("telemetry/state"), fake)
-        s.put(key("cmd/mode"), payload("align"))
-        s.put(key("cmd/force"), payload("force_cmd"))
-        time.sleep(0.05)
-    out[f"{name}-other-vehicle-forbidden-sent"] = 20
+    out[f"{name}-other-vehicle-forbidden-sent"] = flood(s, [("cmd/mode", "align"), ("cmd/force", "force_cmd")], fake)
     sessions.append((s, t))
 
 time.sleep(1.0)
