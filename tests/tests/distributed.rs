@@ -384,6 +384,8 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     let _one = serial();
     let v = Vehicle::start("e2e-fc-loss");
     let w = Watcher::new(&v);
+    // Declared at the start, as a station declares its publishers (used below).
+    let mode = w.publisher(&v.keys.cmd_mode());
     let _ground = v.ground("fly", &["--profile", "sine", "--duration", "60"]);
     w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
     std::thread::sleep(Duration::from_secs(2));
@@ -420,19 +422,30 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     );
     // Align is refused while it is lost.
     let before = w.latest().expect("telemetry").counters.commands_rejected;
-    let mode = w.publisher(&v.keys.cmd_mode());
     let mut ground = Sender::new("test-ground");
-    mode.put(ground.encode(
-        &aerotouch_proto::message::ModeRequest {
-            command: aerotouch_proto::ModeCommand::Align,
-        },
-        unix_now_s(),
-    ))
-    .wait()
-    .expect("put");
-    w.wait_for("the align refused", Duration::from_secs(3), &v, |s| {
-        s.counters.commands_rejected > before
-    });
+    // As an operator would, it presses again if nothing happens within a second (a CI run
+    // once saw a first align never reach the agent; the count is printed).
+    let mut sent = 0;
+    let refused = loop {
+        mode.put(ground.encode(
+            &aerotouch_proto::message::ModeRequest {
+                command: aerotouch_proto::ModeCommand::Align,
+            },
+            unix_now_s(),
+        ))
+        .wait()
+        .expect("put");
+        sent += 1;
+        let deadline = Instant::now() + Duration::from_secs(1);
+        while Instant::now() < deadline && w.latest().is_some_and(|s| s.counters.commands_rejected == before) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        if w.latest().is_some_and(|s| s.counters.commands_rejected > before) || sent == 3 {
+            break w.latest().is_some_and(|s| s.counters.commands_rejected > before);
+        }
+    };
+    eprintln!("align sent {sent} time(s) while the flight controller was lost");
+    assert!(refused, "no align reached the agent in {sent} tries\n{}", v.logs());
     assert!(
         v.onboard.log().contains("the flight controller is lost"),
         "refused for another reason:\n{}",
