@@ -140,47 +140,40 @@ impl Security {
     /// Inserts the TLS and authentication keys into a Zenoh configuration.
     pub(crate) fn apply(&self, set: &mut dyn FnMut(&str, String) -> Result<()>) -> Result<()> {
         if let Some(id) = &self.tls {
-            let path = |p: &Path| -> Result<String> {
-                let abs = std::fs::canonicalize(p).with_context(|| format!("{}", p.display()))?;
-                let s = abs.to_str().with_context(|| format!("{}: not UTF-8", p.display()))?;
-                Ok(serde_json::Value::String(s.to_string()).to_string())
-            };
-            set("transport/link/tls/root_ca_certificate", path(&id.ca)?)?;
-            set("transport/link/tls/listen_certificate", path(&id.certificate)?)?;
-            set("transport/link/tls/listen_private_key", path(&id.private_key)?)?;
-            set("transport/link/tls/connect_certificate", path(&id.certificate)?)?;
-            set("transport/link/tls/connect_private_key", path(&id.private_key)?)?;
+            set("transport/link/tls/root_ca_certificate", json_path(&id.ca)?)?;
+            set("transport/link/tls/listen_certificate", json_path(&id.certificate)?)?;
+            set("transport/link/tls/listen_private_key", json_path(&id.private_key)?)?;
+            set("transport/link/tls/connect_certificate", json_path(&id.certificate)?)?;
+            set("transport/link/tls/connect_private_key", json_path(&id.private_key)?)?;
             set("transport/link/tls/enable_mtls", "true".into())?;
             set("transport/link/tls/verify_name_on_connect", "true".into())?;
             // A certificate that expires ends its links (rotation takes effect).
             set("transport/link/tls/close_link_on_expiration", "true".into())?;
         }
         if let Some(login) = &self.login {
-            set(
-                "transport/auth/usrpwd/user",
-                serde_json::Value::String(login.user.clone()).to_string(),
-            )?;
-            set(
-                "transport/auth/usrpwd/password",
-                serde_json::Value::String(login.password.clone()).to_string(),
-            )?;
+            set("transport/auth/usrpwd/user", json_string(&login.user))?;
+            set("transport/auth/usrpwd/password", json_string(&login.password))?;
         }
         if let Some(users) = &self.users {
             refuse_readable_by_others(users, "Zenoh users file")?;
-            let abs = std::fs::canonicalize(users).with_context(|| format!("{}", users.display()))?;
-            let s = abs
-                .to_str()
-                .with_context(|| format!("{}: not UTF-8", users.display()))?;
-            set(
-                "transport/auth/usrpwd/dictionary_file",
-                serde_json::Value::String(s.to_string()).to_string(),
-            )?;
+            set("transport/auth/usrpwd/dictionary_file", json_path(users)?)?;
         }
         if let Some(acl) = &self.acl {
             set("access_control", acl.to_string())?;
         }
         Ok(())
     }
+}
+
+fn json_string(s: &str) -> String {
+    serde_json::Value::String(s.to_string()).to_string()
+}
+
+/// A file's absolute path as a JSON string (Zenoh reads the file itself, later).
+fn json_path(p: &Path) -> Result<String> {
+    let abs = std::fs::canonicalize(p).with_context(|| format!("{}", p.display()))?;
+    let s = abs.to_str().with_context(|| format!("{}: not UTF-8", p.display()))?;
+    Ok(json_string(s))
 }
 
 /// An endpoint as the user may give it: `quic/…`, `tls/…`, `tcp/…`, or `host:port`, which
@@ -291,9 +284,6 @@ impl SecurityArgs {
             None => None,
         };
         let login = self.zenoh_login.as_deref().map(Login::load).transpose()?;
-        if let Some(users) = &self.zenoh_users {
-            refuse_readable_by_others(users, "Zenoh users file")?;
-        }
         Ok(Security {
             acl: if tls.is_some() { acl } else { None },
             tls,
