@@ -129,8 +129,9 @@ impl LinkConfig {
                 .map_err(|e| anyhow!("zenoh config {key}: {e}"))
         };
         set("mode", format!("{role:?}"))?;
-        set("listen/endpoints", json_list(&self.listen))?;
-        set("connect/endpoints", json_list(&self.connect))?;
+        let ordered = |es: &[String]| es.iter().map(|e| single_stream_quic(e)).collect::<Vec<_>>();
+        set("listen/endpoints", json_list(&ordered(&self.listen)))?;
+        set("connect/endpoints", json_list(&ordered(&self.connect)))?;
         // Only the endpoints given: no multicast or gossip discovery on the vehicle's
         // network (and none between parallel tests on one host).
         set("scouting/multicast/enabled", "false".into())?;
@@ -175,6 +176,38 @@ impl LinkConfig {
                 self.role, self.listen, self.connect
             )
         })
+    }
+}
+
+/// A `quic/` endpoint with `multistream=0` added to its metadata, unless it names
+/// `multistream` itself. Zenoh 1.10.2's QUIC link otherwise negotiates one stream per
+/// priority, and a message on the data stream can then overtake the declarations on the
+/// control stream before it: a fresh session's first put was lost in 25 of 60 tries,
+/// and in 0 of 60 on one stream (one stream keeps TCP's order, and its head-of-line
+/// blocking). Other endpoints are returned as they are.
+pub fn single_stream_quic(endpoint: &str) -> String {
+    if !endpoint.starts_with("quic/") {
+        return endpoint.to_string();
+    }
+    let (locator, config) = match endpoint.split_once('#') {
+        Some((l, c)) => (l, Some(c)),
+        None => (endpoint, None),
+    };
+    let with = match locator.split_once('?') {
+        Some((_, metadata))
+            if metadata
+                .split(';')
+                .any(|kv| kv.split('=').next() == Some("multistream")) =>
+        {
+            locator.to_string()
+        }
+        Some((_, "")) => format!("{locator}multistream=0"),
+        Some(_) => format!("{locator};multistream=0"),
+        None => format!("{locator}?multistream=0"),
+    };
+    match config {
+        Some(c) => format!("{with}#{c}"),
+        None => with,
     }
 }
 
@@ -298,5 +331,34 @@ impl Ticker {
     pub fn wait(&mut self) {
         sleep_until(self.next);
         self.advance(std::time::Instant::now());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::single_stream_quic;
+
+    #[test]
+    fn quic_endpoints_keep_one_stream_unless_they_say_otherwise() {
+        let cases = [
+            ("quic/127.0.0.1:7447", "quic/127.0.0.1:7447?multistream=0"),
+            ("quic/[::1]:7447?iface=lo", "quic/[::1]:7447?iface=lo;multistream=0"),
+            ("quic/h:1?", "quic/h:1?multistream=0"),
+            (
+                "quic/h:1#retry_period_init_ms=5",
+                "quic/h:1?multistream=0#retry_period_init_ms=5",
+            ),
+            ("quic/h:1?multistream=auto", "quic/h:1?multistream=auto"),
+            ("quic/h:1?a=1;multistream=1#x=2", "quic/h:1?a=1;multistream=1#x=2"),
+            ("tcp/127.0.0.1:7447", "tcp/127.0.0.1:7447"),
+            ("tls/h:1", "tls/h:1"),
+        ];
+        for (given, want) in cases {
+            assert_eq!(single_stream_quic(given), want, "{given}");
+            let e: zenoh::config::EndPoint = want.parse().expect(want);
+            if given.starts_with("quic/") {
+                assert!(e.metadata().get("multistream").is_some(), "{want}");
+            }
+        }
     }
 }

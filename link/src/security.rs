@@ -210,6 +210,16 @@ pub fn check_endpoints(listen: &[String], connect: &[String], security: &Securit
                 if security.tls.is_none() {
                     bail!("{what} {e}: a {proto} endpoint needs certificates (--keys DIR; `aerotouch-ground keys init DIR` makes them)");
                 }
+                if proto == "quic"
+                    && addr
+                        .split('#')
+                        .next()
+                        .is_some_and(|l| l.contains("multistream=") && !l.contains("multistream=0"))
+                {
+                    warnings.push(format!(
+                        "{what} {e}: one QUIC stream per priority lets data overtake the declarations before it (a fresh session's first messages may be lost); without `multistream` the link keeps one stream"
+                    ));
+                }
                 if proto == "tls" {
                     warnings.push(format!(
                         "{what} {e}: Zenoh 1.10.2's TLS link drops under two-way traffic (it reads and writes one TLS stream at once, eclipse-zenoh/zenoh#2557); quic/ carries the same certificates safely"
@@ -242,9 +252,10 @@ pub fn check_endpoints(listen: &[String], connect: &[String], security: &Securit
     Ok(warnings)
 }
 
-/// `HOST:PORT` (IPv6 in brackets, options after `#` ignored) names a loopback address.
+/// `HOST:PORT` (IPv6 in brackets, metadata after `?` and options after `#` ignored)
+/// names a loopback address.
 fn is_loopback(addr: &str) -> bool {
-    let addr = addr.split('#').next().unwrap_or(addr);
+    let addr = addr.split(['?', '#']).next().unwrap_or(addr);
     let host = match addr.rsplit_once(':') {
         Some((h, _)) => h,
         None => addr,

@@ -423,29 +423,19 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     // Align is refused while it is lost.
     let before = w.latest().expect("telemetry").counters.commands_rejected;
     let mut ground = Sender::new("test-ground");
-    // As an operator would, it presses again if nothing happens within a second (a CI run
-    // once saw a first align never reach the agent; the count is printed).
-    let mut sent = 0;
-    let refused = loop {
-        mode.put(ground.encode(
-            &aerotouch_proto::message::ModeRequest {
-                command: aerotouch_proto::ModeCommand::Align,
-            },
-            unix_now_s(),
-        ))
-        .wait()
-        .expect("put");
-        sent += 1;
-        let deadline = Instant::now() + Duration::from_secs(1);
-        while Instant::now() < deadline && w.latest().is_some_and(|s| s.counters.commands_rejected == before) {
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        if w.latest().is_some_and(|s| s.counters.commands_rejected > before) || sent == 3 {
-            break w.latest().is_some_and(|s| s.counters.commands_rejected > before);
-        }
-    };
-    eprintln!("align sent {sent} time(s) while the flight controller was lost");
-    assert!(refused, "no align reached the agent in {sent} tries\n{}", v.logs());
+    // Pressed once: it must arrive (a CI run once lost a first align on a fresh publisher,
+    // before the QUIC links kept to one stream, `aerotouch_link::single_stream_quic`).
+    mode.put(ground.encode(
+        &aerotouch_proto::message::ModeRequest {
+            command: aerotouch_proto::ModeCommand::Align,
+        },
+        unix_now_s(),
+    ))
+    .wait()
+    .expect("put");
+    w.wait_for("the align refused", Duration::from_secs(2), &v, |s| {
+        s.counters.commands_rejected > before
+    });
     assert!(
         v.onboard.log().contains("the flight controller is lost"),
         "refused for another reason:\n{}",
@@ -637,6 +627,25 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
         "{after:?}"
     );
     assert_eq!(after.control.mode, Mode::Hover, "a replayed align was applied");
+    // A fresh session's first message arrives (over QUIC with a stream per priority, 25 of
+    // 60 were lost: the put overtook the declarations; see `single_stream_quic`). Each of
+    // these sessions opens, declares a publisher and sends one undecodable message at once.
+    let fresh = 12;
+    let mut lost = 0;
+    for _ in 0..fresh {
+        let before = w.latest().expect("telemetry").counters.messages_rejected;
+        let session = v.session(Principal::Ground);
+        let p = session.declare_publisher(v.keys.cmd_force()).wait().expect("publisher");
+        p.put(b"not json".to_vec()).wait().expect("put");
+        let deadline = Instant::now() + Duration::from_millis(500);
+        while Instant::now() < deadline && w.latest().is_some_and(|s| s.counters.messages_rejected == before) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        if w.latest().is_some_and(|s| s.counters.messages_rejected == before) {
+            lost += 1;
+        }
+    }
+    assert_eq!(lost, 0, "{lost} of {fresh} fresh sessions' first message never arrived");
     // Still alive and well.
     let t = unix_now_s();
     w.wait_for("telemetry after all that", Duration::from_secs(2), &v, |_| {
