@@ -551,5 +551,25 @@ mod tests {
         assert!(ok("quic/127.0.0.1:7447", &insecure).is_err(), "quic without keys");
         assert_eq!(resolve_endpoint("127.0.0.1:7447", false), "tcp/127.0.0.1:7447");
         assert_eq!(resolve_endpoint("tcp/127.0.0.1:7447", true), "tcp/127.0.0.1:7447");
+        // A QUIC endpoint that asks for a stream per priority is warned about.
+        let keyed = Security {
+            tls: Some(Identity {
+                principal: Principal::Ground,
+                ca: "ca.pem".into(),
+                certificate: "ground.pem".into(),
+                private_key: "ground.key".into(),
+            }),
+            ..Security::default()
+        };
+        let warned = |l: &str| {
+            ok(l, &keyed)
+                .expect("allowed")
+                .iter()
+                .any(|w| w.contains("per priority"))
+        };
+        assert!(warned("quic/127.0.0.1:7447?multistream=auto"));
+        assert!(warned("quic/127.0.0.1:7447?iface=lo;multistream=1#x=1"));
+        assert!(!warned("quic/127.0.0.1:7447"));
+        assert!(!warned("quic/127.0.0.1:7447?multistream=0"));
     }
 }
