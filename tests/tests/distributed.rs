@@ -637,7 +637,8 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
         let session = v.session(Principal::Ground);
         let p = session.declare_publisher(v.keys.cmd_force()).wait().expect("publisher");
         p.put(b"not json".to_vec()).wait().expect("put");
-        let deadline = Instant::now() + Duration::from_millis(500);
+        // A lost message never arrives: the wait is generous, and short when it does.
+        let deadline = Instant::now() + Duration::from_secs(2);
         while Instant::now() < deadline && w.latest().is_some_and(|s| s.counters.messages_rejected == before) {
             std::thread::sleep(Duration::from_millis(10));
         }
