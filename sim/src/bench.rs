@@ -85,11 +85,13 @@ fn loop_bench(args: &BenchArgs) -> Result<()> {
     );
     println!(
         "whole scenario (world at {:.0} Hz, flight controller at {:.0} Hz, agent at {:.0} Hz, camera in {:?} \
-         mode, one thread): median {:.0} simulated s per wall s over {} runs (min {:.0}, max {:.0})",
+         mode, one run at a time, its frames drawn on rayon's {} threads): median {:.0} simulated s per wall s \
+         over {} runs (min {:.0}, max {:.0})",
         sc.world.physics_hz,
         sc.world.flight_controller.rate_hz,
         sc.control_hz,
         sc.world.camera.mode,
+        rayon::current_num_threads(),
         median_speed,
         speeds.len(),
         speeds[0],
@@ -139,8 +141,11 @@ fn vision_bench(frames: usize) -> Result<()> {
     opencv::core::set_num_threads(1)?;
     let cfg = CameraConfig::default();
     let frames = frames.max(10);
+    let threads = rayon::current_num_threads();
+    let one_thread = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     println!(
-        "vision: {frames} frames of {}×{} per board, an approach from 0.6 to 0.3 m with sway; one thread",
+        "vision: {frames} frames of {}×{} per board, an approach from 0.6 to 0.3 m with sway; the extractor \
+         on one thread, the renderer on rayon's {threads}",
         cfg.intrinsics.width_px, cfg.intrinsics.height_px
     );
     let mut marker_frames = Vec::new();
@@ -150,7 +155,11 @@ fn vision_bench(frames: usize) -> Result<()> {
             ..BoardSpec::default()
         };
         let mut renderer = Renderer::new(&cfg, &board, bench_board(), 1)?;
-        let mut render_ns = Vec::with_capacity(frames);
+        // The same frames drawn again on one thread, and their sensor pass written plainly
+        // (the reference the renderer's must equal bit for bit), for the ratios.
+        let mut alone = renderer.clone();
+        let mut scratch = GrayImage::new(cfg.intrinsics.width_px, cfg.intrinsics.height_px);
+        let (mut render_ns, mut alone_ns, mut plain_ns) = (Vec::new(), Vec::new(), Vec::new());
         let mut shots = Vec::with_capacity(frames);
         for i in 0..frames {
             let pose = approach_pose(i, frames);
@@ -158,6 +167,12 @@ fn vision_bench(frames: usize) -> Result<()> {
             let start = Instant::now();
             renderer.render(&[pose], None, &mut image);
             render_ns.push(elapsed_ns(start));
+            let start = Instant::now();
+            one_thread.install(|| alone.render(&[pose], None, &mut scratch));
+            alone_ns.push(elapsed_ns(start));
+            let start = Instant::now();
+            alone.expose_plainly(&mut scratch);
+            plain_ns.push(elapsed_ns(start));
             let truth = board.feature_points_m().map(|q| {
                 renderer
                     .project(&pose, &bench_board().world_point(q))
@@ -188,19 +203,32 @@ fn vision_bench(frames: usize) -> Result<()> {
             extractor.extract(image)?;
             search_ns.push(elapsed_ns(start));
         }
-        for v in [&mut tracking_ns, &mut search_ns, &mut render_ns] {
+        for v in [
+            &mut tracking_ns,
+            &mut search_ns,
+            &mut render_ns,
+            &mut alone_ns,
+            &mut plain_ns,
+        ] {
             v.sort_unstable();
         }
         let (mean, max) = error_stats(&errors);
         println!(
             "  {:<8} tracking p50 {:.3} ms, p99 {:.3} ms | whole-image search p50 {:.2} ms, p99 {:.2} ms | \
-             found {found}/{frames}, error mean {mean:.3} px, max {max:.3} px | render p50 {:.1} ms",
+             found {found}/{frames}, error mean {mean:.3} px, max {max:.3} px",
             kind.as_str(),
             ms(&tracking_ns, 0.5),
             ms(&tracking_ns, 0.99),
             ms(&search_ns, 0.5),
             ms(&search_ns, 0.99),
+        );
+        println!(
+            "           render p50 {:.2} ms on {threads} threads, {:.2} ms on one ({:.1}×); \
+             the sensor pass alone written plainly (libm's rounding, one thread) {:.2} ms",
             ms(&render_ns, 0.5),
+            ms(&alone_ns, 0.5),
+            ms(&alone_ns, 0.5) / ms(&render_ns, 0.5),
+            ms(&plain_ns, 0.5),
         );
         if kind == BoardKind::Markers {
             marker_frames = shots;

@@ -10,6 +10,10 @@
 //! Then the light: an illumination gradient and vignetting over the image, white level,
 //! read and shot noise from a counter-based hash (deterministic per seed and frame),
 //! rounding and clipping to 8 bits. The board is a whiteboard that fills the view.
+//!
+//! Every pixel is a function of its own index alone (its ray, its gain, its noise hash),
+//! so the rows are drawn in parallel on rayon's pool (the cores a run leaves idle) and the
+//! frame is the same bit for bit on any number of threads (`render::tests`).
 
 use crate::config::{CameraConfig, Occlusion, OcclusionKind};
 use aerotouch_model::camera::CameraIntrinsics;
@@ -17,6 +21,12 @@ use aerotouch_model::image::GrayImage;
 use aerotouch_vision::board::{aruco_cells, BoardKind, BoardSpec, ARUCO_CELLS};
 use aerotouch_vision::source::{Frame, FrameSource, SourceError};
 use nalgebra::{Matrix3, RowVector3, Vector2, Vector3};
+use rayon::prelude::*;
+use std::sync::{Arc, Mutex};
+
+/// Rows per parallel task: ≈ 12 k pixels, tens of µs of work, so that the pool's
+/// overhead stays small and both cores still get work from the smallest element box.
+const ROWS_PER_TASK: usize = 16;
 
 /// A camera pose: the camera's axes and position in the world.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -216,7 +226,7 @@ impl Element {
                 // its far side.
                 let axis = |x: f64| {
                     let f = x / cell_m;
-                    let b = f.round();
+                    let b = round_half_away(f);
                     (b as i64, phi((f - b) * cell_m / sigma_m))
                 };
                 let (bx, wx) = axis(q[0] - origin[0]);
@@ -235,6 +245,27 @@ impl Element {
                 bottom + (top - bottom) * wy
             }
         }
+    }
+}
+
+/// `x.round()` (half away from zero) without libm's call, the same value: below 2⁵¹ in
+/// magnitude, x + 1.5·2⁵² − 1.5·2⁵² is x rounded to the nearest integer with ties to even,
+/// and a tie that went towards zero is moved one away. Larger values are integers already,
+/// and they, infinities and NaN go to `round` itself. (A −0.0 comes back as +0.0, which
+/// no caller can tell apart: both are cell 0 and leave `x − b` alike.)
+fn round_half_away(x: f64) -> f64 {
+    const SHIFT: f64 = 6_755_399_441_055_744.0; // 1.5·2⁵²
+    if x.is_nan() || x.abs() >= 2_251_799_813_685_248.0 {
+        return x.round(); // |x| ≥ 2⁵¹
+    }
+    let nearest = (x + SHIFT) - SHIFT;
+    let d = x - nearest;
+    if d == 0.5 && x > 0.0 {
+        nearest + 1.0
+    } else if d == -0.5 && x < 0.0 {
+        nearest - 1.0
+    } else {
+        nearest
     }
 }
 
@@ -257,9 +288,60 @@ fn splitmix(mut z: u64) -> u64 {
 }
 
 /// A unit Gaussian from one hash (Irwin–Hall of four 16-bit uniforms: mean 0, σ 1).
+#[cfg(test)]
 fn gaussian(h: u64) -> f32 {
-    let s = (h & 0xffff) + ((h >> 16) & 0xffff) + ((h >> 32) & 0xffff) + (h >> 48);
+    gaussian_of_sum(uniform_sum(h))
+}
+
+/// The sum of a hash's four 16-bit fields, < 2¹⁸.
+fn uniform_sum(h: u64) -> u32 {
+    ((h & 0xffff) + ((h >> 16) & 0xffff) + ((h >> 32) & 0xffff) + (h >> 48)) as u32
+}
+
+/// The Irwin–Hall sum scaled to mean 0 and σ 1 (exact in an f32: the sum has 18 bits).
+fn gaussian_of_sum(s: u32) -> f32 {
     (s as f32 / 65536.0 - 2.0) * 3f32.sqrt()
+}
+
+/// `x.round().clamp(0.0, 255.0) as u8` bit for bit (round half away from zero, NaN → 0),
+/// in operations the compiler vectorizes: no libm `roundf` call (a sixth of a lockstep run
+/// on pixels once) and no float-to-integer conversion. Clipped to [0, 255] first (NaN → 0,
+/// as both `max` and the cast make it), c + 2²³ rounds to the integer nearest c, ties to
+/// even, and holds it in its low mantissa bits; a tie that went down is bumped up.
+// `max` then `min`, not `clamp`: clamp keeps a NaN, max makes it 0.
+#[allow(clippy::manual_clamp)]
+fn round_to_u8(x: f32) -> u8 {
+    const TWO_23: f32 = 8_388_608.0;
+    let c = x.max(0.0).min(255.0);
+    let shifted = c + TWO_23;
+    let nearest = shifted - TWO_23;
+    let tie_down = u32::from(c - nearest == 0.5);
+    (shifted.to_bits().wrapping_sub(TWO_23.to_bits()).wrapping_add(tie_down)) as u8
+}
+
+/// The sensor over a run of pixels whose first has index `first`: each pixel's signal
+/// (gain × radiance) with read and shot noise from its own hash, rounded and clipped to 8
+/// bits. Two passes over each block, so that the compiler vectorizes both: the hashes
+/// (64-bit integer arithmetic), then the floating point.
+fn expose_pixels(frame_key: u64, first: usize, out: &mut [u8], radiance: &[f32], gain: &[f32], read2: f32, shot: f32) {
+    const BLOCK: usize = 256;
+    let mut sums = [0u32; BLOCK];
+    let blocks = out
+        .chunks_mut(BLOCK)
+        .zip(radiance.chunks(BLOCK))
+        .zip(gain.chunks(BLOCK));
+    for (b, ((out, radiance), gain)) in blocks.enumerate() {
+        let start = (first + b * BLOCK) as u64;
+        // A bounded range: no overflow check inside the loop to keep it from vectorizing.
+        for (s, i) in sums.iter_mut().zip(start..start + out.len() as u64) {
+            *s = uniform_sum(splitmix(frame_key ^ i));
+        }
+        for (((o, &r), &g), &s) in out.iter_mut().zip(radiance).zip(gain).zip(&sums) {
+            let signal = g * r;
+            let sigma = (read2 + shot * signal).sqrt();
+            *o = round_to_u8(signal + sigma * gaussian_of_sum(s));
+        }
+    }
 }
 
 /// What is in front of the board during an exposure.
@@ -298,6 +380,36 @@ impl Occluder {
     }
 }
 
+/// Undistorted normalized coordinates of every pixel centre, row after row.
+type Rays = Arc<[[f64; 2]]>;
+
+/// Every pixel centre's undistorted normalized coordinates for camera `k`: an iterative
+/// undistortion per pixel (the rows in parallel), worked out once per camera and process,
+/// so that the runs of a set (ten trials, one camera) share it.
+fn rays_of(k: &CameraIntrinsics) -> Rays {
+    static MADE: Mutex<Vec<(CameraIntrinsics, Rays)>> = Mutex::new(Vec::new());
+    let mut made = MADE.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    if let Some((_, rays)) = made.iter().find(|(c, _)| c == k) {
+        return Arc::clone(rays);
+    }
+    let w = k.width_px as usize;
+    let rays: Rays = (0..w * k.height_px as usize)
+        .into_par_iter()
+        .with_min_len(w * ROWS_PER_TASK)
+        .map(|i| {
+            let n = k.normalize(&Vector2::new((i % w) as f64, (i / w) as f64));
+            [n.x, n.y]
+        })
+        .collect::<Vec<_>>()
+        .into();
+    // A handful of cameras at most per process; the oldest goes beyond eight.
+    if made.len() == 8 {
+        made.remove(0);
+    }
+    made.push((*k, Arc::clone(&rays)));
+    rays
+}
+
 #[derive(Debug, Clone)]
 pub struct Renderer {
     intrinsics: CameraIntrinsics,
@@ -305,8 +417,9 @@ pub struct Renderer {
     board: BoardSpec,
     frame: BoardFrame,
     elements: Vec<Element>,
-    /// Undistorted normalized coordinates of every pixel centre.
-    rays: Vec<[f64; 2]>,
+    /// Undistorted normalized coordinates of every pixel centre (shared by every renderer
+    /// of the same camera in the process: [`rays_of`]).
+    rays: Rays,
     /// White level × illumination × vignetting per pixel, DN.
     gain: Vec<f32>,
     radiance: Vec<f32>,
@@ -318,20 +431,20 @@ impl Renderer {
     pub fn new(cfg: &CameraConfig, board: &BoardSpec, frame: BoardFrame, seed: u64) -> opencv::Result<Self> {
         let k = cfg.intrinsics;
         let (w, h) = (k.width_px as usize, k.height_px as usize);
-        let mut rays = Vec::with_capacity(w * h);
-        let mut gain = Vec::with_capacity(w * h);
         let r_max2 = (f64::from(k.width_px) * 0.5).powi(2) + (f64::from(k.height_px) * 0.5).powi(2);
-        for v in 0..h {
-            for u in 0..w {
-                let px = Vector2::new(u as f64, v as f64);
-                let n = k.normalize(&px);
-                rays.push([n.x, n.y]);
+        // Each pixel's gain, the rows in parallel.
+        let gain = (0..w * h)
+            .into_par_iter()
+            .with_min_len(w * ROWS_PER_TASK)
+            .map(|i| {
+                let (u, v) = (i % w, i / w);
                 let (du, dv) = (u as f64 - 0.5 * w as f64, v as f64 - 0.5 * h as f64);
                 let light = 1.0 + cfg.lighting_gradient[0] * du / w as f64 + cfg.lighting_gradient[1] * dv / h as f64;
                 let vignette = 1.0 - cfg.vignetting * (du * du + dv * dv) / r_max2;
-                gain.push((cfg.white_dn * light * vignette) as f32);
-            }
-        }
+                (cfg.white_dn * light * vignette) as f32
+            })
+            .collect();
+        let rays = rays_of(&k);
         Ok(Renderer {
             intrinsics: k,
             cfg: *cfg,
@@ -344,6 +457,11 @@ impl Renderer {
             seed,
             frames: 0,
         })
+    }
+
+    /// Read noise², DN², and the shot-noise factor, DN per DN of signal.
+    fn noise_terms(cfg: &CameraConfig) -> (f32, f32) {
+        ((cfg.read_noise_dn * cfg.read_noise_dn) as f32, cfg.shot_noise_dn as f32)
     }
 
     pub fn board_frame(&self) -> &BoardFrame {
@@ -393,24 +511,29 @@ impl Renderer {
                     .map(|hm| sigma_px * self.scale_at(hm, centre, w))
                     .collect();
                 let inv_n = 1.0 / homographies.len() as f64;
-                for v in v0..v1 {
-                    for u in u0..u1 {
-                        let i = v * w + u;
-                        let [x, y] = self.rays[i];
-                        let m = Vector3::new(x, y, 1.0);
-                        let mut sum = 0.0;
-                        for (hm, &s) in homographies.iter().zip(&sigmas) {
-                            let z = hm[2].dot(&m.transpose());
-                            if z <= 0.0 {
-                                sum += 1.0; // the ray misses the board: nothing printed
-                                continue;
+                let rays = &self.rays;
+                self.radiance[v0 * w..v1 * w]
+                    .par_chunks_mut(w)
+                    .with_min_len(ROWS_PER_TASK)
+                    .enumerate()
+                    .for_each(|(dv, row)| {
+                        let v = v0 + dv;
+                        for u in u0..u1 {
+                            let [x, y] = rays[v * w + u];
+                            let m = Vector3::new(x, y, 1.0);
+                            let mut sum = 0.0;
+                            for (hm, &s) in homographies.iter().zip(&sigmas) {
+                                let z = hm[2].dot(&m.transpose());
+                                if z <= 0.0 {
+                                    sum += 1.0; // the ray misses the board: nothing printed
+                                    continue;
+                                }
+                                let q = [hm[0].dot(&m.transpose()) / z, hm[1].dot(&m.transpose()) / z];
+                                sum += e.albedo(q, s, ink);
                             }
-                            let q = [hm[0].dot(&m.transpose()) / z, hm[1].dot(&m.transpose()) / z];
-                            sum += e.albedo(q, s, ink);
+                            row[u] *= (sum * inv_n) as f32;
                         }
-                        self.radiance[i] *= (sum * inv_n) as f32;
-                    }
-                }
+                    });
             }
         } else {
             // Behind the board or no pose: nothing of the print is seen.
@@ -439,10 +562,25 @@ impl Renderer {
         }
         let frame_key = splitmix(self.seed ^ splitmix(self.frames));
         self.frames += 1;
-        let (read2, shot) = (
-            (self.cfg.read_noise_dn * self.cfg.read_noise_dn) as f32,
-            self.cfg.shot_noise_dn as f32,
-        );
+        let (read2, shot) = Self::noise_terms(&self.cfg);
+        let task = w * ROWS_PER_TASK;
+        out.pixels_mut()
+            .par_chunks_mut(task)
+            .zip(self.radiance.par_chunks(task))
+            .zip(self.gain.par_chunks(task))
+            .enumerate()
+            .for_each(|(t, ((out, radiance), gain))| {
+                expose_pixels(frame_key, t * task, out, radiance, gain, read2, shot);
+            });
+    }
+
+    /// The last frame's sensor pass written out plainly, pixel after pixel on one thread,
+    /// with libm's rounding: what [`Renderer::render`]'s parallel pass must equal bit for
+    /// bit (`tests`), and its reference in `aerotouch-sim bench`. Redraws `out` from the
+    /// radiance the last [`Renderer::render`] left.
+    pub fn expose_plainly(&self, out: &mut GrayImage) {
+        let frame_key = splitmix(self.seed ^ splitmix(self.frames.saturating_sub(1)));
+        let (read2, shot) = Self::noise_terms(&self.cfg);
         for (i, ((o, &r), &g)) in out
             .pixels_mut()
             .iter_mut()
@@ -452,7 +590,9 @@ impl Renderer {
         {
             let signal = g * r;
             let sigma = (read2 + shot * signal).sqrt();
-            let value = signal + sigma * gaussian(splitmix(frame_key ^ i as u64));
+            let h = splitmix(frame_key ^ i as u64);
+            let s = (h & 0xffff) + ((h >> 16) & 0xffff) + ((h >> 32) & 0xffff) + (h >> 48);
+            let value = signal + sigma * ((s as f32 / 65536.0 - 2.0) * 3f32.sqrt());
             *o = value.round().clamp(0.0, 255.0) as u8;
         }
     }
@@ -685,6 +825,136 @@ mod tests {
         assert_eq!(a1, a2);
         assert_ne!(a1, b1, "each frame has its own noise");
         assert_ne!(a1, a3);
+    }
+
+    #[test]
+    fn rounding_a_cell_coordinate_is_libms_round() {
+        let mut cases = vec![
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::MAX,
+            f64::MIN,
+            0.0,
+            -0.0,
+        ];
+        for k in -300..=300 {
+            for x in [k as f64, k as f64 + 0.5, k as f64 + 0.25, k as f64 * 1e9 + 0.5] {
+                let bits = x.to_bits();
+                cases.extend([x, f64::from_bits(bits + 1), f64::from_bits(bits.wrapping_sub(1))]);
+            }
+        }
+        for e in 45..56 {
+            let big = f64::from(2u32).powi(e);
+            cases.extend([big - 0.5, big + 0.5, -big - 0.5, big - 1.5, big + 1.0]);
+        }
+        let mut h = 1u64;
+        cases.extend((0..2_000_000).map(|_| {
+            h = splitmix(h);
+            f64::from_bits(h)
+        }));
+        cases.extend((0..2_000_000).map(|i| -40.0 + 80.0 * (f64::from(i) / 2e6)));
+        for x in cases {
+            let (ours, libm) = (round_half_away(x), x.round());
+            // Equal, or both NaN; a zero may differ in sign only.
+            assert!(
+                ours == libm || (ours.is_nan() && libm.is_nan()),
+                "{x:e}: {ours} vs {libm}"
+            );
+            assert!(ours != 0.0 || libm == 0.0);
+        }
+    }
+
+    #[test]
+    fn rounding_to_8_bits_is_libms_round_then_clip() {
+        let plain = |x: f32| x.round().clamp(0.0, 255.0) as u8;
+        let mut cases = vec![
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MAX,
+            f32::MIN,
+            -0.0,
+            0.0,
+        ];
+        for k in -3..=260 {
+            for x in [k as f32, k as f32 + 0.5, k as f32 - 0.5, k as f32 + 0.25] {
+                // x and its neighbours on either side.
+                let bits = x.to_bits();
+                cases.extend([x, f32::from_bits(bits + 1), f32::from_bits(bits.wrapping_sub(1))]);
+            }
+        }
+        // And every kind of bit pattern: subnormals, huge values, NaNs.
+        let mut h = 0u64;
+        cases.extend((0..2_000_000).map(|_| {
+            h = splitmix(h);
+            f32::from_bits(h as u32)
+        }));
+        // Dense near the range, where the sensor's values are.
+        cases.extend((0..2_000_000).map(|i| -2.0 + 262.0 * (i as f32 / 2e6)));
+        for x in cases {
+            assert_eq!(round_to_u8(x), plain(x), "{x:e} ({:#010x})", x.to_bits());
+        }
+    }
+
+    /// Markers, grid and ArUco, each seen moving (five sub-poses), with and without a bar
+    /// across.
+    fn busy_boards() -> (CameraConfig, Vec<BoardSpec>, Vec<Pose>, Occluder) {
+        let boards = [BoardKind::Markers, BoardKind::Grid, BoardKind::Aruco]
+            .into_iter()
+            .map(|kind| BoardSpec {
+                kind,
+                ..BoardSpec::default()
+            })
+            .collect();
+        let poses = (0..5).map(|k| approach_pose(40 + k, 100)).collect();
+        let bar = Occluder::Bar {
+            left_px: 100.0,
+            right_px: 160.0,
+            albedo: 0.4,
+        };
+        (CameraConfig::default(), boards, poses, bar)
+    }
+
+    #[test]
+    fn the_sensor_pass_is_the_plain_formula_bit_for_bit() {
+        let (cfg, boards, poses, bar) = busy_boards();
+        for board in boards {
+            let mut r = Renderer::new(&cfg, &board, bench_board(), 3).expect("renderer");
+            let mut fast = GrayImage::new(752, 480);
+            let mut plain = GrayImage::new(752, 480);
+            for occluder in [None, Some(bar)] {
+                r.render(&poses, occluder, &mut fast);
+                r.expose_plainly(&mut plain);
+                assert!(fast == plain, "{:?}", board.kind);
+            }
+        }
+    }
+
+    #[test]
+    fn a_frame_is_the_same_on_any_number_of_threads() {
+        let (cfg, boards, poses, bar) = busy_boards();
+        for board in boards {
+            // The renderer made and two frames drawn on a pool of `threads`.
+            let draw = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .expect("pool");
+                pool.install(|| {
+                    let mut r = Renderer::new(&cfg, &board, bench_board(), 3).expect("renderer");
+                    let mut frames = [GrayImage::new(752, 480), GrayImage::new(752, 480)];
+                    r.render(&poses, None, &mut frames[0]);
+                    r.render(&poses, Some(bar), &mut frames[1]);
+                    frames
+                })
+            };
+            let one = draw(1);
+            assert!(one[0] != one[1]);
+            for threads in [2, 3, 8] {
+                assert!(draw(threads) == one, "{:?} on {threads} threads", board.kind);
+            }
+        }
     }
 
     #[test]

@@ -630,8 +630,13 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
     let mut sets: BTreeMap<&str, (ScenarioSet, Vec<RunResult>)> = BTreeMap::new();
     for name in SCENARIOS {
         let set = scenario::load(name, None)?;
-        eprintln!("{name}: {} run(s)", set.runs.len());
+        let started = std::time::Instant::now();
         let results = run_set(&set, jobs, true, crate::runner::RunOptions::default())?;
+        eprintln!(
+            "{name}: {} run(s) in {:.1} s",
+            set.runs.len(),
+            started.elapsed().as_secs_f64()
+        );
         sets.insert(name, (set, results));
     }
     let plot = |files: &mut BTreeMap<String, String>, md: &mut String, name: &str, true_force: bool| {
@@ -647,9 +652,9 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         md,
         "Every number and plot on this page comes from one command, run on the built-in scenario files in \
          `sim/scenarios/`, deterministically (same seed, same trace, bit for bit):\n\n\
-         ```sh\ncargo run -p aerotouch-sim -- results          # rewrites docs/results.md and docs/results/*.svg\n\
-         cargo run -p aerotouch-sim -- results --check  # regenerates in memory, fails if this page is stale (CI runs it)\n```\n\n\
-         Each section names its scenario: `cargo run -p aerotouch-sim -- run --scenario NAME` prints the same numbers \
+         ```sh\ncargo run --bin aerotouch-sim -- results          # rewrites docs/results.md and docs/results/*.svg\n\
+         cargo run --bin aerotouch-sim -- results --check  # regenerates in memory, fails if this page is stale (CI runs it)\n```\n\n\
+         Each section names its scenario: `cargo run --bin aerotouch-sim -- run --scenario NAME` prints the same numbers \
          as a table (`--json FILE` and `--out DIR` add the JSON report, the CSV traces and per-run plots).\n"
     );
     let world = WorldConfig::default();
@@ -994,7 +999,7 @@ pub fn results_command(args: &ResultsArgs) -> Result<i32> {
         for s in &stale {
             eprintln!("stale: {s}");
         }
-        eprintln!("regenerate with `cargo run -p aerotouch-sim -- results`");
+        eprintln!("regenerate with `cargo run --bin aerotouch-sim -- results`");
         return Ok(1);
     }
     for (rel, content) in &files {
