@@ -388,10 +388,12 @@ type Rays = Arc<[[f64; 2]]>;
 /// so that the runs of a set (ten trials, one camera) share it.
 fn rays_of(k: &CameraIntrinsics) -> Rays {
     static MADE: Mutex<Vec<(CameraIntrinsics, Rays)>> = Mutex::new(Vec::new());
-    let mut made = MADE.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-    if let Some((_, rays)) = made.iter().find(|(c, _)| c == k) {
+    let made = || MADE.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    if let Some((_, rays)) = made().iter().find(|(c, _)| c == k) {
         return Arc::clone(rays);
     }
+    // Worked out without the lock held: the work goes to the pool, whose threads must
+    // never wait for this lock (two runs that race here both work it out, alike).
     let w = k.width_px as usize;
     let rays: Rays = (0..w * k.height_px as usize)
         .into_par_iter()
@@ -402,11 +404,14 @@ fn rays_of(k: &CameraIntrinsics) -> Rays {
         })
         .collect::<Vec<_>>()
         .into();
-    // A handful of cameras at most per process; the oldest goes beyond eight.
-    if made.len() == 8 {
-        made.remove(0);
+    let mut made = made();
+    if !made.iter().any(|(c, _)| c == k) {
+        // A handful of cameras at most per process; the oldest goes beyond eight.
+        if made.len() == 8 {
+            made.remove(0);
+        }
+        made.push((*k, Arc::clone(&rays)));
     }
-    made.push((*k, Arc::clone(&rays)));
     rays
 }
 
