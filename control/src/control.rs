@@ -31,7 +31,7 @@ pub mod modes;
 mod telemetry;
 
 use input_guard::{Checked, InputGuard};
-use modes::retreat::BlindRetreat;
+use modes::retreat::RetreatPath;
 use telemetry::Done;
 
 /// The four marker points of one camera frame, in pixels (any order), or `None` when the
@@ -113,7 +113,13 @@ pub struct ControlLoop {
     s_t_des: Vector3<f64>,
     setpoint: Option<Setpoints>,
     t0_s: Option<f64>,
-    blind: Option<BlindRetreat>,
+    retreat: Option<RetreatPath>,
+    /// The surface's unit normal out of it (toward the vehicle), world frame, as the last
+    /// frames estimated it ([`FeatureSet::surface_normal`]): the retreat's direction.
+    surface_normal_world: Option<Vector3<f64>>,
+    /// Where the vehicle was and its yaw at first contact (track's limits on sliding and
+    /// turning are measured from here).
+    track_anchor: Option<(Vector3<f64>, f64)>,
     frames_invalid: u64,
     commands_rejected: u64,
     surface: SurfaceMemory,
@@ -140,6 +146,12 @@ enum SurfaceMemory {
 /// How long the tool must be off the surface before the observer forgets the contact
 /// reaction (a noisy dip to zero force must not reset it).
 const FORGET_CONTACT_AFTER_S: f64 = 0.5;
+
+/// A surface normal further off the optical axis than this is not believed, rad.
+const NORMAL_MAX_OFF_AXIS_RAD: f64 = std::f64::consts::FRAC_PI_3;
+
+/// Each frame's weight in the surface normal (an exponential average over ≈ 5 frames).
+const NORMAL_SMOOTHING: f64 = 0.2;
 
 /// The integrated references p_Ib,d, φ_d3 and θ_d2.
 #[derive(Debug, Clone, Copy)]
@@ -214,7 +226,9 @@ impl ControlLoop {
             s_t_des: Self::align_reference(&cfg),
             setpoint: None,
             t0_s: None,
-            blind: None,
+            retreat: None,
+            surface_normal_world: None,
+            track_anchor: None,
             frames_invalid: 0,
             commands_rejected: 0,
             surface: SurfaceMemory::Clear,
@@ -253,7 +267,9 @@ impl ControlLoop {
             }
             self.setpoint = None;
             self.filter = None;
-            self.blind = None;
+            self.retreat = None;
+            // The normal is in the estimate's world frame, which a new estimate may not share.
+            self.surface_normal_world = None;
             self.last_output = None;
             self.surface = SurfaceMemory::Clear;
             self.position = PositionController::new(cfg.position);
@@ -320,6 +336,9 @@ impl ControlLoop {
         // 2. Features and what the tick derives.
         let feature_issue = self.ingest(input);
         let tick = self.derive(input, dt);
+        if input.frame.is_some() && feature_issue.is_none() {
+            self.learn_surface_normal(&tick);
+        }
         let mut sp = *self.setpoint.get_or_insert(Setpoints {
             p_d: input.state.position_m,
             yaw_d: tick.euler.z,
@@ -331,9 +350,6 @@ impl ControlLoop {
             self.enter(&t, &tick, input, &mut sp);
         }
         self.remember_surface(&step, &tick, input, dt);
-        if step.mode == Mode::Retreat {
-            self.retreat_without_features(&tick);
-        }
         // 4. The mode's reference → IBVS → eq. 13.
         let jet = match (step.mode, self.t0_s) {
             (Mode::Track, Some(_)) => Some(input.force_ref),
@@ -398,6 +414,25 @@ impl ControlLoop {
         out
     }
 
+    /// A new frame's estimate of the surface normal, into the world with the camera's
+    /// attitude now (the frame's latency turns the vehicle by a fraction of a degree),
+    /// low-passed over frames. One more than 60° off the optical axis is not a board the
+    /// camera servoes on (a mistaken frame), and is left out.
+    fn learn_surface_normal(&mut self, tick: &Tick) {
+        let Some(n_c) = self.features.and_then(|(fs, _)| fs.surface_normal()) else {
+            return;
+        };
+        if -n_c.z < NORMAL_MAX_OFF_AXIS_RAD.cos() {
+            return;
+        }
+        let (r_bc, _) = self.cfg.arm.camera_in_body(&tick.theta);
+        let n = tick.r_ib * r_bc * n_c;
+        self.surface_normal_world = Some(match self.surface_normal_world {
+            Some(old) => (old + (n - old) * NORMAL_SMOOTHING).normalize(),
+            None => n,
+        });
+    }
+
     /// A new frame's features replace the held ones only when valid.
     fn ingest(&mut self, input: &LoopInput) -> Option<FeatureIssue> {
         let obs = input.frame.as_ref()?;
@@ -442,9 +477,10 @@ impl ControlLoop {
                 aligned: mode == Mode::Align && self.aligned(tick),
                 force_n: input.force_n,
                 force_fresh,
-                retreat_done: mode == Mode::Retreat && self.retreat_done(tick),
+                retreat_done: mode == Mode::Retreat && self.retreat_done(input),
                 approach_exhausted: mode == Mode::Approach && self.approach_exhausted(),
                 sensor_fault,
+                displaced: mode == Mode::Track && self.displaced(tick, input),
             },
             dt,
         );
@@ -489,16 +525,15 @@ impl ControlLoop {
             },
             ..Servo::default()
         };
-        match (mode, self.blind.is_some(), tick.features) {
-            (Mode::Retreat, true, _) => self.blind_retreat(tick, sp, dt, &mut out),
-            (Mode::Align | Mode::Approach | Mode::Track | Mode::Retreat, false, Some(fs)) if tick.fresh => {
+        match (mode, tick.features) {
+            (Mode::Retreat, _) => self.retreat_servo(tick, sp, dt, &mut out),
+            (Mode::Align | Mode::Approach | Mode::Track, Some(fs)) if tick.fresh => {
                 let s_z = fs.s_t(self.c_scale).z;
                 let DepthReference { s_z_d, rate, z_f } = match mode {
                     Mode::Approach => self.approach_reference(dt),
                     Mode::Track => self.track_reference(tick, input, jet, s_z, dt),
-                    Mode::Retreat => self.retreat_reference(dt),
                     // Align holds s_z,d at the stand-off (hover servoes nothing).
-                    Mode::Align | Mode::Hover => DepthReference::hold(self.s_t_des.z),
+                    _ => DepthReference::hold(self.s_t_des.z),
                 };
                 out.z_f = z_f;
                 self.s_t_des.z = s_z_d;

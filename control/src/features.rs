@@ -163,6 +163,21 @@ impl FeatureSet {
         }
     }
 
+    /// The plane's unit normal in the camera frame, pointing back at the camera (z < 0),
+    /// for four points that are the corners of a parallelogram on the plane (the board's
+    /// markers are a square): the vanishing point of two parallel lines, as a homogeneous
+    /// vector of normalized coordinates, is their direction in the camera frame, so the
+    /// cross product of the two sides' directions is the normal. It needs no depth and no
+    /// size, holds for any tilt, and is exact without noise; `None` for degenerate points.
+    pub fn surface_normal(&self) -> Option<Vector3<f64>> {
+        let h = self.points.map(|p| Vector3::new(p.x, p.y, 1.0));
+        // Sides 1–2 ∥ 4–3 (left, right) and 2–3 ∥ 1–4 (top, bottom).
+        let up = h[0].cross(&h[1]).cross(&h[3].cross(&h[2]));
+        let across = h[1].cross(&h[2]).cross(&h[0].cross(&h[3]));
+        let n = up.cross(&across).try_normalize(f64::MIN_POSITIVE)?;
+        Some(if n.z > 0.0 { -n } else { n })
+    }
+
     /// L_rv: the translational coupling of s_r (zero for a parallel plane).
     pub fn l_rv(&self, plane: &PlaneInverseDepth) -> Matrix3<f64> {
         let p = &self.points;
@@ -279,6 +294,52 @@ mod tests {
             normal,
             distance,
         }
+    }
+
+    #[test]
+    fn surface_normal_is_the_plane_s_normal_for_any_view() {
+        let mut rng = TestRng::new(31);
+        for _ in 0..2000 {
+            let view = random_view(&mut rng);
+            let fs = FeatureSet::new(&project(&view.points_3d)).unwrap();
+            let n = fs.surface_normal().expect("a normal");
+            assert!((n + view.normal).norm() < 1e-9, "{n} vs {}", -view.normal);
+        }
+        // Square-on: straight back along the optical axis.
+        let square = [(-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0), (1.0, 1.0)].map(|(x, y)| Vector2::new(0.2 * x, 0.2 * y));
+        let n = FeatureSet::from_ordered(square).surface_normal().unwrap();
+        assert!((n + Vector3::z()).norm() < 1e-12);
+    }
+
+    /// The estimate under pixel noise, as the retreat uses it: the board's 0.1 m square of
+    /// markers seen from the contact depth to the stand-off (0.25–0.6 m), tilted up to 20°,
+    /// each point off by up to 0.2 px (5× the largest error of the extractor on rendered
+    /// frames, docs/results.md) at f = 460 px. The retreat needs a direction away from the
+    /// board, not a precise one, and it averages ≈ 5 frames.
+    #[test]
+    fn surface_normal_under_pixel_noise() {
+        let mut rng = TestRng::new(32);
+        let noise = 0.2 / 460.0;
+        let mut errors = Vec::new();
+        for _ in 0..5000 {
+            let tilt = 20f64.to_radians();
+            let r = rot_x(rng.range(-tilt, tilt)) * rot_y(rng.range(-tilt, tilt)) * rot_z(rng.range(-0.35, 0.35));
+            let normal = r * Vector3::z();
+            let centre = Vector3::new(rng.range(-0.03, 0.03), rng.range(-0.03, 0.03), rng.range(0.25, 0.6));
+            let corners = [(-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0), (1.0, 1.0)];
+            let points_3d = corners.map(|(x, y)| centre + r * Vector3::new(0.05 * x, 0.05 * y, 0.0));
+            let points =
+                project(&points_3d).map(|p| p + Vector2::new(rng.range(-noise, noise), rng.range(-noise, noise)));
+            let n = FeatureSet::new(&points).unwrap().surface_normal().expect("a normal");
+            errors.push((-n).angle(&normal).to_degrees());
+        }
+        errors.sort_by(f64::total_cmp);
+        let (p50, p99, worst) = (errors[2500], errors[4950], errors[4999]);
+        eprintln!("surface normal under ±0.2 px: p50 {p50:.2}°, p99 {p99:.2}°, worst {worst:.2}°");
+        assert!(
+            p50 < 1.0 && p99 < 3.0 && worst < 5.0,
+            "p50 {p50:.2}°, p99 {p99:.2}°, worst {worst:.2}°"
+        );
     }
 
     fn project(points: &[Vector3<f64>; 4]) -> [Vector2<f64>; 4] {

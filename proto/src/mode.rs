@@ -92,6 +92,9 @@ pub enum TransitionReason {
     NoContact,
     /// The force sample or the state estimate was unusable (not finite) for too long.
     SensorFault,
+    /// Pressing, the vehicle slid along the surface or turned from where it pressed
+    /// beyond the limits (a push or a gust the loop did not hold).
+    Displaced,
 }
 
 impl TransitionReason {
@@ -107,6 +110,7 @@ impl TransitionReason {
             TransitionReason::RetreatDone => "retreat_done",
             TransitionReason::NoContact => "no_contact",
             TransitionReason::SensorFault => "sensor_fault",
+            TransitionReason::Displaced => "displaced",
         }
     }
 
@@ -119,6 +123,7 @@ impl TransitionReason {
                 | TransitionReason::FeatureLoss
                 | TransitionReason::NoContact
                 | TransitionReason::SensorFault
+                | TransitionReason::Displaced
         )
     }
 }

@@ -69,6 +69,15 @@ pub struct VehicleConfig {
     pub drag_nspm: f64,
     /// Rotational damping, N·m per rad/s.
     pub angular_damping_nmsprad: f64,
+    /// The hull the board may strike (`collision`): the propellers' radius (11-inch props),
+    /// m ...
+    pub prop_radius_m: f64,
+    /// ... the rotor discs' height above the centre of mass (motors on top of the arms, the
+    /// batteries below), m ...
+    pub rotor_height_m: f64,
+    /// ... and the frame's box about the centre of mass (centre plates, computer,
+    /// batteries), half extents along body x, y, z, m.
+    pub frame_half_extents_m: [f64; 3],
 }
 
 impl Default for VehicleConfig {
@@ -82,6 +91,9 @@ impl Default for VehicleConfig {
             yaw_moment_per_thrust_m: 0.016,
             drag_nspm: 0.3,
             angular_damping_nmsprad: 0.005,
+            prop_radius_m: 0.14,
+            rotor_height_m: 0.05,
+            frame_half_extents_m: [0.1, 0.1, 0.1],
         }
     }
 }
@@ -567,11 +579,14 @@ impl WorldConfig {
         }
         let v = &self.vehicle;
         positive("world.vehicle.inertia_kgm2", &v.inertia_kgm2)?;
+        positive("world.vehicle.frame_half_extents_m", &v.frame_half_extents_m)?;
+        finite("world.vehicle.rotor_height_m", &[v.rotor_height_m])?;
         for (key, x) in [
             ("world.vehicle.mass_kg", v.mass_kg),
             ("world.vehicle.rotor_arm_m", v.rotor_arm_m),
             ("world.vehicle.max_thrust_per_rotor_n", v.max_thrust_per_rotor_n),
             ("world.vehicle.motor_time_constant_s", v.motor_time_constant_s),
+            ("world.vehicle.prop_radius_m", v.prop_radius_m),
         ] {
             positive(key, &[x])?;
         }

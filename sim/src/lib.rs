@@ -10,6 +10,7 @@
 pub mod arm;
 pub mod bench;
 pub mod cli;
+pub mod collision;
 pub mod config;
 pub mod contact;
 pub mod flight_controller;

@@ -126,7 +126,7 @@ pub fn write_trace_csv(run: &RunResult, mut w: impl Write) -> io::Result<()> {
         w,
         "t_s,t_rel_s,mode,f_d_n,f_meas_n,f_true_n,s_z,s_z_d,e_st_x,e_st_y,e_st_z,e_sr_1,e_sr_2,e_sr_3,tool_pitch_deg,\
          p_d_x_m,p_d_y_m,p_d_z_m,p_x_m,p_y_m,p_z_m,roll_deg,pitch_deg,yaw_deg,theta1_deg,theta2_deg,thrust,\
-         accel_cmd_x,accel_cmd_y,accel_cmd_z,dist_x,dist_y,dist_z,camera_depth_m,penetration_m,in_contact,features_fresh,\
+         accel_cmd_x,accel_cmd_y,accel_cmd_z,dist_x,dist_y,dist_z,camera_depth_m,penetration_m,hull_clearance_m,in_contact,features_fresh,\
          v_c_x,v_c_y,v_c_z,w_c_x,w_c_y,w_c_z"
     )?;
     for r in &run.trace {
@@ -137,7 +137,7 @@ pub fn write_trace_csv(run: &RunResult, mut w: impl Write) -> io::Result<()> {
         };
         writeln!(
             w,
-            "{:.3},{},{},{:.4},{:.4},{:.4},{},{:.6},{},{},{:.3},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{},{},{}",
+            "{:.3},{},{},{:.4},{:.4},{:.4},{},{:.6},{},{},{:.3},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.4},{},{},{}",
             r.control.time_s,
             opt(rel),
             r.control.mode,
@@ -169,6 +169,7 @@ pub fn write_trace_csv(run: &RunResult, mut w: impl Write) -> io::Result<()> {
             r.control.disturbance_mps2[2],
             r.truth.camera_depth_m,
             r.truth.penetration_m,
+            r.truth.hull_clearance_m,
             u8::from(r.control.in_contact),
             u8::from(r.control.features_fresh),
             twist(r.control.camera_twist)

@@ -211,6 +211,7 @@ mod tests {
                 tool_pitch_rad: 0.0,
                 camera_depth_m: 0.0,
                 penetration_m: 0.0,
+                hull_clearance_m: 1.0,
             },
         }
     }

@@ -137,6 +137,43 @@ fn group_table(s: &mut String, runs: &[RunResult]) {
     let _ = writeln!(s);
 }
 
+/// The page's crash count: every run of every set, and how near the hull came to the board.
+fn crashes(md: &mut String, sets: &BTreeMap<&str, (ScenarioSet, Vec<RunResult>)>, world: &WorldConfig) {
+    let runs: Vec<&RunResult> = sets.values().flat_map(|(_, rs)| rs).collect();
+    let crashed: Vec<String> = runs
+        .iter()
+        .filter(|r| matches!(r.outcome, Outcome::Crashed { .. }))
+        .map(|r| format!("`{}` ({})", r.label, r.outcome.label()))
+        .collect();
+    let nearest = runs
+        .iter()
+        .flat_map(|r| r.trace.iter().map(|row| row.truth.hull_clearance_m))
+        .fold(f64::INFINITY, f64::min);
+    let v = &world.vehicle;
+    let _ = write!(
+        md,
+        "**Crashes.** The world models the vehicle's hull against the board, not only the tool's tip: four rotor \
+         discs of {} m radius {} m from the centre and the frame's box (`sim/src/collision.rs`). A hull part \
+         reaching the surface ends the run as `crashed`, with its impact speed. ",
+        v.prop_radius_m, v.rotor_arm_m
+    );
+    if crashed.is_empty() {
+        let _ = write!(md, "None of the {} runs on this page crashed", runs.len());
+    } else {
+        let _ = write!(
+            md,
+            "{} of the {} runs on this page crashed: {}",
+            crashed.len(),
+            runs.len(),
+            crashed.join(", ")
+        );
+    }
+    let _ = writeln!(
+        md,
+        "; the nearest the hull came to the board in any of them was {nearest:.3} m.\n"
+    );
+}
+
 /// The runs that did not track through the window, as "`label` (outcome)".
 fn did_not_track(runs: &[RunResult]) -> Vec<String> {
     runs.iter()
@@ -683,6 +720,8 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         world.camera.rate_hz,
         world.camera.latency_s * 1e3,
     );
+
+    crashes(&mut md, &sets, &world);
 
     // Reproducibility, beside Table III.
     {

@@ -7,6 +7,7 @@
 //! servos; then the world integrates one step. No wall clock is read
 //! except to report how long the run took, so a seed fixes the whole trace.
 
+use crate::collision::HullPart;
 use crate::metrics::{Metrics, MetricsAccumulator};
 use crate::scenario::ReferenceKind;
 use crate::scenario::RunSpec;
@@ -48,6 +49,7 @@ pub struct TruthRow {
     pub tool_pitch_rad: f64,
     pub camera_depth_m: f64,
     pub penetration_m: f64,
+    pub hull_clearance_m: f64,
 }
 
 /// A mode change, for the run's event log.
@@ -78,6 +80,13 @@ pub enum Outcome {
     Aborted { at_s: f64, reason: TransitionReason },
     /// The run's duration ended before the window did.
     TooShort,
+    /// The vehicle's hull (a rotor disc or the frame) reached the surface: the run ends
+    /// there, whatever the window's figures were.
+    Crashed {
+        at_s: f64,
+        part: HullPart,
+        impact_speed_mps: f64,
+    },
 }
 
 impl Outcome {
@@ -87,6 +96,11 @@ impl Outcome {
             Outcome::NoContact => "no contact".into(),
             Outcome::Aborted { at_s, reason } => format!("aborted at {at_s:.2} s ({})", reason.as_str()),
             Outcome::TooShort => "too short".into(),
+            Outcome::Crashed {
+                at_s,
+                part,
+                impact_speed_mps,
+            } => format!("crashed at {at_s:.2} s ({} at {impact_speed_mps:.2} m/s)", part.label()),
         }
     }
 }
@@ -393,6 +407,7 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
                     tool_pitch_rad: pitch + truth.joint_angles_rad.y,
                     camera_depth_m: truth.camera_depth_m,
                     penetration_m: truth.contact.penetration_m,
+                    hull_clearance_m: truth.hull_clearance_m,
                 },
             });
         }
@@ -403,15 +418,23 @@ pub fn run(spec: &RunSpec, options: RunOptions, progress: &mut dyn FnMut(f64)) -
             progress(k as f64 / total_steps as f64);
         }
         world.step();
+        if world.crash().is_some() {
+            break;
+        }
     }
     progress(1.0);
     let sim_s = world.time_s();
     (counters.camera_frames, counters.frames_without_points) = world.camera_counters();
     vision.report(&mut counters);
     let window_end = t0.map(|t| t + sc.window.end_s);
-    let outcome = match window_end {
-        None => Outcome::NoContact,
-        Some(end) => match left_track {
+    let outcome = match (world.crash(), window_end) {
+        (Some(c), _) => Outcome::Crashed {
+            at_s: c.time_s,
+            part: c.part,
+            impact_speed_mps: c.impact_speed_mps,
+        },
+        (None, None) => Outcome::NoContact,
+        (None, Some(end)) => match left_track {
             Some((at, reason)) if at < end - 1e-9 => Outcome::Aborted { at_s: at, reason },
             _ if sim_s < end - 1e-9 => Outcome::TooShort,
             _ => Outcome::Ok,

@@ -215,6 +215,7 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
     let mut side = FcSide::default();
     let on_stand = world.truth().body;
     let mut flying = false;
+    let mut wreck: Option<crate::vehicle::RigidBodyState> = None;
     let started = Instant::now();
     let epoch = unix_now_s();
     let mut last_status = Instant::now();
@@ -425,8 +426,25 @@ pub fn serve_command(args: &ServeArgs) -> Result<i32> {
                 }
             }
             world.step();
-            if !flying {
-                world.hold_vehicle(&on_stand);
+            if let (Some(c), None) = (world.crash(), wreck) {
+                error!(
+                    vehicle = %args.vehicle,
+                    "crashed at {:.2} s: the {} struck the board at {:.2} m/s; the vehicle stays where it struck",
+                    c.time_s,
+                    c.part.label(),
+                    c.impact_speed_mps
+                );
+                wreck = Some(crate::vehicle::RigidBodyState {
+                    velocity_mps: nalgebra::Vector3::zeros(),
+                    body_rate_radps: nalgebra::Vector3::zeros(),
+                    ..world.truth().body
+                });
+            }
+            match (wreck, flying) {
+                // A crashed vehicle does not fly on (its propeller broke on the board).
+                (Some(w), _) => world.hold_vehicle(&w),
+                (None, false) => world.hold_vehicle(&on_stand),
+                (None, true) => {}
             }
         }
         max_pass_s = max_pass_s.max(pass_started.elapsed().as_secs_f64());

@@ -29,6 +29,17 @@ impl RigidBodyState {
     }
 }
 
+/// The rotors: (angle from the nose, degrees; spin reaction sign). Diagonal pairs spin alike.
+const ROTORS: [(f64, f64); 4] = [(45.0, 1.0), (-45.0, -1.0), (135.0, -1.0), (-135.0, 1.0)];
+
+/// The rotors' centres in the body's x–y plane, m, for rotors `arm_m` from the centre.
+pub fn rotor_positions(arm_m: f64) -> [(f64, f64); 4] {
+    ROTORS.map(|(deg, _)| {
+        let (s, c) = f64::to_radians(deg).sin_cos();
+        (arm_m * c, arm_m * s)
+    })
+}
+
 #[derive(Debug, Clone)]
 pub struct Quadrotor {
     cfg: VehicleConfig,
@@ -52,12 +63,8 @@ impl Quadrotor {
     pub fn new(cfg: VehicleConfig, state: RigidBodyState) -> Option<Self> {
         let l = cfg.rotor_arm_m;
         let km = cfg.yaw_moment_per_thrust_m;
-        // (angle from the nose, spin reaction sign): diagonal pairs spin alike.
-        let rotors = [(45f64, 1.0), (-45f64, -1.0), (135f64, -1.0), (-135f64, 1.0)];
         let mut allocation = Matrix4::zeros();
-        for (i, (deg, spin)) in rotors.iter().enumerate() {
-            let (s, c) = deg.to_radians().sin_cos();
-            let (x, y) = (l * c, l * s);
+        for (i, ((x, y), (_, spin))) in rotor_positions(l).into_iter().zip(ROTORS).enumerate() {
             // Torque of a thrust T along body z at (x, y, 0): (y·T, −x·T, 0).
             allocation[(0, i)] = 1.0;
             allocation[(1, i)] = y;

@@ -6,6 +6,7 @@
 //! integrates the dynamics. Everything is seeded: one seed, one trajectory.
 
 use crate::arm::Arm;
+use crate::collision::{self, Crash};
 use crate::config::{WorldConfig, WorldConfigError};
 use crate::contact::{contact, ContactState, Plane};
 use crate::flight_controller::FlightController;
@@ -29,6 +30,9 @@ pub struct Truth {
     pub axial_force_n: f64,
     /// The camera's depth to the surface along its optical axis, m.
     pub camera_depth_m: f64,
+    /// How far the hull's nearest point is from the surface (`collision`), m: negative once
+    /// it has struck.
+    pub hull_clearance_m: f64,
 }
 
 #[derive(Debug)]
@@ -55,6 +59,8 @@ pub struct World {
     /// The arm's momentum relative to the body one physics step ago (linear, angular about
     /// the centre of mass; body frame): its change is the servos' reaction on the vehicle.
     arm_momentum: Option<(Vector3<f64>, Vector3<f64>)>,
+    /// The first time the hull reached the surface.
+    crash: Option<Crash>,
 }
 
 impl World {
@@ -106,6 +112,7 @@ impl World {
             contact: ContactState::default(),
             axial_force_n: 0.0,
             arm_momentum: None,
+            crash: None,
             cfg,
         };
         world.update_contact();
@@ -198,6 +205,18 @@ impl World {
         self.contact = contact(&plane, &surface, &tip, &tip_velocity);
         let tool_axis = self.tool_rotation_world() * Vector3::x();
         self.axial_force_n = -self.contact.force_world_n.dot(&tool_axis);
+        if self.crash.is_none() {
+            self.crash = collision::check(&self.cfg.vehicle, s, &plane, t).map(|mut c| {
+                c.impact_speed_mps -= self.surface_motion(t).1;
+                c
+            });
+        }
+    }
+
+    /// The first time the vehicle's hull reached the surface: the flight is over (a real
+    /// vehicle's propeller breaks on it), whatever the loop does next.
+    pub fn crash(&self) -> Option<Crash> {
+        self.crash
     }
 
     /// What covers the camera's view at `t` (the first active occlusion).
@@ -329,6 +348,7 @@ impl World {
             contact: self.contact,
             axial_force_n: self.axial_force_n,
             camera_depth_m: depth,
+            hull_clearance_m: -collision::deepest(&self.cfg.vehicle, &self.vehicle.state, &plane).1,
         }
     }
 

@@ -527,3 +527,216 @@ fn a_lost_stream_ramps_down_then_retreats() {
     assert_eq!(r.outcome, Outcome::Ok, "scored before the cut: {:?}", reasons(&r));
     assert_eq!(csv(&r), csv(&simulate(&spec)));
 }
+
+/// A retreat that starts with the vehicle yawed 30° off the board and no features (the
+/// camera sees nothing from 1 s into the track; a hand holds the vehicle yawed until the
+/// loop gives the task up) backs straight out along the board's normal, not along the
+/// camera's axis, on the state estimate alone: ≥ 15 cm out, never nearer than where it began,
+/// at most 3 cm along the board, the yaw held where it was, and it ends in hover, uncrashed.
+#[test]
+fn a_yawed_retreat_without_features_backs_out_along_the_board_s_normal() {
+    use aerotouch_control::agent_core::{AgentCore, Inbound, Readings, Stamped, DEFAULT_STATE_TIMEOUT_S};
+    use aerotouch_control::fc_link::FcStatus;
+    use aerotouch_control::supervisor::Links;
+    use aerotouch_control::PointObservation;
+    use aerotouch_proto::message::ForceCommand;
+    use aerotouch_sim::config::CameraMode;
+    use aerotouch_sim::sensors::FrameContent;
+    use aerotouch_sim::vehicle::RigidBodyState;
+    use aerotouch_sim::world::World;
+    use nalgebra::Vector3;
+
+    let mut s = spec("reproducibility-markers");
+    s.scenario.world.camera.mode = CameraMode::Points;
+    // Track's own limits off (a 30° turn is `displaced` at once, with the features still
+    // fresh): here the features' timeout starts the retreat, blind.
+    s.scenario.controller.modes.max_yaw_deviation_rad = 1.0;
+    s.scenario.controller.modes.max_slide_m = 1.0;
+    let sc = &s.scenario;
+    let mut world = World::new(sc.world.clone(), s.seed).expect("world");
+    let mut agent = AgentCore::new(sc.controller, sc.supervisor, DEFAULT_STATE_TIMEOUT_S).expect("agent");
+    let every = sc.world.divisor(sc.control_hz).expect("divisor");
+    let dt = 1.0 / sc.control_hz;
+    let inward = world.plane().normal();
+    let mut commands = sc.commands.clone();
+    commands.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+    fn stamped<T>(time_s: f64, value: T) -> Option<Stamped<T>> {
+        Some(Stamped { time_s, value })
+    }
+    // (time, mode, position, yaw) per tick from the retreat's start.
+    let mut track_since: Option<f64> = None;
+    let mut held: Option<RigidBodyState> = None;
+    let mut pressing_yaw = f64::NAN;
+    let mut retreat: Vec<(f64, Mode, Vector3<f64>, f64)> = Vec::new();
+    let mut began: Option<(TransitionReason, bool)> = None;
+    let steps = (90.0 * sc.world.physics_hz) as u64;
+    for k in 0..steps {
+        world.sense();
+        let t = world.time_s();
+        if k % every == 0 {
+            let mut inbound = Vec::new();
+            if k == 0 {
+                inbound.push(Inbound::Force {
+                    command: ForceCommand::Profile {
+                        profile: sc.profile.clone(),
+                    },
+                    stamp_s: t,
+                    received_s: t,
+                    restarted: false,
+                });
+            }
+            while commands.first().is_some_and(|c| c.at_s <= t + 1e-9) {
+                inbound.push(Inbound::Mode {
+                    command: commands.remove(0).command,
+                    received_s: t,
+                });
+            }
+            let blind = track_since.is_some_and(|since| t >= since + 1.0);
+            let frame = world.take_frame().and_then(|f| match f.content {
+                FrameContent::Points(points_px) if !blind => Some(PointObservation {
+                    capture_time_s: f.capture_time_s,
+                    points_px,
+                }),
+                _ => None,
+            });
+            let state = world.estimate();
+            let readings = Readings {
+                attitude: stamped(t, (state.world_from_body, state.body_rate_radps)),
+                position: stamped(t, (state.position_m, state.velocity_mps)),
+                joints: stamped(t, world.joint_encoders_rad()),
+                force: stamped(world.force_sampled_s(), world.force_reading_n()),
+                frame,
+                links: Links {
+                    ground_alive: true,
+                    flight_controller: FcStatus::Alive { age_s: 0.0 },
+                    fc_ready: true,
+                },
+            };
+            let out = agent.tick(t, dt, &readings, &inbound).output;
+            world.command(out.setpoint, out.joint_target_rad);
+            let mode = out.telemetry.mode;
+            if mode == Mode::Track && track_since.is_none() {
+                track_since = Some(t);
+            }
+            if mode == Mode::Retreat || !retreat.is_empty() {
+                held = None;
+                if let Some(t) = out.events.transition.filter(|t| t.to == Mode::Retreat) {
+                    began = Some((t.reason, out.telemetry.blind_retreat));
+                }
+                let body = world.truth().body;
+                retreat.push((t, mode, body.position_m, body.world_from_body.euler_angles().2));
+                if mode == Mode::Hover && t > retreat[0].0 + 5.0 {
+                    break;
+                }
+            } else if blind && mode == Mode::Track {
+                // The hand: the vehicle yawed 30° from where it pressed, at rest, until the loop
+                // gives up the task for the features it no longer has.
+                let body = *held.get_or_insert_with(|| {
+                    let b = world.truth().body;
+                    pressing_yaw = b.world_from_body.euler_angles().2;
+                    RigidBodyState::at_rest(b.position_m, pressing_yaw + 30f64.to_radians())
+                });
+                world.hold_vehicle(&body);
+            }
+        }
+        world.step();
+        assert!(world.crash().is_none(), "{:?}", world.crash());
+    }
+    let (t_start, _, p_start, yaw_start) = *retreat.first().expect("the loop retreated");
+    assert!(
+        t_start > track_since.expect("tracked") + 1.0,
+        "the retreat began without features"
+    );
+    assert_eq!(
+        began,
+        Some((TransitionReason::FeatureLoss, true)),
+        "the retreat began for the lost features, blind"
+    );
+    let out_of = |p: &Vector3<f64>| -(p - p_start).dot(&inward);
+    let along = |p: &Vector3<f64>| {
+        let d = p - p_start;
+        (d - inward * d.dot(&inward)).norm()
+    };
+    let nearest = retreat.iter().map(|r| out_of(&r.2)).fold(f64::INFINITY, f64::min);
+    let drift = retreat.iter().map(|r| along(&r.2)).fold(0.0, f64::max);
+    let turned = retreat
+        .iter()
+        .map(|r| (r.3 - yaw_start).to_degrees().abs())
+        .fold(0.0, f64::max);
+    let &(_, mode_end, p_end, _) = retreat.last().expect("rows");
+    assert!(
+        ((yaw_start - pressing_yaw).to_degrees() - 30.0).abs() < 1.0,
+        "the retreat began yawed 30°: {:.1}°",
+        (yaw_start - pressing_yaw).to_degrees()
+    );
+    assert_eq!(mode_end, Mode::Hover, "the retreat ends in hover");
+    assert!(out_of(&p_end) >= 0.15, "backed out {:.3} m", out_of(&p_end));
+    assert!(nearest >= -0.005, "came {:.3} m nearer the board", -nearest);
+    assert!(drift <= 0.03, "drifted {drift:.3} m along the board");
+    let settled = (retreat.last().expect("rows").3 - yaw_start).to_degrees().abs();
+    eprintln!(
+        "retreat from {t_start:.2} s: out {:.3} m, nearest {nearest:.4} m, drift {drift:.4} m, yaw within {turned:.2}°, {settled:.2}° at the end",
+        out_of(&p_end)
+    );
+    // Let go of the hand, the flight controller's yaw integrator (wound up against it)
+    // swings the vehicle by a few degrees before the held setpoint brings it back.
+    assert!(turned <= 6.0, "the yaw moved {turned:.1}°");
+    assert!(
+        settled <= 1.0,
+        "the yaw ended {settled:.1}° from where the retreat began"
+    );
+}
+
+/// A push of 2 N for 2 s while pressing on the vertical board, across it and along it
+/// (7 % of the weight; more than the loop holds today): the vehicle slides and turns, the loop
+/// gives the task up with the defined retreat (`displaced`) before the features leave the
+/// image, and nothing crashes: the hull keeps ≥ 5 cm off the board, the vehicle backs out and
+/// hovers.
+#[test]
+fn a_push_the_loop_cannot_hold_ends_in_the_displaced_retreat_not_a_crash() {
+    use aerotouch_sim::config::Disturbance;
+    for force_n in [[0.0, 2.0, 0.0], [0.0, -2.0, 0.0], [0.0, 0.0, 2.0], [0.0, 0.0, -2.0]] {
+        let mut s = spec("reproducibility-markers");
+        s.scenario.world.surface.tilt_deg = 0.0;
+        s.scenario.world.disturbances = vec![Disturbance {
+            start_s: 25.0,
+            duration_s: 2.0,
+            force_n,
+        }];
+        s.scenario.settle_s = 10.0;
+        let r = simulate(&s);
+        let label = format!("push {force_n:?}");
+        assert!(
+            matches!(
+                r.outcome,
+                Outcome::Aborted {
+                    reason: TransitionReason::Displaced,
+                    ..
+                }
+            ),
+            "{label}: {}",
+            r.outcome.label()
+        );
+        let nearest = r
+            .trace
+            .iter()
+            .map(|row| row.truth.hull_clearance_m)
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            nearest >= 0.05,
+            "{label}: the hull came within {nearest:.3} m of the board"
+        );
+        assert_eq!(
+            r.events.last().map(|e| (e.to, e.reason)),
+            Some((Mode::Hover, TransitionReason::RetreatDone)),
+            "{label}: {:?}",
+            reasons(&r)
+        );
+        let left = r.events.iter().find(|e| e.to == Mode::Retreat).expect("a retreat");
+        eprintln!(
+            "{label}: displaced at {:.2} s ({:.2} s into the push), hull ≥ {nearest:.3} m off the board",
+            left.t_s,
+            left.t_s - 25.0
+        );
+    }
+}

@@ -16,7 +16,7 @@
 //! | approach | hover | `Hold` command; features lost |
 //! | approach | retreat | contact with the features lost |
 //! | approach | retreat | `Retreat` command; past the expected contact depth (`NoContact`); sensor fault |
-//! | track | retreat | `Retreat`/`Hold` command (the supervisor's too: a profile's end, after its ramp-down); over force; features lost; detached longer than allowed; sensor fault |
+//! | track | retreat | `Retreat`/`Hold` command (the supervisor's too: a profile's end, after its ramp-down); over force; slid or turned from where it pressed beyond `max_slide_m` / `max_yaw_deviation_rad` (`Displaced`); features lost; detached longer than allowed; sensor fault |
 //! | align | hover | sensor fault (force or state estimate unusable for `input_timeout_s`) |
 //! | hover, retreat | — | sensor fault: `Align`/`Approach` refused (`SensorFault`) |
 //! | retreat | hover | stand-off reached; `Hold` once out of contact (refused while touching: `InContact`) |
@@ -63,7 +63,8 @@ pub struct ModesConfig {
     /// Give up the approach this far past the expected contact depth l_cee, m.
     pub approach_overtravel_m: f64,
     pub retreat_speed_mps: f64,
-    /// Blind retreat (features lost in contact): back off this far along the optical axis.
+    /// Blind retreat (no fresh features when it starts): back off this far along the
+    /// surface's last known normal, m.
     pub blind_retreat_m: f64,
     /// Contact: measured force above this for `contact_debounce_s` of new samples.
     pub contact_threshold_n: f64,
@@ -74,6 +75,13 @@ pub struct ModesConfig {
     pub max_detach_s: f64,
     /// Retreat at once above this measured force.
     pub force_limit_n: f64,
+    /// In track, retreat at once (`displaced`) when the vehicle has slid further than this
+    /// along the surface from where it was at first contact, m ...
+    pub max_slide_m: f64,
+    /// ... or turned further than this in yaw, rad: past these a push has taken the
+    /// vehicle, and what the camera sees next (features leaving the image, a rotor nearing
+    /// the board) would end the task worse.
+    pub max_yaw_deviation_rad: f64,
     /// Aligned: |e_s,r|∞ below this (rad) and |e_s,t|∞ below `aligned_trans_tol_m` ...
     pub aligned_rot_tol_rad: f64,
     pub aligned_trans_tol_m: f64,
@@ -104,6 +112,8 @@ impl ModesConfig {
         Spec::non_negative("release_threshold_n", "N"),
         Spec::positive("max_detach_s", "s").safety(),
         Spec::positive("force_limit_n", "N").safety(),
+        Spec::positive("max_slide_m", "m").safety(),
+        Spec::positive("max_yaw_deviation_rad", "rad").safety(),
         Spec::positive("aligned_rot_tol_rad", "rad"),
         Spec::positive("aligned_trans_tol_m", "m"),
         Spec::non_negative("aligned_dwell_s", "s"),
@@ -128,6 +138,8 @@ impl Default for ModesConfig {
             release_threshold_n: 0.1,
             max_detach_s: 2.0,
             force_limit_n: 8.0,
+            max_slide_m: 0.05,
+            max_yaw_deviation_rad: 0.14,
             aligned_rot_tol_rad: 0.03,
             aligned_trans_tol_m: 0.02,
             aligned_dwell_s: 1.0,
@@ -158,6 +170,8 @@ pub struct ModeInputs {
     pub approach_exhausted: bool,
     /// The force sample or the state estimate has been unusable for too long.
     pub sensor_fault: bool,
+    /// In track: slid or turned beyond `max_slide_m` / `max_yaw_deviation_rad`.
+    pub displaced: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -571,6 +585,32 @@ mod tests {
         );
     }
 
+    /// Displaced in track: a retreat, before the features it is about to lose count (a
+    /// push ends in the defined retreat, not in a feature loss); outside track it means nothing.
+    #[test]
+    fn a_displaced_vehicle_retreats_before_its_features_are_lost() {
+        let mut m = machine_in(Mode::Track);
+        let displaced = ModeInputs {
+            displaced: true,
+            features_fresh: false,
+            ..ok()
+        };
+        expect(
+            run(&mut m, displaced, DT),
+            Mode::Track,
+            Mode::Retreat,
+            TransitionReason::Displaced,
+        );
+        for mode in [Mode::Hover, Mode::Align, Mode::Approach, Mode::Retreat] {
+            let mut m = machine_in(mode);
+            let still = ModeInputs {
+                displaced: true,
+                ..ok()
+            };
+            assert_eq!(run(&mut m, still, 0.5).map(|t| t.reason), None, "{mode:?}");
+        }
+    }
+
     #[test]
     fn feature_loss_is_safe_in_every_mode() {
         let lost = ModeInputs {
@@ -600,7 +640,7 @@ mod tests {
             Mode::Retreat,
             TransitionReason::FeatureLoss,
         );
-        // Retreat continues blind (the loop backs off along the last optical axis).
+        // Retreat continues blind (the loop backs off along the surface's last normal).
         let mut m = machine_in(Mode::Retreat);
         assert_eq!(run(&mut m, lost, 0.5), None);
     }

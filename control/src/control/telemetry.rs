@@ -45,7 +45,7 @@ impl ControlLoop {
             features_fresh: tick.fresh,
             in_contact: d.step.in_contact,
             detached: d.step.detached,
-            blind_retreat: self.blind.is_some(),
+            blind_retreat: self.retreat.is_some_and(|r| r.blind),
             ibvs_singular: servo.ibvs.is_some_and(|o| o.singular),
             camera_twist: servo.ibvs.map(|o| {
                 let (v, w) = (o.linear_mps, o.angular_radps);

@@ -18,10 +18,10 @@ pub(in crate::control) fn next(m: &ModeMachine, input: &ModeInputs) -> Decision 
 }
 
 impl ControlLoop {
-    /// Entry: hold where the vehicle is; no filter, no blind retreat.
+    /// Entry: hold where the vehicle is; no filter, no retreat path.
     pub(in crate::control) fn enter_hover(&mut self, input: &LoopInput, sp: &mut Setpoints) {
         sp.p_d = input.state.position_m;
         self.filter = None;
-        self.blind = None;
+        self.retreat = None;
     }
 }

@@ -16,10 +16,15 @@ use nalgebra::Vector3;
 /// long presses on the results page stay within 0.3°.
 const MAX_CONTACT_YAW_LEAN_RAD: f64 = 0.3;
 
-/// Features lost, detached longer than `max_detach_s`, or a stop command (the
+/// Displaced (slid or turned beyond the limits: checked first, so that a push ends in this
+/// retreat before it takes the features out of view), features lost, detached longer than
+/// `max_detach_s`, or a stop command (the
 /// supervisor's too, after its ramp-down): retreat. A shorter detachment is no mode
 /// change: by Theorem 1 (z_f,d > 0) the filter drives the tool back onto the surface.
 pub(in crate::control) fn next(m: &ModeMachine, input: &ModeInputs) -> Decision {
+    if input.displaced {
+        return (Some((Mode::Retreat, R::Displaced)), None);
+    }
     if !input.features_fresh {
         return (Some((Mode::Retreat, R::FeatureLoss)), None);
     }
@@ -43,6 +48,7 @@ impl ControlLoop {
             self.s_t_des = fs.s_t(self.c_scale);
         }
         self.t0_s = Some(input.time_s);
+        self.track_anchor = Some((input.state.position_m, tick.euler.z));
         let start = input.force_ref;
         self.filter = Some(ImpedanceFilter::start(
             cfg.filter_params(),
@@ -54,6 +60,23 @@ impl ControlLoop {
                 s_z: self.s_t_des.z,
             },
         ));
+    }
+
+    /// Guard: the vehicle has slid along the surface (its displacement from first contact
+    /// with the part along the surface's normal taken out) or turned in yaw beyond the
+    /// limits. Pressing moves it along the normal only (the filter's depth), so what moves
+    /// it across is a push the loop did not hold.
+    pub(in crate::control) fn displaced(&self, tick: &Tick, input: &LoopInput) -> bool {
+        let Some((at, yaw)) = self.track_anchor else {
+            return false;
+        };
+        let m = &self.cfg.modes;
+        let normal = self
+            .surface_normal_world
+            .unwrap_or_else(|| -tick.optical_axis(&self.cfg.arm));
+        let moved = input.state.position_m - at;
+        let slide = (moved - normal * moved.dot(&normal)).norm();
+        slide > m.max_slide_m || wrap_angle(tick.euler.z - yaw).abs() > m.max_yaw_deviation_rad
     }
 
     /// s_z,d and ṡ_z,d from the filter (eq. 11) and its ẑ_f; held without a filter or a
