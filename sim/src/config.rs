@@ -26,6 +26,8 @@ pub struct WorldConfig {
     pub initial: InitialConfig,
     /// External pushes on the vehicle (gusts, a bump), world frame.
     pub disturbances: Vec<Disturbance>,
+    /// The air: a mean wind and Dryden turbulence (`wind`), through the vehicle's drag.
+    pub wind: crate::wind::WindConfig,
     /// Intervals in which something blocks the camera's view of the markers.
     pub occlusions: Vec<Occlusion>,
 }
@@ -44,6 +46,7 @@ impl Default for WorldConfig {
             estimator: EstimatorConfig::default(),
             initial: InitialConfig::default(),
             disturbances: Vec::new(),
+            wind: crate::wind::WindConfig::default(),
             occlusions: Vec::new(),
         }
     }
@@ -723,6 +726,7 @@ impl WorldConfig {
         non_negative("world.initial.position_jitter_m", &i.position_jitter_m)?;
         finite("world.initial.yaw_deg", &[i.yaw_deg])?;
         non_negative("world.initial.yaw_jitter_deg", &[i.yaw_jitter_deg])?;
+        self.wind.validate(1.0 / self.physics_hz)?;
         for d in &self.disturbances {
             non_negative("world.disturbances.start_s/duration_s", &[d.start_s, d.duration_s])?;
             finite("world.disturbances.force_n", &d.force_n)?;

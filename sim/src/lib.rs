@@ -28,4 +28,5 @@ pub mod scenario;
 pub mod sensors;
 pub mod serve;
 pub mod vehicle;
+pub mod wind;
 pub mod world;

@@ -22,7 +22,7 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 20] = [
+const SCENARIOS: [&str; 21] = [
     "reproducibility-markers",
     "reproducibility-grid",
     "reproducibility-paper-loop",
@@ -36,6 +36,7 @@ const SCENARIOS: [&str; 20] = [
     "comparison-trapezoid",
     "lambda3-sweep",
     "recontact",
+    "wind",
     "supervisor-stream-loss",
     "sensitivity-position",
     "sensitivity-stiffness",
@@ -950,6 +951,20 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
             recontact_note(&mut md, set, r);
             let _ = writeln!(md, "![recontact](results/recontact.svg)\n");
         }
+    }
+
+    {
+        let (set, rs) = &sets["wind"];
+        heading(&mut md, "Wind and turbulence while pressing", set);
+        window_note(&mut md, set);
+        group_table(&mut md, rs);
+        let failed = did_not_track(rs);
+        if failed.is_empty() {
+            let _ = writeln!(md, "Every run tracked through its window.\n");
+        } else {
+            let _ = writeln!(md, "Did not track through the window: {}.\n", failed.join(", "));
+        }
+        plot(&mut files, &mut md, "wind", true);
     }
 
     {

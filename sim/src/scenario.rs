@@ -73,6 +73,7 @@ pub const BUILTIN: &[(&str, &str)] = &[
         include_str!("../scenarios/frequency-response.toml"),
     ),
     ("vision-cost", include_str!("../scenarios/vision-cost.toml")),
+    ("wind", include_str!("../scenarios/wind.toml")),
 ];
 
 /// Every key with its default value, commented: the reference for scenario authors.

@@ -61,6 +61,7 @@ pub struct World {
     arm_momentum: Option<(Vector3<f64>, Vector3<f64>)>,
     /// The first time the hull reached the surface.
     crash: Option<Crash>,
+    wind: crate::wind::Wind,
 }
 
 impl World {
@@ -113,6 +114,7 @@ impl World {
             axial_force_n: 0.0,
             arm_momentum: None,
             crash: None,
+            wind: crate::wind::Wind::new(cfg.wind, seed),
             cfg,
         };
         world.update_contact();
@@ -386,6 +388,10 @@ impl World {
                 force += Vector3::from(d.force_n);
             }
         }
+        // The air's velocity through the linear drag (the body's own, −c·v, is the
+        // vehicle's): c·(v_air − v) in all.
+        force += self.wind.velocity_mps() * self.cfg.vehicle.drag_nspm;
+        self.wind.step(self.dt);
         self.vehicle.step(self.dt, &force, &torque_b);
         self.arm.step(self.dt);
         self.step_index += 1;
