@@ -22,7 +22,7 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 21] = [
+const SCENARIOS: [&str; 22] = [
     "reproducibility-markers",
     "reproducibility-grid",
     "reproducibility-paper-loop",
@@ -36,6 +36,7 @@ const SCENARIOS: [&str; 21] = [
     "comparison-trapezoid",
     "lambda3-sweep",
     "recontact",
+    "push",
     "wind",
     "supervisor-stream-loss",
     "sensitivity-position",
@@ -136,6 +137,122 @@ fn group_table(s: &mut String, runs: &[RunResult]) {
         );
     }
     let _ = writeln!(s);
+}
+
+/// What a push did to one run: measured on its trace from the push's start.
+struct PushEffect {
+    /// The largest true |e_f| in track from the push's start, N.
+    peak_error_n: f64,
+    /// From the push's end until true |e_f| is under 0.15 N and stays there for 1 s, s
+    /// (`None`: never, in track).
+    recovery_s: Option<f64>,
+    /// The largest slide along the board from where the vehicle was at the push's start, m.
+    slide_m: f64,
+    /// The largest yaw change from the push's start, rad.
+    yaw_rad: f64,
+}
+
+/// The limit the push criterion uses: true |e_f| back under it within 3 s.
+const PUSH_RECOVERED_N: f64 = 0.15;
+
+fn push_effect(set_run: &scenario::RunSpec, r: &RunResult) -> Option<PushEffect> {
+    let d = set_run.scenario.world.disturbances.first()?;
+    let normal = crate::contact::Plane::new(&set_run.scenario.world.surface).normal();
+    let (start, end) = (d.start_s, d.start_s + d.duration_s);
+    let rows: Vec<_> = r.trace.iter().filter(|row| row.control.time_s >= start).collect();
+    let first = rows.first()?;
+    let p0 = nalgebra::Vector3::from(first.truth.position_m);
+    let yaw0 = first.truth.rpy_rad[2];
+    let mut effect = PushEffect {
+        peak_error_n: 0.0,
+        recovery_s: None,
+        slide_m: 0.0,
+        yaw_rad: 0.0,
+    };
+    let mut under_since: Option<f64> = None;
+    for row in &rows {
+        let t = row.control.time_s;
+        let moved = nalgebra::Vector3::from(row.truth.position_m) - p0;
+        effect.slide_m = effect.slide_m.max((moved - normal * moved.dot(&normal)).norm());
+        let yaw = (row.truth.rpy_rad[2] - yaw0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+        effect.yaw_rad = effect.yaw_rad.max(yaw.abs());
+        if row.control.mode != aerotouch_proto::Mode::Track {
+            break;
+        }
+        let error = (row.control.f_d_n - row.truth.force_n).abs();
+        effect.peak_error_n = effect.peak_error_n.max(error);
+        if t < end {
+            continue;
+        }
+        if error < PUSH_RECOVERED_N {
+            let since = *under_since.get_or_insert(t);
+            if t - since >= 1.0 {
+                effect.recovery_s = Some(since - end);
+                break;
+            }
+        } else {
+            under_since = None;
+        }
+    }
+    Some(effect)
+}
+
+/// The push table: each run's outcome and what the push did, and where the loop lets go.
+fn push_table(s: &mut String, set: &ScenarioSet, rs: &[RunResult]) {
+    let _ = writeln!(
+        s,
+        "| run | outcome | peak true \\|e_f\\| from the push [N] | back under {PUSH_RECOVERED_N} N for 1 s, after the push's end [s] | largest slide along the board [cm] | largest yaw change [°] |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    // The smallest push that ended the track, per direction ("tilt …, <direction>, <N> N").
+    let mut lets_go: Vec<(String, f64, String)> = Vec::new();
+    for (spec, r) in set.runs.iter().zip(rs) {
+        let Some(e) = push_effect(spec, r) else { continue };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {:.2} | {} | {:.1} | {:.1} |",
+            r.label,
+            r.outcome.label(),
+            e.peak_error_n,
+            e.recovery_s.map_or("never".into(), |t| format!("{t:.2}")),
+            e.slide_m * 100.0,
+            e.yaw_rad.to_degrees()
+        );
+        if r.outcome != Outcome::Ok {
+            let mut parts = r.label.rsplitn(2, ", ");
+            let magnitude = parts
+                .next()
+                .unwrap_or("")
+                .trim_end_matches(" N")
+                .parse::<f64>()
+                .unwrap_or(f64::NAN);
+            let direction = parts.next().unwrap_or("").to_string();
+            let why = match &r.outcome {
+                Outcome::Aborted { reason, .. } => reason.as_str().to_string(),
+                o => o.label(),
+            };
+            match lets_go.iter_mut().find(|(d, _, _)| *d == direction) {
+                Some(entry) if magnitude < entry.1 => *entry = (direction, magnitude, why),
+                Some(_) => {}
+                None => lets_go.push((direction, magnitude, why)),
+            }
+        }
+    }
+    let _ = writeln!(s);
+    if lets_go.is_empty() {
+        let _ = writeln!(s, "Every push was held: contact kept through the window.\n");
+    } else {
+        let list: Vec<String> = lets_go
+            .iter()
+            .map(|(d, m, why)| format!("{d}: from {m} N ({why})"))
+            .collect();
+        let _ = writeln!(
+            s,
+            "Where the loop lets go, the smallest push that ended the track: {}.\n",
+            list.join("; ")
+        );
+    }
 }
 
 /// The page's crash count: every run of every set, and how near the hull came to the board.
@@ -951,6 +1068,13 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
             recontact_note(&mut md, set, r);
             let _ = writeln!(md, "![recontact](results/recontact.svg)\n");
         }
+    }
+
+    {
+        let (set, rs) = &sets["push"];
+        heading(&mut md, "Pushes while pressing", set);
+        window_note(&mut md, set);
+        push_table(&mut md, set, rs);
     }
 
     {

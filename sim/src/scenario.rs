@@ -74,6 +74,7 @@ pub const BUILTIN: &[(&str, &str)] = &[
     ),
     ("vision-cost", include_str!("../scenarios/vision-cost.toml")),
     ("wind", include_str!("../scenarios/wind.toml")),
+    ("push", include_str!("../scenarios/push.toml")),
 ];
 
 /// Every key with its default value, commented: the reference for scenario authors.

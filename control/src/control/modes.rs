@@ -78,10 +78,12 @@ pub struct ModesConfig {
     /// In track, retreat at once (`displaced`) when the vehicle has slid further than this
     /// along the surface from where it was at first contact, m ...
     pub max_slide_m: f64,
-    /// ... or turned further than this in yaw, rad: past these a push has taken the
-    /// vehicle, and what the camera sees next (features leaving the image, a rotor nearing
-    /// the board) would end the task worse.
+    /// ... or turned further than this in yaw, rad ...
     pub max_yaw_deviation_rad: f64,
+    /// ... or a feature point came nearer than this to the image's border, px: past these
+    /// a push has taken the vehicle, and what comes next (the features leaving the image,
+    /// a rotor nearing the board) would end the task worse.
+    pub min_edge_margin_px: f64,
     /// Aligned: |e_s,r|∞ below this (rad) and |e_s,t|∞ below `aligned_trans_tol_m` ...
     pub aligned_rot_tol_rad: f64,
     pub aligned_trans_tol_m: f64,
@@ -114,6 +116,7 @@ impl ModesConfig {
         Spec::positive("force_limit_n", "N").safety(),
         Spec::positive("max_slide_m", "m").safety(),
         Spec::positive("max_yaw_deviation_rad", "rad").safety(),
+        Spec::non_negative("min_edge_margin_px", "px").safety(),
         Spec::positive("aligned_rot_tol_rad", "rad"),
         Spec::positive("aligned_trans_tol_m", "m"),
         Spec::non_negative("aligned_dwell_s", "s"),
@@ -138,8 +141,9 @@ impl Default for ModesConfig {
             release_threshold_n: 0.1,
             max_detach_s: 2.0,
             force_limit_n: 8.0,
-            max_slide_m: 0.05,
+            max_slide_m: 0.1,
             max_yaw_deviation_rad: 0.14,
+            min_edge_margin_px: 40.0,
             aligned_rot_tol_rad: 0.03,
             aligned_trans_tol_m: 0.02,
             aligned_dwell_s: 1.0,
@@ -170,7 +174,8 @@ pub struct ModeInputs {
     pub approach_exhausted: bool,
     /// The force sample or the state estimate has been unusable for too long.
     pub sensor_fault: bool,
-    /// In track: slid or turned beyond `max_slide_m` / `max_yaw_deviation_rad`.
+    /// In track: slid or turned beyond `max_slide_m` / `max_yaw_deviation_rad`, or a feature
+    /// within `min_edge_margin_px` of the image's border.
     pub displaced: bool,
 }
 

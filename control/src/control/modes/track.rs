@@ -64,8 +64,9 @@ impl ControlLoop {
 
     /// Guard: the vehicle has slid along the surface (its displacement from first contact
     /// with the part along the surface's normal taken out) or turned in yaw beyond the
-    /// limits. Pressing moves it along the normal only (the filter's depth), so what moves
-    /// it across is a push the loop did not hold.
+    /// limits, or the features are about to leave the image. Pressing moves it along the
+    /// normal only (the filter's depth), so what moves it across is a push the loop did not
+    /// hold.
     pub(in crate::control) fn displaced(&self, tick: &Tick, input: &LoopInput) -> bool {
         let Some((at, yaw)) = self.track_anchor else {
             return false;
@@ -76,7 +77,20 @@ impl ControlLoop {
             .unwrap_or_else(|| -tick.optical_axis(&self.cfg.arm));
         let moved = input.state.position_m - at;
         let slide = (moved - normal * moved.dot(&normal)).norm();
-        slide > m.max_slide_m || wrap_angle(tick.euler.z - yaw).abs() > m.max_yaw_deviation_rad
+        let camera = &self.cfg.camera;
+        let (w, h, margin) = (
+            f64::from(camera.width_px),
+            f64::from(camera.height_px),
+            m.min_edge_margin_px,
+        );
+        let near_edge = tick.fresh
+            && tick.features.is_some_and(|fs| {
+                fs.points.iter().any(|p| {
+                    let px = camera.project(p);
+                    px.x < margin || px.y < margin || px.x > w - margin || px.y > h - margin
+                })
+            });
+        slide > m.max_slide_m || wrap_angle(tick.euler.z - yaw).abs() > m.max_yaw_deviation_rad || near_edge
     }
 
     /// s_z,d and ṡ_z,d from the filter (eq. 11) and its ẑ_f; held without a filter or a
