@@ -82,7 +82,7 @@ pub struct ModesConfig {
     pub max_yaw_deviation_rad: f64,
     /// ... or a feature point came nearer than this to the image's border, px: past these
     /// a push has taken the vehicle, and what comes next (the features leaving the image,
-    /// a rotor nearing the board) would end the task worse.
+    /// a rotor nearing the board) would end the task worse. Fixed at start-up.
     pub min_edge_margin_px: f64,
     /// Aligned: |e_s,r|∞ below this (rad) and |e_s,t|∞ below `aligned_trans_tol_m` ...
     pub aligned_rot_tol_rad: f64,
@@ -116,7 +116,8 @@ impl ModesConfig {
         Spec::positive("force_limit_n", "N").safety(),
         Spec::positive("max_slide_m", "m").safety(),
         Spec::positive("max_yaw_deviation_rad", "rad").safety(),
-        Spec::non_negative("min_edge_margin_px", "px").safety(),
+        // A margin is weakened by lowering it, which `safety` would allow over the link.
+        Spec::non_negative("min_edge_margin_px", "px").fixed(),
         Spec::positive("aligned_rot_tol_rad", "rad"),
         Spec::positive("aligned_trans_tol_m", "m"),
         Spec::non_negative("aligned_dwell_s", "s"),
