@@ -3,8 +3,12 @@
 //! Pixhawk 4.
 //!
 //! Per axis, with the nominal model p̈ = u:
-//! - u_c = p̈_d + R·K_v·Rᵀ·(ṗ_d − ṗ) + R·K_p·Rᵀ·(p_d − p), R = I in free flight and the
-//!   contact frame when pressing on a surface ([`gain_frame`])
+//! - u_c = p̈_d + R·K_v·Rᵀ·(ṗ_d − ṗ − T·â) + R·K_p·Rᵀ·(p_d − p), R = I in free flight and
+//!   the contact frame when pressing on a surface ([`gain_frame`]), where the gains are
+//!   `contact_kp`/`contact_kv` and T = `contact_velocity_lead_s` (0 in free flight): â is
+//!   the acceleration the nominal model expects now, so ṗ + T·â is the velocity T ahead and
+//!   with T = τ_a the damping is not delayed by the attitude loop's lag (docs/control-law.md,
+//!   "What limits the force loop's bandwidth")
 //! - d̂ = Q[s²·p] − Q[G_a·u + F_k/m_n + a_θ],  Q(s) = a0 / ((τs)² + a1·τs + a0)
 //! - u = u_c − d̂ − L[a_θ],  L(s) = 1/(τ_c·s + 1)
 //!
@@ -51,9 +55,16 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PositionGains {
-    /// K_p, K_v per world axis (x, y, z).
+    /// K_p, K_v per world axis (x, y, z), outside track.
     pub kp: [f64; 3],
     pub kv: [f64; 3],
+    /// K_p, K_v pressing on a surface, along the contact frame's axes (normal, across the
+    /// board, along its slope; [`gain_frame`]).
+    pub contact_kp: [f64; 3],
+    pub contact_kv: [f64; 3],
+    /// Pressing on a surface, the velocity the K_v term acts on is the one predicted this
+    /// far ahead, v + T·â with â the nominal model's acceleration plus d̂, s (0: v itself).
+    pub contact_velocity_lead_s: f64,
     /// c_ff: the share of ṗ_d fed forward, in [0, 1] (0: track the integrated p_Ib,d only).
     pub velocity_feedforward: f64,
     /// Q filter time constant τ and coefficients (a1, a0).
@@ -95,6 +106,9 @@ impl PositionGains {
     pub const PARAMS: &'static [Spec] = &[
         Spec::positive("kp", "1/s²"),
         Spec::positive("kv", "1/s"),
+        Spec::positive("contact_kp", "1/s²"),
+        Spec::positive("contact_kv", "1/s"),
+        Spec::non_negative("contact_velocity_lead_s", "s"),
         Spec::within("velocity_feedforward", "", 0.0, 1.0),
         Spec::positive("dob_tau_s", "s"),
         Spec::positive("dob_a1", ""),
@@ -123,6 +137,9 @@ impl Default for PositionGains {
         PositionGains {
             kp: [1.2, 1.2, 6.0],
             kv: [2.2, 2.2, 5.0],
+            contact_kp: [1.2, 1.2, 6.0],
+            contact_kv: [2.2, 2.2, 5.0],
+            contact_velocity_lead_s: 0.0,
             velocity_feedforward: 0.0,
             dob_tau_s: 0.7,
             dob_a1: 2.0,
@@ -298,9 +315,6 @@ impl PositionController {
             }
             _ => self.held_across_mps2 = None,
         }
-        let (kp, kv) = (Vector3::from(g.kp), Vector3::from(g.kv));
-        let in_frame = |k: &Vector3<f64>, e: Vector3<f64>| frame * k.component_mul(&(frame.transpose() * e));
-        let u_c = a_d + in_frame(&kv, v_d * g.velocity_feedforward - v) + in_frame(&kp, p_d - p);
         // The acceleration the thrust adds beyond the nominal model's because the vehicle
         // does not point where the model says it does (|u_a + g·e3|·(R·e3 − b3_nominal)).
         let nominal_thrust = self.u_lagged + Vector3::z() * GRAVITY_MPS2;
@@ -310,6 +324,15 @@ impl PositionController {
             }
             _ => Vector3::zeros(),
         };
+        let (kp, kv, v_fb) = match contact_normal {
+            Some(_) => {
+                let a_hat = self.u_lagged + known_force_n / g.nominal_mass_kg + direction_error + d_hat;
+                (Vector3::from(g.contact_kp), Vector3::from(g.contact_kv), v + a_hat * g.contact_velocity_lead_s)
+            }
+            None => (Vector3::from(g.kp), Vector3::from(g.kv), v),
+        };
+        let in_frame = |k: &Vector3<f64>, e: Vector3<f64>| frame * k.component_mul(&(frame.transpose() * e));
+        let u_c = a_d + in_frame(&kv, v_d * g.velocity_feedforward - v_fb) + in_frame(&kp, p_d - p);
         if g.thrust_direction_tau_s > 0.0 {
             self.thrust_direction_error +=
                 (direction_error - self.thrust_direction_error) * (1.0 - (-dt / g.thrust_direction_tau_s).exp());
@@ -665,6 +688,55 @@ mod tests {
             across_world > 0.05,
             "world axes slide along the board by {across_world} m"
         );
+    }
+
+    /// A tool on a spring (k_e = 100 N/m, measured and passed as known) on a vehicle whose
+    /// thrust follows its setpoint through exactly the nominal lag τ_a = 0.15 s, let go 2 cm
+    /// from its setpoint along the normal. Without the lead, K_v = 4 acts through the lag and
+    /// damps the contact mode to ζ ≈ 0.12 (0.14 from the roots of τ_a·s³ + s² + (τ_a·k_e/m + K_v)·s +
+    /// k_e/m + K_p), the observer aside); with the lead T = τ_a it acts on the velocity the lag will deliver, and
+    /// the mode is the lag-free one, ζ = K_v / (2·√(K_p + k_e/m)) = 0.33.
+    #[test]
+    fn the_velocity_lead_takes_the_attitude_lag_out_of_the_contact_damping() {
+        let (k_e, m, tau_a) = (100.0, 2.8, 0.15);
+        let damping = |lead: f64| {
+            let g = PositionGains {
+                contact_kv: [4.0, 2.2, 5.0],
+                contact_velocity_lead_s: lead,
+                attitude_lag_s: tau_a,
+                nominal_mass_kg: m,
+                ..PositionGains::default()
+            };
+            let mut ctl = PositionController::new(g);
+            let (mut p, mut v) = (Vector3::new(0.02, 0.0, 0.0), Vector3::zeros());
+            let mut thrust = Vector3::z() * (m * GRAVITY_MPS2);
+            let dt = 0.001;
+            let mut peaks = Vec::new();
+            let mut last_v = 0.0;
+            for _ in 0..6000 {
+                let reaction = -Vector3::x() * (k_e * p.x);
+                let mut inp = PositionInput::hold(Vector3::zeros(), p, v, 0.0);
+                inp.known_force_n = reaction;
+                inp.contact_normal = Some(Vector3::x());
+                let o = ctl.update(&inp, dt);
+                let f = o.setpoint.world_from_body * Vector3::z() * (o.setpoint.thrust * g.max_thrust_n);
+                thrust += (f - thrust) * (1.0 - (-dt / tau_a).exp());
+                let a = (thrust + reaction) / m - Vector3::z() * GRAVITY_MPS2;
+                v += a * dt;
+                p += v * dt;
+                if last_v * v.x < 0.0 {
+                    peaks.push(p.x.abs());
+                }
+                last_v = v.x;
+            }
+            // Logarithmic decrement over successive half periods.
+            let delta = (peaks[0] / peaks[1]).ln();
+            delta / (std::f64::consts::PI.powi(2) + delta * delta).sqrt()
+        };
+        let (lagged, led) = (damping(0.0), damping(tau_a));
+        let ideal = 4.0 / (2.0 * (1.2 + k_e / m).sqrt());
+        assert!(lagged < 0.2, "through the lag: ζ = {lagged}");
+        assert!((led - ideal).abs() < 0.04, "with the lead: ζ = {led}, lag-free {ideal}");
     }
 
     #[test]

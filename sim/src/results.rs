@@ -595,41 +595,52 @@ fn error_split_table(s: &mut String, set: &ScenarioSet, runs: &[RunResult], expl
 }
 
 /// The frequency response of the `frequency-response` runs (a sine each, fitted over its
-/// window), per force path, with the −3 dB bandwidth.
+/// window), per variant (the label before its last ", ": "paper loop, 0.5 Hz"; a bare
+/// "0.5 Hz" is the default force path), with the true μ of each run and the −3 dB
+/// bandwidth.
 fn response_table(s: &mut String, set: &ScenarioSet, runs: &[RunResult]) {
-    let mut paths: Vec<(String, Vec<crate::response::ResponsePoint>)> = Vec::new();
+    type Row = (crate::response::ResponsePoint, Option<f64>);
+    let mut variants: Vec<(String, Vec<Row>)> = Vec::new();
     let mut missing = Vec::new();
     for (spec, run) in set.runs.iter().zip(runs) {
         let aerotouch_proto::ForceProfile::Sine { period_s, .. } = spec.scenario.profile else {
             continue;
         };
         let w = spec.scenario.window;
-        let path = if run.label.starts_with("paper loop") {
-            "paper loop"
-        } else {
-            "default force path"
-        };
+        let variant = run
+            .label
+            .rsplit_once(", ")
+            .map_or("default force path", |(v, _)| v);
         match crate::response::of_run(run, 1.0 / period_s, (w.start_s, w.end_s)) {
-            Some(p) if run.outcome == Outcome::Ok => match paths.iter_mut().find(|(k, _)| k == path) {
-                Some((_, v)) => v.push(p),
-                None => paths.push((path.to_string(), vec![p])),
-            },
+            Some(p) if run.outcome == Outcome::Ok => {
+                let row = (p, run.metrics_true.map(|m| m.mean_abs_error_n));
+                match variants.iter_mut().find(|(k, _)| k == variant) {
+                    Some((_, v)) => v.push(row),
+                    None => variants.push((variant.to_string(), vec![row])),
+                }
+            }
             _ => missing.push(format!("`{}` ({})", run.label, run.outcome.label())),
         }
     }
-    for (path, points) in &paths {
+    let hz = |f: f64| {
+        let t = format!("{f:.3}");
+        t.trim_end_matches('0').trim_end_matches('.').to_string()
+    };
+    for (variant, rows) in &variants {
         let _ = writeln!(
             s,
-            "**{path}**\n\n| f [Hz] | \\|f/f_d\\| [dB] | phase [deg] |\n|---|---|---|"
+            "**{variant}**\n\n| f [Hz] | \\|f/f_d\\| [dB] | phase [deg] | μ true [N] |\n|---|---|---|---|"
         );
-        for p in points {
-            let _ = writeln!(s, "| {} | {:.2} | {:.1} |", p.frequency_hz, p.gain_db(), p.phase_deg);
+        for (p, mu) in rows {
+            let mu = mu.map_or("–".to_string(), |m| format!("{m:.3}"));
+            let _ = writeln!(s, "| {} | {:.2} | {:.1} | {mu} |", hz(p.frequency_hz), p.gain_db(), p.phase_deg);
         }
-        let hz = |f: Option<f64>| f.map_or("above the highest frequency".to_string(), |b| format!("{b:.2} Hz"));
-        let bw = hz(crate::response::bandwidth_hz(points));
-        let flat = hz(crate::response::flat_band_hz(points));
-        let peak = crate::response::peak(points).map_or("–".to_string(), |p| {
-            format!("{:.1} dB at {} Hz", p.gain_db(), p.frequency_hz)
+        let points: Vec<_> = rows.iter().map(|(p, _)| *p).collect();
+        let band = |f: Option<f64>| f.map_or("above the highest frequency".to_string(), |b| format!("{b:.2} Hz"));
+        let bw = band(crate::response::bandwidth_hz(&points));
+        let flat = band(crate::response::flat_band_hz(&points));
+        let peak = crate::response::peak(&points).map_or("–".to_string(), |p| {
+            format!("{:.1} dB at {} Hz", p.gain_db(), hz(p.frequency_hz))
         });
         let _ = writeln!(
             s,
@@ -1132,7 +1143,11 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
         let _ = writeln!(
             md,
             "Each run flies one sine; the true force and f_d are fitted at the sine's frequency over whole \
-             periods after the loop has settled (each run's window), means removed.\n"
+             periods after the loop has settled (each run's window), means removed; μ true is the run's \
+             mean |f_d − f| over the same window, the loop's own oscillation included. The three variants \
+             of the default (`controller.position.contact_kv`, `contact_velocity_lead_s`, \
+             `thrust_direction_tau_s`) show what limits the bandwidth: docs/control-law.md, \
+             \"What limits the force loop's bandwidth\".\n"
         );
         response_table(&mut md, set, rs);
     }
