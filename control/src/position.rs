@@ -327,7 +327,11 @@ impl PositionController {
         let (kp, kv, v_fb) = match contact_normal {
             Some(_) => {
                 let a_hat = self.u_lagged + known_force_n / g.nominal_mass_kg + direction_error + d_hat;
-                (Vector3::from(g.contact_kp), Vector3::from(g.contact_kv), v + a_hat * g.contact_velocity_lead_s)
+                (
+                    Vector3::from(g.contact_kp),
+                    Vector3::from(g.contact_kv),
+                    v + a_hat * g.contact_velocity_lead_s,
+                )
             }
             None => (Vector3::from(g.kp), Vector3::from(g.kv), v),
         };

@@ -607,10 +607,7 @@ fn response_table(s: &mut String, set: &ScenarioSet, runs: &[RunResult]) {
             continue;
         };
         let w = spec.scenario.window;
-        let variant = run
-            .label
-            .rsplit_once(", ")
-            .map_or("default force path", |(v, _)| v);
+        let variant = run.label.rsplit_once(", ").map_or("default force path", |(v, _)| v);
         match crate::response::of_run(run, 1.0 / period_s, (w.start_s, w.end_s)) {
             Some(p) if run.outcome == Outcome::Ok => {
                 let row = (p, run.metrics_true.map(|m| m.mean_abs_error_n));
@@ -633,7 +630,13 @@ fn response_table(s: &mut String, set: &ScenarioSet, runs: &[RunResult]) {
         );
         for (p, mu) in rows {
             let mu = mu.map_or("–".to_string(), |m| format!("{m:.3}"));
-            let _ = writeln!(s, "| {} | {:.2} | {:.1} | {mu} |", hz(p.frequency_hz), p.gain_db(), p.phase_deg);
+            let _ = writeln!(
+                s,
+                "| {} | {:.2} | {:.1} | {mu} |",
+                hz(p.frequency_hz),
+                p.gain_db(),
+                p.phase_deg
+            );
         }
         let points: Vec<_> = rows.iter().map(|(p, _)| *p).collect();
         let band = |f: Option<f64>| f.map_or("above the highest frequency".to_string(), |b| format!("{b:.2} Hz"));
