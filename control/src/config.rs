@@ -284,6 +284,20 @@ pub struct ControllerConfig {
 pub type ConfigError = aerotouch_proto::validate::Invalid;
 
 impl ControllerConfig {
+    /// The position controller's gains as this force path uses them: the moment channel and
+    /// the velocity lead are our force path's, like the thrust-direction channel, and the
+    /// paper's loop runs without them.
+    pub fn position_gains(&self) -> PositionGains {
+        match self.force_path {
+            ForcePath::Feedforward => self.position,
+            ForcePath::Paper => PositionGains {
+                contact_velocity_lead_s: 0.0,
+                attitude_stiffness_nm_per_rad: 0.0,
+                ..self.position
+            },
+        }
+    }
+
     /// The specs of every number, by the struct that holds it (docs/protocol.md,
     /// `param_reply`).
     pub const PARAM_GROUPS: &'static [Group] = &[

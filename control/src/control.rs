@@ -218,7 +218,7 @@ impl ControlLoop {
         Ok(ControlLoop {
             modes: ModeMachine::new(cfg.modes),
             ibvs: Ibvs::new(),
-            position: PositionController::new(cfg.position),
+            position: PositionController::new(cfg.position_gains()),
             force_rate: DirtyDerivative::new(cfg.filter.force_rate_tau_s),
             filter: None,
             features: None,
@@ -272,7 +272,7 @@ impl ControlLoop {
             self.surface_normal_world = None;
             self.last_output = None;
             self.surface = SurfaceMemory::Clear;
-            self.position = PositionController::new(cfg.position);
+            self.position = PositionController::new(cfg.position_gains());
             step
         });
         let dropped = (!fault && raw.command.is_some()).then_some(Rejection::SensorFault);
@@ -372,7 +372,8 @@ impl ControlLoop {
             &PositionInput {
                 p_d: sp.p_d,
                 v_d: v_world,
-                a_d: self.force_feedforward(step.mode, jet, input.time_s, &tick),
+                a_d: self.force_feedforward(step.mode, jet, input.time_s, &tick)
+                    + self.retreat_feedforward(step.mode, &v_world),
                 yaw_d: self.contact_yaw_setpoint(step.mode, &tick, input.force_n, sp.yaw_d),
                 p: input.state.position_m,
                 v: input.state.velocity_mps,
@@ -380,6 +381,7 @@ impl ControlLoop {
                 contact_normal: (step.mode == Mode::Track).then(|| tick.optical_axis(&cfg.arm)),
                 // The thrust-direction channel belongs to our force path, not the paper's loop.
                 world_from_body: (cfg.force_path == ForcePath::Feedforward).then_some(input.state.world_from_body),
+                contact_moment_nm: self.contact_moment(step.mode, input.force_n, input.time_s, &tick),
             },
             dt,
         );
@@ -688,6 +690,10 @@ mod tests {
         let step_at_entry = |blend_s: f64| {
             let mut cfg = ControllerConfig::default();
             cfg.modes.touchdown_blend_s = blend_s;
+            // The velocity lead, which starts with track too, moves the command at entry by
+            // K_v·T·(F/m_n) along the tool (here 2.2 × 0.15 s × 0.4 N / 2.8 kg ≈ 0.05 m/s²):
+            // left out, so that the feed-forward's step is what is measured.
+            cfg.position.contact_velocity_lead_s = 0.0;
             let mut agent = ControlLoop::new(cfg).expect("valid");
             let mut before = f64::NAN;
             for k in 0..1400 {
@@ -722,7 +728,14 @@ mod tests {
             inp.state.world_from_body = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.05);
             let out = agent.update(&inp, 0.005);
             assert_eq!(out.telemetry.mode, Mode::Track);
-            let sent = out.setpoint.world_from_body.euler_angles().2;
+            // The heading the setpoint was built from (horizontal, in the plane of body x
+            // and z), exactly: the tilted frame's Euler yaw differs from it by the tilt.
+            let (b1, b3) = (
+                out.setpoint.world_from_body * Vector3::x(),
+                out.setpoint.world_from_body * Vector3::z(),
+            );
+            let heading = b1 - b3 * (b1.z / b3.z);
+            let sent = heading.y.atan2(heading.x);
             (sent - out.telemetry.yaw_d_rad, 0.05 - out.telemetry.yaw_d_rad)
         };
         let cfg = ControllerConfig::default();

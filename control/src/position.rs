@@ -3,14 +3,14 @@
 //! Pixhawk 4.
 //!
 //! Per axis, with the nominal model p̈ = u:
-//! - u_c = p̈_d + R·K_v·Rᵀ·(ṗ_d − ṗ − T·â) + R·K_p·Rᵀ·(p_d − p), R = I in free flight and
-//!   the contact frame when pressing on a surface ([`gain_frame`]), where the gains are
-//!   `contact_kp`/`contact_kv` and T = `contact_velocity_lead_s` (0 in free flight): â is
-//!   the acceleration the nominal model expects now, so ṗ + T·â is the velocity T ahead and
-//!   with T = τ_a the damping is not delayed by the attitude loop's lag (docs/control-law.md,
-//!   "What limits the force loop's bandwidth")
+//! - u_c = p̈_d + R·K_v·Rᵀ·(ṗ_d − ṗ − T·n·(n·â)) + R·K_p·Rᵀ·(p_d − p), R = I in free
+//!   flight and the contact frame when pressing on a surface ([`gain_frame`]), where the
+//!   gains are `contact_kp`/`contact_kv` and T = `contact_velocity_lead_s` (0 in free
+//!   flight): â is the acceleration the nominal model expects now, so along the normal n
+//!   the damping acts on the velocity T ahead, and with T = τ_a it is not delayed by the
+//!   attitude loop's lag
 //! - d̂ = Q[s²·p] − Q[G_a·u + F_k/m_n + a_θ],  Q(s) = a0 / ((τs)² + a1·τs + a0)
-//! - u = u_c − d̂ − L[a_θ],  L(s) = 1/(τ_c·s + 1)
+//! - u = u_c − d̂ − a_M − L[a_θ − G_a·a_M],  L(s) = 1/(τ_c·s + 1)
 //!
 //! Q[s²·p] is realized without differentiating p: z = Q[p] with
 //! z̈ = (a0/τ²)(p − z) − (a1/τ)·ż, and Q[s²·p] = z̈. The second term is the acceleration
@@ -20,21 +20,31 @@
 //! contact reaction outside track), which is then yielded to rather than compensated. The thrust vector F = m_n·(u + g·e3) gives the attitude (body z
 //! along F, heading from the yaw setpoint) and the normalized thrust |F|/T_max.
 //!
-//! a_θ, the thrust-direction channel (pressing on a surface only): the acceleration the
-//! thrust adds because the vehicle does not point where the nominal model says,
-//! a_θ = |G_a·u + g·e3|·(R·e3) − (G_a·u + g·e3) with R the measured attitude. The tool's
-//! reaction acts below the centre of mass, so the contact force pitches the vehicle; the
-//! flight controller's rate integrator removes that pitch only over seconds, and meanwhile
-//! the tilted thrust pushes on the surface. The attitude estimate shows this error
-//! directly, where the observer would find it only through Q[s²·p]; a_θ is therefore part
-//! of the nominal model (the observer does not count it twice) and compensated through the
-//! first-order L. A first-order L leaves |jωτ_c / (jωτ_c + 1)| of the push at ω
-//! uncompensated (at f_sine's 0.1 Hz: 30 % with τ_c = 0.5 s, 53 % with 1 s) and feeds the
-//! ≈ 1 Hz contact mode's own pitching back the more, the faster it is (that pitching damps
-//! the mode; docs/results.md, `error-sources`). τ_c = 0.5 s suits the default low-friction
-//! (PTFE) tip, whose contact mode is quiet; with a bare tip of friction 0.3 it sets the
-//! mode off on boards tilted forward, and 1 s is the better choice there (the tip and τ_c
-//! rows of `sensitivity-tilt`).
+//! The contact moment's tilt (pressing on a surface only). The tool's reaction acts below
+//! the centre of mass, so the contact force tilts the vehicle against the flight
+//! controller's stiffness K (MC_PITCH_P × MC_PITCHRATE_P × the unit torque), its rate
+//! integrator removes that tilt over T_w = MC_PITCHRATE_P / MC_PITCHRATE_I, and
+//! meanwhile the tilted thrust pushes on the surface. For PX4's attitude and rate loops
+//! the tilt under a moment M is θ = G_a(s) · T_w·s/(T_w·s + 1) · M/K (the loops' roots are
+//! MC_PITCH_P and MC_PITCHRATE_I/MC_PITCHRATE_P; the inertia aside). Two channels
+//! compensate it:
+//! - a_M, the moment channel: the measured reaction's moment M about the centre of mass
+//!   gives a_M = |G_a·u + g·e3| · (washout[M/K] × b3), compensated at once: through the
+//!   same lag G_a the command meets the tilt as it comes, with no attitude measurement
+//!   and its noise in the path (`attitude_stiffness_nm_per_rad`, `attitude_washout_s`);
+//! - a_θ, the thrust-direction channel: the acceleration the thrust adds because the
+//!   vehicle does not point where the nominal model says, a_θ = |G_a·u + g·e3|·(R·e3) −
+//!   (G_a·u + g·e3) with R the measured attitude. Less the moment channel's prediction
+//!   G_a·a_M, it is what the model misses (a flight controller other than the one
+//!   assumed, the tip's friction's own moment), compensated through the first-order L.
+//!   a_θ is part of the observer's nominal model, so the observer does not count it twice
+//!   (without the channel, G_a·a_M takes its place there).
+//!
+//! With the moment channel τ_c = 1 s: the tilt's fast part no longer goes through L, and a
+//! faster L fed the ≈ 1 Hz contact mode's own pitching back (docs/results.md,
+//! `error-sources`, and the τ_c rows of `sensitivity-tilt`). Without the moment channel the
+//! pitching damped that mode; with it the velocity lead does (docs/control-law.md, "What
+//! limits the force loop's bandwidth").
 //!
 //! Across the board (along its horizontal tangent) d̂ is held, pressing on a surface, at
 //! its value when the tool touched (`hold_disturbance_across`): there the tip's friction,
@@ -79,6 +89,17 @@ pub struct PositionGains {
     pub thrust_direction_tau_s: f64,
     /// Pressing on a surface, hold d̂ across the board (see the module docs).
     pub hold_disturbance_across: bool,
+    /// The flight controller's roll and pitch stiffness against a moment, N·m/rad:
+    /// MC_PITCH_P × MC_PITCHRATE_P × the airframe's unit roll/pitch torque (PX4's defaults
+    /// on an S500: 6.5 × 0.18 × 7.2 N·m = 8.4). Pressing on a surface, the contact moment's
+    /// tilt is predicted from the measured force with it (the moment channel, see the
+    /// module docs); 0 disables that prediction.
+    pub attitude_stiffness_nm_per_rad: f64,
+    /// How long the flight controller's rate integrator takes to remove a steady moment's
+    /// tilt, s: MC_PITCHRATE_P / MC_PITCHRATE_I (0.18 / 0.15 = 1.2 s), the slow root of
+    /// the attitude and rate loops' response to a moment.
+    pub attitude_washout_s: f64,
+
     /// The flight controller's yaw stiffness, N·m/rad: the torque it returns per radian of
     /// yaw setpoint error, MC_YAW_P × MC_YAWRATE_P × the airframe's unit yaw torque (PX4's
     /// defaults on an S500: 2.8 × 0.2 × 0.96 N·m = 0.54). Pressing on a surface, the
@@ -115,6 +136,8 @@ impl PositionGains {
         Spec::positive("dob_a0", ""),
         Spec::non_negative("attitude_lag_s", "s"),
         Spec::non_negative("thrust_direction_tau_s", "s"),
+        Spec::non_negative("attitude_stiffness_nm_per_rad", "N·m/rad"),
+        Spec::positive("attitude_washout_s", "s"),
         Spec::non_negative("yaw_stiffness_nm_per_rad", "N·m/rad"),
         Spec::non_negative("max_disturbance_mps2", "m/s²"),
         Spec::positive("nominal_mass_kg", "kg"),
@@ -139,14 +162,16 @@ impl Default for PositionGains {
             kv: [2.2, 2.2, 5.0],
             contact_kp: [1.2, 1.2, 6.0],
             contact_kv: [2.2, 2.2, 5.0],
-            contact_velocity_lead_s: 0.0,
+            contact_velocity_lead_s: 0.15,
             velocity_feedforward: 0.0,
             dob_tau_s: 0.7,
             dob_a1: 2.0,
             dob_a0: 1.0,
             attitude_lag_s: 0.15,
-            thrust_direction_tau_s: 0.5,
+            thrust_direction_tau_s: 1.0,
             hold_disturbance_across: true,
+            attitude_stiffness_nm_per_rad: 8.4,
+            attitude_washout_s: 1.2,
             yaw_stiffness_nm_per_rad: 0.54,
             max_disturbance_mps2: 4.0,
             nominal_mass_kg: 2.8,
@@ -176,6 +201,9 @@ pub struct PositionInput {
     pub contact_normal: Option<Vector3<f64>>,
     /// The measured attitude (world from body), for the thrust-direction channel.
     pub world_from_body: Option<UnitQuaternion<f64>>,
+    /// The known contact reaction's moment about the centre of mass (world), N·m, for the
+    /// moment channel; zero: none.
+    pub contact_moment_nm: Vector3<f64>,
 }
 
 impl PositionInput {
@@ -191,6 +219,7 @@ impl PositionInput {
             known_force_n: Vector3::zeros(),
             contact_normal: None,
             world_from_body: None,
+            contact_moment_nm: Vector3::zeros(),
         }
     }
 }
@@ -233,6 +262,11 @@ pub struct PositionController {
     u_lagged: Vector3<f64>,
     /// The thrust-direction channel's low-passed acceleration error.
     thrust_direction_error: Vector3<f64>,
+    /// The moment channel: the quasi-static tilt's acceleration low-passed over the
+    /// washout (what the rate integrator has removed), and the predicted acceleration
+    /// through the nominal attitude lag (what the measured attitude should show of it).
+    moment_removed: Vector3<f64>,
+    moment_predicted: Vector3<f64>,
     /// Pressing on a surface: d̂ across the board (along its horizontal tangent) as it was
     /// when the tool touched, held there (see the module docs).
     held_across_mps2: Option<f64>,
@@ -249,6 +283,8 @@ impl PositionController {
             },
             u_lagged: Vector3::zeros(),
             thrust_direction_error: Vector3::zeros(),
+            moment_removed: Vector3::zeros(),
+            moment_predicted: Vector3::zeros(),
             held_across_mps2: None,
         }
     }
@@ -298,6 +334,7 @@ impl PositionController {
             known_force_n,
             contact_normal,
             world_from_body,
+            contact_moment_nm,
         } = *input;
         let (p, p_d) = (&p, &p_d);
         // Q[p] starts at rest at the current position, so d̂ starts at zero.
@@ -325,23 +362,57 @@ impl PositionController {
             _ => Vector3::zeros(),
         };
         let (kp, kv, v_fb) = match contact_normal {
-            Some(_) => {
-                let a_hat = self.u_lagged + known_force_n / g.nominal_mass_kg + direction_error + d_hat;
+            Some(n) => {
+                let a_hat = self.u_lagged
+                    + known_force_n / g.nominal_mass_kg
+                    + self.moment_predicted
+                    + self.thrust_direction_error
+                    + d_hat;
                 (
                     Vector3::from(g.contact_kp),
                     Vector3::from(g.contact_kv),
-                    v + a_hat * g.contact_velocity_lead_s,
+                    v + n * (n.dot(&a_hat) * g.contact_velocity_lead_s),
                 )
             }
             None => (Vector3::from(g.kp), Vector3::from(g.kv), v),
         };
         let in_frame = |k: &Vector3<f64>, e: Vector3<f64>| frame * k.component_mul(&(frame.transpose() * e));
         let u_c = a_d + in_frame(&kv, v_d * g.velocity_feedforward - v_fb) + in_frame(&kp, p_d - p);
+        // The moment channel: the tilt the contact moment gives against the flight
+        // controller's stiffness, less what its rate integrator has removed (a washout),
+        // compensated at once; the measured attitude's part of it is taken out of the
+        // thrust-direction channel, which then corrects only what the prediction misses.
+        let moment_accel = match contact_normal {
+            Some(_) if g.attitude_stiffness_nm_per_rad > 0.0 => {
+                let b3 = nominal_thrust.normalize();
+                let tilt = (contact_moment_nm - b3 * b3.dot(&contact_moment_nm)) / g.attitude_stiffness_nm_per_rad;
+                let quasi_static = tilt.cross(&b3) * nominal_thrust.norm();
+                self.moment_removed +=
+                    (quasi_static - self.moment_removed) * (1.0 - (-dt / g.attitude_washout_s).exp());
+                quasi_static - self.moment_removed
+            }
+            _ => {
+                self.moment_removed = Vector3::zeros();
+                self.moment_predicted = Vector3::zeros();
+                Vector3::zeros()
+            }
+        };
+        let measured_tilt = g.thrust_direction_tau_s > 0.0 && contact_normal.is_some() && world_from_body.is_some();
         if g.thrust_direction_tau_s > 0.0 {
+            let residual = if measured_tilt {
+                direction_error - self.moment_predicted
+            } else {
+                Vector3::zeros()
+            };
             self.thrust_direction_error +=
-                (direction_error - self.thrust_direction_error) * (1.0 - (-dt / g.thrust_direction_tau_s).exp());
+                (residual - self.thrust_direction_error) * (1.0 - (-dt / g.thrust_direction_tau_s).exp());
         }
-        let u = limit_accel(&(u_c - d_hat - self.thrust_direction_error), &g);
+        let u = limit_accel(&(u_c - d_hat - moment_accel - self.thrust_direction_error), &g);
+        if g.attitude_lag_s > 0.0 {
+            self.moment_predicted += (moment_accel - self.moment_predicted) * (1.0 - (-dt / g.attitude_lag_s).exp());
+        } else {
+            self.moment_predicted = moment_accel;
+        }
         // Advance both Q filters with this tick's inputs (Q[G_a·u]'s output is its z).
         q_p.step(p, &g, dt);
         if g.attitude_lag_s > 0.0 {
@@ -349,7 +420,14 @@ impl PositionController {
         } else {
             self.u_lagged = u;
         }
-        let nominal_accel = self.u_lagged + known_force_n / g.nominal_mass_kg + direction_error;
+        // The tilt the model expects: as measured where the thrust-direction channel runs,
+        // as the moment channel predicts it elsewhere (so the observer does not learn it too).
+        let tilt_accel = if measured_tilt {
+            direction_error
+        } else {
+            self.moment_predicted
+        };
+        let nominal_accel = self.u_lagged + known_force_n / g.nominal_mass_kg + tilt_accel;
         self.q_u.step(&nominal_accel, &g, dt);
 
         let thrust_vec = (u + Vector3::z() * GRAVITY_MPS2) * g.nominal_mass_kg;
@@ -741,6 +819,64 @@ mod tests {
         let ideal = 4.0 / (2.0 * (1.2 + k_e / m).sqrt());
         assert!(lagged < 0.2, "through the lag: ζ = {lagged}");
         assert!((led - ideal).abs() < 0.04, "with the lead: ζ = {led}, lag-free {ideal}");
+    }
+
+    /// A contact force of 2 N rising over 1 s, fed forward and known, on a vehicle whose
+    /// flight controller tilts under the force's moment the way PX4's attitude and rate
+    /// loops do (tilt = G_a · washout · M/K: the P stiffness K = 8.4 N·m/rad at once, the
+    /// rate integrator removing it over 1.2 s, both behind the attitude lag), the tip 0.6 m
+    /// ahead and 0.09 m below the centre of mass. The tilted thrust pushes the vehicle toward
+    /// the board; the thrust-direction channel alone sees that only in the measured attitude
+    /// and through τ_c, the moment channel predicts it from the force.
+    #[test]
+    fn the_moment_channel_cancels_the_contact_moment_s_tilt() {
+        let (m, tau_a, k_att, washout) = (2.8, 0.15, 8.4, 1.2);
+        let lever = Vector3::new(0.6, 0.0, -0.09);
+        let run = |stiffness: f64| {
+            let g = PositionGains {
+                attitude_stiffness_nm_per_rad: stiffness,
+                attitude_washout_s: washout,
+                ..PositionGains::default()
+            };
+            let mut ctl = PositionController::new(g);
+            let (mut p, mut v) = (Vector3::zeros(), Vector3::zeros());
+            let mut thrust = Vector3::z() * (m * GRAVITY_MPS2);
+            let (mut removed, mut tilt) = (Vector3::zeros(), Vector3::zeros());
+            let dt = 0.001;
+            let mut worst: f64 = 0.0;
+            for i in 0..8000 {
+                let t = i as f64 * dt;
+                let (f, f_rate) = if t < 1.0 { (2.0 * t, 2.0) } else { (2.0, 0.0) };
+                let reaction = -Vector3::x() * f;
+                let moment = lever.cross(&reaction);
+                let b3 = thrust.normalize();
+                let q = UnitQuaternion::from_scaled_axis(tilt)
+                    * UnitQuaternion::rotation_between(&Vector3::z(), &b3).unwrap();
+                let mut inp = PositionInput::hold(Vector3::zeros(), p, v, 0.0);
+                inp.a_d = Vector3::x() * ((f + g.attitude_lag_s * f_rate) / m);
+                inp.known_force_n = reaction;
+                inp.contact_normal = Some(Vector3::x());
+                inp.world_from_body = Some(q);
+                inp.contact_moment_nm = moment;
+                let o = ctl.update(&inp, dt);
+                let cmd = o.setpoint.world_from_body * Vector3::z() * (o.setpoint.thrust * g.max_thrust_n);
+                thrust += (cmd - thrust) * (1.0 - (-dt / tau_a).exp());
+                let quasi_static = (moment - b3 * b3.dot(&moment)) / k_att;
+                removed += (quasi_static - removed) * (1.0 - (-dt / washout).exp());
+                tilt += (quasi_static - removed - tilt) * (1.0 - (-dt / tau_a).exp());
+                let a = (q * Vector3::z() * thrust.norm() + reaction) / m - Vector3::z() * GRAVITY_MPS2;
+                v += a * dt;
+                p += v * dt;
+                worst = worst.max(p.x.abs());
+            }
+            worst
+        };
+        let (without, with) = (run(0.0), run(k_att));
+        assert!(without > 0.01, "the tilt pushes the vehicle by {without} m");
+        assert!(
+            with < 0.2 * without,
+            "with the moment channel {with} m, without {without} m"
+        );
     }
 
     #[test]

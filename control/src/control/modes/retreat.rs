@@ -83,6 +83,16 @@ impl ControlLoop {
         });
     }
 
+    /// The retreat's velocity fed forward through K_v (free-flight gains): the vehicle
+    /// starts out of the surface on the first tick, instead of only once p_d has drawn
+    /// ahead of it (the K_v term alone would damp the start of the retreat).
+    pub(in crate::control) fn retreat_feedforward(&self, mode: Mode, v_world: &Vector3<f64>) -> Vector3<f64> {
+        match mode {
+            Mode::Retreat => Vector3::from(self.cfg.position.kv).component_mul(v_world),
+            _ => Vector3::zeros(),
+        }
+    }
+
     /// The direction out of the surface: its last estimated normal (from the features,
     /// rotated into the world when they were seen), else back along the optical axis.
     fn away_from_surface(&self, tick: &Tick) -> Vector3<f64> {

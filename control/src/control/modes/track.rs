@@ -136,6 +136,29 @@ impl ControlLoop {
         -tick.optical_axis(&self.cfg.arm) * force_n
     }
 
+    /// The known contact reaction's moment about the centre of mass (world), for the
+    /// position controller's moment channel: in track with our force path (where the
+    /// thrust-direction channel runs too), blended in over `modes.touchdown_blend_s` from
+    /// t0 like the force feed-forward, so that entering track does not step the command;
+    /// zero elsewhere (a retreat is flown without it: a prediction it cannot check must not
+    /// push toward the surface).
+    pub(in crate::control) fn contact_moment(
+        &self,
+        mode: Mode,
+        force_n: f64,
+        time_s: f64,
+        tick: &Tick,
+    ) -> Vector3<f64> {
+        match (mode, self.cfg.force_path, self.t0_s) {
+            (Mode::Track, ForcePath::Feedforward, Some(t0)) => {
+                let (w, _) = smoothstep(time_s - t0, self.cfg.modes.touchdown_blend_s);
+                let lever = tick.r_ib * self.cfg.arm.tip_in_body(&tick.theta);
+                lever.cross(&self.known_force(mode, force_n, tick)) * w
+            }
+            _ => Vector3::zeros(),
+        }
+    }
+
     /// The yaw setpoint for the flight controller. Pressing on a surface (track, our force
     /// path), the contact force F·(−n) on the tip's lever r turns a vehicle yawed by δψ
     /// further, by S·δψ with S = F·((e_z × r) × (−n))_z (F·l for a tip l ahead of the centre
