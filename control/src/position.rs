@@ -160,8 +160,8 @@ impl Default for PositionGains {
         PositionGains {
             kp: [1.2, 1.2, 6.0],
             kv: [2.2, 2.2, 5.0],
-            contact_kp: [1.2, 1.2, 6.0],
-            contact_kv: [2.2, 2.2, 5.0],
+            contact_kp: [1.2, 1.2, 16.0],
+            contact_kv: [2.2, 2.2, 8.0],
             contact_velocity_lead_s: 0.15,
             velocity_feedforward: 0.0,
             dob_tau_s: 0.7,

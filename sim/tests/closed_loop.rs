@@ -687,15 +687,60 @@ fn a_yawed_retreat_without_features_backs_out_along_the_board_s_normal() {
     );
 }
 
-/// A push of 2 N for 2 s while pressing on the vertical board, across it and along it
-/// (7 % of the weight; more than the loop holds today): the vehicle slides and turns, the loop
-/// gives the task up with the defined retreat (`displaced`) before the features leave the
-/// image, and nothing crashes: the hull keeps ≥ 5 cm off the board, the vehicle backs out and
-/// hovers.
+/// A push of 2 N for 2 s up or down the vertical board while pressing (7 % of the weight):
+/// along the slope the contact gains act through collective thrust, with no attitude lag, and
+/// are stiff (`contact_kp`, `contact_kv`), so the loop holds it: track goes on to the end of
+/// the run and the tool never leaves the board. Before those gains the same pushes in `push`
+/// ended track as `displaced`. (Issue 25 asks for more, ≤ 3 cm of drift and |e_f| < 0.15 N
+/// within 3 s of the push's end; the figures are printed, not yet met: 3.2 cm and 0.54 N
+/// pushing up.)
+#[test]
+fn a_2_n_push_along_the_vertical_board_is_held() {
+    use aerotouch_sim::config::Disturbance;
+    for force_n in [[0.0, 0.0, 2.0], [0.0, 0.0, -2.0]] {
+        let mut s = spec("reproducibility-markers");
+        s.scenario.world.surface.tilt_deg = 0.0;
+        s.scenario.world.disturbances = vec![Disturbance {
+            start_s: 25.0,
+            duration_s: 2.0,
+            force_n,
+        }];
+        let r = simulate(&s);
+        let label = format!("push {force_n:?}");
+        assert_eq!(r.outcome, Outcome::Ok, "{label}: {}", r.outcome.label());
+        let z0 = r
+            .trace
+            .iter()
+            .find(|row| row.control.time_s >= 24.9)
+            .expect("a row")
+            .truth
+            .position_m[2];
+        let during = |a: f64, b: f64| {
+            r.trace
+                .iter()
+                .filter(move |row| row.control.time_s >= a && row.control.time_s <= b)
+        };
+        let drift = during(25.0, 32.0)
+            .map(|row| (row.truth.position_m[2] - z0).abs())
+            .fold(0.0, f64::max);
+        let late_error = during(30.0, 32.0)
+            .map(|row| (row.control.f_d_n - row.truth.force_n).abs())
+            .fold(0.0, f64::max);
+        eprintln!("{label}: drift {drift:.4} m, |e_f| from 3 s after the push {late_error:.3} N");
+        let off = during(24.0, 35.0).filter(|row| row.truth.force_n <= 0.0).count();
+        assert_eq!(off, 0, "{label}: the tool left the board for {off} ticks");
+    }
+}
+
+/// A push for 2 s while pressing on the vertical board that the loop cannot hold: 2 N across
+/// it (7 % of the weight) and 5 N up or down along it (18 %; 2 N along it is held, below):
+/// the vehicle slides or turns, the loop gives the task up with the defined retreat
+/// (`displaced`) before the features leave the image, and nothing crashes: the hull keeps
+/// ≥ 5 cm off the board, the vehicle backs out and hovers.
 #[test]
 fn a_push_the_loop_cannot_hold_ends_in_the_displaced_retreat_not_a_crash() {
     use aerotouch_sim::config::Disturbance;
-    for force_n in [[0.0, 2.0, 0.0], [0.0, -2.0, 0.0], [0.0, 0.0, 2.0], [0.0, 0.0, -2.0]] {
+    for force_n in [[0.0, 2.0, 0.0], [0.0, -2.0, 0.0], [0.0, 0.0, 5.0], [0.0, 0.0, -5.0]] {
         let mut s = spec("reproducibility-markers");
         s.scenario.world.surface.tilt_deg = 0.0;
         s.scenario.world.disturbances = vec![Disturbance {
