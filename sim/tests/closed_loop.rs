@@ -687,6 +687,22 @@ fn a_yawed_retreat_without_features_backs_out_along_the_board_s_normal() {
     );
 }
 
+/// The markers task on the vertical board with a push of `force_n` for 2 s from 25 s (10–14 s
+/// into the track), and `settle_s` after the run if given.
+fn pushed_on_the_vertical_board(force_n: [f64; 3], settle_s: Option<f64>) -> RunResult {
+    let mut s = spec("reproducibility-markers");
+    s.scenario.world.surface.tilt_deg = 0.0;
+    s.scenario.world.disturbances = vec![aerotouch_sim::config::Disturbance {
+        start_s: 25.0,
+        duration_s: 2.0,
+        force_n,
+    }];
+    if let Some(settle) = settle_s {
+        s.scenario.settle_s = settle;
+    }
+    simulate(&s)
+}
+
 /// A push of 2 N for 2 s up or down the vertical board while pressing (7 % of the weight):
 /// along the slope the contact gains act through collective thrust, with no attitude lag, and
 /// are stiff (`contact_kp`, `contact_kv`), so the loop holds it: track goes on to the end of
@@ -696,16 +712,8 @@ fn a_yawed_retreat_without_features_backs_out_along_the_board_s_normal() {
 /// pushing up.)
 #[test]
 fn a_2_n_push_along_the_vertical_board_is_held() {
-    use aerotouch_sim::config::Disturbance;
     for force_n in [[0.0, 0.0, 2.0], [0.0, 0.0, -2.0]] {
-        let mut s = spec("reproducibility-markers");
-        s.scenario.world.surface.tilt_deg = 0.0;
-        s.scenario.world.disturbances = vec![Disturbance {
-            start_s: 25.0,
-            duration_s: 2.0,
-            force_n,
-        }];
-        let r = simulate(&s);
+        let r = pushed_on_the_vertical_board(force_n, None);
         let label = format!("push {force_n:?}");
         assert_eq!(r.outcome, Outcome::Ok, "{label}: {}", r.outcome.label());
         let z0 = r
@@ -733,23 +741,14 @@ fn a_2_n_push_along_the_vertical_board_is_held() {
 }
 
 /// A push for 2 s while pressing on the vertical board that the loop cannot hold: 2 N across
-/// it (7 % of the weight) and 5 N up or down along it (18 %; 2 N along it is held, below):
+/// it (7 % of the weight) and 5 N up or down along it (18 %; 2 N along it is held, above):
 /// the vehicle slides or turns, the loop gives the task up with the defined retreat
 /// (`displaced`) before the features leave the image, and nothing crashes: the hull keeps
 /// ≥ 5 cm off the board, the vehicle backs out and hovers.
 #[test]
 fn a_push_the_loop_cannot_hold_ends_in_the_displaced_retreat_not_a_crash() {
-    use aerotouch_sim::config::Disturbance;
     for force_n in [[0.0, 2.0, 0.0], [0.0, -2.0, 0.0], [0.0, 0.0, 5.0], [0.0, 0.0, -5.0]] {
-        let mut s = spec("reproducibility-markers");
-        s.scenario.world.surface.tilt_deg = 0.0;
-        s.scenario.world.disturbances = vec![Disturbance {
-            start_s: 25.0,
-            duration_s: 2.0,
-            force_n,
-        }];
-        s.scenario.settle_s = 10.0;
-        let r = simulate(&s);
+        let r = pushed_on_the_vertical_board(force_n, Some(10.0));
         let label = format!("push {force_n:?}");
         assert!(
             matches!(
