@@ -51,10 +51,14 @@
 //! which creeps like a damper of μ·F_n/v_slip ≈ 20–75 N·s/m, is most of what the observer
 //! would learn, and cancelling a damper through Q's lag leaves an added mass of ≈ 2τ·c
 //! (30–100 kg on a 2.8 kg vehicle) that the soft horizontal gains and IBVS's integration
-//! turn into a slowly growing oscillation of ≈ 20 s period: with a bare tip 8 of 9 presses
-//! of two minutes left track after 54–109 s (docs/results.md, `long-press`). A horizontal
-//! disturbance that changes while the tool presses (a gust) is then met by the position
-//! gains alone, and the tip's friction helps hold it.
+//! turn into a slowly growing oscillation of ≈ 20 s period: with a bare tip and the free
+//! flight's damping across (K_v 2.2) 8 of 9 presses of two minutes left track after
+//! 54–109 s (docs/results.md, `long-press`). The contact damping across (K_v 8) removes
+//! that oscillation, but an observer free across the board still learns the tip's
+//! friction while a gust slides the vehicle and pushes with it once the tip sticks again,
+//! until the force's low phase lets the tip slip (a bare tip in turbulence, `wind`). A
+//! horizontal disturbance that changes while the tool presses (a gust, a push) is then
+//! met by the position gains alone, and the tip's friction helps hold it.
 
 use aerotouch_model::{AttitudeSetpoint, GRAVITY_MPS2};
 use aerotouch_proto::param::Spec;
@@ -69,7 +73,9 @@ pub struct PositionGains {
     pub kp: [f64; 3],
     pub kv: [f64; 3],
     /// K_p, K_v pressing on a surface, along the contact frame's axes (normal, across the
-    /// board, along its slope; [`gain_frame`]).
+    /// board, along its slope; [`gain_frame`]). Across the board the default damps hard
+    /// (K_v 8) and stays soft in K_p: the damping loads the tip only while the vehicle
+    /// slides, a stiffness loads the pinned tip statically (docs/control-law.md).
     pub contact_kp: [f64; 3],
     pub contact_kv: [f64; 3],
     /// Pressing on a surface, the velocity the K_v term acts on is the one predicted this
@@ -161,7 +167,7 @@ impl Default for PositionGains {
             kp: [1.2, 1.2, 6.0],
             kv: [2.2, 2.2, 5.0],
             contact_kp: [1.2, 1.2, 16.0],
-            contact_kv: [2.2, 2.2, 8.0],
+            contact_kv: [2.2, 8.0, 8.0],
             contact_velocity_lead_s: 0.15,
             velocity_feedforward: 0.0,
             dob_tau_s: 0.7,
@@ -607,17 +613,20 @@ mod tests {
     /// Pressing on a vertical board (normal x), the tip creeps across it (y) against its
     /// friction, a damper of c = μ·F_n/v_slip = 0.3 × 2.5 N / 0.01 m/s, and the feature error
     /// moves p_d toward the board's centre at IBVS's k_t = 0.2/s; a 1 N side wind blew
-    /// before the tool touched. An observer that learns the friction as a disturbance
-    /// cancels the damper and the loop oscillates, growing; held across the board the
-    /// offset settles and the wind learnt before contact is still compensated.
+    /// before the tool touched. With the soft damping across the board that free flight
+    /// has (K_v 2.2), an observer that learns the friction as a disturbance cancels the
+    /// damper and the loop oscillates, growing; held across the board the offset settles
+    /// and the wind learnt before contact is still compensated. The default contact
+    /// damping across (K_v 8) settles even with the observer free.
     #[test]
     fn the_observer_holds_across_the_board_while_pressing() {
-        let run = |hold: bool| {
-            let g = PositionGains {
+        let run = |hold: bool, kv_across: f64| {
+            let mut g = PositionGains {
                 hold_disturbance_across: hold,
                 attitude_lag_s: 0.0,
                 ..PositionGains::default()
             };
+            g.contact_kv[1] = kv_across;
             let mut ctl = PositionController::new(g);
             let (damper, wind, dt) = (75.0, 1.0, 0.005);
             let (mut p, mut v) = (Vector3::zeros(), Vector3::zeros());
@@ -646,8 +655,9 @@ mod tests {
             }
             (late_peak, d_across, wind / g.nominal_mass_kg)
         };
-        let (held_peak, held_d, wind_accel) = run(true);
-        let (free_peak, _, _) = run(false);
+        let default_kv = PositionGains::default().contact_kv[1];
+        let (held_peak, held_d, wind_accel) = run(true, 2.2);
+        let (free_peak, ..) = run(false, 2.2);
         assert!(held_peak < 2e-3, "held: {held_peak} m late in the press");
         assert!(
             free_peak > 5.0 * held_peak.max(1e-3),
@@ -656,6 +666,12 @@ mod tests {
         assert!(
             (held_d - wind_accel).abs() < 0.03,
             "the wind stays compensated: {held_d}"
+        );
+        let (damped_free_peak, ..) = run(false, default_kv);
+        let (damped_held_peak, ..) = run(true, default_kv);
+        assert!(
+            damped_free_peak < free_peak / 5.0 && damped_held_peak < 2e-3,
+            "K_v {default_kv} across: {damped_free_peak} m free, {damped_held_peak} m held (K_v 2.2 free: {free_peak} m)"
         );
     }
 

@@ -703,33 +703,34 @@ fn pushed_on_the_vertical_board(force_n: [f64; 3], settle_s: Option<f64>) -> Run
     simulate(&s)
 }
 
-/// A push of 2 N for 2 s up or down the vertical board while pressing (7 % of the weight):
-/// along the slope the contact gains act through collective thrust, with no attitude lag, and
-/// are stiff (`contact_kp`, `contact_kv`), so the loop holds it: track goes on to the end of
-/// the run and the tool never leaves the board. Before those gains the same pushes in `push`
-/// ended track as `displaced`. (Issue 25 asks for more, ≤ 3 cm of drift and |e_f| < 0.15 N
-/// within 3 s of the push's end; the figures are printed, not yet met: 3.2 cm and 0.54 N
-/// pushing up.)
+/// Pushes for 2 s while pressing on the vertical board that the loop holds: 2 N up or down
+/// it (7 % of the weight) and 1 N across it. Along the slope the contact gains act through
+/// collective thrust, with no attitude lag, and are stiff (`contact_kp`, `contact_kv`);
+/// across it the contact damping (`contact_kv` 8) holds it. Track goes on to the end of the run
+/// and the tool never leaves the board. Before those gains the same pushes in `push` ended
+/// track as `displaced`. (Issue 25 asks for more, ≤ 3 cm of drift and |e_f| < 0.15 N within
+/// 3 s of the push's end; the figures are printed.)
 #[test]
-fn a_2_n_push_along_the_vertical_board_is_held() {
-    for force_n in [[0.0, 0.0, 2.0], [0.0, 0.0, -2.0]] {
+fn pushes_along_and_across_the_vertical_board_are_held() {
+    for force_n in [[0.0, 0.0, 2.0], [0.0, 0.0, -2.0], [0.0, 1.0, 0.0]] {
         let r = pushed_on_the_vertical_board(force_n, None);
         let label = format!("push {force_n:?}");
         assert_eq!(r.outcome, Outcome::Ok, "{label}: {}", r.outcome.label());
-        let z0 = r
+        let axis = if force_n[1] != 0.0 { 1 } else { 2 };
+        let start = r
             .trace
             .iter()
             .find(|row| row.control.time_s >= 24.9)
             .expect("a row")
             .truth
-            .position_m[2];
+            .position_m[axis];
         let during = |a: f64, b: f64| {
             r.trace
                 .iter()
                 .filter(move |row| row.control.time_s >= a && row.control.time_s <= b)
         };
         let drift = during(25.0, 32.0)
-            .map(|row| (row.truth.position_m[2] - z0).abs())
+            .map(|row| (row.truth.position_m[axis] - start).abs())
             .fold(0.0, f64::max);
         let late_error = during(30.0, 32.0)
             .map(|row| (row.control.f_d_n - row.truth.force_n).abs())
@@ -741,10 +742,10 @@ fn a_2_n_push_along_the_vertical_board_is_held() {
 }
 
 /// A push for 2 s while pressing on the vertical board that the loop cannot hold: 2 N across
-/// it (7 % of the weight) and 5 N up or down along it (18 %; 2 N along it is held, above):
-/// the vehicle slides or turns, the loop gives the task up with the defined retreat
-/// (`displaced`) before the features leave the image, and nothing crashes: the hull keeps
-/// ≥ 5 cm off the board, the vehicle backs out and hovers.
+/// it (7 % of the weight; 1 N is held, above) and 5 N up or down along it (18 %; 2 N is
+/// held): the vehicle slides or turns, the loop gives the task up with the
+/// defined retreat (`displaced`) before the features leave the image, and nothing crashes:
+/// the hull keeps ≥ 5 cm off the board, the vehicle backs out and hovers.
 #[test]
 fn a_push_the_loop_cannot_hold_ends_in_the_displaced_retreat_not_a_crash() {
     for force_n in [[0.0, 2.0, 0.0], [0.0, -2.0, 0.0], [0.0, 0.0, 5.0], [0.0, 0.0, -5.0]] {
