@@ -393,8 +393,7 @@ impl PositionController {
                 let b3 = nominal_thrust.normalize();
                 let tilt = (contact_moment_nm - b3 * b3.dot(&contact_moment_nm)) / g.attitude_stiffness_nm_per_rad;
                 let quasi_static = tilt.cross(&b3) * nominal_thrust.norm();
-                self.moment_removed +=
-                    (quasi_static - self.moment_removed) * (1.0 - (-dt / g.attitude_washout_s).exp());
+                lag_toward(&mut self.moment_removed, &quasi_static, g.attitude_washout_s, dt);
                 quasi_static - self.moment_removed
             }
             _ => {
@@ -410,22 +409,18 @@ impl PositionController {
             } else {
                 Vector3::zeros()
             };
-            self.thrust_direction_error +=
-                (residual - self.thrust_direction_error) * (1.0 - (-dt / g.thrust_direction_tau_s).exp());
+            lag_toward(
+                &mut self.thrust_direction_error,
+                &residual,
+                g.thrust_direction_tau_s,
+                dt,
+            );
         }
         let u = limit_accel(&(u_c - d_hat - moment_accel - self.thrust_direction_error), &g);
-        if g.attitude_lag_s > 0.0 {
-            self.moment_predicted += (moment_accel - self.moment_predicted) * (1.0 - (-dt / g.attitude_lag_s).exp());
-        } else {
-            self.moment_predicted = moment_accel;
-        }
+        lag_toward(&mut self.moment_predicted, &moment_accel, g.attitude_lag_s, dt);
         // Advance both Q filters with this tick's inputs (Q[G_a·u]'s output is its z).
         q_p.step(p, &g, dt);
-        if g.attitude_lag_s > 0.0 {
-            self.u_lagged += (u - self.u_lagged) * (1.0 - (-dt / g.attitude_lag_s).exp());
-        } else {
-            self.u_lagged = u;
-        }
+        lag_toward(&mut self.u_lagged, &u, g.attitude_lag_s, dt);
         // The tilt the model expects: as measured where the thrust-direction channel runs,
         // as the moment channel predicts it elsewhere (so the observer does not learn it too).
         let tilt_accel = if measured_tilt {
@@ -452,6 +447,16 @@ impl PositionController {
             accel_cmd_mps2: u,
             disturbance_mps2: d_hat,
         }
+    }
+}
+
+/// One step of the first-order lag 1/(τs + 1) from `state` toward `target`, exact for a
+/// target held over the step; τ ≤ 0 is no lag.
+fn lag_toward(state: &mut Vector3<f64>, target: &Vector3<f64>, tau_s: f64, dt: f64) {
+    if tau_s > 0.0 {
+        *state += (target - *state) * (1.0 - (-dt / tau_s).exp());
+    } else {
+        *state = *target;
     }
 }
 
