@@ -105,7 +105,6 @@ pub struct PositionGains {
     /// tilt, s: MC_PITCHRATE_P / MC_PITCHRATE_I (0.18 / 0.15 = 1.2 s), the slow root of
     /// the attitude and rate loops' response to a moment.
     pub attitude_washout_s: f64,
-
     /// The flight controller's yaw stiffness, N·m/rad: the torque it returns per radian of
     /// yaw setpoint error, MC_YAW_P × MC_YAWRATE_P × the airframe's unit yaw torque (PX4's
     /// defaults on an S500: 2.8 × 0.2 × 0.96 N·m = 0.54). Pressing on a surface, the
