@@ -19,6 +19,7 @@ use crate::filter::{DirtyDerivative, ImpedanceFilter};
 use crate::ibvs::{Ibvs, IbvsOutput, IbvsReference};
 use crate::modes::{ModeInputs, ModeMachine, ModeStep, Rejection, Transition};
 use crate::position::{PositionController, PositionInput};
+use crate::stiffness::StiffnessEstimator;
 use aerotouch_model::geometry::{euler_from_rotation, euler_rates};
 use aerotouch_model::kinematics::{body_velocity, solve_rates};
 use aerotouch_model::{AttitudeSetpoint, VehicleState};
@@ -107,6 +108,8 @@ pub struct ControlLoop {
     ibvs: Ibvs,
     position: PositionController,
     force_rate: DirtyDerivative,
+    /// In track, the contact's compliance from the measured force against the tip's depth.
+    stiffness: StiffnessEstimator,
     filter: Option<ImpedanceFilter>,
     features: Option<(FeatureSet, f64)>,
     c_scale: f64,
@@ -220,6 +223,7 @@ impl ControlLoop {
             ibvs: Ibvs::new(),
             position: PositionController::new(cfg.position_gains()),
             force_rate: DirtyDerivative::new(cfg.filter.force_rate_tau_s),
+            stiffness: StiffnessEstimator::new(),
             filter: None,
             features: None,
             c_scale: cfg.target.marker_diagonal_m,
@@ -350,6 +354,11 @@ impl ControlLoop {
             self.enter(&t, &tick, input, &mut sp);
         }
         self.remember_surface(&step, &tick, input, dt);
+        if step.mode == Mode::Track {
+            let tip = input.state.position_m + tick.r_ib * cfg.arm.tip_in_body(&tick.theta);
+            self.stiffness
+                .update(input.force_n, &tip, &tick.optical_axis(&cfg.arm), dt);
+        }
         // 4. The mode's reference → IBVS → eq. 13.
         let jet = match (step.mode, self.t0_s) {
             (Mode::Track, Some(_)) => Some(input.force_ref),
@@ -368,12 +377,12 @@ impl ControlLoop {
         if lag.norm() > cfg.position.max_position_error_m {
             sp.p_d = input.state.position_m + lag * (cfg.position.max_position_error_m / lag.norm());
         }
+        let force_ff = self.force_feedforward(step.mode, jet, input.time_s, &tick);
         let pos = self.position.update(
             &PositionInput {
                 p_d: sp.p_d,
                 v_d: v_world,
-                a_d: self.force_feedforward(step.mode, jet, input.time_s, &tick)
-                    + self.retreat_feedforward(step.mode, &v_world),
+                a_d: force_ff + self.retreat_feedforward(step.mode, &v_world),
                 yaw_d: self.contact_yaw_setpoint(step.mode, &tick, input.force_n, sp.yaw_d),
                 p: input.state.position_m,
                 v: input.state.velocity_mps,

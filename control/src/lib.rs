@@ -17,6 +17,7 @@ pub mod features;
 pub mod filter;
 pub mod ibvs;
 pub mod position;
+pub mod stiffness;
 pub mod supervisor;
 
 pub use aerotouch_model::{AttitudeSetpoint, VehicleState, GRAVITY_MPS2};

@@ -111,6 +111,13 @@ pub struct PositionGains {
     /// contact force turns a yawed vehicle further and the yaw setpoint leans against that
     /// by this (the control loop's `contact_yaw_setpoint`); 0 disables it.
     pub yaw_stiffness_nm_per_rad: f64,
+    /// Pressing on a surface with our force path, feed forward the spring's motion that f_d
+    /// asks for: the tip ḟ_d/k̂_e faster, K_v damping toward that velocity, with k̂_e the
+    /// contact's stiffness estimated while pressing ([`crate::stiffness`]).
+    pub spring_feedforward: bool,
+    /// The share of the spring's inertial force m_n·f̈_d/k̂_e fed forward with it, in [0, 1]
+    /// (docs/control-law.md, "The spring's motion fed forward").
+    pub contact_inertia_feedforward: f64,
     /// Bound on |d̂| per axis, m/s² (0 disables the observer).
     pub max_disturbance_mps2: f64,
     /// The controller's model of the vehicle.
@@ -144,6 +151,7 @@ impl PositionGains {
         Spec::non_negative("attitude_stiffness_nm_per_rad", "N·m/rad"),
         Spec::positive("attitude_washout_s", "s"),
         Spec::non_negative("yaw_stiffness_nm_per_rad", "N·m/rad"),
+        Spec::within("contact_inertia_feedforward", "", 0.0, 1.0),
         Spec::non_negative("max_disturbance_mps2", "m/s²"),
         Spec::positive("nominal_mass_kg", "kg"),
         Spec::positive("max_thrust_n", "N"),
@@ -178,6 +186,8 @@ impl Default for PositionGains {
             attitude_stiffness_nm_per_rad: 8.4,
             attitude_washout_s: 1.2,
             yaw_stiffness_nm_per_rad: 0.54,
+            spring_feedforward: true,
+            contact_inertia_feedforward: 0.5,
             max_disturbance_mps2: 4.0,
             nominal_mass_kg: 2.8,
             max_thrust_n: 60.0,

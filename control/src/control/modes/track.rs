@@ -7,6 +7,7 @@ use super::{Decision, ModeInputs, ModeMachine};
 use crate::config::ForcePath;
 use crate::control::{smoothstep, wrap_angle, ControlLoop, DepthReference, LoopInput, Tick};
 use crate::filter::{FilterInput, ImpedanceFilter};
+use crate::stiffness::StiffnessEstimator;
 use aerotouch_proto::{Jet, Mode, ModeCommand as C, TransitionReason as R};
 use nalgebra::Vector3;
 
@@ -48,6 +49,7 @@ impl ControlLoop {
             self.s_t_des = fs.s_t(self.c_scale);
         }
         self.t0_s = Some(input.time_s);
+        self.stiffness = StiffnessEstimator::new();
         self.track_anchor = Some((input.state.position_m, tick.euler.z));
         let start = input.force_ref;
         self.filter = Some(ImpedanceFilter::start(
@@ -186,6 +188,13 @@ impl ControlLoop {
     /// path): n_f·(f + τ_a·ḟ)/m_n, f through the inverse of the nominal attitude lag, with
     /// f = w·f_d rising from nothing at t0 (before track nothing is fed forward) to f_d, w the
     /// smoothstep of (t − t0)/T over `modes.touchdown_blend_s` = T (w = 1 for T = 0).
+    /// With `position.spring_feedforward`, plus the spring's motion that f asks for,
+    /// ĉ·[K_v·(ḟ + T·f̈) + c_m·(f̈ + τ_a·f⃛)]: the normal's damping K_v acts toward the
+    /// tip's velocity ḟ/k̂_e (predicted T = `contact_velocity_lead_s` ahead, as the lead
+    /// predicts the vehicle's) instead of toward rest, and a share c_m =
+    /// `contact_inertia_feedforward` of the spring's inertia goes through the lag's inverse;
+    /// ĉ = 1/k̂_e is the compliance estimated since t0 ([`StiffnessEstimator`]), zero until
+    /// the tip has moved (docs/control-law.md, "The spring's motion fed forward").
     pub(in crate::control) fn force_feedforward(
         &self,
         mode: Mode,
@@ -199,7 +208,18 @@ impl ControlLoop {
                 let (w, w_rate) = smoothstep(time_s - t0, self.cfg.modes.touchdown_blend_s);
                 let f = w * j.value();
                 let f_rate = w * j.rate() + w_rate * j.value();
-                tick.optical_axis(&self.cfg.arm) * ((f + p.attitude_lag_s * f_rate) / p.nominal_mass_kg)
+                // The spring's motion: the tip ḟ/k̂ faster (where K_v damps toward, T ahead)
+                // and a share of its inertia m·f̈/k̂, through the lag's inverse.
+                let (f2, f3) = (w * j.0[2], w * j.0[3]);
+                let c = if p.spring_feedforward {
+                    self.stiffness.compliance_mpn()
+                } else {
+                    0.0
+                };
+                let spring = c
+                    * (p.contact_inertia_feedforward * (f2 + p.attitude_lag_s * f3)
+                        + p.contact_kv[0] * (f_rate + p.contact_velocity_lead_s * f2));
+                tick.optical_axis(&self.cfg.arm) * ((f + p.attitude_lag_s * f_rate) / p.nominal_mass_kg + spring)
             }
             _ => Vector3::zeros(),
         }
