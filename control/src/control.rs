@@ -354,7 +354,8 @@ impl ControlLoop {
             self.enter(&t, &tick, input, &mut sp);
         }
         self.remember_surface(&step, &tick, input, dt);
-        if step.mode == Mode::Track {
+        // The compliance is the spring feed-forward's (our force path's) alone.
+        if step.mode == Mode::Track && cfg.force_path == ForcePath::Feedforward && cfg.position.spring_feedforward {
             let tip = input.state.position_m + tick.r_ib * cfg.arm.tip_in_body(&tick.theta);
             self.stiffness
                 .update(input.force_n, &tip, &tick.optical_axis(&cfg.arm), dt);

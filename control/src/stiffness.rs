@@ -62,27 +62,24 @@ impl StiffnessEstimator {
     /// One sample as the measured force (N) and the tip's depth (m, any fixed origin;
     /// deeper is larger), `dt` after the last.
     pub fn update_depth(&mut self, force_n: f64, depth_m: f64, dt: f64) {
-        let (f, x) = match self.filtered {
-            None => {
-                self.mean_force_n = force_n;
-                self.mean_depth_m = depth_m;
-                (force_n, depth_m)
-            }
-            Some((f, x)) => {
-                let a = dt / (PREFILTER_S + dt);
-                (f + a * (force_n - f), x + a * (depth_m - x))
-            }
-        };
+        let (mut f, mut x) = self.filtered.unwrap_or((force_n, depth_m));
+        if self.filtered.is_none() {
+            (self.mean_force_n, self.mean_depth_m) = (force_n, depth_m);
+        } else {
+            let a = dt / (PREFILTER_S + dt);
+            toward(&mut f, force_n, a);
+            toward(&mut x, depth_m, a);
+        }
         self.filtered = Some((f, x));
         let a = dt / (WINDOW_S + dt);
-        self.mean_force_n += a * (f - self.mean_force_n);
-        self.mean_depth_m += a * (x - self.mean_depth_m);
+        toward(&mut self.mean_force_n, f, a);
+        toward(&mut self.mean_depth_m, x, a);
         let (df, dx) = (f - self.mean_force_n, x - self.mean_depth_m);
-        self.var_depth_m2 += a * (dx * dx - self.var_depth_m2);
-        self.cov_nm += a * (dx * df - self.cov_nm);
+        toward(&mut self.var_depth_m2, dx * dx, a);
+        toward(&mut self.cov_nm, dx * df, a);
         if self.var_depth_m2 >= MIN_EXCITATION_M * MIN_EXCITATION_M && self.cov_nm > 0.0 {
             let slope_compliance = (self.var_depth_m2 / self.cov_nm).min(1.0 / MIN_STIFFNESS_NPM);
-            self.compliance_mpn += a * (slope_compliance - self.compliance_mpn);
+            toward(&mut self.compliance_mpn, slope_compliance, a);
         }
     }
 
@@ -90,6 +87,11 @@ impl StiffnessEstimator {
     pub fn compliance_mpn(&self) -> f64 {
         self.compliance_mpn
     }
+}
+
+/// One step of a first-order lag with weight `a` = dt/(τ + dt).
+fn toward(state: &mut f64, target: f64, a: f64) {
+    *state += a * (target - *state);
 }
 
 #[cfg(test)]
