@@ -198,44 +198,120 @@ fn push_effect(set_run: &scenario::RunSpec, r: &RunResult) -> Option<PushEffect>
     Some(effect)
 }
 
-/// The push table: each run's outcome and what the push did, and where the loop lets go.
+/// "a" for equal figures, "a–b" otherwise, each with `decimals`.
+fn span(values: &[f64], decimals: usize) -> String {
+    let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let (a, b) = (format!("{lo:.decimals$}"), format!("{hi:.decimals$}"));
+    if a == b {
+        a
+    } else {
+        format!("{a}–{b}")
+    }
+}
+
+/// The push table: a row per push (its seeds together: how many kept the contact, the
+/// others' outcomes, and the spread of what the push did), where the loop lets go, and
+/// how many seeds met the criterion (contact kept, back under 0.15 N within 3 s,
+/// slide ≤ 3 cm).
 fn push_table(s: &mut String, set: &ScenarioSet, rs: &[RunResult]) {
     let _ = writeln!(
         s,
-        "| run | outcome | peak true \\|e_f\\| from the push [N] | back under {PUSH_RECOVERED_N} N for 1 s, after the push's end [s] | largest slide along the board [cm] | largest yaw change [°] |"
+        "| push | seeds in track to the end | the others | peak true \\|e_f\\| from the push [N] | back under {PUSH_RECOVERED_N} N for 1 s, after the push's end [s] | largest slide along the board [cm] | largest yaw change [°] |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|");
-    // The smallest push that ended the track, per direction ("tilt …, <direction>, <N> N").
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    // The smallest push that ended a track, per direction ("tilt …, <direction>, <N> N").
     let mut lets_go: Vec<(String, f64, String)> = Vec::new();
-    for (spec, r) in set.runs.iter().zip(rs) {
-        let Some(e) = push_effect(spec, r) else { continue };
+    let (mut seeds, mut met, mut met_2n, mut seeds_2n) = (0, 0, 0, 0);
+    let effects: Vec<(&str, &RunResult, PushEffect)> = set
+        .runs
+        .iter()
+        .zip(rs)
+        .filter_map(|(spec, r)| push_effect(spec, r).map(|e| (group_key(&r.label), r, e)))
+        .collect();
+    let mut keys: Vec<&str> = Vec::new();
+    for (k, _, _) in &effects {
+        if !keys.contains(k) {
+            keys.push(k);
+        }
+    }
+    for key in keys {
+        let group: Vec<&(&str, &RunResult, PushEffect)> = effects.iter().filter(|(k, _, _)| *k == key).collect();
+        let kept = group.iter().filter(|(_, r, _)| r.outcome == Outcome::Ok).count();
+        // The others by outcome: "3 displaced at 26.28–26.39 s".
+        // The others by outcome: "3 displaced at 26.28–26.39 s" (other outcomes by label).
+        let mut ended: Vec<(String, usize, Vec<f64>)> = Vec::new();
+        for (_, r, _) in group.iter().filter(|(_, r, _)| r.outcome != Outcome::Ok) {
+            let (why, at) = match &r.outcome {
+                Outcome::Aborted { at_s, reason } => (reason.as_str().to_string(), Some(*at_s)),
+                o => (o.label(), None),
+            };
+            match ended.iter_mut().find(|(w, _, _)| *w == why) {
+                Some((_, n, ats)) => {
+                    *n += 1;
+                    ats.extend(at);
+                }
+                None => ended.push((why, 1, at.into_iter().collect())),
+            }
+        }
+        let others: Vec<String> = ended
+            .iter()
+            .map(|(why, n, ats)| {
+                if ats.is_empty() {
+                    format!("{n} {why}")
+                } else {
+                    format!("{n} {why} at {} s", span(ats, 2))
+                }
+            })
+            .collect();
+        let recovered: Vec<f64> = group.iter().filter_map(|(_, _, e)| e.recovery_s).collect();
+        let never = group.len() - recovered.len();
+        let recovery = match (recovered.is_empty(), never) {
+            (true, _) => "never".to_string(),
+            (false, 0) => span(&recovered, 2),
+            (false, n) => format!("{}; never in {n}", span(&recovered, 2)),
+        };
+        let peaks: Vec<f64> = group.iter().map(|(_, _, e)| e.peak_error_n).collect();
+        let slides: Vec<f64> = group.iter().map(|(_, _, e)| e.slide_m * 100.0).collect();
+        let yaw = group.iter().map(|(_, _, e)| e.yaw_rad.to_degrees()).fold(0.0, f64::max);
         let _ = writeln!(
             s,
-            "| {} | {} | {:.2} | {} | {:.1} | {:.1} |",
-            r.label,
-            r.outcome.label(),
-            e.peak_error_n,
-            e.recovery_s.map_or("never".into(), |t| format!("{t:.2}")),
-            e.slide_m * 100.0,
-            e.yaw_rad.to_degrees()
+            "| {key} | {kept} of {} | {} | {} | {recovery} | {} | {yaw:.1} |",
+            group.len(),
+            if others.is_empty() {
+                "–".to_string()
+            } else {
+                others.join(", ")
+            },
+            span(&peaks, 2),
+            span(&slides, 1),
         );
-        if r.outcome != Outcome::Ok {
-            let mut parts = r.label.rsplitn(2, ", ");
-            let magnitude = parts
-                .next()
-                .unwrap_or("")
-                .trim_end_matches(" N")
-                .parse::<f64>()
-                .unwrap_or(f64::NAN);
-            let direction = parts.next().unwrap_or("").to_string();
-            let why = match &r.outcome {
-                Outcome::Aborted { reason, .. } => reason.as_str().to_string(),
-                o => o.label(),
-            };
-            match lets_go.iter_mut().find(|(d, _, _)| *d == direction) {
-                Some(entry) if magnitude < entry.1 => *entry = (direction, magnitude, why),
-                Some(_) => {}
-                None => lets_go.push((direction, magnitude, why)),
+        let mut parts = key.rsplitn(2, ", ");
+        let magnitude = parts
+            .next()
+            .unwrap_or("")
+            .trim_end_matches(" N")
+            .parse::<f64>()
+            .unwrap_or(f64::NAN);
+        let direction = parts.next().unwrap_or("").to_string();
+        for (_, r, e) in &group {
+            let ok = r.outcome == Outcome::Ok && e.recovery_s.is_some_and(|t| t <= 3.0) && e.slide_m <= 0.03;
+            seeds += 1;
+            met += usize::from(ok);
+            if magnitude >= 2.0 {
+                seeds_2n += 1;
+                met_2n += usize::from(ok);
+            }
+            if r.outcome != Outcome::Ok {
+                let why = match &r.outcome {
+                    Outcome::Aborted { reason, .. } => reason.as_str().to_string(),
+                    o => o.label(),
+                };
+                match lets_go.iter_mut().find(|(d, _, _)| *d == direction) {
+                    Some(entry) if magnitude < entry.1 => *entry = (direction.clone(), magnitude, why),
+                    Some(_) => {}
+                    None => lets_go.push((direction.clone(), magnitude, why)),
+                }
             }
         }
     }
@@ -249,10 +325,14 @@ fn push_table(s: &mut String, set: &ScenarioSet, rs: &[RunResult]) {
             .collect();
         let _ = writeln!(
             s,
-            "Where the loop lets go, the smallest push that ended the track: {}.\n",
+            "Where the loop lets go, the smallest push that ended a track: {}.\n",
             list.join("; ")
         );
     }
+    let _ = writeln!(
+        s,
+        "Contact kept, true |e_f| back under {PUSH_RECOVERED_N} N within 3 s of the push's end and a slide of at most 3 cm: {met} of {seeds} runs ({met_2n} of the {seeds_2n} with 2 N).\n"
+    );
 }
 
 /// The page's crash count: every run of every set, and how near the hull came to the board.
