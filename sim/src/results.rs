@@ -152,8 +152,11 @@ struct PushEffect {
     yaw_rad: f64,
 }
 
-/// The limit the push criterion uses: true |e_f| back under it within 3 s.
+/// The push criterion: contact kept, true |e_f| back under PUSH_RECOVERED_N within
+/// PUSH_RECOVERY_S of the push's end, and a slide along the board of at most PUSH_SLIDE_M.
 const PUSH_RECOVERED_N: f64 = 0.15;
+const PUSH_RECOVERY_S: f64 = 3.0;
+const PUSH_SLIDE_M: f64 = 0.03;
 
 fn push_effect(set_run: &scenario::RunSpec, r: &RunResult) -> Option<PushEffect> {
     let d = set_run.scenario.world.disturbances.first()?;
@@ -238,7 +241,6 @@ fn push_table(s: &mut String, set: &ScenarioSet, rs: &[RunResult]) {
     for key in keys {
         let group: Vec<&(&str, &RunResult, PushEffect)> = effects.iter().filter(|(k, _, _)| *k == key).collect();
         let kept = group.iter().filter(|(_, r, _)| r.outcome == Outcome::Ok).count();
-        // The others by outcome: "3 displaced at 26.28–26.39 s".
         // The others by outcome: "3 displaced at 26.28–26.39 s" (other outcomes by label).
         let mut ended: Vec<(String, usize, Vec<f64>)> = Vec::new();
         for (_, r, _) in group.iter().filter(|(_, r, _)| r.outcome != Outcome::Ok) {
@@ -295,7 +297,9 @@ fn push_table(s: &mut String, set: &ScenarioSet, rs: &[RunResult]) {
             .unwrap_or(f64::NAN);
         let direction = parts.next().unwrap_or("").to_string();
         for (_, r, e) in &group {
-            let ok = r.outcome == Outcome::Ok && e.recovery_s.is_some_and(|t| t <= 3.0) && e.slide_m <= 0.03;
+            let ok = r.outcome == Outcome::Ok
+                && e.recovery_s.is_some_and(|t| t <= PUSH_RECOVERY_S)
+                && e.slide_m <= PUSH_SLIDE_M;
             seeds += 1;
             met += usize::from(ok);
             if magnitude >= 2.0 {
@@ -331,7 +335,8 @@ fn push_table(s: &mut String, set: &ScenarioSet, rs: &[RunResult]) {
     }
     let _ = writeln!(
         s,
-        "Contact kept, true |e_f| back under {PUSH_RECOVERED_N} N within 3 s of the push's end and a slide of at most 3 cm: {met} of {seeds} runs ({met_2n} of the {seeds_2n} with 2 N).\n"
+        "Contact kept, true |e_f| back under {PUSH_RECOVERED_N} N within {PUSH_RECOVERY_S} s of the push's end and a slide of at most {} cm: {met} of {seeds} runs ({met_2n} of the {seeds_2n} with 2 N).\n",
+        PUSH_SLIDE_M * 100.0
     );
 }
 
