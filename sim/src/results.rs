@@ -105,12 +105,17 @@ fn group_key(label: &str) -> &str {
 
 /// The runs by label prefix (the part before ` #`), in order of first appearance.
 fn groups(runs: &[RunResult]) -> Vec<(String, Vec<&RunResult>)> {
-    let mut groups: Vec<(String, Vec<&RunResult>)> = Vec::new();
-    for r in runs {
-        let key = group_key(&r.label).to_string();
-        match groups.iter_mut().find(|(k, _)| *k == key) {
-            Some((_, v)) => v.push(r),
-            None => groups.push((key, vec![r])),
+    groups_by(runs, |r| &r.label)
+}
+
+/// `items` by the label prefix of each (the part before ` #`), in order of first appearance.
+fn groups_by<T>(items: &[T], label: impl Fn(&T) -> &str) -> Vec<(String, Vec<&T>)> {
+    let mut groups: Vec<(String, Vec<&T>)> = Vec::new();
+    for item in items {
+        let key = group_key(label(item));
+        match groups.iter_mut().find(|(k, _)| k == key) {
+            Some((_, v)) => v.push(item),
+            None => groups.push((key.to_string(), vec![item])),
         }
     }
     groups
@@ -226,24 +231,18 @@ fn push_table(s: &mut String, set: &ScenarioSet, rs: &[RunResult]) {
     // The smallest push that ended a track, per direction ("tilt …, <direction>, <N> N").
     let mut lets_go: Vec<(String, f64, String)> = Vec::new();
     let (mut seeds, mut met, mut met_2n, mut seeds_2n) = (0, 0, 0, 0);
-    let effects: Vec<(&str, &RunResult, PushEffect)> = set
+    let effects: Vec<(&RunResult, PushEffect)> = set
         .runs
         .iter()
         .zip(rs)
-        .filter_map(|(spec, r)| push_effect(spec, r).map(|e| (group_key(&r.label), r, e)))
+        .filter_map(|(spec, r)| push_effect(spec, r).map(|e| (r, e)))
         .collect();
-    let mut keys: Vec<&str> = Vec::new();
-    for (k, _, _) in &effects {
-        if !keys.contains(k) {
-            keys.push(k);
-        }
-    }
-    for key in keys {
-        let group: Vec<&(&str, &RunResult, PushEffect)> = effects.iter().filter(|(k, _, _)| *k == key).collect();
-        let kept = group.iter().filter(|(_, r, _)| r.outcome == Outcome::Ok).count();
+    for (key, group) in groups_by(&effects, |(r, _)| &r.label) {
+        let key = key.as_str();
+        let kept = group.iter().filter(|(r, _)| r.outcome == Outcome::Ok).count();
         // The others by outcome: "3 displaced at 26.28–26.39 s" (other outcomes by label).
         let mut ended: Vec<(String, usize, Vec<f64>)> = Vec::new();
-        for (_, r, _) in group.iter().filter(|(_, r, _)| r.outcome != Outcome::Ok) {
+        for (r, _) in group.iter().filter(|(r, _)| r.outcome != Outcome::Ok) {
             let (why, at) = match &r.outcome {
                 Outcome::Aborted { at_s, reason } => (reason.as_str().to_string(), Some(*at_s)),
                 o => (o.label(), None),
@@ -266,16 +265,16 @@ fn push_table(s: &mut String, set: &ScenarioSet, rs: &[RunResult]) {
                 }
             })
             .collect();
-        let recovered: Vec<f64> = group.iter().filter_map(|(_, _, e)| e.recovery_s).collect();
+        let recovered: Vec<f64> = group.iter().filter_map(|(_, e)| e.recovery_s).collect();
         let never = group.len() - recovered.len();
         let recovery = match (recovered.is_empty(), never) {
             (true, _) => "never".to_string(),
             (false, 0) => span(&recovered, 2),
             (false, n) => format!("{}; never in {n}", span(&recovered, 2)),
         };
-        let peaks: Vec<f64> = group.iter().map(|(_, _, e)| e.peak_error_n).collect();
-        let slides: Vec<f64> = group.iter().map(|(_, _, e)| e.slide_m * 100.0).collect();
-        let yaw = group.iter().map(|(_, _, e)| e.yaw_rad.to_degrees()).fold(0.0, f64::max);
+        let peaks: Vec<f64> = group.iter().map(|(_, e)| e.peak_error_n).collect();
+        let slides: Vec<f64> = group.iter().map(|(_, e)| e.slide_m * 100.0).collect();
+        let yaw = group.iter().map(|(_, e)| e.yaw_rad.to_degrees()).fold(0.0, f64::max);
         let _ = writeln!(
             s,
             "| {key} | {kept} of {} | {} | {} | {recovery} | {} | {yaw:.1} |",
@@ -296,7 +295,7 @@ fn push_table(s: &mut String, set: &ScenarioSet, rs: &[RunResult]) {
             .parse::<f64>()
             .unwrap_or(f64::NAN);
         let direction = parts.next().unwrap_or("").to_string();
-        for (_, r, e) in &group {
+        for (r, e) in &group {
             let ok = r.outcome == Outcome::Ok
                 && e.recovery_s.is_some_and(|t| t <= PUSH_RECOVERY_S)
                 && e.slide_m <= PUSH_SLIDE_M;
