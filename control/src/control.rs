@@ -383,7 +383,8 @@ impl ControlLoop {
             &PositionInput {
                 p_d: sp.p_d,
                 v_d: v_world,
-                a_d: force_ff + self.retreat_feedforward(step.mode, &v_world),
+                v_ff: force_ff.velocity,
+                a_d: force_ff.accel + self.retreat_feedforward(step.mode, &v_world),
                 yaw_d: self.contact_yaw_setpoint(step.mode, &tick, input.force_n, sp.yaw_d),
                 p: input.state.position_m,
                 v: input.state.velocity_mps,

@@ -3,12 +3,13 @@
 //! Pixhawk 4.
 //!
 //! Per axis, with the nominal model p̈ = u:
-//! - u_c = p̈_d + R·K_v·Rᵀ·(ṗ_d − ṗ − T·n·(n·â)) + R·K_p·Rᵀ·(p_d − p), R = I in free
+//! - u_c = p̈_d + R·K_v·Rᵀ·(c_ff·ṗ_d + v_ff − ṗ − T·n·(n·â)) + R·K_p·Rᵀ·(p_d − p), R = I in free
 //!   flight and the contact frame when pressing on a surface ([`gain_frame`]), where the
 //!   gains are `contact_kp`/`contact_kv` and T = `contact_velocity_lead_s` (0 in free
 //!   flight): â is the acceleration the nominal model expects now, so along the normal n
 //!   the damping acts on the velocity T ahead, and with T = τ_a it is not delayed by the
-//!   attitude loop's lag
+//!   attitude loop's lag; c_ff = `velocity_feedforward`, and v_ff a velocity fed forward in
+//!   full (in track, the tilt's lever: the control loop's `force_feedforward`)
 //! - d̂ = Q[s²·p] − Q[G_a·u + F_k/m_n + a_θ],  Q(s) = a0 / ((τs)² + a1·τs + a0)
 //! - u = u_c − d̂ − a_M − L[a_θ − G_a·a_M],  L(s) = 1/(τ_c·s + 1)
 //!
@@ -89,6 +90,12 @@ pub struct PositionGains {
     pub dob_a0: f64,
     /// τ_a: the nominal model's first-order lag from commanded to actual acceleration, s.
     pub attitude_lag_s: f64,
+    /// T: how much of that lag is the flight controller's inner loops (its rate loop and
+    /// the motors, inside the angle loop), which delay rather than smooth, s. Its attitude
+    /// follows the setpoint as 1/(1 + τ_a·s·e^{sT}) (the angle P loop, τ_a = 1/MC_PITCH_P,
+    /// around a delay T); f_d's feed-forward inverts that from f_d's jet (the control
+    /// loop's `force_feedforward`, docs/control-law.md). 0: the first-order lag alone.
+    pub attitude_delay_s: f64,
     /// τ_c of the thrust-direction channel, s (0 disables it): pressing on a surface, the
     /// acceleration the measured attitude adds to the nominal model's (see the module
     /// docs), low-passed with τ_c and compensated.
@@ -118,6 +125,11 @@ pub struct PositionGains {
     /// The share of the spring's inertial force m_n·f̈_d/k̂_e fed forward with it, in [0, 1]
     /// (docs/control-law.md, "The spring's motion fed forward").
     pub contact_inertia_feedforward: f64,
+    /// Pressing on a surface with our force path, feed forward the motion of the centre of
+    /// mass that keeps the arm's base still while f_d's feed-forward tilts the vehicle: the
+    /// base sits ahead of the centre of mass, the tilt swings it along the board, and the
+    /// pinned tip's friction would carry that (docs/control-law.md, "The tilt's lever").
+    pub lever_feedforward: bool,
     /// Bound on |d̂| per axis, m/s² (0 disables the observer).
     pub max_disturbance_mps2: f64,
     /// The controller's model of the vehicle.
@@ -147,6 +159,7 @@ impl PositionGains {
         Spec::positive("dob_a1", ""),
         Spec::positive("dob_a0", ""),
         Spec::non_negative("attitude_lag_s", "s"),
+        Spec::within("attitude_delay_s", "s", 0.0, 0.2),
         Spec::non_negative("thrust_direction_tau_s", "s"),
         Spec::non_negative("attitude_stiffness_nm_per_rad", "N·m/rad"),
         Spec::positive("attitude_washout_s", "s"),
@@ -181,13 +194,15 @@ impl Default for PositionGains {
             dob_a1: 2.0,
             dob_a0: 1.0,
             attitude_lag_s: 0.15,
+            attitude_delay_s: 0.045,
             thrust_direction_tau_s: 1.0,
             hold_disturbance_across: true,
             attitude_stiffness_nm_per_rad: 8.4,
             attitude_washout_s: 1.2,
             yaw_stiffness_nm_per_rad: 0.54,
             spring_feedforward: true,
-            contact_inertia_feedforward: 0.5,
+            contact_inertia_feedforward: 0.75,
+            lever_feedforward: true,
             max_disturbance_mps2: 4.0,
             nominal_mass_kg: 2.8,
             max_thrust_n: 60.0,
@@ -204,6 +219,9 @@ impl Default for PositionGains {
 pub struct PositionInput {
     pub p_d: Vector3<f64>,
     pub v_d: Vector3<f64>,
+    /// A velocity fed forward in full besides c_ff·v_d, which K_v damps toward: in track,
+    /// the lever's (the control loop's `force_feedforward`), m/s.
+    pub v_ff: Vector3<f64>,
     pub a_d: Vector3<f64>,
     pub yaw_d: f64,
     pub p: Vector3<f64>,
@@ -227,6 +245,7 @@ impl PositionInput {
         PositionInput {
             p_d,
             v_d: Vector3::zeros(),
+            v_ff: Vector3::zeros(),
             a_d: Vector3::zeros(),
             yaw_d,
             p,
@@ -342,6 +361,7 @@ impl PositionController {
         let PositionInput {
             p_d,
             v_d,
+            v_ff,
             a_d,
             yaw_d,
             p,
@@ -392,7 +412,7 @@ impl PositionController {
             None => (Vector3::from(g.kp), Vector3::from(g.kv), v),
         };
         let in_frame = |k: &Vector3<f64>, e: Vector3<f64>| frame * k.component_mul(&(frame.transpose() * e));
-        let u_c = a_d + in_frame(&kv, v_d * g.velocity_feedforward - v_fb) + in_frame(&kp, p_d - p);
+        let u_c = a_d + in_frame(&kv, v_d * g.velocity_feedforward + v_ff - v_fb) + in_frame(&kp, p_d - p);
         // The moment channel: the tilt the contact moment gives against the flight
         // controller's stiffness, less what its rate integrator has removed (a washout),
         // compensated at once; the measured attitude's part of it is taken out of the

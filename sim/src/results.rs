@@ -1232,9 +1232,9 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
             "Each run flies one sine; the true force and f_d are fitted at the sine's frequency over whole \
              periods after the loop has settled (each run's window), means removed; μ true is the run's \
              mean |f_d − f| over the same window, the loop's own oscillation included. The variants \
-             (`controller.position.spring_feedforward`, `contact_inertia_feedforward`, \
-             `attitude_stiffness_nm_per_rad`, `contact_velocity_lead_s`, `thrust_direction_tau_s`, \
-             `contact_kv`) show what changed and what limits the bandwidth: \
+             (`controller.position.lever_feedforward`, `attitude_delay_s`, `spring_feedforward`, \
+             `contact_inertia_feedforward`, `attitude_stiffness_nm_per_rad`, `contact_velocity_lead_s`, \
+             `thrust_direction_tau_s`, `contact_kv`) show what changed and what limits the bandwidth: \
              docs/control-law.md, \"What limits the force loop's bandwidth\".\n"
         );
         response_table(&mut md, set, rs);

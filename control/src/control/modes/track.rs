@@ -8,8 +8,17 @@ use crate::config::ForcePath;
 use crate::control::{smoothstep, wrap_angle, ControlLoop, DepthReference, LoopInput, Tick};
 use crate::filter::{FilterInput, ImpedanceFilter};
 use crate::stiffness::StiffnessEstimator;
+use aerotouch_model::GRAVITY_MPS2;
 use aerotouch_proto::{Jet, Mode, ModeCommand as C, TransitionReason as R};
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
+
+/// What the force feed-forward hands the position controller: an acceleration (its a_d)
+/// and a velocity its damping acts toward (its v_ff).
+#[derive(Debug, Clone, Copy, Default)]
+pub(in crate::control) struct Feedforward {
+    pub accel: Vector3<f64>,
+    pub velocity: Vector3<f64>,
+}
 
 /// The most the contact yaw compensation leans the yaw setpoint away from yaw_d, rad
 /// (17°): a bound on what a bad force reading can ask of the flight controller. At 3 N
@@ -184,44 +193,201 @@ impl ControlLoop {
         yaw_d - (s.max(0.0) / k * deviation).clamp(-MAX_CONTACT_YAW_LEAN_RAD, MAX_CONTACT_YAW_LEAN_RAD)
     }
 
-    /// The acceleration that pushes with f_d along the tool axis (track, feed-forward force
-    /// path): n_f·(f + τ_a·ḟ)/m_n, f through the inverse of the nominal attitude lag, with
-    /// f = w·f_d rising from nothing at t0 (before track nothing is fed forward) to f_d, w the
-    /// smoothstep of (t − t0)/T over `modes.touchdown_blend_s` = T (w = 1 for T = 0).
-    /// With `position.spring_feedforward`, plus the spring's motion that f asks for,
-    /// ĉ·[K_v·(ḟ + T·f̈) + c_m·(f̈ + τ_a·f⃛)]: the normal's damping K_v acts toward the
-    /// tip's velocity ḟ/k̂_e (predicted T = `contact_velocity_lead_s` ahead, as the lead
-    /// predicts the vehicle's) instead of toward rest, and a share c_m =
-    /// `contact_inertia_feedforward` of the spring's inertia goes through the lag's inverse;
-    /// ĉ = 1/k̂_e is the compliance estimated since t0 ([`StiffnessEstimator`]), zero until
-    /// the tip has moved (docs/control-law.md, "The spring's motion fed forward").
+    /// The feed-forward that presses with f_d (track, our force path): an acceleration and a
+    /// velocity for the position controller, zero elsewhere.
+    ///
+    /// - Along the tool axis n_f, f through the inverse of the flight controller's attitude
+    ///   response 1/(1 + τ_a·s·e^{sT}): (f + τ_a·ḟ(t + T))/m_n, ḟ(t + T) ≈ ḟ + T·f̈
+    ///   (τ_a = `attitude_lag_s`, T = `attitude_delay_s`), with f = w·f_d rising from
+    ///   nothing at t0 (before track nothing is fed forward) to f_d, w the smoothstep of
+    ///   (t − t0)/T_b over `modes.touchdown_blend_s` = T_b (w = 1 for T_b = 0); f's jet is
+    ///   the product's whole ([`blend_jet`]).
+    /// - With `position.spring_feedforward`, plus the spring's motion that f asks for,
+    ///   ĉ·[K_v·(ḟ + T_v·f̈) + c_m·(f̈ + τ_a·(f⃛ + T·f⁗))]: the normal's damping K_v acts toward
+    ///   the tip's velocity ḟ/k̂_e (predicted T_v = `contact_velocity_lead_s` ahead, as the
+    ///   lead predicts the vehicle's) instead of toward rest, and a share c_m =
+    ///   `contact_inertia_feedforward` of the spring's inertia goes through the attitude's
+    ///   inverse; ĉ = 1/k̂_e is the compliance estimated since t0 ([`StiffnessEstimator`]),
+    ///   zero until the tip has moved (docs/control-law.md, "The spring's motion fed
+    ///   forward").
+    /// - With `position.lever_feedforward`, the lever's motion: the acceleration the
+    ///   vehicle makes along n_f, A = f/m_n + ĉ·(K_v·ḟ + c_m·f̈), tilts its thrust by
+    ///   (b3 × n_f)·A/g, which swings the arm's base r_b about the centre of mass; the
+    ///   centre of mass moves against that swing, v = −((b3 × n_f) × r_b)·Ȧ/g with its
+    ///   rate as the acceleration, across the tool axis only (along it the swing is part
+    ///   of the spring's depth, which k̂_e measures), so that the base and the pinned tip
+    ///   stay put (docs/control-law.md, "The tilt's lever").
     pub(in crate::control) fn force_feedforward(
         &self,
         mode: Mode,
         jet: Option<Jet>,
         time_s: f64,
         tick: &Tick,
-    ) -> Vector3<f64> {
+    ) -> Feedforward {
         let p = &self.cfg.position;
         match (mode, jet, self.cfg.force_path, self.t0_s) {
             (Mode::Track, Some(j), ForcePath::Feedforward, Some(t0)) => {
-                let (w, w_rate) = smoothstep(time_s - t0, self.cfg.modes.touchdown_blend_s);
-                let f = w * j.value();
-                let f_rate = w * j.rate() + w_rate * j.value();
-                // The spring's motion: the tip ḟ/k̂ faster (where K_v damps toward, T ahead)
-                // and a share of its inertia m·f̈/k̂, through the lag's inverse.
-                let (f2, f3) = (w * j.0[2], w * j.0[3]);
+                let [f, f_rate, f2, f3, f4] = blend_jet(time_s - t0, self.cfg.modes.touchdown_blend_s).mul(&j).0;
+                let (tau, delay, m) = (p.attitude_lag_s, p.attitude_delay_s, p.nominal_mass_kg);
                 let c = if p.spring_feedforward {
                     self.stiffness.compliance_mpn()
                 } else {
                     0.0
                 };
-                let spring = c
-                    * (p.contact_inertia_feedforward * (f2 + p.attitude_lag_s * f3)
-                        + p.contact_kv[0] * (f_rate + p.contact_velocity_lead_s * f2));
-                tick.optical_axis(&self.cfg.arm) * ((f + p.attitude_lag_s * f_rate) / p.nominal_mass_kg + spring)
+                let (kv, c_m) = (p.contact_kv[0], p.contact_inertia_feedforward);
+                // The spring's motion: the tip ḟ/k̂ faster (where K_v damps toward, T_v ahead)
+                // and a share of its inertia m·f̈/k̂, through the attitude's inverse.
+                let inverse = |x: [f64; 3]| attitude_inverse(x, tau, delay);
+                let spring = c * (c_m * inverse([f2, f3, f4]) + kv * (f_rate + p.contact_velocity_lead_s * f2));
+                let n = tick.optical_axis(&self.cfg.arm);
+                let push = n * (inverse([f, f_rate, f2]) / m + spring);
+                if !p.lever_feedforward {
+                    return Feedforward {
+                        accel: push,
+                        velocity: Vector3::zeros(),
+                    };
+                }
+                let swing = lever_swing(&tick.r_ib, &n, &self.cfg.arm.p_ba());
+                let a_rate = f_rate / m + c * (kv * f2 + c_m * f3);
+                let a_accel = f2 / m + c * (kv * f3 + c_m * f4);
+                Feedforward {
+                    accel: push - swing * (a_accel / GRAVITY_MPS2),
+                    velocity: -swing * (a_rate / GRAVITY_MPS2),
+                }
             }
-            _ => Vector3::zeros(),
+            _ => Feedforward::default(),
+        }
+    }
+}
+
+/// The touch-down blend w(t) = smoothstep(t/T) (3s² − 2s³ for s = t/T in [0, 1)) as a jet,
+/// so that the blended f_d, w·f_d, has its derivatives whole (Leibniz, [`Jet::mul`]).
+pub(in crate::control) fn blend_jet(t: f64, duration: f64) -> Jet {
+    if duration <= 0.0 || t >= duration {
+        return Jet::constant(1.0);
+    }
+    if t < 0.0 {
+        return Jet::constant(0.0);
+    }
+    let (s, d) = (t / duration, duration);
+    Jet([
+        s * s * (3.0 - 2.0 * s),
+        6.0 * s * (1.0 - s) / d,
+        (6.0 - 12.0 * s) / (d * d),
+        -12.0 / (d * d * d),
+        0.0,
+    ])
+}
+
+/// x(t) through the inverse of the flight controller's attitude response
+/// 1/(1 + τ·s·e^{sT}) (its angle P loop, τ = 1/MC_PITCH_P, around inner loops that act as
+/// a delay T): x + τ·ẋ(t + T), with ẋ(t + T) ≈ ẋ + T·ẍ from x's jet `[x, ẋ, ẍ]`.
+pub(in crate::control) fn attitude_inverse(x: [f64; 3], tau_s: f64, delay_s: f64) -> f64 {
+    x[0] + tau_s * (x[1] + delay_s * x[2])
+}
+
+/// The arm base's velocity across the tool axis n (world, unit) per unit of Ȧ/g, A the
+/// vehicle's acceleration along n: the thrust tilts toward n by (b3 × n)·A/g (b3 the body
+/// z axis; n's part along b3 is collective thrust, which does not tilt), which turns the
+/// base r_b about the centre of mass at ((b3 × n) × r_b)·Ȧ/g. Along n that swing moves
+/// the tip into the spring and is part of the depth the stiffness estimate measures; across
+/// n it drags the pinned tip along the board, and the centre of mass moving at minus it
+/// keeps the base still.
+pub(in crate::control) fn lever_swing(
+    world_from_body: &Matrix3<f64>,
+    n: &Vector3<f64>,
+    base_in_body: &Vector3<f64>,
+) -> Vector3<f64> {
+    let b3 = world_from_body * Vector3::z();
+    let swing = b3.cross(n).cross(&(world_from_body * base_in_body));
+    swing - n * n.dot(&swing)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Rotation3;
+
+    /// Each entry of the blend's jet is the derivative of the one before (central
+    /// differences inside the blend), and it is 0 before t0 and 1 after.
+    #[test]
+    fn the_blend_s_jet_holds_its_derivatives() {
+        let d = 0.75;
+        let h = 1e-6;
+        for t in [0.05, 0.3, 0.5, 0.7] {
+            let (lo, hi, at) = (blend_jet(t - h, d).0, blend_jet(t + h, d).0, blend_jet(t, d).0);
+            for k in 0..3 {
+                let fd = (hi[k] - lo[k]) / (2.0 * h);
+                assert!(
+                    (fd - at[k + 1]).abs() < 1e-5 * (1.0 + at[k + 1].abs()),
+                    "t {t}, order {k}: {fd} against {}",
+                    at[k + 1]
+                );
+            }
+        }
+        assert_eq!(blend_jet(-0.1, d).0, [0.0; 5]);
+        assert_eq!(blend_jet(d, d).0, [1.0, 0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(blend_jet(0.2, 0.0).0, [1.0, 0.0, 0.0, 0.0, 0.0]);
+    }
+
+    /// An angle P loop (τ = 0.15 s) around inner loops that delay by T = 0.045 s,
+    /// ẏ(t) = (u(t − T) − y(t − T))/τ, i.e. 1/(1 + τ·s·e^{sT}), driven by a 1 Hz sine through
+    /// the inverse: with T it follows the sine to a few per cent, the first-order inverse
+    /// (T = 0) leaves about a fifth of it (0.03 and 0.23 from the transfer functions).
+    #[test]
+    fn the_attitude_inverse_undoes_an_angle_loop_around_a_delay() {
+        let (tau, delay, hz): (f64, f64, f64) = (0.15, 0.045, 1.0);
+        let w = 2.0 * std::f64::consts::PI * hz;
+        let error = |t_inverse: f64| {
+            let dt: f64 = 1e-4;
+            let lag = (delay / dt).round() as usize;
+            let (mut u_hist, mut y_hist) = (vec![0.0; lag + 1], vec![0.0; lag + 1]);
+            let mut y = 0.0;
+            let mut worst: f64 = 0.0;
+            for i in 0..60_000 {
+                let t = i as f64 * dt;
+                let x = [(w * t).sin(), w * (w * t).cos(), -w * w * (w * t).sin()];
+                let u = attitude_inverse(x, tau, t_inverse);
+                u_hist.push(u);
+                y_hist.push(y);
+                let (u_late, y_late) = (u_hist[u_hist.len() - 1 - lag], y_hist[y_hist.len() - 1 - lag]);
+                y += (u_late - y_late) / tau * dt;
+                if t > 4.0 {
+                    worst = worst.max((y - ((w * (t + dt)).sin())).abs());
+                }
+            }
+            worst
+        };
+        let (with, without) = (error(delay), error(0.0));
+        assert!(with < 0.06, "with the delay: {with}");
+        assert!(without > 0.15, "first-order inverse: {without}");
+    }
+
+    /// Tilting the thrust by (b3 × n)·ε, as an acceleration ε·g along n asks, while the centre
+    /// of mass moves by −ε·`lever_swing` leaves the arm base where it was across n, to
+    /// first order in ε (checked with the finite rotation, for boards square, tilted and
+    /// yawed and a vehicle already tilted).
+    #[test]
+    fn the_lever_keeps_the_arm_base_still_across_the_tool_axis() {
+        let base = Vector3::new(0.12, 0.0, -0.08);
+        for (tilt_deg, yaw_deg, roll, pitch) in
+            [(0.0, 0.0, 0.0, 0.0), (15.0, 0.0, 0.02, 0.05), (-15.0, 20.0, -0.03, 0.1)]
+        {
+            let (tilt, yaw) = (f64::to_radians(tilt_deg), f64::to_radians(yaw_deg));
+            let n = Rotation3::from_euler_angles(0.0, 0.0, yaw) * Vector3::new(tilt.cos(), 0.0, tilt.sin());
+            let r = *Rotation3::from_euler_angles(roll, pitch, yaw).matrix();
+            let swing = lever_swing(&r, &n, &base);
+            let b3 = r * Vector3::z();
+            for eps in [1e-3, 1e-4] {
+                let turned = Rotation3::from_scaled_axis(b3.cross(&n) * eps) * (r * base);
+                let moved = turned - r * base - swing * eps;
+                let across = (moved - n * n.dot(&moved)).norm();
+                assert!(across < 0.2 * eps * eps, "tilt {tilt_deg}°, ε {eps}: {across} m across");
+            }
+            if tilt_deg == 0.0 && roll == 0.0 {
+                // Square to a vertical board the base drops by 0.12·ε: the centre of mass rises.
+                assert!((swing - Vector3::new(0.0, 0.0, -0.12)).norm() < 1e-12, "{swing}");
+            }
         }
     }
 }
