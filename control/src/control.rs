@@ -605,14 +605,25 @@ impl ControlLoop {
     }
 }
 
-/// w(s) = 3s² − 2s³ of s = t/T clamped to [0, 1], and dw/dt: from 0 to 1 with zero slope at
-/// both ends. T = 0: (1, 0) at once.
-fn smoothstep(t: f64, duration: f64) -> (f64, f64) {
+/// The touch-down blend w(s) = 10s³ − 15s⁴ + 6s⁵ of s = t/T in [0, 1] (0 before, 1 after), as a jet
+/// [w, ẇ, ẅ, w⃛, w⁗]: from 0 to 1 with its slope and its second derivative zero at both
+/// ends, so that the blended f_d's jet (w·f_d, [`Jet::mul`]) starts without a step in f̈,
+/// which the attitude's inverse and the tilt's lever feed forward. T = 0: 1 at once.
+fn smoothstep(t: f64, duration: f64) -> Jet {
     if duration <= 0.0 || t >= duration {
-        return (1.0, 0.0);
+        return Jet::constant(1.0);
     }
-    let s = (t / duration).max(0.0);
-    (s * s * (3.0 - 2.0 * s), 6.0 * s * (1.0 - s) / duration)
+    if t < 0.0 {
+        return Jet::constant(0.0);
+    }
+    let (s, d) = (t / duration, duration);
+    Jet([
+        s * s * s * (10.0 - 15.0 * s + 6.0 * s * s),
+        30.0 * s * s * (1.0 - s) * (1.0 - s) / d,
+        60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / (d * d),
+        (60.0 - 360.0 * s + 360.0 * s * s) / (d * d * d),
+        (720.0 * s - 360.0) / (d * d * d * d),
+    ])
 }
 
 /// `a` in (−π, π]. (Not `geometry::wrap_angle`, [−π, π): the two round differently in
@@ -765,15 +776,26 @@ mod tests {
 
     #[test]
     fn smoothstep_rises_from_rest_to_rest() {
-        assert_eq!(smoothstep(-0.1, 0.5), (0.0, 0.0));
-        assert_eq!(smoothstep(0.5, 0.5), (1.0, 0.0));
-        assert_eq!(smoothstep(0.0, 0.0), (1.0, 0.0));
-        let (w, rate) = smoothstep(0.25, 0.5);
-        assert!((w - 0.5).abs() < 1e-12 && (rate - 3.0).abs() < 1e-12);
-        // The rate is dw/dt: a central difference agrees.
+        assert_eq!(smoothstep(-0.1, 0.5).0, [0.0; 5]);
+        assert_eq!(smoothstep(0.5, 0.5).0, [1.0, 0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(smoothstep(0.0, 0.0).0, [1.0, 0.0, 0.0, 0.0, 0.0]);
+        let mid = smoothstep(0.25, 0.5);
+        assert!((mid.value() - 0.5).abs() < 1e-12 && (mid.rate() - 3.75).abs() < 1e-12);
+        // No step in ẅ at either end.
+        assert!(smoothstep(1e-9, 0.5).0[2].abs() < 1e-6 && smoothstep(0.5 - 1e-9, 0.5).0[2].abs() < 1e-6);
+        // Each entry is the derivative of the one before: central differences agree.
         let h = 1e-6;
-        let fd = (smoothstep(0.1 + h, 0.5).0 - smoothstep(0.1 - h, 0.5).0) / (2.0 * h);
-        assert!((fd - smoothstep(0.1, 0.5).1).abs() < 1e-6);
+        for t in [0.03, 0.2, 0.33, 0.47] {
+            let (lo, hi, at) = (smoothstep(t - h, 0.5).0, smoothstep(t + h, 0.5).0, smoothstep(t, 0.5).0);
+            for k in 0..4 {
+                let fd = (hi[k] - lo[k]) / (2.0 * h);
+                assert!(
+                    (fd - at[k + 1]).abs() < 1e-5 * (1.0 + at[k + 1].abs()),
+                    "t {t}, order {k}: {fd} against {}",
+                    at[k + 1]
+                );
+            }
+        }
     }
 
     /// The approach reference runs at the approach speed until it is within the touchdown

@@ -51,7 +51,7 @@ pub struct ModesConfig {
     pub touchdown_zone_m: f64,
     pub touchdown_speed_mps: f64,
     /// In track with the feed-forward force path, f_d's feed-forward rises from nothing at
-    /// contact to f_d over this long (a smoothstep, 0: at once), s. A step would pitch the
+    /// contact to f_d over this long (a quintic smoothstep, 0: at once), s. A step would pitch the
     /// vehicle forward at once to push, and the pitching swings the tool's tip back off the
     /// surface that it touches with only ≈ 2 mm at the contact threshold: the arm's base
     /// sits 8 cm below the centre of mass, so 2° of pitch takes the tool ≈ 3 mm back. In 18

@@ -162,7 +162,7 @@ impl ControlLoop {
     ) -> Vector3<f64> {
         match (mode, self.cfg.force_path, self.t0_s) {
             (Mode::Track, ForcePath::Feedforward, Some(t0)) => {
-                let (w, _) = smoothstep(time_s - t0, self.cfg.modes.touchdown_blend_s);
+                let w = smoothstep(time_s - t0, self.cfg.modes.touchdown_blend_s).value();
                 let lever = tick.r_ib * self.cfg.arm.tip_in_body(&tick.theta);
                 lever.cross(&self.known_force(mode, force_n, tick)) * w
             }
@@ -201,7 +201,7 @@ impl ControlLoop {
     ///   (τ_a = `attitude_lag_s`, T = `attitude_delay_s`), with f = w·f_d rising from
     ///   nothing at t0 (before track nothing is fed forward) to f_d, w the smoothstep of
     ///   (t − t0)/T_b over `modes.touchdown_blend_s` = T_b (w = 1 for T_b = 0); f's jet is
-    ///   the product's whole ([`blend_jet`]).
+    ///   the product's whole (the control loop's `smoothstep`).
     /// - With `position.spring_feedforward`, plus the spring's motion that f asks for,
     ///   ĉ·[K_v·(ḟ + T_v·f̈) + c_m·(f̈ + τ_a·(f⃛ + T·f⁗))]: the normal's damping K_v acts toward
     ///   the tip's velocity ḟ/k̂_e (predicted T_v = `contact_velocity_lead_s` ahead, as the
@@ -227,7 +227,7 @@ impl ControlLoop {
         let p = &self.cfg.position;
         match (mode, jet, self.cfg.force_path, self.t0_s) {
             (Mode::Track, Some(j), ForcePath::Feedforward, Some(t0)) => {
-                let [f, f_rate, f2, f3, f4] = blend_jet(time_s - t0, self.cfg.modes.touchdown_blend_s).mul(&j).0;
+                let [f, f_rate, f2, f3, f4] = smoothstep(time_s - t0, self.cfg.modes.touchdown_blend_s).mul(&j).0;
                 let (tau, delay, m) = (p.attitude_lag_s, p.attitude_delay_s, p.nominal_mass_kg);
                 let c = if p.spring_feedforward {
                     self.stiffness.compliance_mpn()
@@ -260,25 +260,6 @@ impl ControlLoop {
     }
 }
 
-/// The touch-down blend w(t) = smoothstep(t/T) (3s² − 2s³ for s = t/T in [0, 1)) as a jet,
-/// so that the blended f_d, w·f_d, has its derivatives whole (Leibniz, [`Jet::mul`]).
-pub(in crate::control) fn blend_jet(t: f64, duration: f64) -> Jet {
-    if duration <= 0.0 || t >= duration {
-        return Jet::constant(1.0);
-    }
-    if t < 0.0 {
-        return Jet::constant(0.0);
-    }
-    let (s, d) = (t / duration, duration);
-    Jet([
-        s * s * (3.0 - 2.0 * s),
-        6.0 * s * (1.0 - s) / d,
-        (6.0 - 12.0 * s) / (d * d),
-        -12.0 / (d * d * d),
-        0.0,
-    ])
-}
-
 /// x(t) through the inverse of the flight controller's attitude response
 /// 1/(1 + τ·s·e^{sT}) (its angle P loop, τ = 1/MC_PITCH_P, around inner loops that act as
 /// a delay T): x + τ·ẋ(t + T), with ẋ(t + T) ≈ ẋ + T·ẍ from x's jet `[x, ẋ, ẍ]`.
@@ -307,28 +288,6 @@ pub(in crate::control) fn lever_swing(
 mod tests {
     use super::*;
     use nalgebra::Rotation3;
-
-    /// Each entry of the blend's jet is the derivative of the one before (central
-    /// differences inside the blend), and it is 0 before t0 and 1 after.
-    #[test]
-    fn the_blend_s_jet_holds_its_derivatives() {
-        let d = 0.75;
-        let h = 1e-6;
-        for t in [0.05, 0.3, 0.5, 0.7] {
-            let (lo, hi, at) = (blend_jet(t - h, d).0, blend_jet(t + h, d).0, blend_jet(t, d).0);
-            for k in 0..3 {
-                let fd = (hi[k] - lo[k]) / (2.0 * h);
-                assert!(
-                    (fd - at[k + 1]).abs() < 1e-5 * (1.0 + at[k + 1].abs()),
-                    "t {t}, order {k}: {fd} against {}",
-                    at[k + 1]
-                );
-            }
-        }
-        assert_eq!(blend_jet(-0.1, d).0, [0.0; 5]);
-        assert_eq!(blend_jet(d, d).0, [1.0, 0.0, 0.0, 0.0, 0.0]);
-        assert_eq!(blend_jet(0.2, 0.0).0, [1.0, 0.0, 0.0, 0.0, 0.0]);
-    }
 
     /// An angle P loop (τ = 0.15 s) around inner loops that delay by T = 0.045 s,
     /// ẏ(t) = (u(t − T) − y(t − T))/τ, i.e. 1/(1 + τ·s·e^{sT}), driven by a 1 Hz sine through
