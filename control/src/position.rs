@@ -128,7 +128,7 @@ pub struct PositionGains {
     /// Pressing on a surface with our force path, feed forward the motion of the centre of
     /// mass that keeps the arm's base still while f_d's feed-forward tilts the vehicle: the
     /// base sits ahead of the centre of mass, the tilt swings it along the board, and the
-    /// pinned tip's friction would carry that (docs/control-law.md, "The tilt's lever").
+    /// pinned tip's friction would carry that (docs/control-law.md, "The tilt's lever and the attitude's delay").
     pub lever_feedforward: bool,
     /// Bound on |d̂| per axis, m/s² (0 disables the observer).
     pub max_disturbance_mps2: f64,

@@ -216,7 +216,7 @@ impl ControlLoop {
     ///   centre of mass moves against that swing, v = −((b3 × n_f) × r_b)·Ȧ/g with its
     ///   rate as the acceleration, across the tool axis only (along it the swing is part
     ///   of the spring's depth, which k̂_e measures), so that the base and the pinned tip
-    ///   stay put (docs/control-law.md, "The tilt's lever").
+    ///   stay put (docs/control-law.md, "The tilt's lever and the attitude's delay").
     pub(in crate::control) fn force_feedforward(
         &self,
         mode: Mode,
