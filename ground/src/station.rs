@@ -267,7 +267,9 @@ impl Station {
         // session (docs/protocol.md, `seq`).
         let identity = session_identity();
         let mode_out = Mutex::new(Outlet::new(&session, &keys.cmd_mode(), &identity, true)?);
-        let force_out = Outlet::new(&session, &keys.cmd_force(), &identity, true)?;
+        // Samples best-effort (each supersedes the one before; a lost one is not worth
+        // holding the next behind its retransmission), `stop` reliable.
+        let force_out = Outlet::streaming(&session, &keys.cmd_force(), &identity)?;
         let source = Arc::new(Mutex::new(Source::Off));
         let stop_stream = Arc::new(AtomicBool::new(false));
         let oneshot = Arc::new(Mutex::new(Vec::new()));
@@ -515,7 +517,7 @@ fn stream_loop(
                 jet: jet.0,
                 hold_s: SAMPLE_HOLD_S,
             };
-            if let Err(e) = out.put(&cmd) {
+            if let Err(e) = out.put_latest(&cmd) {
                 warn!(vehicle, "f_d stream: {e:#}");
             }
         }

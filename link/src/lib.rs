@@ -129,7 +129,7 @@ impl LinkConfig {
                 .map_err(|e| anyhow!("zenoh config {key}: {e}"))
         };
         set("mode", format!("{role:?}"))?;
-        let ordered = |es: &[String]| es.iter().map(|e| single_stream_quic(e)).collect::<Vec<_>>();
+        let ordered = |es: &[String]| es.iter().map(|e| quic_link_endpoint(e)).collect::<Vec<_>>();
         set("listen/endpoints", json_list(&ordered(&self.listen)))?;
         set("connect/endpoints", json_list(&ordered(&self.connect)))?;
         // Only the endpoints given: no multicast or gossip discovery on the vehicle's
@@ -179,13 +179,21 @@ impl LinkConfig {
     }
 }
 
-/// A `quic/` endpoint with `multistream=0` added to its metadata, unless it names
-/// `multistream` itself. Zenoh 1.10.2's QUIC link otherwise negotiates one stream per
-/// priority, and a message on the data stream can then overtake the declarations on the
-/// control stream before it: a fresh session's first put was lost in 25 of 60 tries,
-/// and in 0 of 60 on one stream (one stream keeps TCP's order, and its head-of-line
-/// blocking). Other endpoints are returned as they are.
-pub fn single_stream_quic(endpoint: &str) -> String {
+/// A `quic/` endpoint with `multistream=0` and `mixed_rel=auto` added to its metadata,
+/// each unless it names that key itself; other endpoints are returned as they are.
+///
+/// - `multistream=0`: Zenoh 1.10.2's QUIC link otherwise negotiates one stream per
+///   priority, and a message on the data stream can then overtake the declarations on the
+///   control stream before it: a fresh session's first put was lost in 25 of 60 tries, and
+///   in 0 of 60 on one stream (one stream keeps TCP's order, and its head-of-line
+///   blocking).
+/// - `mixed_rel=auto`: best-effort messages ([`Outlet::put_latest`]) go as QUIC datagrams
+///   beside that stream, when the other end offers the same (it falls back to the one
+///   stream otherwise). A lost datagram is not sent again and holds nothing up; on the one
+///   stream a sample behind a lost packet waits for its retransmission: with 50 ms of
+///   round trip and 5 % loss the f_d stream's latency was 0.12–0.42 s at p99 in 20 s
+///   tracks, 2 of 11 of them ended `stream_lost` (README, "Several hosts").
+pub fn quic_link_endpoint(endpoint: &str) -> String {
     if !endpoint.starts_with("quic/") {
         return endpoint.to_string();
     }
@@ -193,18 +201,15 @@ pub fn single_stream_quic(endpoint: &str) -> String {
         Some((l, c)) => (l, Some(c)),
         None => (endpoint, None),
     };
-    let with = match locator.split_once('?') {
-        Some((_, metadata))
-            if metadata
-                .split(';')
-                .any(|kv| kv.split('=').next() == Some("multistream")) =>
-        {
-            locator.to_string()
+    let (address, metadata) = locator.split_once('?').unwrap_or((locator, ""));
+    let mut pairs: Vec<&str> = metadata.split(';').filter(|kv| !kv.is_empty()).collect();
+    for default in ["multistream=0", "mixed_rel=auto"] {
+        let key = default.split('=').next().unwrap_or(default);
+        if !pairs.iter().any(|kv| kv.split('=').next() == Some(key)) {
+            pairs.push(default);
         }
-        Some((_, "")) => format!("{locator}multistream=0"),
-        Some(_) => format!("{locator};multistream=0"),
-        None => format!("{locator}?multistream=0"),
-    };
+    }
+    let with = format!("{address}?{}", pairs.join(";"));
     match config {
         Some(c) => format!("{with}#{c}"),
         None => with,
@@ -220,6 +225,8 @@ fn json_list(items: &[String]) -> String {
 /// A publisher of one message kind on one key, with its own sequence numbers.
 pub struct Outlet {
     publisher: zenoh::pubsub::Publisher<'static>,
+    /// The same key best-effort (see [`Outlet::put_latest`]), when asked for.
+    latest: Option<zenoh::pubsub::Publisher<'static>>,
     sender: Sender,
     key: String,
 }
@@ -241,9 +248,41 @@ impl Outlet {
             .with_context(|| format!("declaring a publisher on {key}"))?;
         Ok(Outlet {
             publisher,
+            latest: None,
             sender: Sender::new(sender),
             key: key.to_string(),
         })
+    }
+
+    /// An express outlet that can also send best-effort ([`Outlet::put_latest`]): for a
+    /// stream whose every message supersedes the one before.
+    pub fn streaming(session: &zenoh::Session, key: &str, sender: &str) -> Result<Self> {
+        let mut outlet = Outlet::new(session, key, sender, true)?;
+        let latest = session
+            .declare_publisher(key.to_string())
+            .express(true)
+            .reliability(zenoh::qos::Reliability::BestEffort)
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .wait()
+            .map_err(|e| anyhow!(e))
+            .with_context(|| format!("declaring a best-effort publisher on {key}"))?;
+        outlet.latest = Some(latest);
+        Ok(outlet)
+    }
+
+    /// Publishes `body` stamped now, best-effort: over QUIC a datagram, never sent again
+    /// and never holding up what follows; lost, it is superseded by the next. The
+    /// sequence numbers are the outlet's one series, so a receiver that takes only a
+    /// higher one refuses a reliable message that a later best-effort one overtook.
+    /// Reliable on an outlet made with [`Outlet::new`].
+    pub fn put_latest<T: Serialize + Kind>(&mut self, body: &T) -> Result<()> {
+        let bytes = self.sender.encode(body, unix_now_s());
+        let publisher = self.latest.as_ref().unwrap_or(&self.publisher);
+        publisher
+            .put(bytes)
+            .wait()
+            .map_err(|e| anyhow!(e))
+            .with_context(|| format!("publishing on {}", self.key))
     }
 
     /// Publishes `body` stamped now. A failed put is returned, not retried.
@@ -336,28 +375,56 @@ impl Ticker {
 
 #[cfg(test)]
 mod tests {
-    use super::single_stream_quic;
+    use super::{quic_link_endpoint, LinkConfig, Security};
 
     #[test]
-    fn quic_endpoints_keep_one_stream_unless_they_say_otherwise() {
+    fn shared_memory_is_on_unless_turned_off() {
+        let shm = |c: &LinkConfig| {
+            c.zenoh_config()
+                .expect("config")
+                .get_json("transport/shared_memory/enabled")
+                .expect("key")
+        };
+        let mut c = LinkConfig::client("tcp/127.0.0.1:7447");
+        assert_eq!(shm(&c), "true");
+        c.security = Security {
+            no_shared_memory: true,
+            ..Security::default()
+        };
+        assert_eq!(shm(&c), "false");
+    }
+
+    #[test]
+    fn quic_endpoints_keep_one_stream_and_offer_datagrams_unless_they_say_otherwise() {
         let cases = [
-            ("quic/127.0.0.1:7447", "quic/127.0.0.1:7447?multistream=0"),
-            ("quic/[::1]:7447?iface=lo", "quic/[::1]:7447?iface=lo;multistream=0"),
-            ("quic/h:1?", "quic/h:1?multistream=0"),
+            (
+                "quic/127.0.0.1:7447",
+                "quic/127.0.0.1:7447?multistream=0;mixed_rel=auto",
+            ),
+            (
+                "quic/[::1]:7447?iface=lo",
+                "quic/[::1]:7447?iface=lo;multistream=0;mixed_rel=auto",
+            ),
+            ("quic/h:1?", "quic/h:1?multistream=0;mixed_rel=auto"),
             (
                 "quic/h:1#retry_period_init_ms=5",
-                "quic/h:1?multistream=0#retry_period_init_ms=5",
+                "quic/h:1?multistream=0;mixed_rel=auto#retry_period_init_ms=5",
             ),
-            ("quic/h:1?multistream=auto", "quic/h:1?multistream=auto"),
-            ("quic/h:1?a=1;multistream=1#x=2", "quic/h:1?a=1;multistream=1#x=2"),
+            ("quic/h:1?multistream=auto", "quic/h:1?multistream=auto;mixed_rel=auto"),
+            ("quic/h:1?mixed_rel=0", "quic/h:1?mixed_rel=0;multistream=0"),
+            (
+                "quic/h:1?a=1;multistream=1#x=2",
+                "quic/h:1?a=1;multistream=1;mixed_rel=auto#x=2",
+            ),
             ("tcp/127.0.0.1:7447", "tcp/127.0.0.1:7447"),
             ("tls/h:1", "tls/h:1"),
         ];
         for (given, want) in cases {
-            assert_eq!(single_stream_quic(given), want, "{given}");
+            assert_eq!(quic_link_endpoint(given), want, "{given}");
             let e: zenoh::config::EndPoint = want.parse().expect(want);
             if given.starts_with("quic/") {
                 assert!(e.metadata().get("multistream").is_some(), "{want}");
+                assert!(e.metadata().get("mixed_rel").is_some(), "{want}");
             }
         }
     }

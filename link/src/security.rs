@@ -134,11 +134,17 @@ pub struct Security {
     pub users: Option<PathBuf>,
     /// Plain-text endpoints off loopback are allowed.
     pub insecure: bool,
+    /// Zenoh's shared memory off: every payload crosses the link, also between processes
+    /// that share `/dev/shm`.
+    pub no_shared_memory: bool,
 }
 
 impl Security {
     /// Inserts the TLS and authentication keys into a Zenoh configuration.
     pub(crate) fn apply(&self, set: &mut dyn FnMut(&str, String) -> Result<()>) -> Result<()> {
+        if self.no_shared_memory {
+            set("transport/shared_memory/enabled", "false".into())?;
+        }
         if let Some(id) = &self.tls {
             set("transport/link/tls/root_ca_certificate", json_path(&id.ca)?)?;
             set("transport/link/tls/listen_certificate", json_path(&id.certificate)?)?;
@@ -284,6 +290,12 @@ pub struct SecurityArgs {
     /// match (every process of the network then needs --zenoh-login).
     #[arg(long, value_name = "FILE")]
     pub zenoh_users: Option<PathBuf>,
+    /// Turn Zenoh's shared memory off: every payload goes over the network. Needed where
+    /// hosts share /dev/shm without sharing a network, as the namespaces of
+    /// `aerotouch-netlab` do: Zenoh would otherwise hand large payloads (camera frames)
+    /// across through memory, around the emulated link.
+    #[arg(long)]
+    pub no_shared_memory: bool,
 }
 
 impl SecurityArgs {
@@ -301,6 +313,7 @@ impl SecurityArgs {
             login,
             users: self.zenoh_users.clone(),
             insecure: self.insecure,
+            no_shared_memory: self.no_shared_memory,
         })
     }
 

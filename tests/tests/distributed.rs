@@ -424,7 +424,7 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     let before = w.latest().expect("telemetry").counters.commands_rejected;
     let mut ground = Sender::new("test-ground");
     // Pressed once: it must arrive (a CI run once lost a first align on a fresh publisher,
-    // before the QUIC links kept to one stream, `aerotouch_link::single_stream_quic`).
+    // before the QUIC links kept to one stream, `aerotouch_link::quic_link_endpoint`).
     mode.put(ground.encode(
         &aerotouch_proto::message::ModeRequest {
             command: aerotouch_proto::ModeCommand::Align,
@@ -628,7 +628,7 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
     );
     assert_eq!(after.control.mode, Mode::Hover, "a replayed align was applied");
     // A fresh session's first message arrives (over QUIC with a stream per priority, 25 of
-    // 60 were lost: the put overtook the declarations; see `single_stream_quic`). Each of
+    // 60 were lost: the put overtook the declarations; see `quic_link_endpoint`). Each of
     // these sessions opens, declares a publisher and sends one undecodable message at once.
     let fresh = 12;
     let mut lost = 0;
