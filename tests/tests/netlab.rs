@@ -243,6 +243,143 @@ fn spawn_on(lab: &Lab, host: &str, name: &str, program: &str, args: &[&str]) -> 
     Proc::spawn(name, std::path::Path::new("ip"), &all)
 }
 
+/// A vehicle (agent and simulator) on `host`, its certificates naming the ground's and
+/// its own address, and the endpoint where the ground must listen.
+struct VehicleHost {
+    dir: TempDir,
+    keys: String,
+    ground_endpoint: String,
+    onboard: Proc,
+    sim: Proc,
+}
+
+impl VehicleHost {
+    fn start(lab: &Lab, host: &str) -> VehicleHost {
+        let ground_ip = lab.host("ground").expect("ground").address;
+        let vehicle_ip = lab.host(host).expect("host").address;
+        let dir = TempDir::new(&format!("netlab-{host}"));
+        let keys = dir.path().join("keys").to_str().expect("utf-8 path").to_string();
+        let made = run_with_deadline(
+            Command::new(binary("aerotouch-ground"))
+                .args(["keys", "init", &keys, "--vehicle", host, "--host"])
+                .arg(ground_ip.to_string())
+                .arg("--host")
+                .arg(vehicle_ip.to_string()),
+            Duration::from_secs(30),
+        );
+        assert!(made.status.success(), "{made:?}");
+        let fc_key = format!("{keys}/fc.key");
+        let made = run_with_deadline(
+            Command::new(binary("aerotouch-onboard")).args(["mavlink-key", &fc_key]),
+            Duration::from_secs(30),
+        );
+        assert!(made.status.success(), "{made:?}");
+        let ground_endpoint = format!("quic/{ground_ip}:7447");
+        // The agent is the vehicle's router; the simulator reaches it on the vehicle's own
+        // loopback (one host: shared memory is theirs to use).
+        let onboard = spawn_on(
+            lab,
+            host,
+            "onboard",
+            "aerotouch-onboard",
+            &[
+                "run",
+                "--vehicle",
+                host,
+                "--listen",
+                "quic/127.0.0.1:7448",
+                "--connect",
+                &ground_endpoint,
+                "--fc",
+                "127.0.0.1:14550",
+                "--fc-key",
+                &fc_key,
+                "--keys",
+                &keys,
+                "--no-shared-memory",
+                "--status-every",
+                "5",
+                "--exit-on-stdin-close",
+            ],
+        );
+        let sim = spawn_on(
+            lab,
+            host,
+            "sim",
+            "aerotouch-sim",
+            &[
+                "serve",
+                "--vehicle",
+                host,
+                "--connect",
+                "quic/127.0.0.1:7448",
+                "--mavlink",
+                "127.0.0.1:14550",
+                "--mavlink-key",
+                &fc_key,
+                "--keys",
+                &keys,
+                "--status-every",
+                "5",
+                "--exit-on-stdin-close",
+            ],
+        );
+        VehicleHost {
+            dir,
+            keys,
+            ground_endpoint,
+            onboard,
+            sim,
+        }
+    }
+
+    /// `aerotouch-ground fly` on the ground host: the sine for `duration_s`, the report
+    /// to `json`.
+    fn fly(&self, lab: &Lab, vehicle: &str, duration_s: u32, json: &std::path::Path) -> Proc {
+        spawn_on(
+            lab,
+            "ground",
+            "ground",
+            "aerotouch-ground",
+            &[
+                "fly",
+                "--rerun",
+                "off",
+                "--panel",
+                "off",
+                "--vehicle",
+                vehicle,
+                "--listen",
+                &self.ground_endpoint,
+                "--keys",
+                &self.keys,
+                "--no-shared-memory",
+                "--profile",
+                "sine",
+                "--duration",
+                &duration_s.to_string(),
+                "--json",
+                json.to_str().expect("utf-8 path"),
+            ],
+        )
+    }
+
+    fn logs(&self) -> String {
+        format!(
+            "--- onboard ---\n{}\n--- sim ---\n{}",
+            self.onboard.log(),
+            self.sim.log()
+        )
+    }
+}
+
+impl Drop for VehicleHost {
+    fn drop(&mut self) {
+        self.sim.stop();
+        self.onboard.stop();
+    }
+}
+
 #[test]
 fn a_vehicle_on_its_own_host_tracks_a_sine_over_50_ms_and_2_percent_loss() {
     if !root() {
@@ -253,112 +390,11 @@ fn a_vehicle_on_its_own_host_tracks_a_sine_over_50_ms_and_2_percent_loss() {
     // (the telemetry toward the ground) once stalled past the 1 s lease (README, "Several
     // hosts"); that case is still open.
     let lab = Lab::up(&lab_name("fly"), &hosts(&["ground:delay=25ms,loss=2%", "v1"]), 3).expect("lab up");
-    let (ground_ip, vehicle_ip) = (
-        lab.host("ground").expect("ground").address,
-        lab.host("v1").expect("v1").address,
-    );
-    let dir = TempDir::new("netlab-fly");
-    let keys = dir.path().join("keys");
-    let keys = keys.to_str().expect("utf-8 path");
-    let made = run_with_deadline(
-        Command::new(binary("aerotouch-ground"))
-            .args(["keys", "init", keys, "--vehicle", "v1", "--host"])
-            .arg(ground_ip.to_string())
-            .arg("--host")
-            .arg(vehicle_ip.to_string()),
-        Duration::from_secs(30),
-    );
-    assert!(made.status.success(), "{made:?}");
-    let fc_key = format!("{keys}/fc.key");
-    let made = run_with_deadline(
-        Command::new(binary("aerotouch-onboard")).args(["mavlink-key", &fc_key]),
-        Duration::from_secs(30),
-    );
-    assert!(made.status.success(), "{made:?}");
-    let ground_endpoint = format!("quic/{ground_ip}:7447");
-    // The agent is the vehicle's router; the simulator reaches it on the vehicle's own
-    // loopback (one host: shared memory is theirs to use).
-    let mut onboard = spawn_on(
-        &lab,
-        "v1",
-        "onboard",
-        "aerotouch-onboard",
-        &[
-            "run",
-            "--vehicle",
-            "v1",
-            "--listen",
-            "quic/127.0.0.1:7448",
-            "--connect",
-            &ground_endpoint,
-            "--fc",
-            "127.0.0.1:14550",
-            "--fc-key",
-            &fc_key,
-            "--keys",
-            keys,
-            "--no-shared-memory",
-            "--status-every",
-            "5",
-            "--exit-on-stdin-close",
-        ],
-    );
-    let mut sim = spawn_on(
-        &lab,
-        "v1",
-        "sim",
-        "aerotouch-sim",
-        &[
-            "serve",
-            "--vehicle",
-            "v1",
-            "--connect",
-            "quic/127.0.0.1:7448",
-            "--mavlink",
-            "127.0.0.1:14550",
-            "--mavlink-key",
-            &fc_key,
-            "--keys",
-            keys,
-            "--status-every",
-            "5",
-            "--exit-on-stdin-close",
-        ],
-    );
-    let json = dir.path().join("fly.json");
-    let mut ground = spawn_on(
-        &lab,
-        "ground",
-        "ground",
-        "aerotouch-ground",
-        &[
-            "fly",
-            "--rerun",
-            "off",
-            "--panel",
-            "off",
-            "--vehicle",
-            "v1",
-            "--listen",
-            &ground_endpoint,
-            "--keys",
-            keys,
-            "--no-shared-memory",
-            "--profile",
-            "sine",
-            "--duration",
-            "20",
-            "--json",
-            json.to_str().expect("utf-8 path"),
-        ],
-    );
+    let v = VehicleHost::start(&lab, "v1");
+    let json = v.dir.path().join("fly.json");
+    let mut ground = v.fly(&lab, "v1", 20, &json);
     let status = ground.wait(Duration::from_secs(150));
-    let logs = format!(
-        "{}\n--- onboard ---\n{}\n--- sim ---\n{}",
-        ground.log(),
-        onboard.log(),
-        sim.log()
-    );
+    let logs = format!("{}\n{}", ground.log(), v.logs());
     assert!(status.success(), "ground failed: {status}\n{logs}");
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parses");
@@ -379,6 +415,72 @@ fn a_vehicle_on_its_own_host_tracks_a_sine_over_50_ms_and_2_percent_loss() {
     let p50_ms = run["latency"]["f_d_ms"][0].as_f64().expect("f_d latency p50");
     assert!(p50_ms >= 25.0, "f_d latency p50 {p50_ms} ms: around the link?");
     assert!(link.from_host.lost > 0 && link.to_host.lost > 0, "{link:?}");
-    sim.stop();
-    onboard.stop();
+}
+
+/// How many of `log`'s lines contain `what`.
+fn count(log: &str, what: &str) -> usize {
+    log.lines().filter(|l| l.contains(what)).count()
+}
+
+/// Waits up to `timeout` for `what` to appear in `proc`'s output more than `before` times.
+fn wait_log(v: &VehicleHost, what: &str, before: usize, timeout: Duration) {
+    let start = Instant::now();
+    while count(&v.onboard.log(), what) <= before {
+        assert!(
+            start.elapsed() < timeout,
+            "no `{what}` within {timeout:?}\n{}",
+            v.logs()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn cutting_the_vehicles_link_in_contact_ramps_down_retreats_and_it_waits_when_the_link_returns() {
+    if !root() {
+        return;
+    }
+    let _one = serial();
+    let lab = Lab::up(&lab_name("cut"), &hosts(&["ground:delay=25ms", "v1"]), 5).expect("lab up");
+    let v = VehicleHost::start(&lab, "v1");
+    let json = v.dir.path().join("fly.json");
+    let mut ground = v.fly(&lab, "v1", 60, &json);
+    wait_log(&v, "→ track (contact)", 0, Duration::from_secs(120));
+    std::thread::sleep(Duration::from_secs(4));
+
+    // The vehicle's link cut in contact: the agent's supervisor takes over (the stream
+    // silent past its hold, or the ground's liveliness gone), ramps f_d down, retreats and
+    // hovers, on its own host, without the ground.
+    let connected = count(&v.onboard.log(), "ground connected");
+    lab.cut("v1").expect("cut");
+    let cut_at = Instant::now();
+    wait_log(&v, "supervisor took over", 0, Duration::from_secs(5));
+    let took_over_s = cut_at.elapsed().as_secs_f64();
+    wait_log(&v, "retreat → hover", 0, Duration::from_secs(30));
+    let hover_s = cut_at.elapsed().as_secs_f64();
+    let log = v.onboard.log();
+    assert!(log.contains("stream_lost") || log.contains("ground_lost"), "{log}");
+    assert_eq!(
+        count(&log, "ground connected"),
+        connected,
+        "a cut link connected: {log}"
+    );
+
+    // Restored: the link comes back, and the agent waits for the operator: no new task.
+    lab.restore("v1").expect("restore");
+    let restored_at = Instant::now();
+    wait_log(&v, "ground connected", connected, Duration::from_secs(10));
+    let back_s = restored_at.elapsed().as_secs_f64();
+    std::thread::sleep(Duration::from_secs(3));
+    let after = v.onboard.log();
+    let after = &after[after.rfind("retreat → hover").expect("hover")..];
+    for task in ["→ align", "→ approach", "→ track"] {
+        assert!(!after.contains(task), "`{task}` after the link came back:\n{after}");
+    }
+    eprintln!(
+        "supervisor took over {took_over_s:.2} s after the cut, hover after {hover_s:.2} s; ground back {back_s:.2} s after the restore"
+    );
+    // The ground's flight ended without its window: aborted (exit code 1), not an error.
+    let status = ground.wait(Duration::from_secs(60));
+    assert_eq!(status.code(), Some(1), "{}\n{}", ground.log(), v.logs());
 }
