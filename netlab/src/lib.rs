@@ -2,11 +2,11 @@
 //! `eth0` on one bridge, its link impaired in user space ([`relay`]).
 //!
 //! ```text
-//!   atl-LAB-ground        atl-LAB-v1            atl-LAB-v2
-//!   eth0 10.99.0.1        eth0 10.99.0.2        eth0 10.99.0.3
-//!     │ relay (delay,       │ relay               │ relay
-//!     │ jitter, loss, cap)  │                     │
-//!   ground ──────────────── v1 ──── br0 ──────── v2        atl-LAB-sw (the switch)
+//!   atl-LAB-ground      atl-LAB-v1          atl-LAB-v2
+//!   eth0 10.99.0.1      eth0 10.99.0.2      eth0 10.99.0.3
+//!      │ relay             │ relay             │ relay     (delay, jitter, loss, cap, cut)
+//!   port `ground`       port `v1`           port `v2`
+//!      └────────────────── br0 ────────────────┘          atl-LAB-sw (the switch)
 //! ```
 //!
 //! Every host's `eth0` is a TAP device whose frames this process carries to the host's
@@ -225,10 +225,6 @@ impl Lab {
         Ok(())
     }
 
-    pub fn name(&self) -> &str {
-        &self.name
-    }
-
     pub fn hosts(&self) -> &[Host] {
         &self.hosts
     }
@@ -242,13 +238,6 @@ impl Lab {
             let names: Vec<&str> = self.hosts.iter().map(|h| h.name.as_str()).collect();
             format!("no host `{name}` in lab `{}` (hosts: {})", self.name, names.join(", "))
         })
-    }
-
-    /// `program` to run on `host` (through `ip netns exec`): add its arguments and spawn.
-    pub fn command(&self, host: &str, program: impl AsRef<std::ffi::OsStr>) -> Result<Command> {
-        let mut c = Command::new("ip");
-        c.args(["netns", "exec", &self.host(host)?.netns]).arg(program);
-        Ok(c)
     }
 
     /// Runs `f` on a thread inside `host`'s namespace: sockets it makes belong to that

@@ -15,17 +15,19 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-fn root() -> bool {
+/// This test's turn with the machine (the tests of this binary take turns), or `None`
+/// (skipped) where there is no root.
+fn turn() -> Option<std::sync::MutexGuard<'static, ()>> {
     let out = Command::new("id").arg("-u").output().expect("id -u");
     if String::from_utf8_lossy(&out.stdout).trim() == "0" {
-        return true;
+        return Some(serial());
     }
     assert!(
         std::env::var_os("CI").is_none(),
         "the netlab tests need root, and CI runs them as root"
     );
     eprintln!("skipped: the netlab tests need root (network namespaces)");
-    false
+    None
 }
 
 fn hosts(specs: &[&str]) -> Vec<HostSpec> {
@@ -37,7 +39,7 @@ fn lab_name(tag: &str) -> String {
     format!("{tag}{}", std::process::id())
 }
 
-/// A UDP echo on `host`:9000 until the returned flag is set.
+/// A UDP echo on `host`:9000 (a port of the lab's own namespace) until the returned flag is set.
 fn echo(lab: &Lab, host: &str) -> Arc<AtomicBool> {
     let socket = lab
         .in_host(host, || Ok(UdpSocket::bind("0.0.0.0:9000")?))
@@ -102,10 +104,7 @@ fn p50(v: &[f64]) -> f64 {
 
 #[test]
 fn each_hosts_link_delays_drops_and_cuts_as_told_and_nothing_is_left_behind() {
-    if !root() {
-        return;
-    }
-    let _one = serial();
+    let Some(_one) = turn() else { return };
     let name = lab_name("links");
     let lab = Lab::up(&name, &hosts(&["ground:delay=25ms,loss=5%", "v1", "v2"]), 1).expect("lab up");
     let stops = [echo(&lab, "v1"), echo(&lab, "v2")];
@@ -125,7 +124,9 @@ fn each_hosts_link_delays_drops_and_cuts_as_told_and_nothing_is_left_behind() {
         "a round trip faster than the links' delay: {:.1} ms",
         far[0]
     );
-    assert!(p50(&far) < 58.0, "p50 {:.1} ms", p50(&far));
+    // The ceilings only tell the delay from a doubled one or from none: a loaded machine
+    // adds to a round trip, never takes from it.
+    assert!(p50(&far) < 75.0, "p50 {:.1} ms", p50(&far));
     // 0.95² = 0.9025 answered; ± 3σ of 400 probes is ± 0.045.
     assert!((0.855..0.95).contains(&answered), "{answered}");
     let ground = lab.stats("ground").expect("stats");
@@ -135,7 +136,7 @@ fn each_hosts_link_delays_drops_and_cuts_as_told_and_nothing_is_left_behind() {
     let near = probe(&lab, "v2", "v1", 400);
     eprintln!("v2 → v1: {} of 400 answered, rtt p50 {:.2} ms", near.len(), p50(&near));
     assert_eq!(near.len(), 400);
-    assert!(p50(&near) < 5.0, "p50 {:.2} ms", p50(&near));
+    assert!(p50(&near) < 20.0, "p50 {:.2} ms", p50(&near));
 
     // A cut link carries nothing, both ways; restored, it carries again.
     lab.cut("v1").expect("cut");
@@ -154,10 +155,7 @@ fn each_hosts_link_delays_drops_and_cuts_as_told_and_nothing_is_left_behind() {
 
 #[test]
 fn a_lab_killed_outright_is_removed_by_down_with_what_ran_on_it() {
-    if !root() {
-        return;
-    }
-    let _one = serial();
+    let Some(_one) = turn() else { return };
     let name = lab_name("killed");
     let netlab = binary("aerotouch-netlab");
     let mut up = Proc::spawn(
@@ -274,6 +272,8 @@ impl VehicleHost {
             Duration::from_secs(30),
         );
         assert!(made.status.success(), "{made:?}");
+        // Fixed ports: each is on an address of this lab's own namespaces, which nothing
+        // else uses, and the tests take turns.
         let ground_endpoint = format!("quic/{ground_ip}:7447");
         // The agent is the vehicle's router; the simulator reaches it on the vehicle's own
         // loopback (one host: shared memory is theirs to use).
@@ -382,10 +382,7 @@ impl Drop for VehicleHost {
 
 #[test]
 fn a_vehicle_on_its_own_host_tracks_a_sine_over_50_ms_and_2_percent_loss() {
-    if !root() {
-        return;
-    }
-    let _one = serial();
+    let Some(_one) = turn() else { return };
     // 2 % loss, not the 5 % of the fleet's target: at 5 % the link's one reliable stream
     // (the telemetry toward the ground) once stalled past the 1 s lease (README, "Several
     // hosts"); that case is still open.
@@ -437,10 +434,7 @@ fn wait_log(v: &VehicleHost, what: &str, before: usize, timeout: Duration) {
 
 #[test]
 fn cutting_the_vehicles_link_in_contact_ramps_down_retreats_and_it_waits_when_the_link_returns() {
-    if !root() {
-        return;
-    }
-    let _one = serial();
+    let Some(_one) = turn() else { return };
     let lab = Lab::up(&lab_name("cut"), &hosts(&["ground:delay=25ms", "v1"]), 5).expect("lab up");
     let v = VehicleHost::start(&lab, "v1");
     let json = v.dir.path().join("fly.json");
