@@ -10,7 +10,8 @@ use aerotouch_fc::{self as fc, FcIds, Framing, SigningKey};
 use aerotouch_model::AttitudeSetpoint;
 use aerotouch_proto::message::{
     AgentCounters, ArmCommand, ArmState, ControlTelemetry, FeaturesTelemetry, ForceCommand, ForceLimits, ForceSample,
-    LatencyStats, LinkHealth, ModeRequest, ParamReply, ParamRequest, SimFault, SimTruth, StateTelemetry,
+    LatencyStats, LeaseAction, LeaseRequest, LeaseTelemetry, LinkHealth, ModeRequest, ParamReply, ParamRequest,
+    SimFault, SimTruth, StateTelemetry,
 };
 use aerotouch_proto::mode::FdSource;
 use aerotouch_proto::wire::{self, FrameHeader, Kind, Sender};
@@ -106,6 +107,7 @@ fn targets() -> Result<Vec<Target>> {
         safing: None,
         f_d_source: FdSource::Stream,
         latency: LatencyStats::default(),
+        lease: LeaseTelemetry::default(),
     };
     let mut t = vec![
         wire_target(
@@ -132,6 +134,18 @@ fn targets() -> Result<Vec<Target>> {
                 },
                 ModeRequest {
                     command: ModeCommand::Hold,
+                },
+            ],
+            |_| {},
+        ),
+        wire_target(
+            "wire: cmd/lease",
+            vec![
+                LeaseRequest {
+                    action: LeaseAction::TakeOver,
+                },
+                LeaseRequest {
+                    action: LeaseAction::Release,
                 },
             ],
             |_| {},

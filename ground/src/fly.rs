@@ -71,6 +71,9 @@ pub struct FlyOptions {
     pub contact_timeout: Duration,
     /// Progress lines on stderr every this many seconds.
     pub progress_every_s: f64,
+    /// Take the vehicle's command lease from the ground that holds it (otherwise such a
+    /// vehicle is an error: it is another operator's).
+    pub take_over: bool,
 }
 
 /// The JSON run entry, with the keys of the lockstep runner's.
@@ -143,6 +146,26 @@ pub fn fly(
         (Some(a), Some(b)) if *a == 0.0 && *b == 0.0 => "baseline",
         _ => "risate",
     };
+    if let Some(holder) = station.commanded_by_other() {
+        if !opts.take_over {
+            bail!(
+                "vehicle {} is commanded by {holder} (it holds the command lease); --take-over takes command from it",
+                station.keys.vehicle()
+            );
+        }
+        station.take_over()?;
+        wait_for(
+            "the command lease after the takeover",
+            Duration::from_secs(5),
+            stop,
+            health,
+            || station.holds_lease(),
+        )?;
+        eprintln!(
+            "aerotouch-ground: took command of vehicle {} over from {holder}",
+            station.keys.vehicle()
+        );
+    }
     let start_force = opts.plan.start_force();
     station.set_source(Source::Hold(start_force));
     station.record(true);
@@ -168,12 +191,29 @@ pub fn fly(
             }
         }
     };
+    // Taken over from here on: stop, and command nothing more (the vehicle is the other
+    // ground's; its supervisor ramps down our stream's end).
+    let mut held = false;
+    let mut taken = |station: &Station| -> Result<()> {
+        held |= station.holds_lease();
+        match station.commanded_by_other() {
+            Some(other) if held => {
+                station.set_source(Source::Off);
+                bail!("{other} took command of vehicle {} over", station.keys.vehicle())
+            }
+            _ => Ok(()),
+        }
+    };
     let contact = wait_for("contact (mode track)", opts.contact_timeout, stop, health, || {
         let s = station.latest();
         note_mode(&s, &mut events);
         s.is_some_and(|s| s.control.mode == Mode::Track)
-    });
+    })
+    .and_then(|()| taken(station));
     if let Err(e) = contact {
+        if station.commanded_by_other().is_some() {
+            return Err(e);
+        }
         let _ = station.mode(ModeCommand::Retreat);
         station.set_source(Source::Off);
         return Err(e);
@@ -214,7 +254,7 @@ pub fn fly(
         if stop.load(std::sync::atomic::Ordering::Relaxed) {
             break;
         }
-        if let Err(e) = health() {
+        if let Err(e) = health().and_then(|()| taken(station)) {
             station.set_source(Source::Off);
             return Err(e);
         }

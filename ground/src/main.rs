@@ -380,6 +380,10 @@ struct FlyArgs {
     /// Seconds to wait for the vehicle to be ready.
     #[arg(long, default_value_t = 60.0)]
     ready_timeout: f64,
+    /// Take command of a vehicle another ground commands (its command lease); without it
+    /// such a vehicle is an error.
+    #[arg(long)]
+    take_over: bool,
     #[command(flatten)]
     surfaces: SurfaceArgs,
 }
@@ -551,7 +555,7 @@ struct Report {
     cpu_percent: BTreeMap<String, f64>,
 }
 
-fn fly_options(plan: &PlanArgs, ready_timeout: f64) -> Result<FlyOptions> {
+fn fly_options(plan: &PlanArgs, ready_timeout: f64, take_over: bool) -> Result<FlyOptions> {
     let p = plan.plan()?;
     let window_s = plan.window(&p)?;
     Ok(FlyOptions {
@@ -560,6 +564,7 @@ fn fly_options(plan: &PlanArgs, ready_timeout: f64) -> Result<FlyOptions> {
         ready_timeout: Duration::from_secs_f64(ready_timeout),
         contact_timeout: Duration::from_secs(90),
         progress_every_s: 5.0,
+        take_over,
     })
 }
 
@@ -639,7 +644,7 @@ fn keys_command(command: &KeysCommand) -> Result<i32> {
 
 fn demo_command(args: &DemoArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
-    let opts = fly_options(&args.plan, 60.0)?;
+    let opts = fly_options(&args.plan, 60.0, false)?;
     let port = if args.zenoh_port == 0 {
         demo::free_udp_port()?
     } else {
@@ -732,7 +737,7 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
 
 fn fly_command(args: &FlyArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
-    let opts = fly_options(&args.plan, args.ready_timeout)?;
+    let opts = fly_options(&args.plan, args.ready_timeout, args.take_over)?;
     let started = Instant::now();
     let station = Arc::new(args.link.open()?);
     let surfaces = args.surfaces.start(&station, &args.plan)?;
@@ -762,7 +767,7 @@ fn station_command(args: &StationArgs) -> Result<i32> {
     Ok(0)
 }
 
-const HELP: &str = "commands: align | approach | retreat | hold | f <newtons> (live f_d, shaped) | profile (stream --profile from now) | stop (ramp down, detach) | status | quit";
+const HELP: &str = "commands: align | approach | retreat | hold | f <newtons> (live f_d, shaped) | profile (stream --profile from now) | stop (ramp down, detach) | take-over (command a vehicle another ground commands) | status | quit";
 
 /// The terminal station: a status line every 2 s; commands on stdin (`help`).
 fn interactive_loop(
@@ -790,6 +795,18 @@ fn interactive_loop(
         while let Ok(line) = rx.try_recv() {
             let words: Vec<&str> = line.split_whitespace().collect();
             let latched = station.agent_latched();
+            let commanding = matches!(
+                words.as_slice(),
+                ["align" | "approach" | "retreat" | "hold" | "stop" | "f" | "profile", ..]
+            );
+            // Another ground commands it: say so (the agent would refuse, and count it).
+            if let Some(holder) = station.commanded_by_other().filter(|_| commanding) {
+                eprintln!(
+                    "aerotouch-ground: vehicle {} is commanded by {holder} (its command lease): `take-over` to take command",
+                    station.keys.vehicle()
+                );
+                continue;
+            }
             let result: Result<()> = match words.as_slice() {
                 [] => Ok(()),
                 ["align"] => station.mode(ModeCommand::Align),
@@ -813,6 +830,7 @@ fn interactive_loop(
                 ["profile"] => plan
                     .plan()
                     .map(|p| station.set_source(p.source(aerotouch_link::unix_now_s()))),
+                ["take-over"] => station.take_over(),
                 ["status"] => {
                     last_status = Instant::now() - Duration::from_secs(10);
                     Ok(())
@@ -831,7 +849,7 @@ fn interactive_loop(
             last_status = Instant::now();
             match station.latest() {
                 Some(s) => eprintln!(
-                    "{:<8} f {:5.2} N  f_d {:5.2} N  s_z {}  contact {}  features {}  fc {}  {}frames {} lost {}  refused {} rejected {}",
+                    "{:<8} f {:5.2} N  f_d {:5.2} N  s_z {}  contact {}  features {}  fc {}  {}frames {} lost {}  refused {} rejected {}  command {}",
                     s.control.mode.as_str(),
                     s.control.force_n,
                     s.control.f_d_n,
@@ -844,6 +862,11 @@ fn interactive_loop(
                     s.counters.frames_lost,
                     s.counters.commands_rejected,
                     s.counters.messages_rejected,
+                    match &s.lease.holder {
+                        Some(h) if *h == station.identity => "this station".to_string(),
+                        Some(h) => h.clone(),
+                        None => "free".to_string(),
+                    },
                 ),
                 None => eprintln!(
                     "no telemetry from vehicle {} yet (agent {})",

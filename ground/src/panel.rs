@@ -189,6 +189,7 @@ impl Shared {
         let (received, rejected) = self.station.telemetry_counts();
         let (c, n) = (&self.counters, &self.connections);
         json!({
+            "identity": self.station.identity,
             "f_d_source": self.station.source_name(),
             "telemetry_received": received,
             "telemetry_rejected": rejected,
@@ -300,6 +301,7 @@ impl Panel {
             .route("/api/profile/stop", post(profile_stop))
             .route("/api/force", post(force))
             .route("/api/estop", post(estop))
+            .route("/api/lease/take-over", post(take_over))
             .fallback_service(tower_http::services::ServeDir::new(&cfg.web_root))
             .layer(axum::middleware::from_fn_with_state(shared.clone(), guard))
             .layer(axum::middleware::from_fn(http::security_headers))
@@ -780,6 +782,15 @@ async fn estop(State(sh): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -
             sh.station.mode(ModeCommand::Hold)?;
         }
         Ok(json!({"event": "E-STOP: f_d stream stopped, force ramping down, then retreat"}))
+    })
+    .await
+}
+
+async fn take_over(State(sh): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -> Response {
+    command(sh, &headers, "take over", &body, |sh, _: Empty| {
+        let from = sh.station.commanded_by_other();
+        sh.station.take_over()?;
+        Ok(json!({"event": format!("take over: command of the vehicle asked for{}", from.map_or(String::new(), |f| format!(" from {f}")))}))
     })
     .await
 }

@@ -7,9 +7,10 @@ use aerotouch_link::tracing::{info, warn};
 use aerotouch_link::zenoh::sample::SampleKind;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Outlet, Ticker};
-use aerotouch_proto::keys::Keys;
+use aerotouch_proto::keys::{GroundId, Keys};
 use aerotouch_proto::message::{
-    ControlTelemetry, FeaturesTelemetry, ForceCommand, ModeRequest, ParamReply, ParamRequest, SimTruth, StateTelemetry,
+    ControlTelemetry, FeaturesTelemetry, ForceCommand, LeaseAction, LeaseRequest, ModeRequest, ParamReply,
+    ParamRequest, SimTruth, StateTelemetry,
 };
 use aerotouch_proto::mode::FdSource;
 use aerotouch_proto::shaping::C4Shaper;
@@ -117,10 +118,12 @@ struct Telemetry {
 
 pub struct Station {
     pub keys: Keys,
-    /// The `sender` of this station's commands: `ground-<random>`, new at every start.
+    /// The `sender` of this station's commands and the name of its liveliness token
+    /// (`alive/ground/<identity>`): `ground-<random>`, new at every start.
     pub identity: String,
     session: aerotouch_link::zenoh::Session,
     mode_out: Mutex<Outlet>,
+    lease_out: Mutex<Outlet>,
     taps: Arc<Taps>,
     telemetry: Arc<Mutex<Telemetry>>,
     onboard_alive: Arc<AtomicBool>,
@@ -258,15 +261,18 @@ impl Station {
                     .map_err(|e| anyhow!(e))?,
             );
         }
+        // A new identity at every start: the agent takes a restarted sender only as a new
+        // session (docs/protocol.md, `seq`). Its token tells the agent this station is
+        // alive; the agent obeys only the live ground that holds its command lease.
+        let identity = session_identity();
+        let ground = GroundId::new(&identity)?;
         let token = session
             .liveliness()
-            .declare_token(keys.alive_ground())
+            .declare_token(keys.alive_ground(&ground))
             .wait()
             .map_err(|e| anyhow!(e))?;
-        // A new identity at every start: the agent takes a restarted sender only as a new
-        // session (docs/protocol.md, `seq`).
-        let identity = session_identity();
         let mode_out = Mutex::new(Outlet::new(&session, &keys.cmd_mode(), &identity, true)?);
+        let lease_out = Mutex::new(Outlet::new(&session, &keys.cmd_lease(), &identity, true)?);
         // Samples best-effort (each supersedes the one before; a lost one is not worth
         // holding the next behind its retransmission), `stop` reliable.
         let force_out = Outlet::streaming(&session, &keys.cmd_force(), &identity)?;
@@ -287,6 +293,7 @@ impl Station {
             keys,
             session,
             mode_out,
+            lease_out,
             taps,
             telemetry,
             onboard_alive,
@@ -314,6 +321,35 @@ impl Station {
             .lock()
             .map_err(|_| anyhow!("mode outlet poisoned"))?
             .put(&ModeRequest { command })
+    }
+
+    /// Who holds the vehicle's command lease, as its latest telemetry says (None: free, or
+    /// no telemetry yet).
+    pub fn lease_holder(&self) -> Option<String> {
+        self.latest().and_then(|s| s.lease.holder)
+    }
+
+    /// Whether this station commands the vehicle (holds its lease).
+    pub fn holds_lease(&self) -> bool {
+        self.lease_holder().as_deref() == Some(self.identity.as_str())
+    }
+
+    /// Why this station would be refused now: another ground holds the lease.
+    pub fn commanded_by_other(&self) -> Option<String> {
+        self.lease_holder().filter(|h| *h != self.identity)
+    }
+
+    /// Takes the vehicle's command lease from whoever holds it (an operator's explicit
+    /// action; the holder sees it in the telemetry and its commands are refused after).
+    pub fn take_over(&self) -> Result<()> {
+        self.lease(LeaseAction::TakeOver)
+    }
+
+    fn lease(&self, action: LeaseAction) -> Result<()> {
+        self.lease_out
+            .lock()
+            .map_err(|_| anyhow!("lease outlet poisoned"))?
+            .put(&LeaseRequest { action })
     }
 
     /// A queue of what the station hears from now on, `depth` deep: an observer that falls
@@ -458,6 +494,11 @@ impl Drop for Station {
         self.stop_stream.store(true, Ordering::Relaxed);
         if let Some(s) = self.streamer.take() {
             let _ = s.join();
+        }
+        // At once, rather than when the token's withdrawal reaches the agent (both end the
+        // lease; a killed station only the latter, after the link's lease).
+        if self.holds_lease() {
+            let _ = self.lease(LeaseAction::Release);
         }
     }
 }

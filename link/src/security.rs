@@ -365,10 +365,11 @@ fn conversations(keys: &Keys) -> Vec<(String, Pattern, End, End)> {
     vec![
         (keys.cmd_force(), PubSub, Ground, Vehicle),
         (keys.cmd_mode(), PubSub, Ground, Vehicle),
+        (keys.cmd_lease(), PubSub, Ground, Vehicle),
         (keys.cmd_params(), Query, Ground, Vehicle),
         (telemetry, PubSub, Vehicle, Ground),
         (keys.alive_onboard(), Liveliness, Vehicle, Ground),
-        (keys.alive_ground(), Liveliness, Ground, Vehicle),
+        (keys.alive_grounds(), Liveliness, Ground, Vehicle),
         (keys.sim_camera(), PubSub, Sim, Vehicle),
         (keys.sim_force(), PubSub, Sim, Vehicle),
         (keys.sim_arm_state(), PubSub, Sim, Vehicle),
@@ -492,7 +493,11 @@ mod tests {
         assert_eq!(acl["default_permission"], "deny");
         assert_eq!(
             allowed(&acl, "ground", "ingress", "put"),
-            ["aerotouch/uav/cmd/force", "aerotouch/uav/cmd/mode"]
+            [
+                "aerotouch/uav/cmd/force",
+                "aerotouch/uav/cmd/lease",
+                "aerotouch/uav/cmd/mode"
+            ]
         );
         assert_eq!(
             allowed(&acl, "ground", "ingress", "query"),
@@ -500,7 +505,7 @@ mod tests {
         );
         assert_eq!(
             allowed(&acl, "ground", "ingress", "liveliness_token"),
-            ["aerotouch/uav/alive/ground"]
+            ["aerotouch/uav/alive/ground/*"]
         );
         assert!(allowed(&acl, "ground", "ingress", "declare_queryable").is_empty());
         assert_eq!(

@@ -6,11 +6,12 @@
 //! |---|---|---|
 //! | `cmd/force` | ground → onboard | [`crate::wire`] JSON, [`crate::message::ForceCommand`] |
 //! | `cmd/mode` | ground → onboard | JSON, [`crate::message::ModeRequest`] |
+//! | `cmd/lease` | ground → onboard | JSON, [`crate::message::LeaseRequest`] |
 //! | `cmd/params` | ground ⇄ onboard (queryable) | JSON, [`crate::message::ParamRequest`] → [`crate::message::ParamReply`] |
 //! | `telemetry/state` | onboard → ground | JSON, [`crate::message::StateTelemetry`] |
 //! | `telemetry/features` | onboard → ground | JSON, [`crate::message::FeaturesTelemetry`] |
 //! | `telemetry/image` | onboard → ground | binary frame ([`crate::wire::FrameHeader`]) |
-//! | `alive/onboard`, `alive/ground` | liveliness tokens | — |
+//! | `alive/onboard`, `alive/ground/<ground>` | liveliness tokens (the agent's; one per ground station, named by its `sender`) | — |
 //! | `sim/camera` | sim → onboard | binary frame |
 //! | `sim/force` | sim → onboard | JSON, [`crate::message::ForceSample`] |
 //! | `sim/arm/state`, `sim/arm/cmd` | sim ⇄ onboard | JSON, [`crate::message::ArmState`], [`crate::message::ArmCommand`] |
@@ -31,11 +32,7 @@ pub struct BadVehicleId(pub String);
 
 impl VehicleId {
     pub fn new(name: &str) -> Result<Self, BadVehicleId> {
-        let ok = (1..=32).contains(&name.len())
-            && name
-                .bytes()
-                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
-        if ok {
+        if chunk_ok(name, 32) {
             Ok(VehicleId(name.to_string()))
         } else {
             Err(BadVehicleId(name.to_string()))
@@ -51,6 +48,43 @@ impl fmt::Display for VehicleId {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(&self.0)
     }
+}
+
+/// A ground station's name: its commands' `sender` and the last chunk of its liveliness
+/// key, 1–64 characters of `a–z`, `0–9`, `-` and `_`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct GroundId(String);
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("ground name `{0}` must be 1–64 characters of a–z, 0–9, `-` and `_`")]
+pub struct BadGroundId(pub String);
+
+impl GroundId {
+    pub fn new(name: &str) -> Result<Self, BadGroundId> {
+        if chunk_ok(name, 64) {
+            Ok(GroundId(name.to_string()))
+        } else {
+            Err(BadGroundId(name.to_string()))
+        }
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Display for GroundId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// 1–`max` characters of `a–z`, `0–9`, `-`, `_`: one key chunk, no wildcard or separator.
+fn chunk_ok(name: &str, max: usize) -> bool {
+    (1..=max).contains(&name.len())
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
 }
 
 /// The keys of one vehicle.
@@ -80,6 +114,10 @@ impl Keys {
         self.key("cmd/mode")
     }
 
+    pub fn cmd_lease(&self) -> String {
+        self.key("cmd/lease")
+    }
+
     pub fn cmd_params(&self) -> String {
         self.key("cmd/params")
     }
@@ -105,8 +143,20 @@ impl Keys {
         self.key("alive/onboard")
     }
 
-    pub fn alive_ground(&self) -> String {
-        self.key("alive/ground")
+    /// One ground station's liveliness token.
+    pub fn alive_ground(&self, ground: &GroundId) -> String {
+        self.key(&format!("alive/ground/{ground}"))
+    }
+
+    /// Every ground station's token (the agent's subscription; the ACL's key).
+    pub fn alive_grounds(&self) -> String {
+        self.key("alive/ground/*")
+    }
+
+    /// The ground name in a key of [`Keys::alive_grounds`].
+    pub fn ground_of<'a>(&self, key: &'a str) -> Option<&'a str> {
+        key.strip_prefix(&self.key("alive/ground/"))
+            .filter(|name| GroundId::new(name).is_ok())
     }
 
     pub fn sim_camera(&self) -> String {
@@ -136,16 +186,17 @@ impl Keys {
     }
 
     /// Every key above (for checks and docs).
-    pub fn all(&self) -> [String; 14] {
+    pub fn all(&self) -> [String; 15] {
         [
             self.cmd_force(),
             self.cmd_mode(),
+            self.cmd_lease(),
             self.cmd_params(),
             self.telemetry_state(),
             self.telemetry_features(),
             self.telemetry_image(),
             self.alive_onboard(),
-            self.alive_ground(),
+            self.alive_grounds(),
             self.sim_camera(),
             self.sim_force(),
             self.sim_arm_state(),
@@ -169,6 +220,13 @@ mod tests {
         assert_eq!(keys.cmd_force(), "aerotouch/uav-1/cmd/force");
         assert_eq!(keys.telemetry_all(), "aerotouch/uav-1/telemetry/**");
         assert_eq!(keys.sim_arm_cmd(), "aerotouch/uav-1/sim/arm/cmd");
+        let g = GroundId::new("ground-1f").expect("valid");
+        assert_eq!(keys.alive_ground(&g), "aerotouch/uav-1/alive/ground/ground-1f");
+        assert_eq!(keys.ground_of(&keys.alive_ground(&g)), Some("ground-1f"));
+        assert_eq!(keys.ground_of("aerotouch/uav-2/alive/ground/ground-1f"), None);
+        for bad in ["", "a/b", "*", "G", &"g".repeat(65)] {
+            assert!(GroundId::new(bad).is_err(), "{bad:?}");
+        }
     }
 
     #[test]

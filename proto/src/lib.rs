@@ -4,11 +4,13 @@
 //! derivatives, checked for C⁴ and Theorem 1's condition), the mode vocabulary, the
 //! messages ([`message`]), their encoding on the wire ([`wire`]: JSON in an envelope with
 //! schema version, sender, sequence number and sender time; binary camera frames) and
-//! the Zenoh key expressions ([`keys`]), and the paper's tracking metrics ([`metrics`]),
+//! the Zenoh key expressions ([`keys`]), the command lease ([`lease`]: one commander per
+//! vehicle), and the paper's tracking metrics ([`metrics`]),
 //! which the lockstep runner and the ground station both compute, and the configurations'
 //! parameter specs ([`param`]). docs/protocol.md is the written schema.
 
 pub mod keys;
+pub mod lease;
 pub mod message;
 pub mod metrics;
 pub mod mode;

@@ -82,6 +82,27 @@ impl Kind for ModeRequest {
     const KIND: &'static str = "mode";
 }
 
+/// ground → onboard, `cmd/lease`: the command lease ([`crate::lease`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LeaseRequest {
+    pub action: LeaseAction,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LeaseAction {
+    /// Take the lease from whoever holds it (an explicit operator action; the holder sees
+    /// it in the telemetry, and its commands are refused from then on).
+    TakeOver,
+    /// Give it up (a station exiting; only from the holder).
+    Release,
+}
+
+impl Kind for LeaseRequest {
+    const KIND: &'static str = "lease";
+}
+
 /// ground → onboard, a query on `cmd/params`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "op", rename_all = "snake_case", deny_unknown_fields)]
@@ -271,6 +292,26 @@ pub struct StateTelemetry {
     /// `latched`.
     pub f_d_source: FdSource,
     pub latency: LatencyStats,
+    /// Who commands the vehicle ([`crate::lease`]).
+    #[serde(default)]
+    pub lease: LeaseTelemetry,
+}
+
+/// The command lease as the agent sees it.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LeaseTelemetry {
+    /// The ground that holds the lease (its `sender` name), null when free.
+    pub holder: Option<String>,
+    /// Ground liveliness tokens up (the holder and observers that declare one).
+    pub grounds: u64,
+    /// Commands refused because another ground holds the lease (or the sender is not a
+    /// live ground), since the agent started.
+    pub refused: u64,
+    /// Takeovers since the agent started.
+    pub takeovers: u64,
+    /// The last refusal's reason.
+    pub last_refusal: Option<String>,
 }
 
 /// The agent's latencies over its last few hundred events, each as [p50, p99] in

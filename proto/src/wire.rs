@@ -1,7 +1,7 @@
 //! The encoding on the wire (docs/protocol.md is its written form).
 //!
 //! **JSON messages.** Every message is one UTF-8 JSON object, an [`Envelope`]:
-//! `{"schema": 2, "kind": "state", "sender": "onboard", "seq": 42, "stamp_s": 1765612345.25,
+//! `{"schema": 3, "kind": "state", "sender": "onboard", "seq": 42, "stamp_s": 1765612345.25,
 //! "body": {...}}`: the schema version, what the body is, who sent it, the sender's
 //! sequence number (from 0, +1 per message on that key) and the sender's clock (Unix time,
 //! seconds). Python decodes it with `json.loads`. Decoding checks the version, the kind,
@@ -15,7 +15,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// The version of every message shape in this crate. A receiver rejects other versions.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// The largest JSON message a receiver accepts, bytes.
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024;
@@ -234,12 +234,7 @@ impl CommandGate {
         now_s: f64,
         max_age_s: f64,
     ) -> Result<Admitted, GateError> {
-        let age_s = now_s - stamp_s;
-        // NaN (no usable stamp) is stale too.
-        let within = age_s.abs() <= max_age_s;
-        if !within {
-            return Err(GateError::Stale { age_s, max_age_s });
-        }
+        check_age(stamp_s, now_s, max_age_s)?;
         match &mut self.session {
             Some((current, last)) if current == sender => {
                 if seq <= *last {
@@ -257,6 +252,19 @@ impl CommandGate {
                 Ok(Admitted { new_session: true })
             }
         }
+    }
+}
+
+/// Whether a command stamped `stamp_s` (its sender's clock) is within `max_age_s` of
+/// `now_s` (ours), either way: the gate's first check, stateless (the agent makes it before
+/// the command lease's, so a replay is a replay whoever holds the lease).
+pub fn check_age(stamp_s: f64, now_s: f64, max_age_s: f64) -> Result<(), GateError> {
+    let age_s = now_s - stamp_s;
+    // NaN (no usable stamp) is stale too.
+    if age_s.abs() <= max_age_s {
+        Ok(())
+    } else {
+        Err(GateError::Stale { age_s, max_age_s })
     }
 }
 

@@ -20,6 +20,7 @@ fn the_protocol_page_names_every_key_and_kind() {
     for kind in [
         ForceCommand::KIND,
         ModeRequest::KIND,
+        LeaseRequest::KIND,
         ParamRequest::KIND,
         ParamReply::KIND,
         StateTelemetry::KIND,
@@ -53,6 +54,7 @@ fn the_protocol_page_names_every_field() {
         safing: None,
         f_d_source: aerotouch_proto::mode::FdSource::Standby,
         latency: LatencyStats::default(),
+        lease: LeaseTelemetry::default(),
     };
     let features = FeaturesTelemetry {
         capture_time_s: 0.0,
@@ -66,6 +68,11 @@ fn the_protocol_page_names_every_field() {
         serde_json::to_value(state.link).expect("json"),
         serde_json::to_value(state.counters).expect("json"),
         serde_json::to_value(state.latency).expect("json"),
+        serde_json::to_value(&state.lease).expect("json"),
+        serde_json::to_value(LeaseRequest {
+            action: LeaseAction::TakeOver,
+        })
+        .expect("json"),
         serde_json::to_value(SimTruth {
             time_s: 0.0,
             axial_force_n: 0.0,

@@ -138,6 +138,13 @@ fn state(g: &mut Gen) -> StateTelemetry {
             frame_to_setpoint_ms: g.bool().then(|| g.arr()),
             capture_to_setpoint_ms: g.bool().then(|| g.arr()),
         },
+        lease: LeaseTelemetry {
+            holder: g.bool().then(|| format!("ground-{}", g.next())),
+            grounds: g.next(),
+            refused: g.next(),
+            takeovers: g.next(),
+            last_refusal: g.bool().then(|| "held by ground-1".to_string()),
+        },
     }
 }
 
@@ -191,6 +198,8 @@ fn every_message_round_trips() {
             ModeCommand::Hold,
         ][(g.next() % 4) as usize];
         round_trip(ModeRequest { command }, &mut g);
+        let action = [LeaseAction::TakeOver, LeaseAction::Release][(g.next() % 2) as usize];
+        round_trip(LeaseRequest { action }, &mut g);
         let names: Vec<String> = (0..g.next() % 4).map(|_| g.name()).collect();
         round_trip(ParamRequest::Get { names }, &mut g);
         let values: BTreeMap<String, f64> = (0..g.next() % 4).map(|_| (g.name(), g.f64())).collect();

@@ -13,8 +13,10 @@ use aerotouch_e2e::{binary, free_udp_port, run_with_deadline, serial, Proc, Temp
 use aerotouch_link::security::Identity;
 use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Principal, Role, Security};
-use aerotouch_proto::keys::{Keys, VehicleId};
-use aerotouch_proto::message::{ModeRequest, ParamReply, ParamRequest, SimFault, StateTelemetry};
+use aerotouch_proto::keys::{GroundId, Keys, VehicleId};
+use aerotouch_proto::message::{
+    ForceCommand, LeaseAction, LeaseRequest, ModeRequest, ParamReply, ParamRequest, SimFault, StateTelemetry,
+};
 use aerotouch_proto::mode::{FdSource, Trip};
 use aerotouch_proto::wire::Sender;
 use aerotouch_proto::{Mode, ModeCommand};
@@ -152,6 +154,16 @@ impl Vehicle {
 
     /// `aerotouch-ground <command> ...` on this vehicle, listening where the agent connects.
     fn ground(&self, command: &str, args: &[&str]) -> Proc {
+        self.ground_at(command, &["--listen", &self.ground], args)
+    }
+
+    /// A second operator's `aerotouch-ground <command> ...`: a client of the vehicle's
+    /// router (the first ground's router has the agent's connection).
+    fn second_ground(&self, command: &str, args: &[&str]) -> Proc {
+        self.ground_at(command, &["--role", "client", "--connect", &self.onboard_endpoint], args)
+    }
+
+    fn ground_at(&self, command: &str, link: &[&str], args: &[&str]) -> Proc {
         let mut all = vec![
             command,
             "--rerun",
@@ -160,11 +172,10 @@ impl Vehicle {
             "off",
             "--vehicle",
             self.keys.vehicle().as_str(),
-            "--listen",
-            &self.ground,
             "--keys",
             self.key_dir.path().to_str().expect("utf-8 path"),
         ];
+        all.extend_from_slice(link);
         all.extend_from_slice(args);
         let args: Vec<String> = all.iter().map(|x| x.to_string()).collect();
         Proc::spawn("ground", &binary("aerotouch-ground"), &args)
@@ -242,6 +253,23 @@ impl Watcher {
             .declare_publisher(key.to_string())
             .wait()
             .expect("publisher")
+    }
+
+    /// A ground of the test's own on this session: its liveliness token (the agent obeys
+    /// only a live ground, docs/protocol.md "The command lease") and its sender, once the
+    /// agent counts the token.
+    fn ground(&self, v: &Vehicle, name: &str) -> (aerotouch_link::zenoh::liveliness::LivelinessToken, Sender) {
+        let before = self.latest().map_or(0, |s| s.lease.grounds);
+        let token = self
+            .session
+            .liveliness()
+            .declare_token(v.keys.alive_ground(&GroundId::new(name).expect("a ground name")))
+            .wait()
+            .expect("token");
+        self.wait_for("the agent to see the test's ground", Duration::from_secs(5), v, |s| {
+            s.lease.grounds > before
+        });
+        (token, Sender::new(name))
     }
 }
 
@@ -386,6 +414,7 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     let w = Watcher::new(&v);
     // Declared at the start, as a station declares its publishers (used below).
     let mode = w.publisher(&v.keys.cmd_mode());
+    let lease = w.publisher(&v.keys.cmd_lease());
     let _ground = v.ground("fly", &["--profile", "sine", "--duration", "60"]);
     w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
     std::thread::sleep(Duration::from_secs(2));
@@ -420,9 +449,22 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
         after.iter().all(|(_, s)| s.control.mode != Mode::Track),
         "tracked on without a flight controller"
     );
-    // Align is refused while it is lost.
+    // Align is refused while it is lost, from whoever commands: the test takes command
+    // over from the flying ground first.
+    let (_token, mut ground) = w.ground(&v, "test-ground");
+    lease
+        .put(ground.encode(
+            &LeaseRequest {
+                action: LeaseAction::TakeOver,
+            },
+            unix_now_s(),
+        ))
+        .wait()
+        .expect("put");
+    w.wait_for("the takeover", Duration::from_secs(3), &v, |s| {
+        s.lease.holder.as_deref() == Some("test-ground")
+    });
     let before = w.latest().expect("telemetry").counters.commands_rejected;
-    let mut ground = Sender::new("test-ground");
     // Pressed once: it must arrive (a CI run once lost a first align on a fresh publisher,
     // before the QUIC links kept to one stream, `aerotouch_link::quic_link_endpoint`).
     mode.put(ground.encode(
@@ -445,6 +487,137 @@ fn a_silent_flight_controller_stops_the_task_and_blocks_new_ones() {
     assert!(w
         .latest()
         .is_some_and(|s| s.control.mode != Mode::Align && s.control.mode != Mode::Track));
+}
+
+/// Two operators, one vehicle: the flying ground holds the command lease; a second live
+/// ground's commands are refused, counted and named, and leave the flight alone; a second
+/// station says who commands and takes over only when told; the first sees it and stops;
+/// the vehicle ramps down and retreats, and then obeys the new commander.
+#[test]
+fn a_second_ground_is_refused_until_it_takes_over() {
+    let _one = serial();
+    let v = Vehicle::start("e2e-lease");
+    let w = Watcher::new(&v);
+    let (mode, force) = (w.publisher(&v.keys.cmd_mode()), w.publisher(&v.keys.cmd_force()));
+    let mut first = v.ground("fly", &["--profile", "sine", "--duration", "60"]);
+    w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
+    let holder = w
+        .latest()
+        .and_then(|s| s.lease.holder)
+        .expect("the flying ground holds the lease");
+    assert!(holder.starts_with("ground-"), "{holder}");
+
+    // A second live ground commands: a retreat, a sample, a parameter set. All refused.
+    let (_token, mut second) = w.ground(&v, "second-ground");
+    let before = w.latest().expect("telemetry");
+    let commanded = unix_now_s();
+    let retreat = ModeRequest {
+        command: ModeCommand::Retreat,
+    };
+    mode.put(second.encode(&retreat, unix_now_s())).wait().expect("put");
+    let sample = ForceCommand::Sample {
+        jet: [6.0, 0.0, 0.0, 0.0, 0.0],
+        hold_s: 0.25,
+    };
+    force.put(second.encode(&sample, unix_now_s())).wait().expect("put");
+    let set = ParamRequest::Set {
+        values: BTreeMap::from([("controller.gains.lambda3".to_string(), 0.5)]),
+    };
+    let replies = w
+        .session
+        .get(v.keys.cmd_params())
+        .payload(second.encode(&set, unix_now_s()))
+        .timeout(Duration::from_secs(3))
+        .wait()
+        .expect("get");
+    let reply = decode_sample::<ParamReply>(
+        replies
+            .recv_timeout(Duration::from_secs(3))
+            .expect("recv")
+            .expect("a reply")
+            .result()
+            .expect("ok"),
+    )
+    .expect("decodes")
+    .body;
+    assert!(
+        reply.values.is_empty() && reply.rejected["*"].contains(&holder),
+        "{reply:?}"
+    );
+    w.wait_for("the refusals counted", Duration::from_secs(3), &v, |s| {
+        s.lease.refused >= before.lease.refused + 3
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    let after = w.latest().expect("telemetry");
+    assert_eq!(after.lease.refused - before.lease.refused, 3, "{:?}", after.lease);
+    assert!(
+        after.counters.commands_rejected >= before.counters.commands_rejected + 3,
+        "{:?}",
+        after.counters
+    );
+    let why = after.lease.last_refusal.clone().unwrap_or_default();
+    assert!(why.contains(&holder), "the refusal names the holder: {why}");
+    assert_eq!(after.lease.holder.as_deref(), Some(holder.as_str()));
+    // The flight went on: tracking, the holder's stream (the sine's 1–3 N), never the
+    // second's 6 N.
+    let disturbed = w
+        .since(commanded)
+        .into_iter()
+        .find(|(_, s)| s.control.mode != Mode::Track || s.f_d_source != FdSource::Stream || s.control.f_d_n > 3.05);
+    assert!(disturbed.is_none(), "the flight was disturbed: {disturbed:?}");
+
+    // A second operator's station: told who commands, it sends nothing until `take-over`.
+    let mut station = v.second_ground("station", &[]);
+    w.wait_for("the station's token", Duration::from_secs(20), &v, |s| s.lease.grounds >= 3);
+    station.send_line("align");
+    let start = Instant::now();
+    while !station.log().contains(&format!("is commanded by {holder}")) {
+        assert!(
+            start.elapsed() < Duration::from_secs(5),
+            "the station did not say who commands:
+{}",
+            station.log()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(w.latest().expect("telemetry").lease.refused, after.lease.refused);
+    let asked = unix_now_s();
+    station.send_line("take-over");
+    let took = w.wait_for("the takeover", Duration::from_secs(5), &v, |s| {
+        s.lease.holder.as_ref().is_some_and(|h| *h != holder && h.starts_with("ground-"))
+    });
+    let new_holder = w.latest().and_then(|s| s.lease.holder).expect("a holder");
+    assert_eq!(w.latest().expect("telemetry").lease.takeovers, 1);
+    // The old holder sees it and stops; its stream ends, so the vehicle ramps down and
+    // retreats (the new commander streams nothing).
+    let status = first.wait(Duration::from_secs(30));
+    assert!(!status.success(), "the flight ended as if nothing happened");
+    assert!(
+        first.log().contains(&format!("{new_holder} took command of vehicle e2e-lease over")),
+        "{}",
+        first.log()
+    );
+    let lost = w.wait_for("the old stream's end", Duration::from_secs(5), &v, |s| {
+        s.safing == Some(Trip::StreamLost)
+    });
+    w.wait_for("hover after the retreat", Duration::from_secs(30), &v, |s| {
+        s.control.mode == Mode::Hover
+    });
+    eprintln!(
+        "takeover: {:.0} ms from the operator's command to the agent's telemetry; stream lost {:.0} ms later",
+        (took - asked) * 1e3,
+        (lost - took) * 1e3
+    );
+    // The new commander is obeyed.
+    station.send_line("align");
+    w.wait_for("align from the new commander", Duration::from_secs(10), &v, |s| {
+        s.control.mode == Mode::Align
+    });
+    station.send_line("hold");
+    station.send_line("quit");
+    station.wait(Duration::from_secs(10));
+    // It released the lease on the way out.
+    w.wait_for("the lease released", Duration::from_secs(5), &v, |s| s.lease.holder.is_none());
 }
 
 /// Garbage and out-of-range commands from a raw Zenoh client: each rejected and counted,
@@ -501,8 +674,9 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
     for (p, bytes) in &malformed {
         put(p, bytes.clone());
     }
-    // Well-formed but refused by the supervisor (counted as commands_rejected).
-    let mut s = Sender::new("attacker-2");
+    // Well-formed but refused by the supervisor (counted as commands_rejected), from a
+    // live ground (the lease would refuse any other before the supervisor saw it).
+    let (token, mut s) = w.ground(&v, "attacker-2");
     let refused = [
         r#"{"type":"sample","jet":[100.0,0,0,0,0],"hold_s":0.2}"#,
         r#"{"type":"sample","jet":[1.0,-100.0,0,0,0],"hold_s":0.2}"#,
@@ -562,7 +736,7 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
         let replies = w
             .session
             .get(v.keys.cmd_params())
-            .payload(Sender::new("test").encode(req, unix_now_s()))
+            .payload(Sender::new("attacker-2").encode(req, unix_now_s()))
             .timeout(Duration::from_secs(3))
             .wait()
             .expect("get");
@@ -604,8 +778,11 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
     // Replayed mode commands are refused and counted, nothing applied: an hour-old align
     // (an outsider replaying a capture), and an align repeating a sequence its sender has
     // passed (the same identity at 0 again).
+    // attacker-2 leaves (its lease ends with its token), the replayer is a live ground.
+    drop(token);
+    w.wait_for("the lease free", Duration::from_secs(5), &v, |s| s.lease.holder.is_none());
+    let (_replayer_token, mut replayer) = w.ground(&v, "replayer");
     let before = w.latest().expect("telemetry");
-    let mut replayer = Sender::new("replayer");
     let hold = ModeRequest {
         command: ModeCommand::Hold,
     };

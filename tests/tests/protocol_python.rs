@@ -62,6 +62,7 @@ fn python_decodes_messages_and_frames_with_the_standard_library() {
         safing: None,
         f_d_source: aerotouch_proto::mode::FdSource::Standby,
         latency: LatencyStats::default(),
+        lease: Default::default(),
     };
     sender.encode(&state, 1.0); // seq 0
     let state_bytes = sender.encode(&state, 1_765_612_345.25); // seq 1

@@ -543,6 +543,11 @@
     safing.classList.toggle('active', Boolean(tel && tel.safing));
     setText($('fd-source'), tel ? tel.f_d_source : '—');
     setText($('ground-source'), view.ground ? view.ground.f_d_source : '—');
+    // The command lease: this station, another ground (then it may take over), or free.
+    const holder = tel && tel.lease ? tel.lease.holder : null;
+    const mine = Boolean(holder && view.ground && holder === view.ground.identity);
+    setText($('lease-holder'), !tel ? '—' : !holder ? 'free' : mine ? 'this station' : holder);
+    $('btn-take-over').hidden = !holder || mine;
     // Said only when something is wrong: no telemetry, or none for a while.
     const age = $('telemetry-age');
     setText(age, ageMs === null ? 'no telemetry yet'
@@ -586,6 +591,7 @@
       });
     }
     $('estop').addEventListener('click', () => command('E-STOP', '/api/estop', {}));
+    $('btn-take-over').addEventListener('click', () => command('take over', '/api/lease/take-over', {}));
   }
 
   function showProfileParams() {

@@ -370,6 +370,14 @@ async function main() {
         }
         await sleep(SAMPLE_PERIOD_MS);
       }
+      // This station commands: the header says so, and offers no takeover.
+      let holder = '';
+      await waitFor('#lease-holder showing "this station"', 3000,
+        async () => (holder = (await page.textContent('#lease-holder')).trim()) === 'this station',
+        () => `#lease-holder "${holder}"`);
+      if (await page.isVisible('#btn-take-over')) {
+        throw new StepFailed('"take over" offered while this station commands');
+      }
     });
 
     await step('d', 'a sine profile started from the form moves f_d', async () => {

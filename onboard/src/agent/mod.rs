@@ -28,9 +28,10 @@ use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{unix_now_s, LinkConfig, Outlet, Ticker};
 use aerotouch_model::board::BoardSpec;
 use aerotouch_proto::keys::Keys;
+use aerotouch_proto::lease::{CommandLease, Granted, LeaseRefusal};
 use aerotouch_proto::message::{
-    AgentCounters, FeaturesTelemetry, ForceCommand, LatencyStats, LinkHealth, ModeRequest, ParamReply, ParamRequest,
-    StateTelemetry,
+    AgentCounters, FeaturesTelemetry, ForceCommand, LatencyStats, LeaseAction, LeaseRequest, LinkHealth, ModeRequest,
+    ParamReply, ParamRequest, StateTelemetry,
 };
 use aerotouch_proto::mode::TransitionReason;
 use aerotouch_proto::param::{self, Spec};
@@ -80,6 +81,9 @@ pub struct RuntimeConfig {
     /// clock, either way, is refused as stale or replayed: the ground's clock must agree
     /// with the vehicle's to within it (NTP), s.
     pub max_command_age_s: f64,
+    /// The command lease lapses after this long without a command from its holder while
+    /// the vehicle hovers (docs/protocol.md, "The command lease"), s.
+    pub command_lease_s: f64,
 }
 
 impl Default for RuntimeConfig {
@@ -91,6 +95,7 @@ impl Default for RuntimeConfig {
             state_timeout_s: aerotouch_control::agent_core::DEFAULT_STATE_TIMEOUT_S,
             heartbeat_timeout_s: 1.5,
             max_command_age_s: 2.0,
+            command_lease_s: aerotouch_proto::lease::DEFAULT_LAPSE_S,
         }
     }
 }
@@ -107,6 +112,7 @@ impl RuntimeConfig {
             .open_below()
             .fixed()
             .safety(),
+        Spec::within("command_lease_s", "s", 1.0, 3600.0).fixed(),
     ];
 }
 
@@ -180,7 +186,8 @@ struct Shared {
     context: Arc<LogContext>,
     /// Messages that did not decode, or did not fit in the command queue.
     rejects: Rejects,
-    ground_alive: AtomicBool,
+    /// Who commands the vehicle, and which grounds are alive.
+    lease: Mutex<CommandLease>,
     frames: AtomicU64,
     frames_lost: AtomicU64,
     /// The lost frames by the extractor's reason (`LossReason::ALL`'s order), then the
@@ -189,14 +196,22 @@ struct Shared {
 }
 
 impl Shared {
-    fn new(context: Arc<LogContext>) -> Self {
+    fn new(context: Arc<LogContext>, lease_lapse_s: f64) -> Self {
         Shared {
             rejects: Rejects::new(context.clone()),
             context,
-            ground_alive: AtomicBool::new(false),
+            lease: Mutex::new(CommandLease::new(lease_lapse_s)),
             frames: AtomicU64::new(0),
             frames_lost: AtomicU64::new(0),
             frames_lost_by: std::array::from_fn(|_| AtomicU64::new(0)),
+        }
+    }
+
+    /// Logs a command the lease refused: the first few, then every 500th.
+    fn lease_refused(&self, what: &str, e: &LeaseRefusal, count: u64) {
+        if count <= 5 || count % 500 == 0 {
+            let c = &self.context;
+            warn!(vehicle = c.vehicle(), mode = c.mode(), what, refused = count, error = %e, "refused {what} #{count}: {e}");
         }
     }
 
@@ -226,7 +241,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
     let session = links
         .zenoh
         .open_warning(|w| warn!(vehicle = context.vehicle(), mode = context.mode(), "{w}"))?;
-    let shared = Arc::new(Shared::new(context.clone()));
+    let shared = Arc::new(Shared::new(context.clone(), cfg.agent.command_lease_s));
     let rejects = Arc::new(Rejects::new(context.clone()));
     // Bounded: a flood of commands is dropped (and counted) in the callback, never queued
     // in front of the control thread.
@@ -242,7 +257,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
             .declare_subscriber(keys.cmd_force())
             .callback(move |sample| {
                 let now = unix_now_s();
-                match admit::<ForceCommand>(&sample, &gate, now, max_age_s) {
+                match admit::<ForceCommand>(&sample, &gate, &shared, now, max_age_s) {
                     Ok((env, a)) => {
                         if tx
                             .try_send((Inbound::Force(env.body, env.stamp_s, a.new_session), now))
@@ -251,7 +266,8 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                             shared.rejects.add("cmd/force (queue full)", &"dropped");
                         }
                     }
-                    Err(e) => shared.rejects.add("cmd/force", &e),
+                    Err(Refused::Message(e)) => shared.rejects.add("cmd/force", &e),
+                    Err(Refused::Lease(e, n)) => shared.lease_refused("cmd/force", &e, n),
                 }
             })
             .wait()
@@ -264,13 +280,68 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
             .declare_subscriber(keys.cmd_mode())
             .callback(move |sample| {
                 let now = unix_now_s();
-                match admit::<ModeRequest>(&sample, &gate, now, max_age_s) {
+                match admit::<ModeRequest>(&sample, &gate, &shared, now, max_age_s) {
                     Ok((env, _)) => {
                         if tx.try_send((Inbound::Mode(env.body), now)).is_err() {
                             shared.rejects.add("cmd/mode (queue full)", &"dropped");
                         }
                     }
-                    Err(e) => shared.rejects.add("cmd/mode", &e),
+                    Err(Refused::Message(e)) => shared.rejects.add("cmd/mode", &e),
+                    Err(Refused::Lease(e, n)) => shared.lease_refused("cmd/mode", &e, n),
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!(e))?
+    };
+    // Takeovers and releases: through their own gate (age, sequence), then the lease.
+    let _lease_sub = {
+        let shared = shared.clone();
+        let gate = Mutex::new(CommandGate::default());
+        session
+            .declare_subscriber(keys.cmd_lease())
+            .callback(move |sample| {
+                let now = unix_now_s();
+                let env = match aerotouch_link::decode_sample::<LeaseRequest>(&sample)
+                    .map_err(|e| e.to_string())
+                    .and_then(|env| {
+                        let mut g = gate.lock().map_err(|e| e.to_string())?;
+                        g.admit(&env.sender, env.seq, env.stamp_s, now, max_age_s)
+                            .map_err(|e| e.to_string())?;
+                        Ok(env)
+                    }) {
+                    Ok(env) => env,
+                    Err(e) => return shared.rejects.add("cmd/lease", &e),
+                };
+                let Ok(mut lease) = shared.lease.lock() else { return };
+                let result = match env.body.action {
+                    LeaseAction::TakeOver => lease.take_over(&env.sender, now).map(Some),
+                    LeaseAction::Release => lease.release(&env.sender).map(|()| None),
+                };
+                let (count, c) = (lease.refused(), &shared.context);
+                drop(lease);
+                match result {
+                    Ok(Some(Granted::TookOver { from })) => warn!(
+                        vehicle = c.vehicle(),
+                        mode = c.mode(),
+                        holder = env.sender.as_str(),
+                        from = from.as_str(),
+                        "{} took command over from {from}",
+                        env.sender
+                    ),
+                    Ok(Some(_)) => info!(
+                        vehicle = c.vehicle(),
+                        mode = c.mode(),
+                        holder = env.sender.as_str(),
+                        "{} holds the command lease",
+                        env.sender
+                    ),
+                    Ok(None) => info!(
+                        vehicle = c.vehicle(),
+                        mode = c.mode(),
+                        "{} released the command lease",
+                        env.sender
+                    ),
+                    Err(e) => shared.lease_refused("cmd/lease", &e, count),
                 }
             })
             .wait()
@@ -280,22 +351,40 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
         .declare_queryable(keys.cmd_params())
         .wait()
         .map_err(|e| anyhow!(e))?;
+    // Every ground's token: the commander's going ends the lease (and is "ground lost" to
+    // the supervisor); an observer's coming and going changes nothing.
     let _ground_sub = {
-        let shared = shared.clone();
+        let (shared, keys) = (shared.clone(), keys.clone());
         session
             .liveliness()
-            .declare_subscriber(keys.alive_ground())
+            .declare_subscriber(keys.alive_grounds())
             .history(true)
             .callback(move |sample| {
+                let Some(ground) = keys.ground_of(sample.key_expr().as_str()) else {
+                    return shared.rejects.add("alive/ground", &"not a ground name");
+                };
                 let alive = sample.kind() == SampleKind::Put;
-                shared.ground_alive.store(alive, Ordering::Relaxed);
+                let Ok(mut lease) = shared.lease.lock() else { return };
+                let was_commander = if alive {
+                    lease.ground_up(ground);
+                    false
+                } else {
+                    lease.ground_down(ground)
+                };
+                drop(lease);
                 let c = &shared.context;
                 info!(
                     vehicle = c.vehicle(),
                     mode = c.mode(),
-                    ground = alive,
-                    "ground {}",
-                    if alive { "connected" } else { "gone" }
+                    ground,
+                    alive,
+                    "ground {}: {ground}{}",
+                    if alive { "connected" } else { "gone" },
+                    if was_commander {
+                        " (it held the command lease)"
+                    } else {
+                        ""
+                    }
                 );
             })
             .wait()
@@ -401,12 +490,26 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
         last_now = now;
         let fc_status = fc.status(now);
         let view = fc.view();
+        let mode = core.mode();
+        let (commander_alive, lease_view) = match shared.lease.lock() {
+            Ok(mut lease) => {
+                if let Some(lapsed) = lease.tick(now, mode == Mode::Hover) {
+                    info!(
+                        vehicle = context.vehicle(),
+                        mode = mode.as_str(),
+                        "the command lease of {lapsed} lapsed (no command for {} s)",
+                        agent_cfg.agent.command_lease_s
+                    );
+                }
+                (lease.commander_alive(), lease.telemetry())
+            }
+            Err(_) => (false, Default::default()),
+        };
         let link_state = Links {
-            ground_alive: shared.ground_alive.load(Ordering::Relaxed),
+            ground_alive: commander_alive,
             flight_controller: fc_status,
             fc_ready: view.armed && view.offboard,
         };
-        let mode = core.mode();
         // Commands in arrival order.
         inbound.clear();
         while let Ok((msg, recv_s)) = rx.try_recv() {
@@ -506,7 +609,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
         // Parameter queries, answered between ticks.
         // One per tick: a flood of queries cannot delay the setpoints.
         if let Ok(Some(query)) = params.try_recv() {
-            let reply = answer_params(&query, &catalog, &mut agent_cfg, out.telemetry.mode, &mut core);
+            let reply = answer_params(&query, &catalog, &mut agent_cfg, out.telemetry.mode, &mut core, &shared);
             let bytes = aerotouch_proto::wire::encode("onboard", tick, unix_now_s(), &reply);
             if let Err(e) = query.reply(keys.cmd_params(), bytes).wait() {
                 warn!(
@@ -556,7 +659,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                     frames_lost: shared.frames_lost.load(Ordering::Relaxed),
                     frames_invalid: tel.frames_invalid,
                     inputs_rejected: tel.inputs_rejected,
-                    commands_rejected: tel.commands_rejected + core.supervisor().commands_refused,
+                    commands_rejected: tel.commands_rejected + core.supervisor().commands_refused + lease_view.refused,
                     messages_rejected: shared.rejects.count() + rejects.count() + view.rejected,
                 },
                 safing: decision.safing,
@@ -566,6 +669,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                     frame_to_setpoint_ms: frame_latency.p50_p99(),
                     capture_to_setpoint_ms: capture_latency.p50_p99(),
                 },
+                lease: lease_view,
             };
             // The state and joints are null when unusable; the loop's outputs are finite
             // (its input rules replace what is not).
@@ -625,18 +729,45 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
     Ok(())
 }
 
-/// A command decoded and through its key's gate, or why not (for the reject count).
+/// Why a command was not let through.
+enum Refused {
+    /// It did not decode, or its stamp or sequence was refused (`messages_rejected`).
+    Message(String),
+    /// The command lease refused its sender, the lease's refusal count so far.
+    Lease(LeaseRefusal, u64),
+}
+
+/// A command decoded, fresh, from the lease's holder (or taking a free lease) and through
+/// its key's gate, or why not. In this order: a replay is a replay whoever holds the lease,
+/// and a refused sender never reaches the gate (it would restart the holder's stream).
 fn admit<T: serde::de::DeserializeOwned + aerotouch_proto::wire::Kind>(
     sample: &aerotouch_link::zenoh::sample::Sample,
     gate: &Mutex<CommandGate>,
+    shared: &Shared,
     now_s: f64,
     max_age_s: f64,
-) -> Result<(aerotouch_proto::wire::Envelope<T>, Admitted), String> {
-    let env = aerotouch_link::decode_sample::<T>(sample).map_err(|e| e.to_string())?;
-    let mut gate = gate.lock().map_err(|e| e.to_string())?;
+) -> Result<(aerotouch_proto::wire::Envelope<T>, Admitted), Refused> {
+    let message = |e: &dyn std::fmt::Display| Refused::Message(e.to_string());
+    let env = aerotouch_link::decode_sample::<T>(sample).map_err(|e| message(&e))?;
+    aerotouch_proto::wire::check_age(env.stamp_s, now_s, max_age_s).map_err(|e| message(&e))?;
+    let mut lease = shared.lease.lock().map_err(|e| message(&e))?;
+    if let Err(e) = lease.check(&env.sender) {
+        return Err(Refused::Lease(e, lease.refused()));
+    }
+    let mut gate = gate.lock().map_err(|e| message(&e))?;
     let admitted = gate
         .admit(&env.sender, env.seq, env.stamp_s, now_s, max_age_s)
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| message(&e))?;
+    if lease.renew(&env.sender, now_s) == Granted::Acquired {
+        let c = &shared.context;
+        info!(
+            vehicle = c.vehicle(),
+            mode = c.mode(),
+            holder = env.sender.as_str(),
+            "{} holds the command lease",
+            env.sender
+        );
+    }
     Ok((env, admitted))
 }
 
@@ -651,9 +782,26 @@ fn answer_params(
     cfg: &mut AgentConfig,
     mode: Mode,
     core: &mut AgentCore,
+    shared: &Shared,
 ) -> ParamReply {
     let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
     let request = match decode::<ParamRequest>(&bytes) {
+        // A set commands the vehicle: only from the lease's holder (or taking a free one).
+        Ok(env) if matches!(env.body, ParamRequest::Set { .. }) => {
+            let allowed = shared.lease.lock().map_err(|e| e.to_string()).and_then(|mut lease| {
+                lease.check(&env.sender).map_err(|e| e.to_string())?;
+                lease.renew(&env.sender, unix_now_s());
+                Ok(())
+            });
+            if let Err(e) = allowed {
+                return ParamReply {
+                    values: BTreeMap::new(),
+                    rejected: BTreeMap::from([("*".to_string(), e)]),
+                    specs: BTreeMap::new(),
+                };
+            }
+            env.body
+        }
         Ok(env) => env.body,
         Err(e) => {
             return ParamReply {
@@ -768,7 +916,7 @@ mod tests {
     /// the table but counted like the others, nothing for reasons that did not occur.
     #[test]
     fn loss_reasons_are_counted_by_name() {
-        let shared = Shared::new(Arc::new(LogContext::new("v1")));
+        let shared = Shared::new(Arc::new(LogContext::new("v1")), 30.0);
         assert_eq!(shared.loss_reasons(), "");
         let at = |r: LossReason| LossReason::ALL.iter().position(|x| *x == r).expect("listed");
         shared.frames_lost_by[at(LossReason::AtBorder)].fetch_add(1, Ordering::Relaxed);
