@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 /// New certificates for one run in `dir` (the last run's removed): a CA, the ground's and
 /// the vehicle's and its simulator's, as `aerotouch-ground keys init` makes them.
-pub fn fresh_keys(dir: &Path, vehicle: &str) -> Result<()> {
+pub fn fresh_keys(dir: &Path, vehicles: &[String]) -> Result<()> {
     match std::fs::remove_dir_all(dir) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
             return Err(e).with_context(|| format!("removing the last run's {}", dir.display()))
@@ -28,7 +28,10 @@ pub fn fresh_keys(dir: &Path, vehicle: &str) -> Result<()> {
     crate::keys::init(
         dir,
         &crate::keys::Request {
-            vehicles: vec![aerotouch_proto::keys::VehicleId::new(vehicle)?],
+            vehicles: vehicles
+                .iter()
+                .map(|v| aerotouch_proto::keys::VehicleId::new(v))
+                .collect::<Result<_, _>>()?,
             ground: true,
             hosts: Vec::new(),
             days: 2,

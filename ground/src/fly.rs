@@ -14,6 +14,7 @@ use anyhow::{bail, Result};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
 /// What f_d the flight streams from first contact.
@@ -74,6 +75,134 @@ pub struct FlyOptions {
     /// Take the vehicle's command lease from the ground that holds it (otherwise such a
     /// vehicle is an error: it is another operator's).
     pub take_over: bool,
+    /// Several vehicles' profiles start together ([`fly_fleet`]); None: at contact.
+    pub common_start: Option<Arc<CommonStart>>,
+}
+
+/// A profile started on several vehicles at one time: each vehicle arrives in contact (or
+/// drops out before it), and once every one still flying is in contact they all start at
+/// the same instant, each holding the profile's first value until then.
+#[derive(Debug)]
+pub struct CommonStart {
+    state: Mutex<StartState>,
+    changed: Condvar,
+    /// How long the first in contact waits for the others before they start without them.
+    pub wait_s: f64,
+}
+
+#[derive(Debug)]
+struct StartState {
+    expected: usize,
+    arrived: usize,
+    first_arrival_s: Option<f64>,
+    start_s: Option<f64>,
+}
+
+/// After the last arrival, the start is this far ahead, so that every stream has it (ground
+/// clock, s).
+const START_MARGIN_S: f64 = 0.1;
+
+impl CommonStart {
+    pub fn new(vehicles: usize, wait_s: f64) -> Self {
+        CommonStart {
+            state: Mutex::new(StartState {
+                expected: vehicles,
+                arrived: 0,
+                first_arrival_s: None,
+                start_s: None,
+            }),
+            changed: Condvar::new(),
+            wait_s,
+        }
+    }
+
+    fn update(&self, f: impl FnOnce(&mut StartState)) {
+        if let Ok(mut s) = self.state.lock() {
+            f(&mut s);
+            if s.start_s.is_none() && s.arrived >= s.expected && s.expected > 0 {
+                s.start_s = Some(unix_now_s() + START_MARGIN_S);
+            }
+        }
+        self.changed.notify_all();
+    }
+
+    /// This vehicle is in contact.
+    fn arrive(&self) {
+        self.update(|s| {
+            s.arrived += 1;
+            s.first_arrival_s.get_or_insert(unix_now_s());
+        });
+    }
+
+    /// This vehicle will not arrive (it failed before contact).
+    fn leave(&self) {
+        self.update(|s| s.expected = s.expected.saturating_sub(1));
+    }
+
+    /// The common start, once known; after `wait_s` from the first arrival it is set for
+    /// whoever is in contact then.
+    fn start_s(&self) -> Option<f64> {
+        let mut s = self.state.lock().ok()?;
+        if s.start_s.is_none() && s.first_arrival_s.is_some_and(|t| unix_now_s() - t > self.wait_s) {
+            s.start_s = Some(unix_now_s() + START_MARGIN_S);
+        }
+        s.start_s
+    }
+}
+
+/// Leaves the common start on the way out of [`fly`] unless the vehicle arrived.
+struct Arrival<'a> {
+    start: Option<&'a CommonStart>,
+    arrived: bool,
+}
+
+impl Arrival<'_> {
+    fn arrive(&mut self) {
+        if let Some(s) = self.start.filter(|_| !self.arrived) {
+            s.arrive();
+            self.arrived = true;
+        }
+    }
+}
+
+impl Drop for Arrival<'_> {
+    fn drop(&mut self) {
+        if let Some(s) = self.start.filter(|_| !self.arrived) {
+            s.leave();
+        }
+    }
+}
+
+/// Flies `opts.plan` on every station at once, the profiles starting together
+/// ([`CommonStart`]): one thread each. The runs in the stations' order; a vehicle that
+/// failed is a run with its error as the outcome.
+pub fn fly_fleet(stations: &[Arc<Station>], opts: &FlyOptions, stop: &Arc<AtomicBool>) -> Vec<FlightRun> {
+    let start = Arc::new(CommonStart::new(stations.len(), opts.contact_timeout.as_secs_f64()));
+    let threads: Vec<_> = stations
+        .iter()
+        .map(|station| {
+            let (station, stop) = (station.clone(), stop.clone());
+            let opts = FlyOptions {
+                common_start: Some(start.clone()),
+                ..opts.clone()
+            };
+            std::thread::spawn(move || {
+                let name = station.keys.vehicle().to_string();
+                fly(&station, &opts, &stop, &mut || Ok(())).unwrap_or_else(|e| {
+                    eprintln!("aerotouch-ground: vehicle {name}: {e:#}");
+                    FlightRun::failed(&name, &format!("{e:#}"))
+                })
+            })
+        })
+        .collect();
+    threads
+        .into_iter()
+        .zip(stations)
+        .map(|(t, s)| {
+            t.join()
+                .unwrap_or_else(|_| FlightRun::failed(s.keys.vehicle().as_str(), "its thread panicked"))
+        })
+        .collect()
 }
 
 /// The JSON run entry, with the keys of the lockstep runner's.
@@ -94,6 +223,26 @@ pub struct FlightRun {
     pub latency: LatencyStats,
     pub counters: aerotouch_proto::message::AgentCounters,
     pub events: Vec<ModeEvent>,
+}
+
+impl FlightRun {
+    /// A vehicle's flight that ended in `error` (no telemetry scored).
+    pub fn failed(vehicle: &str, error: &str) -> Self {
+        FlightRun {
+            label: vehicle.to_string(),
+            filter: "risate",
+            gains: BTreeMap::new(),
+            metrics: None,
+            metrics_true: None,
+            outcome: format!("failed: {error}"),
+            t0_s: None,
+            samples: 0,
+            truth_samples: 0,
+            latency: LatencyStats::default(),
+            counters: Default::default(),
+            events: Vec::new(),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -120,6 +269,16 @@ pub fn fly(
     stop: &AtomicBool,
     health: &mut dyn FnMut() -> Result<()>,
 ) -> Result<FlightRun> {
+    let mut arrival = Arrival {
+        start: opts.common_start.as_deref(),
+        arrived: false,
+    };
+    // With others, each line says whose it is.
+    let who = if opts.common_start.is_some() {
+        format!("{}: ", station.keys.vehicle())
+    } else {
+        String::new()
+    };
     eprintln!(
         "aerotouch-ground: waiting for vehicle {} (agent, flight controller, features)",
         station.keys.vehicle()
@@ -171,7 +330,7 @@ pub fn fly(
     station.record(true);
     let commanded = unix_now_s();
     station.mode(ModeCommand::Align)?;
-    eprintln!("aerotouch-ground: align; the agent approaches on its own and tracks from contact");
+    eprintln!("aerotouch-ground: {who}align; the agent approaches on its own and tracks from contact");
     let mut events = Vec::new();
     let mut last_mode = Mode::Hover;
     let mut note_mode = |s: &Option<StateTelemetry>, events: &mut Vec<ModeEvent>| {
@@ -184,7 +343,7 @@ pub fn fly(
                 });
                 let why = s.mode_reason.map_or(String::new(), |r| format!(" ({})", r.as_str()));
                 eprintln!(
-                    "aerotouch-ground: mode {}{why} at {:.2} s",
+                    "aerotouch-ground: {who}mode {}{why} at {:.2} s",
                     s.control.mode,
                     unix_now_s() - commanded
                 );
@@ -218,10 +377,41 @@ pub fn fly(
         station.set_source(Source::Off);
         return Err(e);
     }
-    let started = unix_now_s();
+    // With others: hold the profile's first value in contact until all are in contact.
+    let started = match &opts.common_start {
+        None => unix_now_s(),
+        Some(common) => {
+            arrival.arrive();
+            let mut start = None;
+            let waited = wait_for(
+                "the common start",
+                Duration::from_secs_f64(common.wait_s + 1.0),
+                stop,
+                health,
+                || {
+                    start = common.start_s();
+                    start.is_some() || station.latest().is_some_and(|s| s.control.mode != Mode::Track)
+                },
+            )
+            .and_then(|()| taken(station));
+            if let Err(e) = waited {
+                station.set_source(Source::Off);
+                return Err(e);
+            }
+            start.unwrap_or_else(unix_now_s)
+        }
+    };
     station.set_source(opts.plan.source(started));
     let duration = opts.plan.duration_s();
-    eprintln!("aerotouch-ground: in contact; streaming the profile for {duration:.0} s");
+    eprintln!(
+        "aerotouch-ground: {} in contact; streaming the profile for {duration:.0} s{}",
+        station.keys.vehicle(),
+        if opts.common_start.is_some() {
+            " from the common start"
+        } else {
+            ""
+        }
+    );
     let mut last_progress = started;
     let mut left_track: Option<f64> = None;
     while unix_now_s() - started < duration {
@@ -233,7 +423,7 @@ pub fn fly(
             if s.control.mode != Mode::Track {
                 left_track = Some(now - started);
                 eprintln!(
-                    "aerotouch-ground: the agent left track ({}) at τ = {:.2} s",
+                    "aerotouch-ground: {who}the agent left track ({}) at τ = {:.2} s",
                     s.control.mode,
                     now - started
                 );
@@ -242,7 +432,7 @@ pub fn fly(
             if now - last_progress >= opts.progress_every_s {
                 last_progress = now;
                 eprintln!(
-                    "aerotouch-ground: τ {:5.1} / {duration:.0} s  f {:5.2} N  f_d {:5.2} N  s_z {}  f_d latency p50/p99 {}",
+                    "aerotouch-ground: {who}τ {:5.1} / {duration:.0} s  f {:5.2} N  f_d {:5.2} N  s_z {}  f_d latency p50/p99 {}",
                     now - started,
                     s.control.force_n,
                     s.control.f_d_n,
@@ -282,7 +472,16 @@ pub fn fly(
     let (rows, truth) = station.recorded();
     let last = station.latest();
     let t0 = rows.iter().find(|r| r.mode == Mode::Track).map(|r| r.time_s);
-    let (metrics, metrics_true, samples, truth_samples) = match t0 {
+    // The window counts from the profile's start: first contact, or the common start
+    // (the agent's clock and the ground's agree: one host, or NTP).
+    let window_from = t0.map(|t0| {
+        if opts.common_start.is_some() {
+            t0.max(started)
+        } else {
+            t0
+        }
+    });
+    let (metrics, metrics_true, samples, truth_samples) = match window_from {
         Some(t0) => score(&rows, &truth, t0, opts.window_s),
         None => (None, None, 0, 0),
     };
@@ -293,7 +492,7 @@ pub fn fly(
         (Some(_), _) => "ok".to_string(),
     };
     Ok(FlightRun {
-        label: "demo".into(),
+        label: station.keys.vehicle().to_string(),
         filter,
         gains,
         metrics,

@@ -114,6 +114,24 @@ fn write_new(path: &Path, text: &str, secret: bool) -> Result<()> {
 }
 
 /// `keys init DIR`: a new CA and the requested roles. DIR must not hold a CA already.
+/// The vehicles that have a certificate in `dir` (`vehicle-<name>.pem`), in name order.
+pub fn vehicles_in(dir: &Path) -> Result<Vec<VehicleId>> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let name = entry?.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if let Some(v) = name
+            .strip_prefix("vehicle-")
+            .and_then(|n| n.strip_suffix(".pem"))
+            .and_then(|n| VehicleId::new(n).ok())
+        {
+            found.push(v);
+        }
+    }
+    found.sort();
+    Ok(found)
+}
+
 pub fn init(dir: &Path, req: &Request) -> Result<Vec<PathBuf>> {
     if dir.join(CA_FILE).exists() || dir.join(CA_KEY_FILE).exists() {
         bail!(

@@ -5,11 +5,13 @@
 //!   Theorem 1's z_f,d > 0) and previewed with their derivatives; live input is shaped to
 //!   C⁴ ([`shaping`]);
 //! - [`station`]: the Zenoh link to one vehicle (mode commands, the f_d stream, telemetry);
+//!   [`fleet`]: one session and identity for several, found by their liveliness;
 //! - [`fly`]: one profile through contact, scored; [`demo`]: the whole system on this host;
 //! - [`viewer`]: the live Rerun recording; [`panel`]: the web panel's server;
 //! - [`keys`]: the deployment's certificates (`aerotouch-ground keys`).
 
 pub mod demo;
+pub mod fleet;
 pub mod fly;
 pub mod keys;
 pub mod panel;

@@ -1,10 +1,11 @@
 use aerotouch_ground::demo::{self, Vehicle};
+use aerotouch_ground::fleet::{self, Fleet, Selection};
 use aerotouch_ground::fly::{self, FlightRun, FlyOptions, Plan};
 use aerotouch_ground::panel::{self, Limits, Panel, PanelConfig};
 use aerotouch_ground::station::Station;
 use aerotouch_ground::viewer::Viewer;
 use aerotouch_link::LinkConfig;
-use aerotouch_proto::keys::{Keys, VehicleId};
+use aerotouch_proto::keys::VehicleId;
 use aerotouch_proto::profile::defaults;
 use aerotouch_proto::shaping::C4Shaper;
 use aerotouch_proto::{ForceProfile, ModeCommand};
@@ -78,12 +79,16 @@ struct KeysArgs {
     no_ground: bool,
 }
 
-/// The vehicle and the Zenoh session.
+/// The vehicles and the Zenoh session.
 #[derive(Debug, clap::Args)]
 struct LinkArgs {
-    /// The vehicle's name (keys under aerotouch/<vehicle>/).
-    #[arg(long, default_value = "demo")]
-    vehicle: String,
+    /// A vehicle's name (keys under aerotouch/<vehicle>/); repeat for several (default:
+    /// demo).
+    #[arg(long = "vehicle", value_name = "NAME")]
+    vehicles: Vec<String>,
+    /// Every vehicle that is up (found by its agent's liveliness within a few seconds).
+    #[arg(long, conflicts_with = "vehicles")]
+    all: bool,
     /// The station's Zenoh role (router: the vehicle connects to it).
     #[arg(long, default_value = "router")]
     role: aerotouch_link::Role,
@@ -99,15 +104,32 @@ struct LinkArgs {
 }
 
 impl LinkArgs {
-    fn open(&self) -> Result<Station> {
-        let vehicle = VehicleId::new(&self.vehicle)?;
-        // The station's router lets through only the conversations with its vehicle.
-        let acl = (self.role == aerotouch_link::Role::Router).then(|| {
-            aerotouch_link::security::access_control(
-                aerotouch_link::security::RouterKind::Ground,
-                std::slice::from_ref(&vehicle),
-            )
-        });
+    fn selection(&self) -> Result<Selection> {
+        if self.all {
+            return Ok(Selection::All);
+        }
+        let names = if self.vehicles.is_empty() {
+            vec!["demo".to_string()]
+        } else {
+            self.vehicles.clone()
+        };
+        Ok(Selection::Named(
+            names.iter().map(|n| VehicleId::new(n)).collect::<Result<_, _>>()?,
+        ))
+    }
+
+    /// The ground's session and the stations of the selected vehicles.
+    fn open(&self, stop: &AtomicBool) -> Result<(Fleet, Vec<Arc<Station>>)> {
+        let selection = self.selection()?;
+        // The station's router lets through only the conversations with its vehicles:
+        // those named, or (--all) every vehicle with a certificate of the deployment.
+        let allowed = match (&selection, &self.security.keys) {
+            (Selection::Named(v), _) => v.clone(),
+            (Selection::All, Some(dir)) => aerotouch_ground::keys::vehicles_in(dir)?,
+            (Selection::All, None) => Vec::new(),
+        };
+        let acl = (self.role == aerotouch_link::Role::Router)
+            .then(|| aerotouch_link::security::access_control(aerotouch_link::security::RouterKind::Ground, &allowed));
         let link = LinkConfig {
             role: self.role,
             listen: if self.role == aerotouch_link::Role::Client {
@@ -119,7 +141,18 @@ impl LinkArgs {
             lease_ms: aerotouch_link::DEFAULT_LEASE_MS,
             security: self.security.security(aerotouch_link::Principal::Ground, acl)?,
         };
-        Station::open(Keys::new(vehicle), &link)
+        let mut fleet = Fleet::open(&link)?;
+        let stations = fleet.select(&selection, Duration::from_secs_f64(fleet::DISCOVERY_S), stop)?;
+        if stations.len() > 1 {
+            let names: Vec<String> = stations.iter().map(|s| s.keys.vehicle().to_string()).collect();
+            eprintln!(
+                "aerotouch-ground: {} vehicles: {}; this station is {}",
+                names.len(),
+                names.join(", "),
+                fleet.identity
+            );
+        }
+        Ok((fleet, stations))
     }
 }
 
@@ -159,7 +192,8 @@ struct Surfaces {
 impl SurfaceArgs {
     /// Starts what was asked for. A view that cannot start is reported and left out: the
     /// flight does not depend on it.
-    fn start(&self, station: &Arc<Station>, plan: &PlanArgs) -> Result<Surfaces> {
+    fn start(&self, stations: &[Arc<Station>], plan: &PlanArgs) -> Result<Surfaces> {
+        let station = stations.first().context("no vehicle")?;
         let sink = match &self.rerun {
             Some(s) => s.clone(),
             None if std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some() => {
@@ -172,7 +206,7 @@ impl SurfaceArgs {
                 Sink::Off
             }
         };
-        let viewer = match Viewer::start(station, &sink, &self.rerun_memory_limit) {
+        let viewer = match Viewer::start(stations, &sink, &self.rerun_memory_limit) {
             Ok(v) => {
                 if v.is_some() {
                     eprintln!("aerotouch-ground: logging to Rerun ({sink:?})");
@@ -205,6 +239,12 @@ impl SurfaceArgs {
                         ..panel::Hardening::default()
                     },
                 };
+                if stations.len() > 1 {
+                    eprintln!(
+                        "aerotouch-ground: the panel shows and commands vehicle {} only (it has no fleet view yet)",
+                        station.keys.vehicle()
+                    );
+                }
                 match Panel::start(station.clone(), cfg) {
                     Ok(p) => {
                         eprintln!(
@@ -355,6 +395,10 @@ struct DemoArgs {
     agent_config: Option<PathBuf>,
     #[arg(long, default_value = "demo")]
     vehicle: String,
+    /// How many simulated vehicles (each its agent, simulator and certificates; named
+    /// VEHICLE-1 … VEHICLE-N when more than one), flown together.
+    #[arg(long, default_value_t = 1)]
+    vehicles: usize,
     /// The ground's Zenoh port on 127.0.0.1 (UDP: QUIC with the run's certificates; 0:
     /// any free port).
     #[arg(long, default_value_t = 7447)]
@@ -565,6 +609,7 @@ fn fly_options(plan: &PlanArgs, ready_timeout: f64, take_over: bool) -> Result<F
         contact_timeout: Duration::from_secs(90),
         progress_every_s: 5.0,
         take_over,
+        common_start: None,
     })
 }
 
@@ -577,7 +622,7 @@ fn print_run(run: &FlightRun) {
             )
         })
     };
-    println!("outcome: {}", run.outcome);
+    println!("vehicle {}: outcome: {}", run.label, run.outcome);
     println!("measured force: {}", m(&run.metrics));
     println!("true force:     {}", m(&run.metrics_true));
     let l = |v: Option<[f64; 2]>| v.map_or("-".to_string(), |v| format!("{:.2} / {:.2} ms", v[0], v[1]));
@@ -642,9 +687,25 @@ fn keys_command(command: &KeysCommand) -> Result<i32> {
     Ok(0)
 }
 
+/// The demo's vehicles' names: `--vehicle`, or with `--vehicles N` (N > 1) `NAME-1` …
+/// `NAME-N`.
+fn demo_vehicles(name: &str, n: usize) -> Result<Vec<String>> {
+    match n {
+        0 => bail!("--vehicles 0: at least one"),
+        1 => Ok(vec![name.to_string()]),
+        n => (1..=n)
+            .map(|i| {
+                let v = format!("{name}-{i}");
+                VehicleId::new(&v).map(|_| v).map_err(Into::into)
+            })
+            .collect(),
+    }
+}
+
 fn demo_command(args: &DemoArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
     let opts = fly_options(&args.plan, 60.0, false)?;
+    let names = demo_vehicles(&args.vehicle, args.vehicles)?;
     let port = if args.zenoh_port == 0 {
         demo::free_udp_port()?
     } else {
@@ -652,13 +713,15 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
     };
     let listen = format!("quic/127.0.0.1:{port}");
     let started = Instant::now();
-    // Certificates for this run (`aerotouch-ground keys init`, as a user makes them): the
-    // links are mutual TLS and both routers enforce their access control, on loopback too.
+    // Certificates for this run (`aerotouch-ground keys init`, as a user makes them), one
+    // CA and each vehicle's own: the links are mutual TLS and both routers enforce their
+    // access control, on loopback too.
     let key_dir = args.logs.join("keys");
-    demo::fresh_keys(&key_dir, &args.vehicle)?;
-    // The ground first: its router is what the vehicle connects to.
+    demo::fresh_keys(&key_dir, &names)?;
+    // The ground first: its router is what the vehicles connect to.
     let link = LinkArgs {
-        vehicle: args.vehicle.clone(),
+        vehicles: names.clone(),
+        all: false,
         role: aerotouch_link::Role::Router,
         listen: listen.clone(),
         connect: Vec::new(),
@@ -667,92 +730,139 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
             ..Default::default()
         },
     };
-    let station = Arc::new(
-        link.open()
-            .with_context(|| format!("is port {port} in use? try --zenoh-port 0"))?,
-    );
-    let surfaces = args.surfaces.start(&station, &args.plan)?;
-    let ports = demo::VehiclePorts {
-        ground_endpoint: listen.clone(),
-        key_dir,
-        onboard_port: demo::free_udp_port()?,
-        mavlink_port: demo::free_udp_port()?,
-    };
-    eprintln!(
-        "aerotouch-ground: ground router on {listen}; starting the agent (router on :{}) and the simulated vehicle (flight controller on udp :{}); logs in {}",
-        ports.onboard_port,
-        ports.mavlink_port,
-        args.logs.display()
-    );
-    let mut vehicle = Vehicle::spawn(
-        &args.vehicle,
-        &args.scenario,
-        &ports,
-        &args.logs,
-        args.verbose,
-        args.agent_config.as_deref(),
-    )?;
+    let (fleet, stations) = link
+        .open(&stop)
+        .with_context(|| format!("is port {port} in use? try --zenoh-port 0"))?;
+    let surfaces = args.surfaces.start(&stations, &args.plan)?;
+    let mut vehicles = Vec::new();
+    for name in &names {
+        let ports = demo::VehiclePorts {
+            ground_endpoint: listen.clone(),
+            key_dir: key_dir.clone(),
+            onboard_port: demo::free_udp_port()?,
+            mavlink_port: demo::free_udp_port()?,
+        };
+        // One vehicle's logs where they always were; several: a directory each.
+        let logs = if names.len() == 1 {
+            args.logs.clone()
+        } else {
+            args.logs.join(name)
+        };
+        eprintln!(
+            "aerotouch-ground: ground router on {listen}; starting vehicle {name}: the agent (router on :{}) and the simulated vehicle (flight controller on udp :{}); logs in {}",
+            ports.onboard_port,
+            ports.mavlink_port,
+            logs.display()
+        );
+        vehicles.push(Vehicle::spawn(
+            name,
+            &args.scenario,
+            &ports,
+            &logs,
+            args.verbose,
+            args.agent_config.as_deref(),
+        )?);
+    }
     if !args.headless {
-        let result = interactive_loop(&station, Some(&mut vehicle), &args.plan, &stop);
-        vehicle.stop(Duration::from_secs(5));
+        let result = interactive_loop(&fleet, &stations, &mut vehicles, &args.plan, &stop);
+        for v in &mut vehicles {
+            v.stop(Duration::from_secs(5));
+        }
         drop(surfaces);
         return result.map(|()| 0);
     }
     // CPU over the flight, each process.
-    let cpu_before = (vehicle.cpu_s(), demo::cpu_time_s(std::process::id()));
+    let cpu = |vehicles: &[Vehicle]| -> Vec<(String, f64)> {
+        let mut all = Vec::new();
+        for (name, v) in names.iter().zip(vehicles) {
+            for (process, t) in v.cpu_s() {
+                all.push((
+                    if names.len() == 1 {
+                        process.to_string()
+                    } else {
+                        format!("{name}/{process}")
+                    },
+                    t,
+                ));
+            }
+        }
+        all
+    };
+    let cpu_before = (cpu(&vehicles), demo::cpu_time_s(std::process::id()));
     let flight_start = Instant::now();
-    let result = fly::fly(&station, &opts, &stop, &mut || vehicle.check());
+    let result = match &stations[..] {
+        [one] => {
+            let v = vehicles.first_mut().context("no vehicle")?;
+            fly::fly(one, &opts, &stop, &mut || v.check()).map(|r| vec![r])
+        }
+        several => Ok(fly::fly_fleet(several, &opts, &stop)),
+    };
     let flight_s = flight_start.elapsed().as_secs_f64();
-    let cpu_after = (vehicle.cpu_s(), demo::cpu_time_s(std::process::id()));
-    let run = match result {
-        Ok(run) => run,
+    let cpu_after = (cpu(&vehicles), demo::cpu_time_s(std::process::id()));
+    let runs = match result {
+        Ok(runs) => runs,
         Err(e) => {
-            vehicle.stop(Duration::from_secs(5));
+            for v in &mut vehicles {
+                v.stop(Duration::from_secs(5));
+            }
             return Err(e);
         }
     };
     let mut cpu_percent = BTreeMap::new();
     for ((name, before), (_, after)) in cpu_before.0.iter().zip(&cpu_after.0) {
-        cpu_percent.insert(name.to_string(), 100.0 * (after - before) / flight_s);
+        cpu_percent.insert(name.clone(), 100.0 * (after - before) / flight_s);
     }
     if let (Some(a), Some(b)) = (cpu_before.1, cpu_after.1) {
         cpu_percent.insert("ground".into(), 100.0 * (b - a) / flight_s);
     }
-    vehicle.stop(Duration::from_secs(5));
+    for v in &mut vehicles {
+        v.stop(Duration::from_secs(5));
+    }
     drop(surfaces);
-    print_run(&run);
+    for run in &runs {
+        print_run(run);
+    }
     let cpu: Vec<String> = cpu_percent.iter().map(|(k, v)| format!("{k} {v:.0} %")).collect();
     println!("CPU (of one core) during the flight: {}", cpu.join(", "));
+    let ok = runs.iter().all(|r| r.outcome == "ok");
     let report = Report {
         scenario: format!("demo:{}", args.scenario),
         seed: 1,
         sim_s: flight_s,
         wall_s: started.elapsed().as_secs_f64(),
-        runs: vec![run],
+        runs,
         cpu_percent,
     };
     write_report(&args.json, &report)?;
-    Ok(if report.runs[0].outcome == "ok" { 0 } else { 1 })
+    Ok(if ok { 0 } else { 1 })
 }
 
 fn fly_command(args: &FlyArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
     let opts = fly_options(&args.plan, args.ready_timeout, args.take_over)?;
     let started = Instant::now();
-    let station = Arc::new(args.link.open()?);
-    let surfaces = args.surfaces.start(&station, &args.plan)?;
-    let run = fly::fly(&station, &opts, &stop, &mut || Ok(()))?;
+    let (_fleet, stations) = args.link.open(&stop)?;
+    let surfaces = args.surfaces.start(&stations, &args.plan)?;
+    // One vehicle: its errors are the command's; several: each flies on, its error its
+    // run's outcome.
+    let runs = match &stations[..] {
+        [one] => vec![fly::fly(one, &opts, &stop, &mut || Ok(()))?],
+        several => fly::fly_fleet(several, &opts, &stop),
+    };
     drop(surfaces);
-    print_run(&run);
-    let ok = run.outcome == "ok";
+    for run in &runs {
+        print_run(run);
+    }
+    let ok = runs.iter().all(|r| r.outcome == "ok");
+    let names: Vec<&str> = runs.iter().map(|r| r.label.as_str()).collect();
     write_report(
         &args.json,
         &Report {
-            scenario: format!("fly:{}", args.link.vehicle),
+            scenario: format!("fly:{}", names.join(",")),
             seed: 0,
             sim_s: started.elapsed().as_secs_f64(),
             wall_s: started.elapsed().as_secs_f64(),
-            runs: vec![run],
+            runs,
             cpu_percent: BTreeMap::new(),
         },
     )?;
@@ -761,18 +871,20 @@ fn fly_command(args: &FlyArgs) -> Result<i32> {
 
 fn station_command(args: &StationArgs) -> Result<i32> {
     let stop = aerotouch_link::stop_on_signal()?;
-    let station = Arc::new(args.link.open()?);
-    let _surfaces = args.surfaces.start(&station, &args.plan)?;
-    interactive_loop(&station, None, &args.plan, &stop)?;
+    let (fleet, stations) = args.link.open(&stop)?;
+    let _surfaces = args.surfaces.start(&stations, &args.plan)?;
+    interactive_loop(&fleet, &stations, &mut [], &args.plan, &stop)?;
     Ok(0)
 }
 
-const HELP: &str = "commands: align | approach | retreat | hold | f <newtons> (live f_d, shaped) | profile (stream --profile from now) | stop (ramp down, detach) | take-over (command a vehicle another ground commands) | status | quit";
+const HELP: &str = "commands (to every vehicle, or to one: VEHICLE COMMAND): align | approach | retreat | hold | f <newtons> (live f_d, shaped) | profile (stream --profile from now) | stop (ramp down, detach) | take-over (command a vehicle another ground commands) | status | vehicles (those up) | quit";
 
-/// The terminal station: a status line every 2 s; commands on stdin (`help`).
+/// The terminal station: a status line per vehicle every 2 s; commands on stdin (`help`),
+/// each to every vehicle of the station or, after a vehicle's name, to that one.
 fn interactive_loop(
-    station: &Station,
-    mut vehicle: Option<&mut Vehicle>,
+    fleet: &Fleet,
+    stations: &[Arc<Station>],
+    vehicles: &mut [Vehicle],
     plan: &PlanArgs,
     stop: &AtomicBool,
 ) -> Result<()> {
@@ -786,97 +898,141 @@ fn interactive_loop(
             }
         }
     })?;
+    let several = stations.len() > 1;
     let mut last_status = Instant::now();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(20));
-        if let Some(v) = vehicle.as_deref_mut() {
+        for v in vehicles.iter_mut() {
             v.check()?;
         }
         while let Ok(line) = rx.try_recv() {
             let words: Vec<&str> = line.split_whitespace().collect();
-            let latched = station.agent_latched();
-            let commanding = matches!(
-                words.as_slice(),
-                ["align" | "approach" | "retreat" | "hold" | "stop" | "f" | "profile", ..]
-            );
-            // Another ground commands it: say so (the agent would refuse, and count it).
-            if let Some(holder) = station.commanded_by_other().filter(|_| commanding) {
-                eprintln!(
-                    "aerotouch-ground: vehicle {} is commanded by {holder} (its command lease): `take-over` to take command",
-                    station.keys.vehicle()
-                );
-                continue;
-            }
-            let result: Result<()> = match words.as_slice() {
-                [] => Ok(()),
-                ["align"] => station.mode(ModeCommand::Align),
-                ["approach"] => station.mode(ModeCommand::Approach),
-                ["retreat"] => station.mode(ModeCommand::Retreat),
-                ["hold"] => station.mode(ModeCommand::Hold),
-                ["stop"] => {
-                    station.stop_force();
-                    Ok(())
-                }
-                // The agent would ignore f_d now: say so rather than stream it.
-                ["f" | "profile", ..] if latched.is_some() => Err(anyhow::anyhow!("{}", latched.unwrap_or_default())),
-                ["f", value] => match value.parse::<f64>() {
-                    Ok(f) => match station.live_target(f, plan.tau, plan.lambda1, plan.max_force) {
-                        Ok(true) => Ok(()),
-                        Ok(false) => Err(anyhow::anyhow!("f_d {f} N: must be in [0, {}] N", plan.max_force)),
-                        Err(e) => Err(e),
-                    },
-                    Err(_) => Err(anyhow::anyhow!("f <newtons>: `{value}` is not a number")),
-                },
-                ["profile"] => plan
-                    .plan()
-                    .map(|p| station.set_source(p.source(aerotouch_link::unix_now_s()))),
-                ["take-over"] => station.take_over(),
+            let (targets, words): (Vec<&Arc<Station>>, &[&str]) = match words.split_first() {
+                Some((first, rest)) if stations.iter().any(|s| s.keys.vehicle().as_str() == *first) => (
+                    stations
+                        .iter()
+                        .filter(|s| s.keys.vehicle().as_str() == *first)
+                        .collect(),
+                    rest,
+                ),
+                _ => (stations.iter().collect(), &words[..]),
+            };
+            match words {
+                ["quit"] | ["exit"] => return Ok(()),
                 ["status"] => {
                     last_status = Instant::now() - Duration::from_secs(10);
-                    Ok(())
+                    continue;
                 }
-                ["quit"] | ["exit"] => return Ok(()),
-                _ => {
-                    eprintln!("{HELP}");
-                    Ok(())
+                ["vehicles"] => {
+                    let up: Vec<String> = fleet.up().iter().map(ToString::to_string).collect();
+                    eprintln!(
+                        "aerotouch-ground: vehicles up: {}",
+                        if up.is_empty() {
+                            "none".to_string()
+                        } else {
+                            up.join(", ")
+                        }
+                    );
+                    continue;
                 }
-            };
-            if let Err(e) = result {
-                eprintln!("aerotouch-ground: {e:#}");
+                [] => continue,
+                _ => {}
+            }
+            for station in targets {
+                let name = station.keys.vehicle();
+                let result = command_one(station, words, plan);
+                if let Err(e) = result {
+                    if several {
+                        eprintln!("aerotouch-ground: {name}: {e:#}");
+                    } else {
+                        eprintln!("aerotouch-ground: {e:#}");
+                    }
+                }
             }
         }
         if last_status.elapsed() >= Duration::from_secs(2) {
             last_status = Instant::now();
-            match station.latest() {
-                Some(s) => eprintln!(
-                    "{:<8} f {:5.2} N  f_d {:5.2} N  s_z {}  contact {}  features {}  fc {}  {}frames {} lost {}  refused {} rejected {}  command {}",
-                    s.control.mode.as_str(),
-                    s.control.force_n,
-                    s.control.f_d_n,
-                    s.control.s_z.map_or("  -  ".into(), |z| format!("{z:.3}")),
-                    if s.control.in_contact { "yes" } else { "no" },
-                    if s.control.features_fresh { "ok" } else { "none" },
-                    if s.link.fc_armed && s.link.fc_offboard { "offboard" } else { "not ready" },
-                    s.safing.map_or(String::new(), |w| format!("SAFING ({})  ", w.as_str())),
-                    s.counters.frames,
-                    s.counters.frames_lost,
-                    s.counters.commands_rejected,
-                    s.counters.messages_rejected,
-                    match &s.lease.holder {
-                        Some(h) if *h == station.identity => "this station".to_string(),
-                        Some(h) => h.clone(),
-                        None => "free".to_string(),
-                    },
-                ),
-                None => eprintln!(
-                    "no telemetry from vehicle {} yet (agent {})",
-                    station.keys.vehicle(),
-                    if station.onboard_alive() { "connected" } else { "not connected" }
-                ),
+            for station in stations {
+                let prefix = if several {
+                    format!("{:<10} ", station.keys.vehicle().as_str())
+                } else {
+                    String::new()
+                };
+                match station.latest() {
+                    Some(s) => eprintln!(
+                        "{prefix}{:<8} f {:5.2} N  f_d {:5.2} N  s_z {}  contact {}  features {}  fc {}  {}frames {} lost {}  refused {} rejected {}  command {}",
+                        s.control.mode.as_str(),
+                        s.control.force_n,
+                        s.control.f_d_n,
+                        s.control.s_z.map_or("  -  ".into(), |z| format!("{z:.3}")),
+                        if s.control.in_contact { "yes" } else { "no" },
+                        if s.control.features_fresh { "ok" } else { "none" },
+                        if s.link.fc_armed && s.link.fc_offboard { "offboard" } else { "not ready" },
+                        s.safing.map_or(String::new(), |w| format!("SAFING ({})  ", w.as_str())),
+                        s.counters.frames,
+                        s.counters.frames_lost,
+                        s.counters.commands_rejected,
+                        s.counters.messages_rejected,
+                        match &s.lease.holder {
+                            Some(h) if *h == station.identity => "this station".to_string(),
+                            Some(h) => h.clone(),
+                            None => "free".to_string(),
+                        },
+                    ),
+                    None => eprintln!(
+                        "{prefix}no telemetry from vehicle {} yet (agent {})",
+                        station.keys.vehicle(),
+                        if station.onboard_alive() { "connected" } else { "not connected" }
+                    ),
+                }
             }
         }
     }
     Ok(())
+}
+
+/// One terminal command to one vehicle.
+fn command_one(station: &Station, words: &[&str], plan: &PlanArgs) -> Result<()> {
+    let commanding = matches!(
+        words,
+        ["align" | "approach" | "retreat" | "hold" | "stop" | "f" | "profile", ..]
+    );
+    // Another ground commands it: say so (the agent would refuse, and count it).
+    if let Some(holder) = station.commanded_by_other().filter(|_| commanding) {
+        bail!(
+            "vehicle {} is commanded by {holder} (its command lease): `take-over` to take command",
+            station.keys.vehicle()
+        );
+    }
+    let latched = station.agent_latched();
+    match words {
+        ["align"] => station.mode(ModeCommand::Align),
+        ["approach"] => station.mode(ModeCommand::Approach),
+        ["retreat"] => station.mode(ModeCommand::Retreat),
+        ["hold"] => station.mode(ModeCommand::Hold),
+        ["stop"] => {
+            station.stop_force();
+            Ok(())
+        }
+        // The agent would ignore f_d now: say so rather than stream it.
+        ["f" | "profile", ..] if latched.is_some() => bail!("{}", latched.unwrap_or_default()),
+        ["f", value] => match value.parse::<f64>() {
+            Ok(f) => match station.live_target(f, plan.tau, plan.lambda1, plan.max_force) {
+                Ok(true) => Ok(()),
+                Ok(false) => bail!("f_d {f} N: must be in [0, {}] N", plan.max_force),
+                Err(e) => Err(e),
+            },
+            Err(_) => bail!("f <newtons>: `{value}` is not a number"),
+        },
+        ["profile"] => plan
+            .plan()
+            .map(|p| station.set_source(p.source(aerotouch_link::unix_now_s()))),
+        ["take-over"] => station.take_over(),
+        _ => {
+            eprintln!("{HELP}");
+            Ok(())
+        }
+    }
 }
 
 fn main() {

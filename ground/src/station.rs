@@ -163,8 +163,19 @@ impl std::fmt::Debug for Station {
 }
 
 impl Station {
+    /// A session of its own and a new identity: one vehicle.
     pub fn open(keys: Keys, link: &LinkConfig) -> Result<Self> {
-        let session = link.open()?;
+        Station::attach(link.open()?, keys, &session_identity())
+    }
+
+    /// A new ground identity, `ground-<16 hex digits>` (docs/protocol.md, `seq`).
+    pub fn new_identity() -> String {
+        session_identity()
+    }
+
+    /// The link to `keys`' vehicle on a session shared with others (a fleet), commanding
+    /// as `identity` (the same name for every vehicle of one station).
+    pub fn attach(session: aerotouch_link::zenoh::Session, keys: Keys, identity: &str) -> Result<Self> {
         let telemetry = Arc::new(Mutex::new(Telemetry::default()));
         let rejected = Arc::new(AtomicU64::new(0));
         let onboard_alive = Arc::new(AtomicBool::new(false));
@@ -264,7 +275,7 @@ impl Station {
         // A new identity at every start: the agent takes a restarted sender only as a new
         // session (docs/protocol.md, `seq`). Its token tells the agent this station is
         // alive; the agent obeys only the live ground that holds its command lease.
-        let identity = session_identity();
+        let identity = identity.to_string();
         let ground = GroundId::new(&identity)?;
         let token = session
             .liveliness()

@@ -1,6 +1,8 @@
-//! The live Rerun recording: a thread that takes what the station hears (its
-//! [`Station::tap`]) and logs it with [`aerotouch_viz::Recorder`]. The vehicle's geometry
-//! (arm, camera) comes from the agent's parameters, asked once it is connected.
+//! The live Rerun recording: a thread per vehicle that takes what its station hears (its
+//! [`Station::tap`]) and logs it with [`aerotouch_viz::Recorder`], all into one recording;
+//! with several vehicles each is under its own entity path (`<vehicle>/world/…`,
+//! `<vehicle>/plots/…`). The vehicle's geometry (arm, camera) comes from the agent's
+//! parameters, asked once it is connected.
 
 use crate::station::{Station, Update};
 use aerotouch_link::tracing::{info, warn};
@@ -11,65 +13,90 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-/// The recorder's thread; dropping it flushes the recording.
+/// The recorders' threads; dropping it flushes the recording.
 #[derive(Debug)]
 pub struct Viewer {
     stop: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
+    threads: Vec<std::thread::JoinHandle<()>>,
 }
 
 impl Viewer {
     /// Starts logging to `sink` (`None` for `off`). A viewer that cannot be started is an
     /// error: the caller says so and goes on without it.
-    pub fn start(station: &Arc<Station>, sink: &Sink, memory_limit: &str) -> Result<Option<Viewer>> {
-        let name = format!("vehicle {}", station.keys.vehicle());
-        let Some(rec) = sink.open("aerotouch", &name, memory_limit)? else {
+    pub fn start(stations: &[Arc<Station>], sink: &Sink, memory_limit: &str) -> Result<Option<Viewer>> {
+        let names: Vec<String> = stations.iter().map(|s| s.keys.vehicle().to_string()).collect();
+        let name = match names.as_slice() {
+            [one] => format!("vehicle {one}"),
+            several => format!("vehicles {}", several.join(", ")),
+        };
+        let Some(rec) = sink.open_for("aerotouch", &name, memory_limit, &names)? else {
             return Ok(None);
         };
-        let mut recorder = Recorder::new(rec, Clock::Unix)?;
-        let updates = station.tap(512);
         let stop = Arc::new(AtomicBool::new(false));
-        let thread = {
-            let (station, stop) = (station.clone(), stop.clone());
-            std::thread::Builder::new().name("rerun".into()).spawn(move || {
-                let mut geometry = GeometryWatch::default();
-                while !stop.load(Ordering::Relaxed) {
-                    let Ok(update) = updates.recv_timeout(Duration::from_millis(100)) else {
-                        continue;
-                    };
-                    match update {
-                        Update::State { body, .. } => {
-                            if let Some(g) = geometry.poll(&station) {
-                                recorder.set_geometry(g);
-                            }
-                            recorder.state(&State::from(&*body));
+        let mut threads = Vec::new();
+        for station in stations {
+            let under = if stations.len() > 1 {
+                station.keys.vehicle().to_string()
+            } else {
+                String::new()
+            };
+            let recorder = Recorder::under(rec.clone(), Clock::Unix, &under)?;
+            threads.push(record(station, recorder, &stop)?);
+        }
+        Ok(Some(Viewer { stop, threads }))
+    }
+}
+
+/// The thread that logs what `station` hears until `stop`.
+fn record(
+    station: &Arc<Station>,
+    mut recorder: Recorder,
+    stop: &Arc<AtomicBool>,
+) -> Result<std::thread::JoinHandle<()>> {
+    let updates = station.tap(512);
+    let vehicle = station.keys.vehicle().to_string();
+    let thread = {
+        let (station, stop) = (station.clone(), stop.clone());
+        std::thread::Builder::new().name("rerun".into()).spawn(move || {
+            let mut geometry = GeometryWatch::default();
+            while !stop.load(Ordering::Relaxed) {
+                let Ok(update) = updates.recv_timeout(Duration::from_millis(100)) else {
+                    continue;
+                };
+                match update {
+                    Update::State { body, .. } => {
+                        if let Some(g) = geometry.poll(&station) {
+                            recorder.set_geometry(g);
                         }
-                        Update::Features(f) => recorder.features(&f),
-                        Update::Image { header, pixels } => {
-                            recorder.image(header.capture_time_s, header.width_px, header.height_px, &pixels)
-                        }
-                        Update::Agent(up) => {
-                            if !up {
-                                geometry.reset();
-                            }
+                        recorder.state(&State::from(&*body));
+                    }
+                    Update::Features(f) => recorder.features(&f),
+                    Update::Image { header, pixels } => {
+                        recorder.image(header.capture_time_s, header.width_px, header.height_px, &pixels)
+                    }
+                    Update::Agent(up) => {
+                        if !up {
+                            geometry.reset();
                         }
                     }
                 }
-                if let Err(e) = recorder.flush() {
-                    warn!("rerun: {e:#}");
-                }
-                let l = recorder.logged;
-                info!(
-                    "rerun: logged {} series rows, {} scenes, {} feature sets, {} images ({} errors)",
-                    l.series, l.scenes, l.features, l.images, l.errors
-                );
-            })?
-        };
-        Ok(Some(Viewer {
-            stop,
-            thread: Some(thread),
-        }))
-    }
+            }
+            if let Err(e) = recorder.flush() {
+                warn!("rerun: {e:#}");
+            }
+            let l = recorder.logged;
+            info!(
+                vehicle,
+                "rerun: logged {} series rows, {} scenes, {} feature sets, {} images ({} errors) of vehicle {vehicle}",
+                l.series,
+                l.scenes,
+                l.features,
+                l.images,
+                l.errors
+            );
+        })?
+    };
+    Ok(thread)
 }
 
 /// The vehicle's geometry, asked of the agent once per connection (again every 5 s until
@@ -113,7 +140,7 @@ impl GeometryWatch {
 impl Drop for Viewer {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
+        for t in self.threads.drain(..) {
             let _ = t.join();
         }
     }

@@ -23,7 +23,7 @@ pub const ROOT: &str = "aerotouch";
 
 /// A vehicle name: 1–32 characters of `a–z`, `0–9`, `-` and `_` (no key-expression
 /// wildcards or separators can slip into a key).
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct VehicleId(String);
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

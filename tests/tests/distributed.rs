@@ -160,7 +160,11 @@ impl Vehicle {
     /// A second operator's `aerotouch-ground <command> ...`: a client of the vehicle's
     /// router (the first ground's router has the agent's connection).
     fn second_ground(&self, command: &str, args: &[&str]) -> Proc {
-        self.ground_at(command, &["--role", "client", "--connect", &self.onboard_endpoint], args)
+        self.ground_at(
+            command,
+            &["--role", "client", "--connect", &self.onboard_endpoint],
+            args,
+        )
     }
 
     fn ground_at(&self, command: &str, link: &[&str], args: &[&str]) -> Proc {
@@ -568,7 +572,9 @@ fn a_second_ground_is_refused_until_it_takes_over() {
 
     // A second operator's station: told who commands, it sends nothing until `take-over`.
     let mut station = v.second_ground("station", &[]);
-    w.wait_for("the station's token", Duration::from_secs(20), &v, |s| s.lease.grounds >= 3);
+    w.wait_for("the station's token", Duration::from_secs(20), &v, |s| {
+        s.lease.grounds >= 3
+    });
     station.send_line("align");
     let start = Instant::now();
     while !station.log().contains(&format!("is commanded by {holder}")) {
@@ -584,7 +590,10 @@ fn a_second_ground_is_refused_until_it_takes_over() {
     let asked = unix_now_s();
     station.send_line("take-over");
     let took = w.wait_for("the takeover", Duration::from_secs(5), &v, |s| {
-        s.lease.holder.as_ref().is_some_and(|h| *h != holder && h.starts_with("ground-"))
+        s.lease
+            .holder
+            .as_ref()
+            .is_some_and(|h| *h != holder && h.starts_with("ground-"))
     });
     let new_holder = w.latest().and_then(|s| s.lease.holder).expect("a holder");
     assert_eq!(w.latest().expect("telemetry").lease.takeovers, 1);
@@ -593,7 +602,9 @@ fn a_second_ground_is_refused_until_it_takes_over() {
     let status = first.wait(Duration::from_secs(30));
     assert!(!status.success(), "the flight ended as if nothing happened");
     assert!(
-        first.log().contains(&format!("{new_holder} took command of vehicle e2e-lease over")),
+        first
+            .log()
+            .contains(&format!("{new_holder} took command of vehicle e2e-lease over")),
         "{}",
         first.log()
     );
@@ -617,7 +628,9 @@ fn a_second_ground_is_refused_until_it_takes_over() {
     station.send_line("quit");
     station.wait(Duration::from_secs(10));
     // It released the lease on the way out.
-    w.wait_for("the lease released", Duration::from_secs(5), &v, |s| s.lease.holder.is_none());
+    w.wait_for("the lease released", Duration::from_secs(5), &v, |s| {
+        s.lease.holder.is_none()
+    });
 }
 
 /// Garbage and out-of-range commands from a raw Zenoh client: each rejected and counted,
@@ -780,7 +793,9 @@ fn malformed_and_out_of_range_commands_are_rejected_counted_and_not_applied() {
     // passed (the same identity at 0 again).
     // attacker-2 leaves (its lease ends with its token), the replayer is a live ground.
     drop(token);
-    w.wait_for("the lease free", Duration::from_secs(5), &v, |s| s.lease.holder.is_none());
+    w.wait_for("the lease free", Duration::from_secs(5), &v, |s| {
+        s.lease.holder.is_none()
+    });
     let (_replayer_token, mut replayer) = w.ground(&v, "replayer");
     let before = w.latest().expect("telemetry");
     let hold = ModeRequest {

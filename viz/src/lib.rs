@@ -70,9 +70,25 @@ impl Sink {
         recording: &str,
         memory_limit: &str,
     ) -> Result<Option<RecordingStream>> {
+        self.open_for(application, recording, memory_limit, &[])
+    }
+
+    /// [`Sink::open`] for a recording of several vehicles, each logged under its name
+    /// ([`Recorder::under`]): the layout has a tab per vehicle. None or one: the plain one.
+    pub fn open_for(
+        &self,
+        application: &'static str,
+        recording: &str,
+        memory_limit: &str,
+        vehicles: &[String],
+    ) -> Result<Option<RecordingStream>> {
+        let layout = match vehicles {
+            [] | [_] => blueprint(),
+            several => fleet_blueprint(several),
+        };
         let builder = rerun::RecordingStreamBuilder::new(application)
             .recording_name(recording)
-            .with_blueprint(blueprint());
+            .with_blueprint(layout);
         let rec = match self {
             Sink::Off => return Ok(None),
             Sink::Spawn => {
@@ -100,28 +116,44 @@ impl Sink {
 /// The layout the recording opens with: the camera and the 3-D scene on the left, the
 /// time series on the right, the event log under them.
 pub fn blueprint() -> rerun::blueprint::Blueprint {
+    rerun::blueprint::Blueprint::new(vehicle_layout(""))
+}
+
+/// A tab per vehicle, each [`blueprint`]'s layout under the vehicle's name.
+pub fn fleet_blueprint(vehicles: &[String]) -> rerun::blueprint::Blueprint {
+    let tabs = vehicles
+        .iter()
+        .map(|v| rerun::blueprint::ContainerLike::from(vehicle_layout(&format!("{v}/")).with_name(v.clone())));
+    rerun::blueprint::Blueprint::new(rerun::blueprint::Tabs::new(tabs))
+}
+
+/// One vehicle's views, its entities under `prefix` ("" or `name/`).
+fn vehicle_layout(prefix: &str) -> rerun::blueprint::Horizontal {
     use rerun::blueprint::{Horizontal, Spatial2DView, Spatial3DView, TextLogView, TimeSeriesView, Vertical};
+    let at = |path: &str| format!("{prefix}{path}");
     let left = Vertical::new([
-        Spatial2DView::new("camera").with_origin("world/vehicle/camera").into(),
-        Spatial3DView::new("scene").with_origin("world").into(),
+        Spatial2DView::new("camera")
+            .with_origin(at("world/vehicle/camera"))
+            .into(),
+        Spatial3DView::new("scene").with_origin(at("world")).into(),
     ]);
     let right = Vertical::new([
         TimeSeriesView::new("force f, f_d (N)")
-            .with_origin("plots/force")
+            .with_origin(at("plots/force"))
             .into(),
         TimeSeriesView::new("depth s_z, s_z,d")
-            .with_origin("plots/depth")
+            .with_origin(at("plots/depth"))
             .into(),
         TimeSeriesView::new("feature errors e_s,t, e_s,r")
-            .with_origin("plots/error")
+            .with_origin(at("plots/error"))
             .into(),
         TimeSeriesView::new("tool pitch φ2+θ2 (°), mode")
-            .with_contents(["plots/tool_pitch_deg", "plots/mode"])
+            .with_contents([at("plots/tool_pitch_deg"), at("plots/mode")])
             .into(),
-        TextLogView::new("events").with_origin("events").into(),
+        TextLogView::new("events").with_origin(at("events")).into(),
     ])
     .with_row_shares([1.0, 1.0, 1.0, 1.0, 0.6]);
-    rerun::blueprint::Blueprint::new(Horizontal::new([left.into(), right.into()]).with_column_shares([1.0, 1.0]))
+    Horizontal::new([left.into(), right.into()]).with_column_shares([1.0, 1.0])
 }
 
 /// What one telemetry sample shows: the loop's record, and the vehicle's pose (the live
@@ -211,10 +243,32 @@ pub enum Clock {
     Sim,
 }
 
+/// A recording stream whose entity paths all start with a prefix (a fleet's vehicle:
+/// `uav-1/world/vehicle`, `uav-1/plots/force/f`), or with nothing (one vehicle).
+#[derive(Debug, Clone)]
+struct Paths {
+    rec: RecordingStream,
+    prefix: String,
+}
+
+impl Paths {
+    fn log<A: ?Sized + rerun::AsComponents>(&self, path: impl AsRef<str>, a: &A) -> rerun::RecordingStreamResult<()> {
+        self.rec.log(format!("{}{}", self.prefix, path.as_ref()), a)
+    }
+
+    fn log_static<A: ?Sized + rerun::AsComponents>(
+        &self,
+        path: impl AsRef<str>,
+        a: &A,
+    ) -> rerun::RecordingStreamResult<()> {
+        self.rec.log_static(format!("{}{}", self.prefix, path.as_ref()), a)
+    }
+}
+
 /// Logs one flight to a recording.
 #[derive(Debug)]
 pub struct Recorder {
-    rec: RecordingStream,
+    rec: Paths,
     clock: Clock,
     geometry: Option<Geometry>,
     series: Throttle,
@@ -237,6 +291,20 @@ const ARROW_M_PER_N: f64 = 0.05;
 
 impl Recorder {
     pub fn new(rec: RecordingStream, clock: Clock) -> Result<Self> {
+        Recorder::under(rec, clock, "")
+    }
+
+    /// A recorder whose entities are all under `vehicle/` (one of several vehicles in one
+    /// recording); "" for none.
+    pub fn under(rec: RecordingStream, clock: Clock, vehicle: &str) -> Result<Self> {
+        let rec = Paths {
+            rec,
+            prefix: if vehicle.is_empty() {
+                String::new()
+            } else {
+                format!("{vehicle}/")
+            },
+        };
         rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
         rec.log_static(
             "world/vehicle/body",
@@ -352,8 +420,8 @@ impl Recorder {
 
     fn set_time(&self, t_s: f64) {
         match self.clock {
-            Clock::Unix => self.rec.set_timestamp_secs_since_epoch(TIMELINE, t_s),
-            Clock::Sim => self.rec.set_duration_secs(TIMELINE, t_s),
+            Clock::Unix => self.rec.rec.set_timestamp_secs_since_epoch(TIMELINE, t_s),
+            Clock::Sim => self.rec.rec.set_duration_secs(TIMELINE, t_s),
         }
     }
 
@@ -587,7 +655,7 @@ impl Recorder {
 
     /// Waits until what was logged has reached the sink (a file is complete after this).
     pub fn flush(&self) -> Result<()> {
-        self.rec.flush_blocking().map_err(|e| anyhow!("rerun: {e}"))
+        self.rec.rec.flush_blocking().map_err(|e| anyhow!("rerun: {e}"))
     }
 }
 
@@ -719,5 +787,28 @@ mod tests {
         assert_eq!(r.logged.errors, 1, "a frame of the wrong size is an error");
         r.flush().expect("flush");
         assert!(!storage.take().is_empty());
+    }
+
+    /// A fleet's vehicles each log under their own name, nothing outside it.
+    #[test]
+    fn a_vehicle_of_several_logs_under_its_name() {
+        let (rec, storage) = rerun::RecordingStreamBuilder::new("test")
+            .memory()
+            .expect("memory sink");
+        let mut r = Recorder::under(rec, Clock::Sim, "uav-2").expect("recorder");
+        r.state(&State {
+            control: ControlTelemetry::at_rest(0.0, Mode::Hover),
+            pose: Pose {
+                position_m: Some([0.0, 0.0, 1.0]),
+                attitude_wxyz: Some([1.0, 0.0, 0.0, 0.0]),
+                joints_rad: None,
+            },
+        });
+        r.flush().expect("flush");
+        let text = format!("{:?}", storage.take());
+        for path in ["uav-2/plots/force/f", "uav-2/world/vehicle", "uav-2/events"] {
+            assert!(text.contains(path), "{path} not logged");
+        }
+        assert!(!text.contains("\"/plots/force/f\""), "a path outside the vehicle's");
     }
 }
