@@ -843,12 +843,22 @@ fn fly_command(args: &FlyArgs) -> Result<i32> {
     let started = Instant::now();
     let (_fleet, stations) = args.link.open(&stop)?;
     let surfaces = args.surfaces.start(&stations, &args.plan)?;
+    let cpu_before = demo::cpu_time_s(std::process::id());
+    let flight_start = Instant::now();
     // One vehicle: its errors are the command's; several: each flies on, its error its
     // run's outcome.
     let runs = match &stations[..] {
         [one] => vec![fly::fly(one, &opts, &stop, &mut || Ok(()))?],
         several => fly::fly_fleet(several, &opts, &stop),
     };
+    // This station's own CPU over the flight, % of one core.
+    let mut cpu_percent = BTreeMap::new();
+    if let (Some(a), Some(b)) = (cpu_before, demo::cpu_time_s(std::process::id())) {
+        cpu_percent.insert(
+            "ground".to_string(),
+            100.0 * (b - a) / flight_start.elapsed().as_secs_f64(),
+        );
+    }
     drop(surfaces);
     for run in &runs {
         print_run(run);
@@ -863,7 +873,7 @@ fn fly_command(args: &FlyArgs) -> Result<i32> {
             sim_s: started.elapsed().as_secs_f64(),
             wall_s: started.elapsed().as_secs_f64(),
             runs,
-            cpu_percent: BTreeMap::new(),
+            cpu_percent,
         },
     )?;
     Ok(if ok { 0 } else { 1 })
@@ -900,6 +910,8 @@ fn interactive_loop(
     })?;
     let several = stations.len() > 1;
     let mut last_status = Instant::now();
+    // Who commanded each vehicle at the last look: a takeover from this station is said.
+    let mut holders: Vec<Option<String>> = vec![None; stations.len()];
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(20));
         for v in vehicles.iter_mut() {
@@ -950,6 +962,17 @@ fn interactive_loop(
                 }
             }
         }
+        for (station, last) in stations.iter().zip(holders.iter_mut()) {
+            let now = station.lease_holder();
+            if *last == Some(station.identity.clone()) && now.as_ref().is_some_and(|h| *h != station.identity) {
+                eprintln!(
+                    "aerotouch-ground: {} took command of vehicle {} over",
+                    now.as_deref().unwrap_or_default(),
+                    station.keys.vehicle()
+                );
+            }
+            *last = now;
+        }
         if last_status.elapsed() >= Duration::from_secs(2) {
             last_status = Instant::now();
             for station in stations {
@@ -993,16 +1016,20 @@ fn interactive_loop(
 
 /// One terminal command to one vehicle.
 fn command_one(station: &Station, words: &[&str], plan: &PlanArgs) -> Result<()> {
-    let commanding = matches!(
-        words,
-        ["align" | "approach" | "retreat" | "hold" | "stop" | "f" | "profile", ..]
-    );
-    // Another ground commands it: say so (the agent would refuse, and count it).
-    if let Some(holder) = station.commanded_by_other().filter(|_| commanding) {
-        bail!(
-            "vehicle {} is commanded by {holder} (its command lease): `take-over` to take command",
-            station.keys.vehicle()
-        );
+    // Another ground commands it: a mode command is sent and the agent refuses it (and
+    // counts it, naming the holder in its telemetry); f_d is never streamed into a
+    // refusal.
+    if let Some(holder) = station.commanded_by_other() {
+        let v = station.keys.vehicle();
+        match words {
+            ["align" | "approach" | "retreat" | "hold"] => eprintln!(
+                "aerotouch-ground: vehicle {v} is commanded by {holder} (its command lease): the agent will refuse this; `take-over` to take command"
+            ),
+            ["stop" | "f" | "profile", ..] => bail!(
+                "vehicle {v} is commanded by {holder} (its command lease): `take-over` to take command"
+            ),
+            _ => {}
+        }
     }
     let latched = station.agent_latched();
     match words {

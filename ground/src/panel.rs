@@ -277,6 +277,8 @@ impl Panel {
         let mut threads = Vec::new();
         {
             let (shared, stop, updates) = (shared.clone(), stop.clone(), station.tap(1024));
+            // The camera thumbnail.
+            station.want_images()?;
             threads.push(
                 std::thread::Builder::new()
                     .name("panel hub".into())

@@ -136,6 +136,8 @@ pub struct Station {
     streamer: Option<std::thread::JoinHandle<()>>,
     /// One-shot force commands (stop, profile) for the stream thread to send in order.
     oneshot: Arc<Mutex<Vec<ForceCommand>>>,
+    /// The camera frames' subscription, once a view asks for them ([`Station::want_images`]).
+    images: Mutex<Option<aerotouch_link::zenoh::pubsub::Subscriber<()>>>,
     _token: aerotouch_link::zenoh::liveliness::LivelinessToken,
     _subs: Vec<aerotouch_link::zenoh::pubsub::Subscriber<()>>,
 }
@@ -228,27 +230,6 @@ impl Station {
             )?);
         }
         {
-            let (r, taps) = (rejected.clone(), taps.clone());
-            subs.push(
-                session
-                    .declare_subscriber(keys.telemetry_image())
-                    .callback(move |s| {
-                        let bytes = s.payload().to_bytes();
-                        match FrameHeader::decode(&bytes) {
-                            Ok((header, pixels)) => taps.send(&Update::Image {
-                                header,
-                                pixels: Arc::from(pixels),
-                            }),
-                            Err(_) => {
-                                r.fetch_add(1, Ordering::Relaxed);
-                            }
-                        }
-                    })
-                    .wait()
-                    .map_err(|e| anyhow!(e))?,
-            );
-        }
-        {
             let (alive, taps) = (onboard_alive.clone(), taps.clone());
             let vehicle = keys.vehicle().as_str().to_string();
             subs.push(
@@ -314,6 +295,7 @@ impl Station {
             stop_stream,
             streamer: Some(streamer),
             oneshot,
+            images: Mutex::new(None),
             _token: token,
             _subs: subs,
         })
@@ -332,6 +314,36 @@ impl Station {
             .lock()
             .map_err(|_| anyhow!("mode outlet poisoned"))?
             .put(&ModeRequest { command })
+    }
+
+    /// Subscribes to the vehicle's camera frames (`telemetry/image`), for the views that
+    /// show them (the panel, Rerun): without a subscriber the vehicle's router sends none
+    /// over the link (a frame is 361 kB; `fly` alone never asks).
+    pub fn want_images(&self) -> Result<()> {
+        let mut images = self.images.lock().map_err(|_| anyhow!("image subscription poisoned"))?;
+        if images.is_some() {
+            return Ok(());
+        }
+        let (r, taps) = (self.rejected.clone(), self.taps.clone());
+        *images = Some(
+            self.session
+                .declare_subscriber(self.keys.telemetry_image())
+                .callback(move |s| {
+                    let bytes = s.payload().to_bytes();
+                    match FrameHeader::decode(&bytes) {
+                        Ok((header, pixels)) => taps.send(&Update::Image {
+                            header,
+                            pixels: Arc::from(pixels),
+                        }),
+                        Err(_) => {
+                            r.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                })
+                .wait()
+                .map_err(|e| anyhow!(e))?,
+        );
+        Ok(())
     }
 
     /// Who holds the vehicle's command lease, as its latest telemetry says (None: free, or

@@ -54,6 +54,7 @@ fn record(
     stop: &Arc<AtomicBool>,
 ) -> Result<std::thread::JoinHandle<()>> {
     let updates = station.tap(512);
+    station.want_images()?;
     let vehicle = station.keys.vehicle().to_string();
     let thread = {
         let (station, stop) = (station.clone(), stop.clone());

@@ -151,18 +151,20 @@ fn command(lab: &Lab, line: &str) -> Result<bool> {
         }
         (Some("stats"), None, None) => {
             println!(
-                "{:<16} {:>10} {:>8} {:>8} {:>10} {:>8} {:>8}",
-                "host", "out frames", "lost", "capped", "in frames", "lost", "capped"
+                "{:<16} {:>10} {:>12} {:>8} {:>8} {:>10} {:>12} {:>8} {:>8}",
+                "host", "out frames", "out bytes", "lost", "capped", "in frames", "in bytes", "lost", "capped"
             );
             for h in lab.hosts() {
                 let s = lab.stats(&h.name)?;
                 println!(
-                    "{:<16} {:>10} {:>8} {:>8} {:>10} {:>8} {:>8}",
+                    "{:<16} {:>10} {:>12} {:>8} {:>8} {:>10} {:>12} {:>8} {:>8}",
                     h.name,
                     s.from_host.frames,
+                    s.from_host.bytes,
                     s.from_host.lost,
                     s.from_host.capped,
                     s.to_host.frames,
+                    s.to_host.bytes,
                     s.to_host.lost,
                     s.to_host.capped
                 );

@@ -72,8 +72,9 @@ pub struct ServeArgs {
     /// LOCAL_POSITION_NED rate, Hz.
     #[arg(long, default_value_t = 200.0)]
     pub position_hz: f64,
-    /// `sim/truth` rate, Hz.
-    #[arg(long, default_value_t = 100.0)]
+    /// `sim/truth` rate, Hz (for scoring: every telemetry row at 25 Hz finds a truth
+    /// sample within 10 ms).
+    #[arg(long, default_value_t = 50.0)]
     pub truth_hz: f64,
     /// Seconds between status lines on stderr (0: none).
     #[arg(long, default_value_t = 5.0)]

@@ -570,23 +570,39 @@ fn a_second_ground_is_refused_until_it_takes_over() {
         .find(|(_, s)| s.control.mode != Mode::Track || s.f_d_source != FdSource::Stream || s.control.f_d_n > 3.05);
     assert!(disturbed.is_none(), "the flight was disturbed: {disturbed:?}");
 
-    // A second operator's station: told who commands, it sends nothing until `take-over`.
+    // A second operator's station says who commands: its `align` goes out and the agent
+    // refuses it; it streams no f_d into a refusal; it commands after `take-over`.
     let mut station = v.second_ground("station", &[]);
     w.wait_for("the station's token", Duration::from_secs(20), &v, |s| {
         s.lease.grounds >= 3
     });
+    let said = |station: &Proc, what: &str, n: usize| {
+        let start = Instant::now();
+        while station.log().matches(what).count() < n {
+            assert!(
+                start.elapsed() < Duration::from_secs(5),
+                "the station did not say `{what}`:\n{}",
+                station.log()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    let commanded_by = format!("is commanded by {holder}");
+    // Its status line names the holder: it has the vehicle's telemetry.
+    said(&station, &format!("command {holder}"), 1);
     station.send_line("align");
-    let start = Instant::now();
-    while !station.log().contains(&format!("is commanded by {holder}")) {
-        assert!(
-            start.elapsed() < Duration::from_secs(5),
-            "the station did not say who commands:
-{}",
-            station.log()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    assert_eq!(w.latest().expect("telemetry").lease.refused, after.lease.refused);
+    said(&station, &commanded_by, 1);
+    w.wait_for("the station's align refused", Duration::from_secs(3), &v, |s| {
+        s.lease.refused == after.lease.refused + 1
+    });
+    station.send_line("f 2.5");
+    said(&station, &commanded_by, 2);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(
+        w.latest().expect("telemetry").lease.refused,
+        after.lease.refused + 1,
+        "f_d streamed into a refusal"
+    );
     let asked = unix_now_s();
     station.send_line("take-over");
     let took = w.wait_for("the takeover", Duration::from_secs(5), &v, |s| {

@@ -251,22 +251,35 @@ struct VehicleHost {
     sim: Proc,
 }
 
+/// One deployment's certificates in `dir`: one CA, the ground's, and each of `vehicles`',
+/// naming every host's address.
+fn fleet_keys(lab: &Lab, dir: &TempDir, vehicles: &[&str]) -> String {
+    let keys = dir.path().join("keys").to_str().expect("utf-8 path").to_string();
+    let mut cmd = Command::new(binary("aerotouch-ground"));
+    cmd.args(["keys", "init", &keys]);
+    for v in vehicles {
+        cmd.args(["--vehicle", v]);
+    }
+    for h in lab.hosts() {
+        cmd.arg("--host").arg(h.address.to_string());
+    }
+    let made = run_with_deadline(&mut cmd, Duration::from_secs(30));
+    assert!(made.status.success(), "{made:?}");
+    keys
+}
+
 impl VehicleHost {
     fn start(lab: &Lab, host: &str) -> VehicleHost {
-        let ground_ip = lab.host("ground").expect("ground").address;
-        let vehicle_ip = lab.host(host).expect("host").address;
         let dir = TempDir::new(&format!("netlab-{host}"));
-        let keys = dir.path().join("keys").to_str().expect("utf-8 path").to_string();
-        let made = run_with_deadline(
-            Command::new(binary("aerotouch-ground"))
-                .args(["keys", "init", &keys, "--vehicle", host, "--host"])
-                .arg(ground_ip.to_string())
-                .arg("--host")
-                .arg(vehicle_ip.to_string()),
-            Duration::from_secs(30),
-        );
-        assert!(made.status.success(), "{made:?}");
-        let fc_key = format!("{keys}/fc.key");
+        let keys = fleet_keys(lab, &dir, &[host]);
+        VehicleHost::start_with(lab, host, dir, keys)
+    }
+
+    /// The vehicle on `host` with the deployment's certificates in `keys`; its own files
+    /// (the MAVLink key) in `dir`.
+    fn start_with(lab: &Lab, host: &str, dir: TempDir, keys: String) -> VehicleHost {
+        let ground_ip = lab.host("ground").expect("ground").address;
+        let fc_key = dir.path().join("fc.key").to_str().expect("utf-8 path").to_string();
         let made = run_with_deadline(
             Command::new(binary("aerotouch-onboard")).args(["mavlink-key", &fc_key]),
             Duration::from_secs(30),
@@ -477,4 +490,254 @@ fn cutting_the_vehicles_link_in_contact_ramps_down_retreats_and_it_waits_when_th
     // The ground's flight ended without its window: aborted (exit code 1), not an error.
     let status = ground.wait(Duration::from_secs(60));
     assert_eq!(status.code(), Some(1), "{}\n{}", ground.log(), v.logs());
+}
+
+/// `aerotouch-ground fly` on the ground host for every vehicle of `keys`, at once: the sine
+/// for `duration_s`, the report to `json`.
+fn fly_fleet(
+    lab: &Lab,
+    endpoint: &str,
+    keys: &str,
+    vehicles: &[&str],
+    duration_s: u32,
+    json: &std::path::Path,
+) -> Proc {
+    let duration = duration_s.to_string();
+    let mut args = vec![
+        "fly",
+        "--rerun",
+        "off",
+        "--panel",
+        "off",
+        "--listen",
+        endpoint,
+        "--keys",
+        keys,
+        "--no-shared-memory",
+        "--profile",
+        "sine",
+        "--duration",
+        &duration,
+        "--json",
+        json.to_str().expect("utf-8 path"),
+    ];
+    for v in vehicles {
+        args.extend(["--vehicle", v]);
+    }
+    spawn_on(lab, "ground", "ground", "aerotouch-ground", &args)
+}
+
+/// A run's true μ, N.
+fn true_mu(run: &serde_json::Value) -> f64 {
+    run["metrics_true"]["mean_abs_error_n"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("no true μ: {run}"))
+}
+
+/// The done-when of a fleet on a bad link: the ground on a host whose link has 50 ms of
+/// round trip and 5 % loss each way, three vehicle hosts, a second operator's host.
+/// All three track a sine at once; one vehicle's link cut in contact: only it ramps down
+/// and retreats, the others track on (their true μ no worse than 120 % of the three's
+/// before), and restored, it reconnects and waits; a second ground's command to a leased
+/// vehicle is refused and counted, and its takeover works and is seen by the holder; the
+/// namespaces are gone after.
+#[test]
+fn three_vehicles_over_a_lossy_ground_link_track_at_once_and_a_cut_one_alone_retreats() {
+    let Some(_one) = turn() else { return };
+    let name = lab_name("fleet");
+    let lab = Lab::up(
+        &name,
+        &hosts(&["ground:delay=25ms,loss=5%", "v1", "v2", "v3", "ops2"]),
+        11,
+    )
+    .expect("lab up");
+    let names = ["v1", "v2", "v3"];
+    let key_dir = TempDir::new("netlab-fleet");
+    let keys = fleet_keys(&lab, &key_dir, &names);
+    let vs: Vec<VehicleHost> = names
+        .iter()
+        .map(|n| VehicleHost::start_with(&lab, n, TempDir::new(&format!("netlab-fleet-{n}")), keys.clone()))
+        .collect();
+    let endpoint = vs[0].ground_endpoint.clone();
+    let logs = |vs: &[VehicleHost]| -> String {
+        vs.iter()
+            .zip(names)
+            .map(|(v, n)| format!("===== {n}\n{}", v.logs()))
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+
+    // All three at once.
+    let json = key_dir.path().join("fleet.json");
+    let before: Vec<_> = names.iter().map(|n| lab.stats(n).expect("stats")).collect();
+    let started = Instant::now();
+    let mut ground = fly_fleet(&lab, &endpoint, &keys, &names, 20, &json);
+    let status = ground.wait(Duration::from_secs(240));
+    let elapsed_s = started.elapsed().as_secs_f64();
+    assert!(
+        status.success(),
+        "ground failed: {status}\n{}\n{}",
+        ground.log(),
+        logs(&vs)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parses");
+    let mut baseline = Vec::new();
+    for (i, run) in report["runs"].as_array().expect("runs").iter().enumerate() {
+        let after = lab.stats(names[i]).expect("stats");
+        let up = (after.from_host.bytes - before[i].from_host.bytes) as f64 / elapsed_s;
+        let down = (after.to_host.bytes - before[i].to_host.bytes) as f64 / elapsed_s;
+        eprintln!(
+            "{}: {} true {} f_d latency p50/p99 {} ms; link {:.0} kB/s from the vehicle, {:.0} kB/s to it",
+            run["label"],
+            run["outcome"],
+            run["metrics_true"],
+            run["latency"]["f_d_ms"],
+            up / 1e3,
+            down / 1e3
+        );
+        assert_eq!(run["label"], names[i]);
+        assert_eq!(run["outcome"], "ok", "{run}\n{}", ground.log());
+        assert!(true_mu(run) < 0.45, "{run}");
+        assert_eq!(run["metrics_true"]["contact_lost_s"].as_f64(), Some(0.0), "{run}");
+        let p50_ms = run["latency"]["f_d_ms"][0].as_f64().expect("f_d latency p50");
+        assert!(p50_ms >= 25.0, "f_d latency p50 {p50_ms} ms: around the link?");
+        baseline.push(true_mu(run));
+    }
+    eprintln!(
+        "ground CPU {} % of one core for the three; ground link {:?}",
+        report["cpu_percent"]["ground"],
+        lab.stats("ground").expect("stats")
+    );
+
+    // Again, and v3's link cut in contact.
+    let count_in = |v: &VehicleHost, what: &str| count(&v.onboard.log(), what);
+    let tracks: Vec<usize> = vs.iter().map(|v| count_in(v, "→ track (contact)")).collect();
+    let json = key_dir.path().join("fleet-cut.json");
+    let mut ground = fly_fleet(&lab, &endpoint, &keys, &names, 30, &json);
+    for (v, n) in vs.iter().zip(&tracks) {
+        wait_log(v, "→ track (contact)", *n, Duration::from_secs(120));
+    }
+    // Into the profile (it starts once all three are in contact).
+    std::thread::sleep(Duration::from_secs(6));
+    let v3 = &vs[2];
+    let (took, hovered, connected) = (
+        count_in(v3, "supervisor took over"),
+        count_in(v3, "retreat → hover"),
+        count_in(v3, "ground connected"),
+    );
+    let others_took: Vec<usize> = vs[..2].iter().map(|v| count_in(v, "supervisor took over")).collect();
+    lab.cut("v3").expect("cut");
+    let cut_at = Instant::now();
+    wait_log(v3, "supervisor took over", took, Duration::from_secs(5));
+    let took_over_s = cut_at.elapsed().as_secs_f64();
+    wait_log(v3, "retreat → hover", hovered, Duration::from_secs(30));
+    let hover_s = cut_at.elapsed().as_secs_f64();
+    lab.restore("v3").expect("restore");
+    let restored_at = Instant::now();
+    wait_log(v3, "ground connected", connected, Duration::from_secs(15));
+    let back_s = restored_at.elapsed().as_secs_f64();
+    std::thread::sleep(Duration::from_secs(3));
+    let after = v3.onboard.log();
+    let after = &after[after.rfind("retreat → hover").expect("hover")..];
+    for task in ["→ align", "→ approach", "→ track"] {
+        assert!(!after.contains(task), "v3: `{task}` after the link came back:\n{after}");
+    }
+    eprintln!(
+        "v3 cut in contact: supervisor took over after {took_over_s:.2} s, hover after {hover_s:.2} s; back {back_s:.2} s after the restore, no new task"
+    );
+    // The fleet's flight: v1 and v2 tracked through it, v3 aborted (exit code 1).
+    let status = ground.wait(Duration::from_secs(120));
+    assert_eq!(status.code(), Some(1), "{}\n{}", ground.log(), logs(&vs));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parses");
+    let runs = report["runs"].as_array().expect("runs");
+    assert!(
+        runs[2]["outcome"].as_str().is_some_and(|o| o.starts_with("aborted")),
+        "{}",
+        runs[2]
+    );
+    for (v, n) in vs[..2].iter().zip(&others_took) {
+        assert_eq!(count_in(v, "supervisor took over"), *n, "{}", v.logs());
+    }
+    let others: Vec<f64> = runs[..2]
+        .iter()
+        .map(|run| {
+            assert_eq!(run["outcome"], "ok", "{run}\n{}", ground.log());
+            true_mu(run)
+        })
+        .collect();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let ratio = mean(&others) / mean(&baseline);
+    eprintln!(
+        "true μ: the three before {baseline:.3?} N, v1 and v2 with v3 cut {others:.3?} N: {:.0} % of before",
+        ratio * 100.0
+    );
+    assert!(ratio <= 1.2, "the others tracked worse with v3 cut: {ratio:.2}");
+
+    // Two operators: a station on the ground host commands v1; one on ops2 is refused by
+    // the agent, counted, until it takes over; the first sees it.
+    let station = |host: &str, connect: &[&str]| {
+        let mut args = vec![
+            "station",
+            "--rerun",
+            "off",
+            "--panel",
+            "off",
+            "--vehicle",
+            "v1",
+            "--keys",
+            &keys,
+            "--no-shared-memory",
+        ];
+        args.extend_from_slice(connect);
+        spawn_on(&lab, host, host, "aerotouch-ground", &args)
+    };
+    let ground_client = format!("quic/{}:7447", lab.host("ground").expect("ground").address);
+    let v1 = &vs[0];
+    let connected = count_in(v1, "ground connected");
+    let mut first = station("ground", &["--listen", &endpoint]);
+    wait_log(v1, "ground connected", connected, Duration::from_secs(20));
+    let wait_for = |p: &Proc, what: &str| {
+        let start = Instant::now();
+        while !p.log().contains(what) {
+            assert!(start.elapsed() < Duration::from_secs(20), "no `{what}`:\n{}", p.log());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    // `hold` in hover moves nothing, and takes the free lease.
+    wait_for(&first, "command free");
+    first.send_line("hold");
+    wait_for(&first, "command this station");
+    let mut second = station("ops2", &["--role", "client", "--connect", &ground_client]);
+    // It has v1's telemetry when its status line names who commands.
+    wait_for(&second, "command ground-");
+    let (refused, aligns) = (count_in(v1, "refused cmd/mode"), count_in(v1, "hover → align"));
+    second.send_line("align");
+    wait_log(v1, "refused cmd/mode", refused, Duration::from_secs(5));
+    assert!(
+        v1.onboard.log().contains("vehicle commanded by ground-"),
+        "{}",
+        v1.logs()
+    );
+    wait_for(&second, "the agent will refuse this");
+    second.send_line("take-over");
+    wait_log(v1, "took command over from", 0, Duration::from_secs(5));
+    wait_for(&first, "took command of vehicle v1 over");
+    assert_eq!(count_in(v1, "hover → align"), aligns, "the refused align was applied");
+    // The new commander is obeyed.
+    second.send_line("align");
+    wait_log(v1, "hover → align", aligns, Duration::from_secs(10));
+    second.send_line("hold");
+    second.send_line("quit");
+    first.send_line("quit");
+    second.wait(Duration::from_secs(10));
+    first.wait(Duration::from_secs(10));
+    drop(vs);
+    drop(lab);
+    assert_eq!(
+        namespaces(&name).expect("list"),
+        Vec::<String>::new(),
+        "the lab is gone"
+    );
 }

@@ -68,7 +68,10 @@ pub struct AgentConfig {
 pub struct RuntimeConfig {
     /// The control tick, Hz (the setpoint rate to the flight controller).
     pub control_hz: f64,
-    /// `telemetry/state` rate, Hz.
+    /// `telemetry/state` rate, Hz. Each message is about 2 kB of JSON, and the link to the
+    /// ground is shared with the fleet's other vehicles and may be Wi-Fi: 25 Hz is 50 kB/s,
+    /// a third of what one QUIC link carries at 50 ms and 5 % loss (README, "Several
+    /// hosts"); 100 Hz outran it. The panel and Rerun draw at 25 Hz.
     pub telemetry_hz: f64,
     /// `telemetry/image` rate, Hz (0: none).
     pub image_hz: f64,
@@ -90,7 +93,7 @@ impl Default for RuntimeConfig {
     fn default() -> Self {
         RuntimeConfig {
             control_hz: 200.0,
-            telemetry_hz: 100.0,
+            telemetry_hz: 25.0,
             image_hz: 2.0,
             state_timeout_s: aerotouch_control::agent_core::DEFAULT_STATE_TIMEOUT_S,
             heartbeat_timeout_s: 1.5,
