@@ -318,7 +318,8 @@ fn a_sine_is_tracked_through_contact_across_processes() {
     // in a force dip (a CI run measured 0.34 s of 20: real time is not deterministic).
     assert_eq!(t["contact_lost_s"].as_f64(), Some(0.0), "{t}");
     assert!(m["contact_lost_s"].as_f64().expect("lost") < 1.0, "{m}");
-    assert!(run["samples"].as_u64().expect("samples") > 1500, "{run}");
+    // The window's rows: 20 s at the agent's 25 Hz telemetry is 500; three quarters at least.
+    assert!(run["samples"].as_u64().expect("samples") > 375, "{run}");
     // Nothing was rejected on a clean run.
     assert_eq!(run["counters"]["messages_rejected"], 0, "{run}");
 }

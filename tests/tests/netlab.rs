@@ -396,9 +396,7 @@ impl Drop for VehicleHost {
 #[test]
 fn a_vehicle_on_its_own_host_tracks_a_sine_over_50_ms_and_2_percent_loss() {
     let Some(_one) = turn() else { return };
-    // 2 % loss, not the 5 % of the fleet's target: at 5 % the link's one reliable stream
-    // (the telemetry toward the ground) once stalled past the 1 s lease (README, "Several
-    // hosts"); that case is still open.
+    // One vehicle at 2 % loss; the fleet's test below has three at 5 %.
     let lab = Lab::up(&lab_name("fly"), &hosts(&["ground:delay=25ms,loss=2%", "v1"]), 3).expect("lab up");
     let v = VehicleHost::start(&lab, "v1");
     let json = v.dir.path().join("fly.json");
