@@ -130,11 +130,6 @@ impl Fleet {
         set.dedup();
         set.iter().map(|v| self.station(v)).collect()
     }
-
-    /// The stations made so far.
-    pub fn stations(&self) -> Vec<Arc<Station>> {
-        self.stations.values().cloned().collect()
-    }
 }
 
 /// The vehicle in `aerotouch/<vehicle>/alive/onboard`.

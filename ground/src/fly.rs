@@ -14,7 +14,7 @@ use anyhow::{bail, Result};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::atomic::AtomicBool;
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// What f_d the flight streams from first contact.
@@ -85,7 +85,6 @@ pub struct FlyOptions {
 #[derive(Debug)]
 pub struct CommonStart {
     state: Mutex<StartState>,
-    changed: Condvar,
     /// How long the first in contact waits for the others before they start without them.
     pub wait_s: f64,
 }
@@ -111,7 +110,6 @@ impl CommonStart {
                 first_arrival_s: None,
                 start_s: None,
             }),
-            changed: Condvar::new(),
             wait_s,
         }
     }
@@ -123,7 +121,6 @@ impl CommonStart {
                 s.start_s = Some(unix_now_s() + START_MARGIN_S);
             }
         }
-        self.changed.notify_all();
     }
 
     /// This vehicle is in contact.
@@ -351,30 +348,33 @@ pub fn fly(
         }
     };
     // Taken over from here on: stop, and command nothing more (the vehicle is the other
-    // ground's; its supervisor ramps down our stream's end).
-    let mut held = false;
-    let mut taken = |station: &Station| -> Result<()> {
-        held |= station.holds_lease();
-        match station.commanded_by_other() {
-            Some(other) if held => {
+    // ground's; its supervisor ramps down our stream's end). Held is noted whenever the
+    // telemetry is looked at, from the align on.
+    let held = std::cell::Cell::new(false);
+    let taken_by = |station: &Station| -> Option<String> {
+        held.set(held.get() || station.holds_lease());
+        station.commanded_by_other().filter(|_| held.get())
+    };
+    let taken = |station: &Station| -> Result<()> {
+        match taken_by(station) {
+            Some(other) => {
                 station.set_source(Source::Off);
                 bail!("{other} took command of vehicle {} over", station.keys.vehicle())
             }
-            _ => Ok(()),
+            None => Ok(()),
         }
     };
     let contact = wait_for("contact (mode track)", opts.contact_timeout, stop, health, || {
         let s = station.latest();
         note_mode(&s, &mut events);
-        s.is_some_and(|s| s.control.mode == Mode::Track)
+        taken_by(station).is_some() || s.is_some_and(|s| s.control.mode == Mode::Track)
     })
     .and_then(|()| taken(station));
     if let Err(e) = contact {
-        if station.commanded_by_other().is_some() {
-            return Err(e);
-        }
-        let _ = station.mode(ModeCommand::Retreat);
         station.set_source(Source::Off);
+        if taken_by(station).is_none() {
+            let _ = station.mode(ModeCommand::Retreat);
+        }
         return Err(e);
     }
     // With others: hold the profile's first value in contact until all are in contact.
@@ -395,10 +395,22 @@ pub fn fly(
             )
             .and_then(|()| taken(station));
             if let Err(e) = waited {
+                if taken_by(station).is_none() {
+                    let _ = station.mode(ModeCommand::Retreat);
+                }
                 station.set_source(Source::Off);
                 return Err(e);
             }
-            start.unwrap_or_else(unix_now_s)
+            // In contact after the others had started without it: its own start, never one
+            // in the past (the profile would step).
+            match start {
+                Some(t) if t >= unix_now_s() => t,
+                Some(_) => {
+                    eprintln!("aerotouch-ground: {who}in contact after the common start; starting the profile now");
+                    unix_now_s()
+                }
+                None => unix_now_s(),
+            }
         }
     };
     station.set_source(opts.plan.source(started));
@@ -446,10 +458,23 @@ pub fn fly(
         }
         if let Err(e) = health().and_then(|()| taken(station)) {
             station.set_source(Source::Off);
+            if taken_by(station).is_none() {
+                let _ = station.mode(ModeCommand::Retreat);
+            }
             return Err(e);
         }
     }
+    // The retreat first, the stream on (its last value) until the agent has left track:
+    // on a lossy link the retreat may arrive after a retransmission, and a stream that
+    // ended first would be a lost stream to the agent.
     station.mode(ModeCommand::Retreat)?;
+    let _ = wait_for(
+        "the agent to leave track",
+        Duration::from_secs(2),
+        &AtomicBool::new(false),
+        &mut || Ok(()),
+        || station.latest().is_some_and(|s| s.control.mode != Mode::Track),
+    );
     station.set_source(Source::Off);
     let back = wait_for(
         "the retreat to end in hover",
@@ -532,7 +557,7 @@ pub fn score(
         while j + 1 < truth.len() && (truth[j + 1].time_s - r.time_s).abs() <= (truth[j].time_s - r.time_s).abs() {
             j += 1;
         }
-        // Truth at 100 Hz: the nearest sample is within 5 ms when it is there at all.
+        // Truth at 50 Hz: the nearest sample is within 10 ms when it is there at all.
         if let Some(t) = truth.get(j).filter(|t| (t.time_s - r.time_s).abs() <= 0.02) {
             true_acc.push(r.f_d_n, t.axial_force_n, !t.in_contact);
             paired += 1;

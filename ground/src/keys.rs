@@ -113,7 +113,6 @@ fn write_new(path: &Path, text: &str, secret: bool) -> Result<()> {
         .with_context(|| format!("writing {}", path.display()))
 }
 
-/// `keys init DIR`: a new CA and the requested roles. DIR must not hold a CA already.
 /// The vehicles that have a certificate in `dir` (`vehicle-<name>.pem`), in name order.
 pub fn vehicles_in(dir: &Path) -> Result<Vec<VehicleId>> {
     let mut found = Vec::new();
@@ -132,6 +131,7 @@ pub fn vehicles_in(dir: &Path) -> Result<Vec<VehicleId>> {
     Ok(found)
 }
 
+/// `keys init DIR`: a new CA and the requested roles. DIR must not hold a CA already.
 pub fn init(dir: &Path, req: &Request) -> Result<Vec<PathBuf>> {
     if dir.join(CA_FILE).exists() || dir.join(CA_KEY_FILE).exists() {
         bail!(

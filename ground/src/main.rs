@@ -1016,16 +1016,19 @@ fn interactive_loop(
 
 /// One terminal command to one vehicle.
 fn command_one(station: &Station, words: &[&str], plan: &PlanArgs) -> Result<()> {
-    // Another ground commands it: a mode command is sent and the agent refuses it (and
-    // counts it, naming the holder in its telemetry); f_d is never streamed into a
-    // refusal.
+    // Another ground commands it: a stop (`stop`, `hold`, `retreat`) is taken from any
+    // live ground; `align` and `approach` are sent and the agent refuses them (and counts
+    // them, naming the holder in its telemetry); f_d is never streamed into a refusal.
     if let Some(holder) = station.commanded_by_other() {
         let v = station.keys.vehicle();
         match words {
-            ["align" | "approach" | "retreat" | "hold"] => eprintln!(
+            ["align" | "approach"] => eprintln!(
                 "aerotouch-ground: vehicle {v} is commanded by {holder} (its command lease): the agent will refuse this; `take-over` to take command"
             ),
-            ["stop" | "f" | "profile", ..] => bail!(
+            ["stop" | "hold" | "retreat"] => eprintln!(
+                "aerotouch-ground: vehicle {v} is commanded by {holder}: sent as a stop, which the agent takes from any operator"
+            ),
+            ["f" | "profile", ..] => bail!(
                 "vehicle {v} is commanded by {holder} (its command lease): `take-over` to take command"
             ),
             _ => {}

@@ -710,7 +710,7 @@ async fn profile_start(State(sh): State<Arc<Shared>>, headers: HeaderMap, body: 
         "profile start",
         &body,
         |sh, ProfileBody(profile): ProfileBody| {
-            not_latched(sh)?;
+            may_stream(sh)?;
             let summary = crate::check(&profile, sh.limits.max_force_n, sh.limits.lambda1)
                 .map_err(|e| Refusal::Bad(format!("the profile would be refused: {e}")))?;
             sh.station.set_source(Source::Profile {
@@ -747,12 +747,19 @@ struct ForceBody {
 }
 
 /// Refuses f_d commands while the agent would ignore them ([`Station::agent_latched`]).
-fn not_latched(sh: &Shared) -> Result<(), Refusal> {
+/// Why f_d must not be streamed now: another ground commands the vehicle, or the agent is
+/// latched after a trip (it would ignore it).
+fn may_stream(sh: &Shared) -> Result<(), Refusal> {
+    if let Some(holder) = sh.station.commanded_by_other() {
+        return Err(Refusal::Bad(format!(
+            "the vehicle is commanded by {holder} (its command lease): take over first"
+        )));
+    }
     sh.station.agent_latched().map_or(Ok(()), |why| Err(Refusal::Bad(why)))
 }
 
 fn live_target(sh: &Shared, f_d_n: f64) -> Result<(), Refusal> {
-    not_latched(sh)?;
+    may_stream(sh)?;
     let l = sh.limits;
     if !(f_d_n.is_finite() && (0.0..=l.max_force_n).contains(&f_d_n)) {
         return Err(Refusal::Bad(format!(

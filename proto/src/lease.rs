@@ -13,7 +13,9 @@
 //!   ends it.
 //! - Anyone else's command is refused with a reason naming the holder, and counted.
 //!   A takeover is explicit (`cmd/lease`, `take_over`) and the holder sees it in the
-//!   telemetry.
+//!   telemetry. One exception, for safety: a command that only ends a task (`stop`,
+//!   `hold`, `retreat`) is taken from any live ground, without taking the lease
+//!   ([`CommandLease::check_stop`]): any operator may stop any vehicle.
 //! - [`CommandLease::commander_alive`] is the supervisor's "ground alive": an observer's
 //!   token never stands in for the commander's.
 
@@ -44,6 +46,8 @@ pub enum Granted {
     Acquired,
     /// The sender took it over from `from`.
     TookOver { from: String },
+    /// Another ground holds it (it took the lease since the check): unchanged.
+    HeldByOther,
 }
 
 #[derive(Debug, Clone)]
@@ -95,11 +99,6 @@ impl CommandLease {
         false
     }
 
-    /// The grounds alive, by name.
-    pub fn grounds_alive(&self) -> usize {
-        self.alive.len()
-    }
-
     /// Whether the vehicle's commander is alive: false with no commander.
     pub fn commander_alive(&self) -> bool {
         self.holder().is_some_and(|h| self.alive.contains(h))
@@ -128,15 +127,27 @@ impl CommandLease {
         Err(self.refuse(refusal))
     }
 
-    /// A command from `sender` was admitted at `now_s`: its lease, renewed or acquired.
-    /// Call only after [`CommandLease::check`] passed.
+    /// Whether `sender` may send a command that only ends a task (`stop`, `hold`,
+    /// `retreat`): any live ground may, holder or not. Ok(true): from the holder or taking
+    /// a free lease (renew it as any command); Ok(false): another ground's stop, to apply
+    /// without touching the lease.
+    pub fn check_stop(&mut self, sender: &str) -> Result<bool, LeaseRefusal> {
+        match &self.holder {
+            Some(h) if h.id != sender && self.alive.contains(sender) => Ok(false),
+            _ => self.check(sender).map(|()| true),
+        }
+    }
+
+    /// A command from `sender` was admitted at `now_s`: its lease, renewed or acquired
+    /// (after [`CommandLease::check`] passed; another's lease is never taken here).
     pub fn renew(&mut self, sender: &str, now_s: f64) -> Granted {
         match &mut self.holder {
             Some(h) if h.id == sender => {
                 h.renewed_s = now_s;
                 Granted::Renewed
             }
-            _ => {
+            Some(_) => Granted::HeldByOther,
+            None => {
                 self.holder = Some(Holder {
                     id: sender.to_string(),
                     renewed_s: now_s,
@@ -251,6 +262,25 @@ mod tests {
         assert!(t.last_refusal.is_some_and(|r| r.contains("ground-a")));
     }
 
+    /// Given a holder, when another live ground stops the vehicle, then the stop is taken
+    /// and the lease stays the holder's; a sender the agent cannot watch is refused.
+    #[test]
+    fn any_live_ground_may_stop_but_only_the_holder_commands() {
+        let mut l = lease_with(&["ground-a", "ground-b"]);
+        l.check("ground-a").expect("free");
+        l.renew("ground-a", 0.0);
+        assert_eq!(l.check_stop("ground-b"), Ok(false));
+        assert_eq!(l.holder(), Some("ground-a"));
+        assert_eq!(l.refused(), 0, "a stop is not a refusal");
+        assert_eq!(l.check_stop("ground-a"), Ok(true));
+        assert!(l.check_stop("ground-x").is_err(), "not a live ground");
+        assert!(l.check("ground-b").is_err(), "anything else is still refused");
+        assert_eq!(l.refused(), 2);
+        // With the lease free, a stop takes it as any command does.
+        l.release("ground-a").expect("holder");
+        assert_eq!(l.check_stop("ground-b"), Ok(true));
+    }
+
     #[test]
     fn a_sender_the_agent_cannot_watch_never_commands() {
         let mut l = lease_with(&["ground-a"]);
@@ -278,6 +308,8 @@ mod tests {
         );
         assert_eq!(l.holder(), Some("ground-b"));
         assert!(l.check("ground-a").is_err());
+        assert_eq!(l.renew("ground-a", 1.5), Granted::HeldByOther, "renewing never takes");
+        assert_eq!(l.holder(), Some("ground-b"));
         assert!(l.release("ground-a").is_err(), "only the holder releases");
         assert_eq!(l.take_over("ground-b", 2.0), Ok(Granted::Renewed));
         assert_eq!(l.telemetry().takeovers, 1);

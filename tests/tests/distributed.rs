@@ -512,14 +512,14 @@ fn a_second_ground_is_refused_until_it_takes_over() {
         .expect("the flying ground holds the lease");
     assert!(holder.starts_with("ground-"), "{holder}");
 
-    // A second live ground commands: a retreat, a sample, a parameter set. All refused.
+    // A second live ground commands: an approach, a sample, a parameter set. All refused.
     let (_token, mut second) = w.ground(&v, "second-ground");
     let before = w.latest().expect("telemetry");
     let commanded = unix_now_s();
-    let retreat = ModeRequest {
-        command: ModeCommand::Retreat,
+    let approach = ModeRequest {
+        command: ModeCommand::Approach,
     };
-    mode.put(second.encode(&retreat, unix_now_s())).wait().expect("put");
+    mode.put(second.encode(&approach, unix_now_s())).wait().expect("put");
     let sample = ForceCommand::Sample {
         jet: [6.0, 0.0, 0.0, 0.0, 0.0],
         hold_s: 0.25,
@@ -625,12 +625,15 @@ fn a_second_ground_is_refused_until_it_takes_over() {
         "{}",
         first.log()
     );
-    let lost = w.wait_for("the old stream's end", Duration::from_secs(5), &v, |s| {
-        s.safing == Some(Trip::StreamLost)
-    });
     w.wait_for("hover after the retreat", Duration::from_secs(30), &v, |s| {
         s.control.mode == Mode::Hover
     });
+    let lost = w
+        .since(took)
+        .into_iter()
+        .find(|(_, s)| s.safing == Some(Trip::StreamLost))
+        .map(|(t, _)| t)
+        .expect("the old stream's end: stream_lost");
     eprintln!(
         "takeover: {:.0} ms from the operator's command to the agent's telemetry; stream lost {:.0} ms later",
         (took - asked) * 1e3,

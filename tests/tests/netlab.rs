@@ -719,6 +719,10 @@ fn three_vehicles_over_a_lossy_ground_link_track_at_once_and_a_cut_one_alone_ret
         v1.logs()
     );
     wait_for(&second, "the agent will refuse this");
+    // A stop is taken from any operator, holder or not (in hover `hold` moves nothing).
+    second.send_line("hold");
+    wait_log(v1, "a command that ends the task from", 0, Duration::from_secs(5));
+    wait_for(&second, "sent as a stop");
     second.send_line("take-over");
     wait_log(v1, "took command over from", 0, Duration::from_secs(5));
     wait_for(&first, "took command of vehicle v1 over");

@@ -36,7 +36,7 @@ use aerotouch_proto::message::{
 use aerotouch_proto::mode::TransitionReason;
 use aerotouch_proto::param::{self, Spec};
 use aerotouch_proto::wire::{decode, Admitted, CommandGate, FrameHeader};
-use aerotouch_proto::Mode;
+use aerotouch_proto::{Mode, ModeCommand};
 use aerotouch_vision::source::{FrameSource, SourceError};
 use aerotouch_vision::{Extraction, Extractor, LossReason};
 use anyhow::{anyhow, Context, Result};
@@ -260,7 +260,9 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
             .declare_subscriber(keys.cmd_force())
             .callback(move |sample| {
                 let now = unix_now_s();
-                match admit::<ForceCommand>(&sample, &gate, &shared, now, max_age_s) {
+                match admit(&sample, &gate, &shared, now, max_age_s, |c: &ForceCommand| {
+                    matches!(c, ForceCommand::Stop)
+                }) {
                     Ok((env, a)) => {
                         if tx
                             .try_send((Inbound::Force(env.body, env.stamp_s, a.new_session), now))
@@ -283,7 +285,9 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
             .declare_subscriber(keys.cmd_mode())
             .callback(move |sample| {
                 let now = unix_now_s();
-                match admit::<ModeRequest>(&sample, &gate, &shared, now, max_age_s) {
+                match admit(&sample, &gate, &shared, now, max_age_s, |m: &ModeRequest| {
+                    matches!(m.command, ModeCommand::Hold | ModeCommand::Retreat)
+                }) {
                     Ok((env, _)) => {
                         if tx.try_send((Inbound::Mode(env.body), now)).is_err() {
                             shared.rejects.add("cmd/mode (queue full)", &"dropped");
@@ -494,20 +498,21 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
         let fc_status = fc.status(now);
         let view = fc.view();
         let mode = core.mode();
-        let (commander_alive, lease_view) = match shared.lease.lock() {
+        let (commander_alive, lease_view, lapsed) = match shared.lease.lock() {
             Ok(mut lease) => {
-                if let Some(lapsed) = lease.tick(now, mode == Mode::Hover) {
-                    info!(
-                        vehicle = context.vehicle(),
-                        mode = mode.as_str(),
-                        "the command lease of {lapsed} lapsed (no command for {} s)",
-                        agent_cfg.agent.command_lease_s
-                    );
-                }
-                (lease.commander_alive(), lease.telemetry())
+                let lapsed = lease.tick(now, mode == Mode::Hover);
+                (lease.commander_alive(), lease.telemetry(), lapsed)
             }
-            Err(_) => (false, Default::default()),
+            Err(_) => (false, Default::default(), None),
         };
+        if let Some(lapsed) = lapsed {
+            info!(
+                vehicle = context.vehicle(),
+                mode = mode.as_str(),
+                "the command lease of {lapsed} lapsed (no command for {} s)",
+                agent_cfg.agent.command_lease_s
+            );
+        }
         let link_state = Links {
             ground_alive: commander_alive,
             flight_controller: fc_status,
@@ -672,7 +677,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                     frame_to_setpoint_ms: frame_latency.p50_p99(),
                     capture_to_setpoint_ms: capture_latency.p50_p99(),
                 },
-                lease: lease_view,
+                lease: lease_view.clone(),
             };
             // The state and joints are null when unusable; the loop's outputs are finite
             // (its input rules replace what is not).
@@ -716,7 +721,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                 if link_state.ground_alive { "ok" } else { "none" },
                 shared.frames.load(Ordering::Relaxed),
                 lost_text,
-                core.supervisor().commands_refused + out.telemetry.commands_rejected,
+                core.supervisor().commands_refused + out.telemetry.commands_rejected + lease_view.refused,
                 shared.rejects.count() + rejects.count(),
             );
         }
@@ -743,32 +748,54 @@ enum Refused {
 /// A command decoded, fresh, from the lease's holder (or taking a free lease) and through
 /// its key's gate, or why not. In this order: a replay is a replay whoever holds the lease,
 /// and a refused sender never reaches the gate (it would restart the holder's stream).
+/// `ends_task`: a command that only ends a task (stop, hold, retreat), which any live
+/// ground may send, holder or not (the lease stays where it is).
 fn admit<T: serde::de::DeserializeOwned + aerotouch_proto::wire::Kind>(
     sample: &aerotouch_link::zenoh::sample::Sample,
     gate: &Mutex<CommandGate>,
     shared: &Shared,
     now_s: f64,
     max_age_s: f64,
+    ends_task: impl Fn(&T) -> bool,
 ) -> Result<(aerotouch_proto::wire::Envelope<T>, Admitted), Refused> {
     let message = |e: &dyn std::fmt::Display| Refused::Message(e.to_string());
     let env = aerotouch_link::decode_sample::<T>(sample).map_err(|e| message(&e))?;
     aerotouch_proto::wire::check_age(env.stamp_s, now_s, max_age_s).map_err(|e| message(&e))?;
     let mut lease = shared.lease.lock().map_err(|e| message(&e))?;
-    if let Err(e) = lease.check(&env.sender) {
-        return Err(Refused::Lease(e, lease.refused()));
-    }
+    let leased = if ends_task(&env.body) {
+        lease.check_stop(&env.sender)
+    } else {
+        lease.check(&env.sender).map(|()| true)
+    };
+    let leased = match leased {
+        Ok(leased) => leased,
+        Err(e) => return Err(Refused::Lease(e, lease.refused())),
+    };
     let mut gate = gate.lock().map_err(|e| message(&e))?;
     let admitted = gate
         .admit(&env.sender, env.seq, env.stamp_s, now_s, max_age_s)
         .map_err(|e| message(&e))?;
-    if lease.renew(&env.sender, now_s) == Granted::Acquired {
-        let c = &shared.context;
+    drop(gate);
+    let acquired = leased && lease.renew(&env.sender, now_s) == Granted::Acquired;
+    let holder = lease.holder().map(str::to_string);
+    drop(lease);
+    let c = &shared.context;
+    if acquired {
         info!(
             vehicle = c.vehicle(),
             mode = c.mode(),
             holder = env.sender.as_str(),
             "{} holds the command lease",
             env.sender
+        );
+    } else if !leased {
+        warn!(
+            vehicle = c.vehicle(),
+            mode = c.mode(),
+            sender = env.sender.as_str(),
+            "a command that ends the task from {}, who does not hold the lease ({}): taken, as any live ground's stop is",
+            env.sender,
+            holder.as_deref().unwrap_or("free")
         );
     }
     Ok((env, admitted))
@@ -788,14 +815,16 @@ fn answer_params(
     shared: &Shared,
 ) -> ParamReply {
     let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    // A set commands the vehicle: only from the lease's holder (or taking a free one, once
+    // it applied).
+    let mut setter = None;
     let request = match decode::<ParamRequest>(&bytes) {
-        // A set commands the vehicle: only from the lease's holder (or taking a free one).
         Ok(env) if matches!(env.body, ParamRequest::Set { .. }) => {
-            let allowed = shared.lease.lock().map_err(|e| e.to_string()).and_then(|mut lease| {
-                lease.check(&env.sender).map_err(|e| e.to_string())?;
-                lease.renew(&env.sender, unix_now_s());
-                Ok(())
-            });
+            let allowed = shared
+                .lease
+                .lock()
+                .map_err(|e| e.to_string())
+                .and_then(|mut lease| lease.check(&env.sender).map_err(|e| e.to_string()));
             if let Err(e) = allowed {
                 return ParamReply {
                     values: BTreeMap::new(),
@@ -803,6 +832,7 @@ fn answer_params(
                     specs: BTreeMap::new(),
                 };
             }
+            setter = Some(env.sender);
             env.body
         }
         Ok(env) => env.body,
@@ -822,6 +852,9 @@ fn answer_params(
         Ok(()) => {
             // In hover nothing is integrated that matters: the loop starts afresh.
             *cfg = new;
+            if let (Some(sender), Ok(mut lease)) = (setter, shared.lease.lock()) {
+                lease.renew(&sender, unix_now_s());
+            }
             answer.reply
         }
         Err(e) => ParamReply {
