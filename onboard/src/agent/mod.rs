@@ -498,12 +498,14 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
         let fc_status = fc.status(now);
         let view = fc.view();
         let mode = core.mode();
-        let (commander_alive, lease_view, lapsed) = match shared.lease.lock() {
+        // Per tick only what costs nothing (the lease's view, with its names, is taken
+        // when the telemetry goes out).
+        let (commander_alive, lease_refused, lapsed) = match shared.lease.lock() {
             Ok(mut lease) => {
                 let lapsed = lease.tick(now, mode == Mode::Hover);
-                (lease.commander_alive(), lease.telemetry(), lapsed)
+                (lease.commander_alive(), lease.refused(), lapsed)
             }
-            Err(_) => (false, Default::default(), None),
+            Err(_) => (false, 0, None),
         };
         if let Some(lapsed) = lapsed {
             info!(
@@ -667,7 +669,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                     frames_lost: shared.frames_lost.load(Ordering::Relaxed),
                     frames_invalid: tel.frames_invalid,
                     inputs_rejected: tel.inputs_rejected,
-                    commands_rejected: tel.commands_rejected + core.supervisor().commands_refused + lease_view.refused,
+                    commands_rejected: tel.commands_rejected + core.supervisor().commands_refused + lease_refused,
                     messages_rejected: shared.rejects.count() + rejects.count() + view.rejected,
                 },
                 safing: decision.safing,
@@ -677,7 +679,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                     frame_to_setpoint_ms: frame_latency.p50_p99(),
                     capture_to_setpoint_ms: capture_latency.p50_p99(),
                 },
-                lease: lease_view.clone(),
+                lease: shared.lease.lock().map(|l| l.telemetry()).unwrap_or_default(),
             };
             // The state and joints are null when unusable; the loop's outputs are finite
             // (its input rules replace what is not).
@@ -721,7 +723,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                 if link_state.ground_alive { "ok" } else { "none" },
                 shared.frames.load(Ordering::Relaxed),
                 lost_text,
-                core.supervisor().commands_refused + out.telemetry.commands_rejected + lease_view.refused,
+                core.supervisor().commands_refused + out.telemetry.commands_rejected + lease_refused,
                 shared.rejects.count() + rejects.count(),
             );
         }
