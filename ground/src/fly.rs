@@ -251,10 +251,41 @@ pub struct ModeEvent {
 
 /// The agent sees the board and has the flight controller's heartbeat and state (it asks
 /// for offboard mode and arming itself once told to align).
-fn ready(s: &Option<StateTelemetry>) -> bool {
+pub fn ready(s: &Option<StateTelemetry>) -> bool {
     s.as_ref().is_some_and(|s| {
         s.control.features_fresh && s.position_m.is_some() && s.link.flight_controller_age_s.is_some_and(|a| a < 1.5)
     })
+}
+
+/// Makes sure this station may command the vehicle: free or ours, or (`take_over`) taken
+/// from the ground that holds its command lease; otherwise an error naming that ground.
+pub fn claim_command(
+    station: &Station,
+    take_over: bool,
+    stop: &AtomicBool,
+    health: &mut dyn FnMut() -> Result<()>,
+) -> Result<()> {
+    if let Some(holder) = station.commanded_by_other() {
+        if !take_over {
+            bail!(
+                "vehicle {} is commanded by {holder} (it holds the command lease); --take-over takes command from it",
+                station.keys.vehicle()
+            );
+        }
+        station.take_over()?;
+        wait_for(
+            "the command lease after the takeover",
+            Duration::from_secs(5),
+            stop,
+            health,
+            || station.holds_lease(),
+        )?;
+        eprintln!(
+            "aerotouch-ground: took command of vehicle {} over from {holder}",
+            station.keys.vehicle()
+        );
+    }
+    Ok(())
 }
 
 /// Flies `opts.profile` once. `stop` (Ctrl-C) ends it early with an error, after a retreat.
@@ -302,26 +333,7 @@ pub fn fly(
         (Some(a), Some(b)) if *a == 0.0 && *b == 0.0 => "baseline",
         _ => "risate",
     };
-    if let Some(holder) = station.commanded_by_other() {
-        if !opts.take_over {
-            bail!(
-                "vehicle {} is commanded by {holder} (it holds the command lease); --take-over takes command from it",
-                station.keys.vehicle()
-            );
-        }
-        station.take_over()?;
-        wait_for(
-            "the command lease after the takeover",
-            Duration::from_secs(5),
-            stop,
-            health,
-            || station.holds_lease(),
-        )?;
-        eprintln!(
-            "aerotouch-ground: took command of vehicle {} over from {holder}",
-            station.keys.vehicle()
-        );
-    }
+    claim_command(station, opts.take_over, stop, health)?;
     let start_force = opts.plan.start_force();
     station.set_source(Source::Hold(start_force));
     station.record(true);

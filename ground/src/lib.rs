@@ -13,6 +13,7 @@
 pub mod demo;
 pub mod fleet;
 pub mod fly;
+pub mod haptic;
 pub mod keys;
 pub mod panel;
 pub mod station;

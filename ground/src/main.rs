@@ -1,6 +1,7 @@
 use aerotouch_ground::demo::{self, Vehicle};
 use aerotouch_ground::fleet::{self, Fleet, Selection};
 use aerotouch_ground::fly::{self, FlightRun, FlyOptions, Plan};
+use aerotouch_ground::haptic::{self, HapticOptions, HapticRun};
 use aerotouch_ground::panel::{self, Limits, Panel, PanelConfig};
 use aerotouch_ground::station::Station;
 use aerotouch_ground::viewer::Viewer;
@@ -42,6 +43,9 @@ enum Command {
     Fly(FlyArgs),
     /// Connect to a vehicle and command it from the terminal (type `help`).
     Station(StationArgs),
+    /// Drive one vehicle from a haptic device through one contact: the handle sets f_d,
+    /// the hand feels the contact force (docs/haptics.md); scored like `fly`.
+    Haptic(HapticArgs),
     /// The certificates of a deployment: a CA and one per role (docs/security.md).
     #[command(subcommand)]
     Keys(KeysCommand),
@@ -389,9 +393,15 @@ struct DemoArgs {
     headless: bool,
     #[command(flatten)]
     plan: PlanArgs,
-    /// Write the metrics JSON here (headless).
+    /// Write the metrics JSON here (headless, --haptic).
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Fly one task from a haptic device (`--device`, the simulated one by default)
+    /// instead of the profile, print it and exit.
+    #[arg(long)]
+    haptic: bool,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// The simulated world (a built-in scenario or a scenario file).
     #[arg(long, default_value = "reproducibility-markers")]
     scenario: String,
@@ -431,6 +441,124 @@ struct FlyArgs {
     ready_timeout: f64,
     /// Take command of a vehicle another ground commands (its command lease); without it
     /// such a vehicle is an error.
+    #[arg(long)]
+    take_over: bool,
+    #[command(flatten)]
+    surfaces: SurfaceArgs,
+}
+
+/// The haptic devices this build drives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum DeviceKind {
+    /// A simulated 1 kHz device with a simulated operator's hand on it: the operator
+    /// engages, means `--profile` from the touch-down they see, and lets go at its end.
+    Sim,
+}
+
+/// A haptic device and how it drives f_d.
+#[derive(Debug, clap::Args)]
+struct DeviceArgs {
+    /// The device: `sim` (the Inverse3 and the gamepad are not in this build yet; see
+    /// docs/haptics.md).
+    #[arg(long, value_enum, default_value = "sim")]
+    device: DeviceKind,
+    /// f_d per metre of handle travel past the dead band, N/m.
+    #[arg(long, default_value_t = aerotouch_haptic::MappingConfig::default().scale_n_per_m)]
+    scale: f64,
+    /// N felt on the hand per N of contact force.
+    #[arg(long, default_value_t = aerotouch_haptic::MappingConfig::default().reflect_n_per_n)]
+    reflect: f64,
+    /// Only observe the energy balance: no passivity controller (to compare; unsafe under
+    /// delay, docs/haptics.md).
+    #[arg(long)]
+    no_passivity: bool,
+    /// The C⁴ shaper's stage time constant for the handle's target, s (> 1/λ1).
+    #[arg(long, default_value_t = 0.03)]
+    shaper_tau: f64,
+    /// sim: the operator engages this long after the start, s.
+    #[arg(long, default_value_t = 0.5)]
+    sim_engage_after: f64,
+    /// sim: the device is unplugged this long after the touch-down, s (a lost device).
+    #[arg(long)]
+    sim_unplug_after: Option<f64>,
+    /// Write the device loop's rows (every 10 ms: intent, target, handle, reflected and
+    /// felt force, W) as CSV here.
+    #[arg(long, value_name = "CSV")]
+    rows: Option<PathBuf>,
+}
+
+impl DeviceArgs {
+    fn options(
+        &self,
+        plan: &PlanArgs,
+        window_s: (f64, f64),
+        ready_timeout: f64,
+        take_over: bool,
+    ) -> Result<HapticOptions> {
+        let mapping = aerotouch_haptic::MappingConfig {
+            scale_n_per_m: self.scale,
+            reflect_n_per_n: self.reflect,
+            ..Default::default()
+        };
+        aerotouch_haptic::Mapping::new(mapping).map_err(|e| anyhow::anyhow!("--scale/--reflect: {e}"))?;
+        Ok(HapticOptions {
+            mapping,
+            passivity: aerotouch_haptic::PassivityConfig {
+                enabled: !self.no_passivity,
+                ..Default::default()
+            },
+            shaper_tau_s: self.shaper_tau,
+            lambda1: plan.lambda1,
+            max_force_n: plan.max_force,
+            window_s,
+            ready_timeout: Duration::from_secs_f64(ready_timeout),
+            engage_timeout: Duration::from_secs(30),
+            contact_timeout: Duration::from_secs(90),
+            progress_every_s: 5.0,
+            take_over,
+        })
+    }
+
+    /// The device, for an operator who means `profile` (the simulated one).
+    fn open(&self, opts: &HapticOptions, profile: &ForceProfile) -> Result<Box<dyn haptic::Driver>> {
+        match self.device {
+            DeviceKind::Sim => {
+                for (name, v) in [
+                    ("--sim-engage-after", Some(self.sim_engage_after)),
+                    ("--sim-unplug-after", self.sim_unplug_after),
+                ] {
+                    if let Some(v) = v {
+                        anyhow::ensure!(v.is_finite() && v >= 0.0, "{name} {v}: must be ≥ 0 s");
+                    }
+                }
+                Ok(Box::new(haptic::RealtimeSim::new(
+                    Default::default(),
+                    Default::default(),
+                    &opts.mapping,
+                    profile,
+                    self.sim_engage_after,
+                    self.sim_unplug_after,
+                )))
+            }
+        }
+    }
+}
+
+#[derive(Debug, clap::Args)]
+struct HapticArgs {
+    #[command(flatten)]
+    link: LinkArgs,
+    #[command(flatten)]
+    device: DeviceArgs,
+    #[command(flatten)]
+    plan: PlanArgs,
+    /// Write the run as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Seconds to wait for the vehicle to be ready.
+    #[arg(long, default_value_t = 60.0)]
+    ready_timeout: f64,
+    /// Take command of a vehicle another ground commands (its command lease).
     #[arg(long)]
     take_over: bool,
     #[command(flatten)]
@@ -768,6 +896,26 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
             args.agent_config.as_deref(),
         )?);
     }
+    if args.haptic {
+        let result = match vehicles.first_mut() {
+            Some(v) => {
+                let task = HapticTask {
+                    device: &args.device,
+                    plan: &args.plan,
+                    json: &args.json,
+                    ready_timeout: 60.0,
+                    take_over: false,
+                };
+                haptic_task(&stations, &task, &stop, &mut || v.check())
+            }
+            None => Err(anyhow::anyhow!("no vehicle")),
+        };
+        for v in &mut vehicles {
+            v.stop(Duration::from_secs(5));
+        }
+        drop(surfaces);
+        return result;
+    }
     if !args.headless {
         let result = interactive_loop(&fleet, &stations, &mut vehicles, &args.plan, &stop);
         for v in &mut vehicles {
@@ -882,6 +1030,137 @@ fn fly_command(args: &FlyArgs) -> Result<i32> {
         },
     )?;
     Ok(if ok { 0 } else { 1 })
+}
+
+/// The sim operator's intent: a profile (not a CSV table).
+fn haptic_profile(plan: &PlanArgs) -> Result<ForceProfile> {
+    match plan.plan()? {
+        Plan::Profile(p) => Ok(p),
+        Plan::Table { .. } => bail!("--device sim means a profile (sine, trapezoid, constant, ramp), not a csv table"),
+    }
+}
+
+/// The haptic report: one run, with the lockstep runner's keys where they fit.
+#[derive(Debug, serde::Serialize)]
+struct HapticReport {
+    scenario: String,
+    wall_s: f64,
+    runs: Vec<HapticRun>,
+}
+
+fn print_haptic(run: &HapticRun) {
+    let m = |m: &Option<aerotouch_proto::metrics::Metrics>| {
+        m.map_or("-".to_string(), |m| {
+            format!(
+                "M {:.3}  μ {:.3}  σ {:.3}  lost {:.2} s",
+                m.max_abs_error_n, m.mean_abs_error_n, m.std_abs_error_n, m.contact_lost_s
+            )
+        })
+    };
+    let o = |v: Option<f64>, k: f64, unit: &str| v.map_or("-".to_string(), |v| format!("{:.3} {unit}", v * k));
+    println!(
+        "vehicle {} ({} device, passivity controller {}): outcome: {}{}",
+        run.label,
+        run.device,
+        if run.passivity { "on" } else { "off" },
+        run.outcome,
+        if run.outcome == run.ended_by || run.outcome == "ok" {
+            String::new()
+        } else {
+            format!(" (ended by {})", run.ended_by)
+        }
+    );
+    println!("f_d vs measured force:  {}", m(&run.metrics));
+    println!("f_d vs true force:      {}", m(&run.metrics_true));
+    println!("intent vs true force:   {}", m(&run.intent_metrics_true));
+    println!(
+        "reflected − true force rms {}; handle speed rms {}, max {}",
+        o(run.reflected_error_rms_n, 1.0, "N"),
+        o(run.speed_rms_mps, 1e3, "mm/s"),
+        o(run.speed_max_mps, 1e3, "mm/s")
+    );
+    println!(
+        "energy: W min {:.1} mJ (end {:.1}), dissipated {:.1} mJ; {} device samples, {} late",
+        run.status.min_observed_j * 1e3,
+        run.status.observed_j * 1e3,
+        run.status.dissipated_j * 1e3,
+        run.status.samples,
+        run.status.late_samples
+    );
+}
+
+/// What one haptic task is flown with.
+struct HapticTask<'a> {
+    device: &'a DeviceArgs,
+    plan: &'a PlanArgs,
+    json: &'a Option<PathBuf>,
+    ready_timeout: f64,
+    take_over: bool,
+}
+
+/// Flies one haptic task on the one vehicle of `stations`; prints it and writes what was
+/// asked for. Exit code 0 when it went to its end.
+fn haptic_task(
+    stations: &[Arc<Station>],
+    task: &HapticTask,
+    stop: &AtomicBool,
+    health: &mut dyn FnMut() -> Result<()>,
+) -> Result<i32> {
+    let HapticTask {
+        device,
+        plan,
+        json,
+        ready_timeout,
+        take_over,
+    } = *task;
+    let [station] = stations else {
+        bail!("a haptic device drives one vehicle: give one --vehicle");
+    };
+    let profile = haptic_profile(plan)?;
+    let window = plan.window(&Plan::Profile(profile.clone()))?;
+    let opts = device.options(plan, window, ready_timeout, take_over)?;
+    let driver = device.open(&opts, &profile)?;
+    let started = Instant::now();
+    let (run, rows) = haptic::fly_haptic(station, driver, &opts, stop, health)?;
+    print_haptic(&run);
+    if let Some(path) = &device.rows {
+        std::fs::write(path, haptic::rows_csv(&rows)).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("aerotouch-ground: the device loop's rows in {}", path.display());
+    }
+    let ok = run.outcome == "ok";
+    if let Some(path) = json {
+        let report = HapticReport {
+            scenario: format!("haptic:{}", run.label),
+            wall_s: started.elapsed().as_secs_f64(),
+            runs: vec![run],
+        };
+        let text = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("aerotouch-ground: metrics in {}", path.display());
+    }
+    Ok(if ok { 0 } else { 1 })
+}
+
+fn haptic_command(args: &HapticArgs) -> Result<i32> {
+    let stop = aerotouch_link::stop_on_signal()?;
+    // Checked before anything connects.
+    let profile = haptic_profile(&args.plan)?;
+    args.device.options(
+        &args.plan,
+        args.plan.window(&Plan::Profile(profile))?,
+        args.ready_timeout,
+        args.take_over,
+    )?;
+    let (_fleet, stations) = args.link.open(&stop)?;
+    let _surfaces = args.surfaces.start(&stations, &args.plan)?;
+    let task = HapticTask {
+        device: &args.device,
+        plan: &args.plan,
+        json: &args.json,
+        ready_timeout: args.ready_timeout,
+        take_over: args.take_over,
+    };
+    haptic_task(&stations, &task, &stop, &mut || Ok(()))
 }
 
 fn station_command(args: &StationArgs) -> Result<i32> {
@@ -1078,6 +1357,7 @@ fn main() {
         Command::Demo(args) => demo_command(args),
         Command::Fly(args) => fly_command(args),
         Command::Station(args) => station_command(args),
+        Command::Haptic(args) => haptic_command(args),
         Command::Keys(command) => keys_command(command),
     };
     match result {

@@ -47,6 +47,8 @@ use tokio::sync::broadcast;
 /// Pushes to the browsers: state at most this often, features at most this often.
 pub const STATE_PUSH_HZ: f64 = 50.0;
 pub const FEATURES_PUSH_HZ: f64 = 15.0;
+/// A haptic device's status (`aerotouch-ground haptic`), at most this often.
+pub const HAPTIC_PUSH_HZ: f64 = 10.0;
 /// The fleet overview's rate.
 pub const FLEET_PUSH_HZ: f64 = 2.0;
 /// Plot history kept (s) and its rate (rows per second).
@@ -563,6 +565,7 @@ fn hub(sh: &Shared, v: &Vehicle, updates: &std::sync::mpsc::Receiver<Update>, st
     // On fixed grids, so 100 Hz telemetry with jitter still comes out at the push rate.
     let mut push = Throttle::new(STATE_PUSH_HZ);
     let mut push_features = Throttle::new(FEATURES_PUSH_HZ);
+    let mut push_haptic = Throttle::new(HAPTIC_PUSH_HZ);
     let mut row = Throttle::new(HISTORY_HZ);
     let mut last_mode: Option<Mode> = None;
     while !stop.load(Ordering::Relaxed) {
@@ -640,6 +643,12 @@ fn hub(sh: &Shared, v: &Vehicle, updates: &std::sync::mpsc::Receiver<Update>, st
                     if let Some(thumb) = thumbnail(header.width_px, header.height_px, &pixels) {
                         let _ = v.out.send(Message::Binary(Bytes::from(thumb)));
                     }
+                }
+            }
+            Update::Haptic(h) => {
+                if push_haptic.ready(now) && v.out.receiver_count() > 0 {
+                    let msg = json!({"type": "haptic", "vehicle": v.name, "haptic": h});
+                    let _ = v.out.send(Message::Text(msg.to_string().into()));
                 }
             }
             Update::Agent(up) => {

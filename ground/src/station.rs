@@ -9,8 +9,8 @@ use aerotouch_link::zenoh::Wait;
 use aerotouch_link::{decode_sample, unix_now_s, LinkConfig, Outlet, Ticker};
 use aerotouch_proto::keys::{GroundId, Keys};
 use aerotouch_proto::message::{
-    ControlTelemetry, FeaturesTelemetry, ForceCommand, LeaseAction, LeaseRequest, ModeRequest, ParamReply,
-    ParamRequest, SimTruth, StateTelemetry,
+    ContactTelemetry, ControlTelemetry, FeaturesTelemetry, ForceCommand, LeaseAction, LeaseRequest, ModeRequest,
+    ParamReply, ParamRequest, SimTruth, StateTelemetry,
 };
 use aerotouch_proto::mode::FdSource;
 use aerotouch_proto::shaping::C4Shaper;
@@ -45,11 +45,14 @@ pub enum Source {
         start_s: f64,
         shaper: C4Shaper,
     },
+    /// A device's live target through the C⁴ shaper (a haptic handle): nothing while it
+    /// has no target, and nothing ever again once it went silent or was ended.
+    Live { input: Arc<LiveInput>, shaper: C4Shaper },
 }
 
 impl Source {
     /// The jet now (`dt_s` since the last call, for the shaper).
-    fn jet(&mut self, now_s: f64, dt_s: f64) -> Option<Jet> {
+    pub(crate) fn jet(&mut self, now_s: f64, dt_s: f64) -> Option<Jet> {
         match self {
             Source::Off => None,
             Source::Hold(f) => Some(Jet::constant(*f)),
@@ -60,6 +63,11 @@ impl Source {
                 if let Some(&(_, f)) = rows.iter().rev().find(|(t, _)| *t <= tau) {
                     shaper.set_target(f);
                 }
+                Some(shaper.step(dt_s))
+            }
+            Source::Live { input, shaper } => {
+                let target = input.target(now_s)?;
+                shaper.set_target(target);
                 Some(shaper.step(dt_s))
             }
         }
@@ -83,6 +91,9 @@ pub enum Update {
     },
     /// The agent's liveliness token appeared (true) or went (false).
     Agent(bool),
+    /// A haptic device's loop driving this vehicle from this station (`aerotouch-ground
+    /// haptic`), at 50 Hz.
+    Haptic(crate::haptic::HapticStatus),
 }
 
 /// The observers' queues; a full one loses the update (counted), a closed one is dropped.
@@ -116,34 +127,115 @@ struct Telemetry {
     recording: bool,
 }
 
-/// The camera frames' subscription and how many views want it.
+/// A subscription that exists only while someone wants it, and how many do.
 #[derive(Default)]
-struct Images {
+struct Wanted {
     wanted: usize,
     subscriber: Option<aerotouch_link::zenoh::pubsub::Subscriber<()>>,
 }
 
-impl std::fmt::Debug for Images {
+impl std::fmt::Debug for Wanted {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Images")
+        f.debug_struct("Wanted")
             .field("wanted", &self.wanted)
             .finish_non_exhaustive()
     }
 }
 
-/// A view's interest in the camera frames ([`Station::want_images`]); the last one
-/// dropped ends the subscription.
+/// An interest in an optional subscription ([`Station::want_images`],
+/// [`Station::want_contact`]); the last one dropped ends it.
 #[derive(Debug)]
-pub struct ImageInterest(Arc<Mutex<Images>>);
+pub struct Interest(Arc<Mutex<Wanted>>);
 
-impl Drop for ImageInterest {
+impl Drop for Interest {
     fn drop(&mut self) {
-        if let Ok(mut images) = self.0.lock() {
-            images.wanted = images.wanted.saturating_sub(1);
-            if images.wanted == 0 {
-                images.subscriber = None;
+        if let Ok(mut w) = self.0.lock() {
+            w.wanted = w.wanted.saturating_sub(1);
+            if w.wanted == 0 {
+                w.subscriber = None;
             }
         }
+    }
+}
+
+/// The latest `telemetry/contact` report and when it arrived (Unix s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContactReport {
+    pub body: ContactTelemetry,
+    /// The agent's send stamp and this station's arrival time, Unix s.
+    pub stamp_s: f64,
+    pub arrived_s: f64,
+}
+
+/// A live input's latest target ([`Source::Live`]): set by its device loop, read by the
+/// stream. Once the input has been silent for longer than `stale_after_s`, or has been
+/// ended, the stream streams nothing from it ever again (the agent ramps down as for a
+/// lost stream): a device that comes back must be engaged anew.
+#[derive(Debug)]
+pub struct LiveInput {
+    state: Mutex<LiveState>,
+    pub stale_after_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct LiveState {
+    /// The target and when it was set (Unix s); None: no target (disengaged).
+    target: Option<(f64, f64)>,
+    ended: Option<LiveEnd>,
+}
+
+/// Why a live input streams no more.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LiveEnd {
+    /// Its loop set no target for longer than `stale_after_s`.
+    Stale,
+    /// Its loop ended it (disengaged, E-STOP, the device lost).
+    Ended,
+}
+
+impl LiveInput {
+    pub fn new(stale_after_s: f64) -> Arc<Self> {
+        Arc::new(LiveInput {
+            state: Mutex::new(LiveState::default()),
+            stale_after_s,
+        })
+    }
+
+    /// The target now (at `now_s`, Unix), for the stream; ignored once ended.
+    pub fn set(&self, target_n: f64, now_s: f64) {
+        if let Ok(mut g) = self.state.lock() {
+            if g.ended.is_none() {
+                g.target = Some((target_n, now_s));
+            }
+        }
+    }
+
+    /// Ends it: the stream sends nothing more from it.
+    pub fn end(&self) {
+        if let Ok(mut g) = self.state.lock() {
+            g.ended.get_or_insert(LiveEnd::Ended);
+            g.target = None;
+        }
+    }
+
+    /// Why it streams no more (None: it still does).
+    pub fn ended(&self) -> Option<LiveEnd> {
+        self.state.lock().ok().and_then(|g| g.ended)
+    }
+
+    /// The target for a stream sample at `now_s`; a stale one ends the input.
+    fn target(&self, now_s: f64) -> Option<f64> {
+        let mut g = self.state.lock().ok()?;
+        if g.ended.is_some() {
+            return None;
+        }
+        let (target, at) = g.target?;
+        if now_s - at > self.stale_after_s {
+            g.ended = Some(LiveEnd::Stale);
+            g.target = None;
+            return None;
+        }
+        Some(target)
     }
 }
 
@@ -168,7 +260,10 @@ pub struct Station {
     /// One-shot force commands (stop, profile) for the stream thread to send in order.
     oneshot: Arc<Mutex<Vec<ForceCommand>>>,
     /// The camera frames' subscription while a view wants them ([`Station::want_images`]).
-    images: Arc<Mutex<Images>>,
+    images: Arc<Mutex<Wanted>>,
+    /// The contact reports' subscription while a haptic loop wants them, and the latest.
+    contact: Arc<Mutex<Wanted>>,
+    latest_contact: Arc<Mutex<Option<ContactReport>>>,
     _token: aerotouch_link::zenoh::liveliness::LivelinessToken,
     _subs: Vec<aerotouch_link::zenoh::pubsub::Subscriber<()>>,
 }
@@ -327,6 +422,8 @@ impl Station {
             streamer: Some(streamer),
             oneshot,
             images: Arc::default(),
+            contact: Arc::default(),
+            latest_contact: Arc::default(),
             _token: token,
             _subs: subs,
         })
@@ -351,7 +448,7 @@ impl Station {
     /// interest lives, for the views that show them (the panel while a browser watches
     /// this vehicle, Rerun): without a subscriber the vehicle's router sends none over the
     /// link (a frame is 361 kB; `fly` alone never asks).
-    pub fn want_images(&self) -> Result<ImageInterest> {
+    pub fn want_images(&self) -> Result<Interest> {
         let mut images = self.images.lock().map_err(|_| anyhow!("image subscription poisoned"))?;
         if images.subscriber.is_none() {
             let (r, taps) = (self.rejected.clone(), self.taps.clone());
@@ -375,7 +472,42 @@ impl Station {
             );
         }
         images.wanted += 1;
-        Ok(ImageInterest(self.images.clone()))
+        Ok(Interest(self.images.clone()))
+    }
+
+    /// Subscribes to the agent's contact reports (`telemetry/contact`, at the agent's
+    /// `contact_hz`) while the returned interest lives, for a haptic device's reflected
+    /// force ([`Station::latest_contact`]).
+    pub fn want_contact(&self) -> Result<Interest> {
+        let mut contact = self
+            .contact
+            .lock()
+            .map_err(|_| anyhow!("contact subscription poisoned"))?;
+        if contact.subscriber.is_none() {
+            let latest = self.latest_contact.clone();
+            contact.subscriber = Some(subscribe_json(
+                &self.session,
+                self.keys.telemetry_contact(),
+                &self.rejected,
+                move |env: Envelope<ContactTelemetry>| {
+                    let report = ContactReport {
+                        body: env.body,
+                        stamp_s: env.stamp_s,
+                        arrived_s: unix_now_s(),
+                    };
+                    if let Ok(mut g) = latest.lock() {
+                        *g = Some(report);
+                    }
+                },
+            )?);
+        }
+        contact.wanted += 1;
+        Ok(Interest(self.contact.clone()))
+    }
+
+    /// The latest contact report ([`Station::want_contact`]).
+    pub fn latest_contact(&self) -> Option<ContactReport> {
+        self.latest_contact.lock().ok().and_then(|g| *g)
     }
 
     /// Who holds the vehicle's command lease, as its latest telemetry says (None: free, or
@@ -417,6 +549,11 @@ impl Station {
         rx
     }
 
+    /// Hands `update` to the observers (what this station does itself: a haptic loop).
+    pub(crate) fn tell(&self, update: &Update) {
+        self.taps.send(update);
+    }
+
     pub fn updates_dropped(&self) -> u64 {
         self.taps.dropped.load(Ordering::Relaxed)
     }
@@ -427,7 +564,8 @@ impl Station {
         (received, self.rejected.load(Ordering::Relaxed))
     }
 
-    /// Where the streamed f_d comes from now: `off`, `hold`, `profile`, `shaped`, `table`.
+    /// Where the streamed f_d comes from now: `off`, `hold`, `profile`, `shaped`, `table`,
+    /// `live`.
     pub fn source_name(&self) -> &'static str {
         match self.source.lock().as_deref() {
             Ok(Source::Off) | Err(_) => "off",
@@ -435,6 +573,7 @@ impl Station {
             Ok(Source::Profile { .. }) => "profile",
             Ok(Source::Shaped(_)) => "shaped",
             Ok(Source::Table { .. }) => "table",
+            Ok(Source::Live { .. }) => "live",
         }
     }
 

@@ -82,6 +82,14 @@ fn record(
                             geometry.reset();
                         }
                     }
+                    Update::Haptic(h) => recorder.haptic(&aerotouch_viz::HapticSample {
+                        time_s: h.time_s,
+                        displacement_m: h.displacement_m,
+                        f_d_target_n: h.f_d_target_n,
+                        reflected_n: h.reflected_n,
+                        rendered_n: h.rendered_n,
+                        observed_j: h.observed_j,
+                    }),
                 }
             }
             if let Err(e) = recorder.flush() {

@@ -178,6 +178,11 @@ impl SimDevice {
         }
     }
 
+    /// The operator lets go of engage at `t_s` (the task is over).
+    pub fn release_at(&mut self, t_s: f64) {
+        self.buttons.release_at_s = Some(t_s);
+    }
+
     /// Unplugs (true) or plugs the device back in.
     pub fn set_unplugged(&mut self, unplugged: bool) {
         self.unplugged = unplugged;

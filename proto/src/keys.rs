@@ -130,6 +130,11 @@ impl Keys {
         self.key("telemetry/features")
     }
 
+    /// The measured contact force at a haptic rate ([`crate::message::ContactTelemetry`]).
+    pub fn telemetry_contact(&self) -> String {
+        self.key("telemetry/contact")
+    }
+
     pub fn telemetry_image(&self) -> String {
         self.key("telemetry/image")
     }
@@ -186,7 +191,7 @@ impl Keys {
     }
 
     /// Every key above (for checks and docs).
-    pub fn all(&self) -> [String; 15] {
+    pub fn all(&self) -> [String; 16] {
         [
             self.cmd_force(),
             self.cmd_mode(),
@@ -194,6 +199,7 @@ impl Keys {
             self.cmd_params(),
             self.telemetry_state(),
             self.telemetry_features(),
+            self.telemetry_contact(),
             self.telemetry_image(),
             self.alive_onboard(),
             self.alive_grounds(),

@@ -350,6 +350,27 @@ impl Kind for FeaturesTelemetry {
     const KIND: &'static str = "features";
 }
 
+/// onboard → ground, `telemetry/contact`, at `agent.contact_hz`: the measured contact force
+/// alone, small enough to go at a haptic device's rate (the reflected force: a `state` is
+/// 2 kB at 25 Hz). A router forwards it only to a ground that subscribes (the haptic
+/// station), so it costs the link nothing otherwise.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ContactTelemetry {
+    /// The loop's time of the tick, s.
+    pub time_s: f64,
+    /// The measured force along the tool, N, and the f_d the loop tracks (0 outside track).
+    pub force_n: f64,
+    pub f_d_n: f64,
+    /// In contact: tracking and not detached.
+    pub in_contact: bool,
+    pub mode: Mode,
+}
+
+impl Kind for ContactTelemetry {
+    const KIND: &'static str = "contact";
+}
+
 /// sim → onboard, `sim/force`: one force-sensor sample.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -25,6 +25,7 @@ fn the_protocol_page_names_every_key_and_kind() {
         ParamReply::KIND,
         StateTelemetry::KIND,
         FeaturesTelemetry::KIND,
+        ContactTelemetry::KIND,
         ForceSample::KIND,
         ArmState::KIND,
         ArmCommand::KIND,
@@ -83,6 +84,14 @@ fn the_protocol_page_names_every_field() {
         .expect("json"),
         serde_json::to_value(SimFault::default()).expect("json"),
         serde_json::to_value(&features).expect("json"),
+        serde_json::to_value(ContactTelemetry {
+            time_s: 0.0,
+            force_n: 0.0,
+            f_d_n: 0.0,
+            in_contact: false,
+            mode: aerotouch_proto::Mode::Hover,
+        })
+        .expect("json"),
         serde_json::to_value(ForceSample {
             time_s: 0.0,
             force_n: 0.0,

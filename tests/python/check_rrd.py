@@ -1,7 +1,7 @@
 """Reads an aerotouch Rerun recording with PyPI's rerun-sdk (an independent reader of the
 .rrd format) and checks it holds what the viewer's layout expects, at plausible rates.
 
-    python3 tests/python/check_rrd.py FILE.rrd --kind live|lockstep [--min-span S] [--vehicle NAME]
+    python3 tests/python/check_rrd.py FILE.rrd --kind live|lockstep [--min-span S] [--vehicle NAME] [--haptic S]
 
 Prints one JSON object (per-entity row counts, the time span, rates) and exits 0 when every
 check holds, 1 with the failed checks on stderr otherwise.
@@ -44,8 +44,12 @@ STATIC = {
     "world/vehicle/body": "Boxes3D:half_sizes",
     "world/vehicle/camera": "Pinhole:image_from_camera",
 }
-# Throttle rates of aerotouch-viz (Throttle::SERIES_HZ, SCENE_HZ, FEATURES_HZ, IMAGE_HZ).
-SERIES_HZ, SCENE_HZ, FEATURES_HZ, IMAGE_HZ = 25.0, 10.0, 10.0, 1.0
+# A haptic device's loop on the ground (`aerotouch-ground haptic`); f_d_asked only while
+# engaged.
+HAPTIC = ["plots/haptic/handle_mm", "plots/haptic/reflected", "plots/haptic/felt", "plots/haptic/energy_mj"]
+# Throttle rates of aerotouch-viz (Throttle::SERIES_HZ, SCENE_HZ, FEATURES_HZ, IMAGE_HZ,
+# HAPTIC_HZ).
+SERIES_HZ, SCENE_HZ, FEATURES_HZ, IMAGE_HZ, HAPTIC_HZ = 25.0, 10.0, 10.0, 1.0, 50.0
 
 
 def main():
@@ -54,6 +58,7 @@ def main():
     ap.add_argument("--kind", choices=["live", "lockstep"], required=True, help="for the report; both are checked alike")
     ap.add_argument("--min-span", type=float, default=10.0, help="shortest acceptable time span, s")
     ap.add_argument("--vehicle", help="a fleet's recording: check this vehicle's entities (under NAME/)")
+    ap.add_argument("--haptic", type=float, help="also the haptic series, spanning at least this many seconds")
     args = ap.parse_args()
 
     reader = RrdReader(args.path)
@@ -93,7 +98,7 @@ def main():
     if span_s < args.min_span:
         failures.append(f"the force series spans {span_s:.1f} s, expected at least {args.min_span} s")
 
-    def rate_check(entity, column, hz, low=0.5):
+    def rate_check(entity, column, hz, low=0.5, span_s=span_s):
         n = counts[(entity, column)]
         expected = hz * span_s
         # At most the throttle rate (+2 for the ends and mode changes per second), at least
@@ -117,6 +122,16 @@ def main():
     for e, c in STATIC.items():
         if (e, c) not in static:
             failures.append(f"{e}: no static {c}")
+    if args.haptic is not None:
+        h_span = times.get("plots/haptic/handle_mm")
+        h_span_s = (h_span[1] - h_span[0]) / 1e9 if h_span else 0.0
+        report["haptic_span_s"] = round(h_span_s, 2)
+        if h_span_s < args.haptic:
+            failures.append(f"the haptic series spans {h_span_s:.1f} s, expected at least {args.haptic} s")
+        for e in HAPTIC:
+            report["entities"][e] = rate_check(e, "Scalars:scalars", HAPTIC_HZ, 0.8, h_span_s)
+        e = "plots/haptic/f_d_asked"
+        report["entities"][e] = rate_check(e, "Scalars:scalars", HAPTIC_HZ, 0.5, h_span_s)
     events = counts[("events", "TextLog:text")]
     report["entities"]["events"] = events
     if events < 3:

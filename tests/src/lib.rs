@@ -103,6 +103,23 @@ impl Drop for TempDir {
 
 /// The last `lines` lines of every `*.log` in `dir`, each under its file name: what a
 /// failing test prints so the processes' own account of the failure reaches the CI log.
+/// Reads a Rerun recording back with `tests/python/check_rrd.py` (PyPI's rerun-sdk) and
+/// `args`; fails the test if a check failed. Its JSON report.
+pub fn check_rrd(path: &Path, args: &[&str]) -> String {
+    let mut cmd = Command::new("python3");
+    cmd.arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_rrd.py"))
+        .arg(path)
+        .args(args);
+    let out = run_with_deadline(&mut cmd, Duration::from_secs(120));
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "check_rrd.py {args:?} failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 pub fn log_tails(dir: &Path, lines: usize) -> String {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return format!("(no logs in {})", dir.display());

@@ -167,18 +167,20 @@ impl Vehicle {
         )
     }
 
+    /// Without Rerun and the panel, unless `args` asks for them.
     fn ground_at(&self, command: &str, link: &[&str], args: &[&str]) -> Proc {
-        let mut all = vec![
-            command,
-            "--rerun",
-            "off",
-            "--panel",
-            "off",
+        let mut all = vec![command];
+        for view in ["--rerun", "--panel"] {
+            if !args.contains(&view) {
+                all.extend([view, "off"]);
+            }
+        }
+        all.extend([
             "--vehicle",
             self.keys.vehicle().as_str(),
             "--keys",
             self.key_dir.path().to_str().expect("utf-8 path"),
-        ];
+        ]);
         all.extend_from_slice(link);
         all.extend_from_slice(args);
         let args: Vec<String> = all.iter().map(|x| x.to_string()).collect();
@@ -322,6 +324,183 @@ fn a_sine_is_tracked_through_contact_across_processes() {
     assert!(run["samples"].as_u64().expect("samples") > 375, "{run}");
     // Nothing was rejected on a clean run.
     assert_eq!(run["counters"]["messages_rejected"], 0, "{run}");
+}
+
+/// The `haptic` messages on `vehicle`'s panel WebSocket at `addr` over `listen` (a
+/// minimal client: no extensions asked, so the server's text frames are plain JSON in the
+/// byte stream, `{"haptic":{…},"type":"haptic",…}` with its keys sorted).
+fn panel_haptic_messages(addr: &str, vehicle: &str, token: &str, listen: Duration) -> Vec<String> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).expect("connect to the panel");
+    s.set_read_timeout(Some(Duration::from_millis(100))).expect("timeout");
+    let request = format!(
+        "GET /api/vehicles/{vehicle}/ws HTTP/1.1\r\nHost: {addr}\r\nSec-WebSocket-Protocol: aerotouch, aerotouch.token.{token}\r\n\
+         Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+    );
+    s.write_all(request.as_bytes()).expect("send");
+    let start = Instant::now();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 65536];
+    while start.elapsed() < listen {
+        if let Ok(n) = s.read(&mut buf) {
+            got.extend_from_slice(&buf[..n]);
+        }
+    }
+    let text = String::from_utf8_lossy(&got);
+    assert!(text.starts_with("HTTP/1.1 101"), "{}", &text[..text.len().min(200)]);
+    let tail = "\"type\":\"haptic\"";
+    text.match_indices(tail)
+        .filter_map(|(end, _)| {
+            let from = text[..end].rfind("{\"haptic\":")?;
+            Some(text[from..end + tail.len()].to_string())
+        })
+        .collect()
+}
+
+/// A haptic device drives the vehicle (`aerotouch-ground haptic --device sim`): the
+/// simulated operator engages, means the sine from the touch-down they see and lets go at
+/// its end; the hand feels the contact force. Then the device is unplugged mid-contact,
+/// and the agent ramps down as for a lost stream.
+#[test]
+fn a_haptic_device_drives_the_force_and_losing_it_ramps_down() {
+    let _one = serial();
+    let v = Vehicle::start("e2e-haptic");
+    let w = Watcher::new(&v);
+    let dir = aerotouch_e2e::TempDir::new("e2e-haptic");
+    let json = dir.path().join("haptic.json");
+    let rows = dir.path().join("rows.csv");
+    let path = |p: &std::path::Path| p.to_str().expect("utf-8 path").to_string();
+    let rrd = dir.path().join("haptic.rrd");
+    let (json_s, rows_s, rerun_s) = (path(&json), path(&rows), format!("save:{}", path(&rrd)));
+    let mut ground = v.ground(
+        "haptic",
+        &[
+            "--device",
+            "sim",
+            "--profile",
+            "sine",
+            "--duration",
+            "20",
+            "--json",
+            &json_s,
+            "--rows",
+            &rows_s,
+            "--rerun",
+            &rerun_s,
+            "--panel",
+            "127.0.0.1:0",
+        ],
+    );
+    // The panel shows the device's status: its WebSocket carries `haptic` messages.
+    w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
+    let panel = ground
+        .log()
+        .lines()
+        .find_map(|l| l.split_once("panel on http://").map(|(_, r)| r.to_string()))
+        .expect("the panel's address");
+    let (addr, token) = panel
+        .split_once("/#token=")
+        .map(|(a, t)| {
+            (
+                a.to_string(),
+                t.split_whitespace().next().unwrap_or_default().to_string(),
+            )
+        })
+        .expect("address and token");
+    let haptic = panel_haptic_messages(&addr, v.keys.vehicle().as_str(), &token, Duration::from_secs(2));
+    eprintln!("{} haptic messages on the panel's WebSocket in 2 s", haptic.len());
+    assert!(
+        (12..=25).contains(&haptic.len()),
+        "{} haptic messages in 2 s: {haptic:?}",
+        haptic.len()
+    );
+    assert!(haptic.iter().any(|m| m.contains("\"engaged\":true")), "{haptic:?}");
+    let status = ground.wait(Duration::from_secs(150));
+    let log = ground.log();
+    assert!(status.success(), "ground failed: {status}\n{log}\n{}", v.logs());
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parses");
+    let run = &report["runs"][0];
+    eprintln!("{run:#}");
+    assert_eq!(run["outcome"], "ok", "{run}");
+    assert_eq!(run["ended_by"], "released", "{run}");
+    let intent = &run["intent_metrics_true"];
+    // The operator's intent against the true contact force, the whole loop's error (hand
+    // included): the lockstep runner measures 0.58 N for this loop without delay.
+    assert!(intent["mean_abs_error_n"].as_f64().expect("μ") < 1.0, "{intent}");
+    assert_eq!(intent["contact_lost_s"].as_f64(), Some(0.0), "{intent}");
+    // The hand feels the contact force (scaled back), lagging by the filter and the link.
+    let reflected = run["reflected_error_rms_n"].as_f64().expect("reflected error");
+    assert!(reflected < 0.2, "reflected − true rms {reflected} N");
+    // The passivity controller holds W at its bound, 20 mJ below zero, and the handle does
+    // not swing (the loop without the controller moves it at 13–21 mm/s rms in lockstep).
+    let st = &run["status"];
+    assert!(st["min_observed_j"].as_f64().expect("W") >= -0.0201, "{st}");
+    assert!(run["speed_rms_mps"].as_f64().expect("speed") < 0.015, "{run}");
+    // The device loop ran at its rate: ~1000 samples a second, rows every 10 ms.
+    let samples = st["samples"].as_u64().expect("samples");
+    let csv = std::fs::read_to_string(&rows).expect("rows");
+    let lines = csv.lines().count() as u64;
+    assert!(
+        samples > 0 && lines * 10 > samples * 9 / 10 && lines * 10 < samples * 11 / 10 + 100,
+        "{samples} samples, {lines} rows"
+    );
+    assert!(csv.starts_with("t_s,intended_n,engaged,f_d_target_n"), "{}", &csv[..80]);
+    // Rerun has the haptic series, at 50 Hz, over the task (PyPI's rerun-sdk reads it).
+    let rrd_report = aerotouch_e2e::check_rrd(&rrd, &["--kind", "live", "--min-span", "20", "--haptic", "20"]);
+    eprintln!("{rrd_report}");
+    w.wait_for("hover after the haptic task", Duration::from_secs(30), &v, |s| {
+        s.control.mode == Mode::Hover
+    });
+
+    // The device unplugged 3 s into contact: nothing more is streamed; the agent trips on
+    // the lost stream, ramps down and retreats to hover.
+    let json2 = path(&dir.path().join("lost.json"));
+    let mut ground = v.ground(
+        "haptic",
+        &[
+            "--device",
+            "sim",
+            "--profile",
+            "sine",
+            "--duration",
+            "20",
+            "--sim-unplug-after",
+            "3",
+            "--json",
+            &json2,
+        ],
+    );
+    let in_track = w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
+    let noticed = w.wait_for(
+        "the agent to notice the lost stream",
+        Duration::from_secs(10),
+        &v,
+        |s| s.safing == Some(Trip::StreamLost),
+    );
+    assert!(
+        w.since(in_track)
+            .iter()
+            .any(|(_, s)| s.f_d_source == FdSource::RampDown),
+        "no ramp-down after the device was lost"
+    );
+    let status = ground.wait(Duration::from_secs(60));
+    let log = ground.log();
+    assert_eq!(status.code(), Some(1), "a lost device is a failed task\n{log}");
+    assert!(log.contains("device lost"), "{log}");
+    let hover = w.wait_for("hover after the lost device", Duration::from_secs(30), &v, |s| {
+        s.control.mode == Mode::Hover
+    });
+    eprintln!(
+        "device unplugged 3 s into track: the agent tripped {:.2} s after the touch-down, hover {:.1} s after",
+        noticed - in_track,
+        hover - noticed
+    );
+    assert!(
+        noticed - in_track < 3.0 + 1.5,
+        "noticed {:.2} s after the touch-down",
+        noticed - in_track
+    );
 }
 
 /// Kill the ground mid-contact: the agent notices, ramps the force down, detaches and

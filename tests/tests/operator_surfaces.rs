@@ -16,25 +16,12 @@ fn repo() -> PathBuf {
 
 /// `vehicle`: in a fleet's recording, that vehicle's entities (under `NAME/`).
 fn check_rrd(path: &Path, kind: &str, min_span_s: f64, vehicle: Option<&str>) -> serde_json::Value {
-    let mut cmd = Command::new("python3");
-    cmd.arg(repo().join("tests/python/check_rrd.py")).args([
-        path.to_str().expect("utf-8"),
-        "--kind",
-        kind,
-        "--min-span",
-        &min_span_s.to_string(),
-    ]);
+    let span = min_span_s.to_string();
+    let mut args = vec!["--kind", kind, "--min-span", &span];
     if let Some(v) = vehicle {
-        cmd.args(["--vehicle", v]);
+        args.extend(["--vehicle", v]);
     }
-    let out = run_with_deadline(&mut cmd, Duration::from_secs(120));
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "check_rrd.py {kind} failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_str(&stdout).expect("check_rrd.py prints JSON")
+    serde_json::from_str(&aerotouch_e2e::check_rrd(path, &args)).expect("check_rrd.py prints JSON")
 }
 
 #[test]

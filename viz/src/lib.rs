@@ -150,10 +150,30 @@ fn vehicle_layout(prefix: &str) -> rerun::blueprint::Horizontal {
         TimeSeriesView::new("tool pitch φ2+θ2 (°), mode")
             .with_contents([at("plots/tool_pitch_deg"), at("plots/mode")])
             .into(),
+        TimeSeriesView::new("haptic: handle (mm), f_d asked, reflected, felt (N), W (mJ)")
+            .with_origin(at("plots/haptic"))
+            .into(),
         TextLogView::new("events").with_origin(at("events")).into(),
     ])
-    .with_row_shares([1.0, 1.0, 1.0, 1.0, 0.6]);
+    .with_row_shares([1.0, 1.0, 1.0, 1.0, 1.0, 0.6]);
     Horizontal::new([left.into(), right.into()]).with_column_shares([1.0, 1.0])
+}
+
+/// One sample of a haptic device's loop on the ground (`aerotouch-ground haptic`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HapticSample {
+    /// Unix s (or the simulation's s).
+    pub time_s: f64,
+    /// The handle's displacement along the tool axis from where it engaged, m.
+    pub displacement_m: f64,
+    /// The f_d the handle asks for, N (None: not engaged).
+    pub f_d_target_n: Option<f64>,
+    /// The force reflected (the scaled contact force, or the virtual spring) and what the
+    /// hand feels with the passivity controller's damping, N.
+    pub reflected_n: f64,
+    pub rendered_n: f64,
+    /// The passivity observer's W, J.
+    pub observed_j: f64,
 }
 
 /// What one telemetry sample shows: the loop's record, and the vehicle's pose (the live
@@ -200,6 +220,7 @@ impl Throttle {
     pub const SCENE_HZ: f64 = 10.0;
     pub const FEATURES_HZ: f64 = 10.0;
     pub const IMAGE_HZ: f64 = 1.0;
+    pub const HAPTIC_HZ: f64 = 50.0;
 
     pub fn new(hz: f64) -> Self {
         Throttle {
@@ -275,6 +296,7 @@ pub struct Recorder {
     scene: Throttle,
     image: Throttle,
     features: Throttle,
+    haptic: Throttle,
     last_mode: Option<Mode>,
     /// The latest s_z and e_s,t, for the desired points.
     latest: Option<(f64, [f64; 3])>,
@@ -396,6 +418,7 @@ impl Recorder {
             scene: Throttle::new(Throttle::SCENE_HZ),
             image: Throttle::new(Throttle::IMAGE_HZ),
             features: Throttle::new(Throttle::FEATURES_HZ),
+            haptic: Throttle::new(Throttle::HAPTIC_HZ),
             last_mode: None,
             latest: None,
             logged: Logged::default(),
@@ -546,6 +569,31 @@ impl Recorder {
         }
         self.logged.scenes += 1;
         Ok(())
+    }
+
+    /// One sample of a haptic device's loop (throttled): `plots/haptic/…`.
+    pub fn haptic(&mut self, h: &HapticSample) {
+        if !self.haptic.ready(h.time_s) {
+            return;
+        }
+        self.set_time(h.time_s);
+        let r = &self.rec;
+        let logged = (|| -> rerun::RecordingStreamResult<()> {
+            r.log(
+                "plots/haptic/handle_mm",
+                &rerun::Scalars::single(h.displacement_m * 1e3),
+            )?;
+            if let Some(f) = h.f_d_target_n {
+                r.log("plots/haptic/f_d_asked", &rerun::Scalars::single(f))?;
+            }
+            r.log("plots/haptic/reflected", &rerun::Scalars::single(h.reflected_n))?;
+            r.log("plots/haptic/felt", &rerun::Scalars::single(h.rendered_n))?;
+            r.log("plots/haptic/energy_mj", &rerun::Scalars::single(h.observed_j * 1e3))
+        })();
+        match logged {
+            Ok(()) => self.logged.series += 1,
+            Err(e) => self.error(&e.into()),
+        }
     }
 
     /// The four points of a frame (the desired ones from the latest s_z and e_s,t), and the

@@ -451,6 +451,11 @@
       ['force stream', 'st-age-stream'], ['camera', 'st-age-camera'],
       ['fc armed / offboard', 'st-fc'], ['panel rate / delay', 'st-panel-rate'],
     ],
+    'status-haptic': [
+      ['engaged', 'hp-engaged'], ['f_d asked', 'hp-target'], ['handle', 'hp-handle'],
+      ['reflected / felt', 'hp-felt'], ['energy W (min)', 'hp-energy'],
+      ['dissipated', 'hp-dissipated'], ['samples (late)', 'hp-samples'],
+    ],
     'status-latency': [
       ['f_d command', 'st-lat-fd'], ['frame → setpoint', 'st-lat-frame'],
       ['capture → setpoint', 'st-lat-capture'],
@@ -478,6 +483,21 @@
         td.textContent = '—';
       }
     }
+  }
+
+  // A haptic device's loop on the station (`aerotouch-ground haptic`): shown once it
+  // reports, for the vehicle it drives.
+  function showHaptic(h) {
+    if (!h) return;
+    $('haptic-panel').hidden = false;
+    const estop = h.estops > 0 ? ' · E-STOP' : '';
+    setCell('hp-engaged', `${h.engaged ? 'yes' : 'no'}${estop}`, h.estops > 0 ? 'bad' : h.engaged ? '' : 'warn');
+    setCell('hp-target', h.f_d_target_n === null ? '—' : `${fixed(h.f_d_target_n, 2)} N`);
+    setCell('hp-handle', `${fixed(h.displacement_m * 1000, 1)} mm`);
+    setCell('hp-felt', `${fixed(h.reflected_n, 2)} / ${fixed(h.rendered_n, 2)} N${h.reflecting_contact ? ' (contact)' : ''}`);
+    setCell('hp-energy', `${fixed(h.observed_j * 1000, 1)} mJ (${fixed(h.min_observed_j * 1000, 1)})`);
+    setCell('hp-dissipated', `${fixed(h.dissipated_j * 1000, 1)} mJ`);
+    setCell('hp-samples', `${h.samples} (${h.late_samples})`);
   }
 
   function setCell(id, text, level) {
@@ -995,6 +1015,10 @@
         if (msg.telemetry) appendSample(msg.stamp_s, msg.telemetry);
         dirty.header = true;
         break;
+      case 'haptic':
+        if (msg.vehicle !== view.vehicle) return;
+        showHaptic(msg.haptic);
+        break;
       case 'features':
         if (msg.vehicle !== view.vehicle) return;
         counts.features += 1;
@@ -1113,6 +1137,7 @@
     view.features = null;
     view.thumbnail = null;
     view.ground = null;
+    $('haptic-panel').hidden = true;
     replaceSeries({});
     params = {};
     specs = {};

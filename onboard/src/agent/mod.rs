@@ -30,8 +30,8 @@ use aerotouch_model::board::BoardSpec;
 use aerotouch_proto::keys::Keys;
 use aerotouch_proto::lease::{CommandLease, Granted, LeaseRefusal};
 use aerotouch_proto::message::{
-    AgentCounters, FeaturesTelemetry, ForceCommand, LatencyStats, LeaseAction, LeaseRequest, LinkHealth, ModeRequest,
-    ParamReply, ParamRequest, StateTelemetry,
+    AgentCounters, ContactTelemetry, FeaturesTelemetry, ForceCommand, LatencyStats, LeaseAction, LeaseRequest,
+    LinkHealth, ModeRequest, ParamReply, ParamRequest, StateTelemetry,
 };
 use aerotouch_proto::mode::TransitionReason;
 use aerotouch_proto::param::{self, Spec};
@@ -73,6 +73,10 @@ pub struct RuntimeConfig {
     /// a third of what one QUIC link carries at 50 ms and 5 % loss (README, "Several
     /// hosts"); 100 Hz outran it. The panel and Rerun draw at 25 Hz.
     pub telemetry_hz: f64,
+    /// `telemetry/contact` rate, Hz (0: none): the measured force alone (about 150 bytes),
+    /// for a haptic device's reflected force. Its router forwards it only to a ground that
+    /// subscribes (a haptic station).
+    pub contact_hz: f64,
     /// `telemetry/image` rate, Hz (0: none).
     pub image_hz: f64,
     /// A reading (attitude, position, force, joints) older than this is not used: the loop
@@ -94,6 +98,7 @@ impl Default for RuntimeConfig {
         RuntimeConfig {
             control_hz: 200.0,
             telemetry_hz: 25.0,
+            contact_hz: 200.0,
             image_hz: 2.0,
             state_timeout_s: aerotouch_control::agent_core::DEFAULT_STATE_TIMEOUT_S,
             heartbeat_timeout_s: 1.5,
@@ -108,6 +113,7 @@ impl RuntimeConfig {
     pub const PARAMS: &'static [Spec] = &[
         Spec::within("control_hz", "Hz", 50.0, 1000.0).fixed(),
         Spec::positive("telemetry_hz", "Hz").fixed(),
+        Spec::within("contact_hz", "Hz", 0.0, 1000.0).fixed(),
         Spec::within("image_hz", "Hz", 0.0, 30.0).fixed(),
         Spec::within("state_timeout_s", "s", 0.0, 1.0).open_below().fixed(),
         Spec::at_least("heartbeat_timeout_s", "s", 0.5).fixed(),
@@ -141,11 +147,13 @@ impl AgentConfig {
             .validate(self.controller.modes.force_limit_n, self.controller.gains.lambda1)?;
         param::check("agent", &self.agent, &[("", RuntimeConfig::PARAMS)]).map_err(|e| e.to_string())?;
         let a = &self.agent;
-        if a.telemetry_hz > a.control_hz {
-            return Err(format!(
-                "agent.telemetry_hz = {}: must be at most agent.control_hz",
-                a.telemetry_hz
-            ));
+        for (name, hz) in [("telemetry_hz", a.telemetry_hz), ("contact_hz", a.contact_hz)] {
+            if hz > a.control_hz {
+                return Err(format!(
+                    "agent.{name} = {hz}: must be at most agent.control_hz = {}",
+                    a.control_hz
+                ));
+            }
         }
         Ok(())
     }
@@ -459,6 +467,14 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
     };
 
     let mut state_out = Outlet::new(&session, &keys.telemetry_state(), "onboard", false)?;
+    // Best-effort and express: each report supersedes the one before.
+    let mut contact_out = Outlet::streaming(&session, &keys.telemetry_contact(), "onboard")?;
+    let contact_period_s = if cfg.agent.contact_hz > 0.0 {
+        1.0 / cfg.agent.contact_hz
+    } else {
+        f64::INFINITY
+    };
+    let mut last_contact_s = f64::NEG_INFINITY;
     let mut agent_cfg = cfg;
     // The safety limits' ceilings are the values the agent starts with.
     let catalog = params::Catalog::new(&agent_cfg);
@@ -627,6 +643,25 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                     mode = context.mode(),
                     "parameter reply: {e}"
                 );
+            }
+        }
+        if now - last_contact_s >= contact_period_s - 1e-4 {
+            // On its grid, as the state below.
+            last_contact_s = if now - last_contact_s < 2.0 * contact_period_s {
+                last_contact_s + contact_period_s
+            } else {
+                now
+            };
+            let tel = &out.telemetry;
+            let report = ContactTelemetry {
+                time_s: tel.time_s,
+                force_n: tel.force_n,
+                f_d_n: tel.f_d_n,
+                in_contact: tel.mode == Mode::Track && !tel.detached,
+                mode: tel.mode,
+            };
+            if let Err(e) = contact_out.put_latest(&report) {
+                warn!(vehicle = context.vehicle(), mode = context.mode(), "{e:#}");
             }
         }
         let telemetry_due = now - last_telemetry_s >= telemetry_period_s - 1e-4;
