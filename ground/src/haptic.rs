@@ -18,7 +18,7 @@
 //! thread that failed.
 
 use crate::fly::{self, claim_command, ready};
-use crate::station::{wait_for, LiveInput, Source, Station};
+use crate::station::{wait_for, LiveEnd, LiveInput, Source, Station};
 use aerotouch_haptic::{
     ButtonScript, DeviceError, DeviceLimits, HandleState, HapticDevice, Intent, MappingConfig, OperatorConfig,
     PassivityConfig, Remote, SimDevice, SimDeviceConfig, Teleop,
@@ -37,8 +37,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// The device loop's target goes stale after this long without a new one (s): the stream
-/// stops for good (50 missed samples of a 1 kHz device).
-pub const LIVE_STALE_S: f64 = 0.05;
+/// stops for good (100 missed samples of a 1 kHz device; the agent's own hold is 0.25 s).
+pub const LIVE_STALE_S: f64 = 0.1;
 
 /// A sample row every this many seconds.
 const ROW_EVERY_S: f64 = 0.01;
@@ -58,17 +58,27 @@ pub trait Driver: HapticDevice {
 }
 
 /// The simulated device and operator in real time: stepped to the wall clock at every
-/// read (the loop's sleep jitter is the device's jitter). The operator engages
-/// `engage_after_s` after the start, means `profile` from the touch-down it sees, and lets
-/// go when the profile has ended; `unplug_after_s` after the touch-down (if set) the
-/// device is unplugged (a test of a lost device).
+/// read (the loop's sleep jitter is the device's jitter), its clock starting at the first
+/// read (when the device loop starts). The operator engages `engage_after_s` after that, means `profile` from the touch-down it sees, and lets
+/// go when the profile has ended. After the touch-down, `faults` may press E-STOP or
+/// unplug the device (tests of the ways a task ends).
 #[derive(Debug)]
 pub struct RealtimeSim {
     device: SimDevice,
-    epoch_s: f64,
+    /// The Unix time of the device's t = 0 (its first read).
+    epoch_s: Option<f64>,
     duration_s: f64,
-    unplug_after_s: Option<f64>,
+    faults: SimFaults,
     unplug_at_s: Option<f64>,
+}
+
+/// What the simulated operator or device does after the touch-down, s after it.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SimFaults {
+    /// The operator presses E-STOP.
+    pub estop_after_s: Option<f64>,
+    /// The device is unplugged.
+    pub unplug_after_s: Option<f64>,
 }
 
 impl RealtimeSim {
@@ -78,7 +88,7 @@ impl RealtimeSim {
         mapping: &MappingConfig,
         profile: &ForceProfile,
         engage_after_s: f64,
-        unplug_after_s: Option<f64>,
+        faults: SimFaults,
     ) -> Self {
         let intent = Intent::Force {
             profile: profile.clone(),
@@ -93,15 +103,15 @@ impl RealtimeSim {
         };
         RealtimeSim {
             device: SimDevice::new(device, operator, intent, buttons),
-            epoch_s: unix_now_s(),
+            epoch_s: None,
             duration_s: profile.duration_s(),
-            unplug_after_s,
+            faults,
             unplug_at_s: None,
         }
     }
 
     fn device_time(&self, unix_s: f64) -> f64 {
-        unix_s - self.epoch_s
+        unix_s - self.epoch_s.unwrap_or(unix_s)
     }
 }
 
@@ -115,7 +125,9 @@ impl HapticDevice for RealtimeSim {
     }
 
     fn read(&mut self) -> Result<HandleState, DeviceError> {
-        let t = self.device_time(unix_now_s());
+        let now = unix_now_s();
+        self.epoch_s.get_or_insert(now);
+        let t = self.device_time(now);
         let dt = t - self.device.time_s();
         if dt > 0.0 {
             self.device.step(dt);
@@ -136,7 +148,10 @@ impl Driver for RealtimeSim {
         let t = self.device_time(unix_s);
         self.device.start_intent_at(t);
         self.device.release_at(t + self.duration_s);
-        self.unplug_at_s = self.unplug_after_s.map(|after| t + after);
+        if let Some(after) = self.faults.estop_after_s {
+            self.device.estop_at(t + after);
+        }
+        self.unplug_at_s = self.faults.unplug_after_s.map(|after| t + after);
     }
 
     fn intended_n(&self, unix_s: f64) -> Option<f64> {
@@ -183,8 +198,12 @@ pub struct HapticStatus {
     pub min_observed_j: f64,
     pub dissipated_j: f64,
     pub samples: u64,
-    /// Device samples the loop took later than one period after the one before.
+    /// Device samples taken more than two periods after the one before.
     pub late_samples: u64,
+    /// Samples whose time did not move on (a device repeating itself).
+    pub repeated_samples: u64,
+    /// Rows not kept (past an hour of them).
+    pub rows_dropped: u64,
     /// The first contact report the loop saw (Unix s).
     pub contact_seen_s: Option<f64>,
 }
@@ -239,7 +258,7 @@ impl std::fmt::Debug for DeviceLoop {
 impl DeviceLoop {
     /// Starts the loop on `driver` for `station`'s vehicle (its contact reports in, the
     /// handle's target out through `live`).
-    pub fn start(mut driver: Box<dyn Driver>, station: Arc<Station>, opts: &HapticOptions) -> Result<DeviceLoop> {
+    pub fn start(driver: Box<dyn Driver>, station: Arc<Station>, opts: &HapticOptions) -> Result<DeviceLoop> {
         let limits = driver.limits();
         anyhow::ensure!(
             limits.rate_hz.is_finite() && (10.0..=10_000.0).contains(&limits.rate_hz),
@@ -251,114 +270,21 @@ impl DeviceLoop {
             max_f_d_n: opts.mapping.max_f_d_n.min(opts.max_force_n),
             ..opts.mapping
         };
-        let mut teleop = Teleop::new(mapping, opts.passivity, limits.rate_hz, limits.max_force_n)
+        let teleop = Teleop::new(mapping, opts.passivity, limits.rate_hz, limits.max_force_n)
             .map_err(|e| anyhow::anyhow!("haptic {e}"))?;
         let name = driver.name().to_string();
         let live = LiveInput::new(LIVE_STALE_S);
         let shared = Arc::new(LoopShared::default());
         let interest = station.want_contact()?;
         let thread = {
-            let (shared, live) = (shared.clone(), live.clone());
+            let guard = LoopGuard {
+                driver,
+                shared: shared.clone(),
+                live: live.clone(),
+            };
             std::thread::Builder::new()
                 .name("haptic device".into())
-                .spawn(move || {
-                    let _interest = interest;
-                    let mut ticker = Ticker::new(limits.rate_hz);
-                    let period = 1.0 / limits.rate_hz;
-                    let mut last_row_s = f64::NEG_INFINITY;
-                    let mut last_view_s = f64::NEG_INFINITY;
-                    let mut last_sample_s: Option<f64> = None;
-                    let mut was_engaged = false;
-                    while !shared.stop.load(Ordering::Relaxed) {
-                        ticker.wait();
-                        let now = unix_now_s();
-                        let handle = match driver.read() {
-                            Ok(h) => h,
-                            Err(e) => {
-                                lose(&shared, &live, &e);
-                                break;
-                            }
-                        };
-                        let report = station.latest_contact();
-                        let remote = report.map(|r| Remote {
-                            force_n: r.body.force_n,
-                            in_contact: r.body.in_contact,
-                            age_s: now - r.arrived_s,
-                        });
-                        let out = teleop.update(&handle, remote);
-                        if let Err(e) = driver.set_force(&out.passivity.force_n) {
-                            lose(&shared, &live, &e);
-                            break;
-                        }
-                        let mut contact_seen = None;
-                        if let Ok(mut st) = shared.status.lock() {
-                            if st.contact_seen_s.is_none() && report.is_some_and(|r| r.body.in_contact) {
-                                st.contact_seen_s = Some(now);
-                                contact_seen = Some(now);
-                            }
-                            let pc = teleop.passivity();
-                            st.time_s = now;
-                            st.engaged = out.engaged;
-                            st.was_engaged |= out.engaged;
-                            st.estops = teleop.estops;
-                            st.f_d_target_n = out.f_d_target_n;
-                            st.displacement_m = out.displacement_m;
-                            st.reflected_n = out.reflected_n;
-                            st.reflecting_contact = out.reflecting_contact;
-                            st.rendered_n = out.rendered_n;
-                            st.observed_j = pc.observed_j();
-                            st.min_observed_j = pc.min_observed_j();
-                            st.dissipated_j = pc.dissipated_j();
-                            st.samples += 1;
-                            if last_sample_s.is_some_and(|l| now - l > 2.0 * period) {
-                                st.late_samples += 1;
-                            }
-                        }
-                        last_sample_s = Some(now);
-                        if now - last_view_s >= VIEW_EVERY_S - 1e-4 {
-                            last_view_s = now;
-                            if let Ok(st) = shared.status.lock() {
-                                station.tell(&crate::station::Update::Haptic(*st));
-                            }
-                        }
-                        if let Some(t) = contact_seen {
-                            driver.contact_seen(t);
-                        }
-                        // The target only while engaged; letting go (or an E-STOP) ends the
-                        // live input for good: the task ends.
-                        match out.f_d_target_n {
-                            Some(target) if out.engaged => live.set(target, now),
-                            _ if was_engaged => live.end(),
-                            _ => {}
-                        }
-                        was_engaged |= out.engaged;
-                        if now - last_row_s >= ROW_EVERY_S - 1e-4 {
-                            last_row_s = now;
-                            let row = HapticRow {
-                                t_s: now,
-                                intended_n: driver.intended_n(now),
-                                engaged: out.engaged,
-                                f_d_target_n: out.f_d_target_n,
-                                displacement_m: out.displacement_m,
-                                speed_mps: handle.velocity_mps.norm(),
-                                reflected_n: out.reflected_n,
-                                reflecting_contact: out.reflecting_contact,
-                                rendered_n: out.rendered_n,
-                                remote_force_n: remote.map(|r| r.force_n),
-                                remote_in_contact: remote.is_some_and(|r| r.in_contact),
-                                remote_age_s: remote.map(|r| r.age_s),
-                                observed_j: teleop.passivity().observed_j(),
-                                alpha_nspm: out.passivity.alpha_nspm,
-                            };
-                            if let Ok(mut rows) = shared.rows.lock() {
-                                rows.push(row);
-                            }
-                        }
-                    }
-                    // Limp on the way out.
-                    let _ = driver.set_force(&Vector3::zeros());
-                    live.end();
-                })?
+                .spawn(move || device_loop(guard, teleop, &station, interest, limits))?
         };
         Ok(DeviceLoop {
             shared,
@@ -388,6 +314,156 @@ impl DeviceLoop {
     }
 }
 
+/// The device loop's own: the driver, what it shares with the task, the live input. However
+/// the loop ends (asked to, the device lost, a panic), the device goes limp and the live
+/// input ends; an end nobody asked for is the device lost.
+struct LoopGuard {
+    driver: Box<dyn Driver>,
+    shared: Arc<LoopShared>,
+    live: Arc<LiveInput>,
+}
+
+impl Drop for LoopGuard {
+    fn drop(&mut self) {
+        if !self.shared.stop.load(Ordering::Relaxed) {
+            if let Ok(mut l) = self.shared.lost.lock() {
+                l.get_or_insert_with(|| "the device loop ended (it panicked)".to_string());
+            }
+        }
+        let _ = self.driver.set_force(&Vector3::zeros());
+        self.live.end();
+    }
+}
+
+/// At most this many rows are kept (an hour at 100 Hz); later ones are counted, not kept.
+const MAX_ROWS: usize = 360_000;
+
+fn device_loop(
+    mut g: LoopGuard,
+    mut teleop: Teleop,
+    station: &Station,
+    _interest: crate::station::Interest,
+    limits: DeviceLimits,
+) {
+    let mut ticker = Ticker::new(limits.rate_hz);
+    let period = 1.0 / limits.rate_hz;
+    let mut next_row_s = f64::NEG_INFINITY;
+    let mut next_view_s = f64::NEG_INFINITY;
+    let mut last_sample_s: Option<f64> = None;
+    let mut last_handle_s: Option<f64> = None;
+    let mut was_engaged = false;
+    while !g.shared.stop.load(Ordering::Relaxed) {
+        ticker.wait();
+        let handle = match g.driver.read() {
+            Ok(h) => h,
+            Err(e) => {
+                lose(&g.shared, &g.live, &e);
+                return;
+            }
+        };
+        let report = station.latest_contact();
+        let now = unix_now_s();
+        // Freshness by arrival: a report that stopped coming is not reflected, whatever
+        // its delay.
+        let remote = report.map(|r| Remote {
+            force_n: r.body.force_n,
+            in_contact: r.body.in_contact,
+            age_s: (now - r.arrived_s).max(0.0),
+        });
+        let out = teleop.update(&handle, remote);
+        if let Err(e) = g.driver.set_force(&out.passivity.force_n) {
+            lose(&g.shared, &g.live, &e);
+            return;
+        }
+        // A sample that did not move the device's time on is not a new one: it does not
+        // keep the target fresh (a device that repeats itself goes stale).
+        let new_sample = last_handle_s.is_none_or(|t| handle.time_s > t);
+        last_handle_s = Some(handle.time_s);
+        let mut contact_seen = None;
+        if let Ok(mut st) = g.shared.status.lock() {
+            if st.contact_seen_s.is_none() && report.is_some_and(|r| r.body.in_contact) {
+                st.contact_seen_s = Some(now);
+                contact_seen = Some(now);
+            }
+            let pc = teleop.passivity();
+            st.time_s = now;
+            st.engaged = out.engaged;
+            st.was_engaged |= out.engaged;
+            st.estops = teleop.estops;
+            st.f_d_target_n = out.f_d_target_n;
+            st.displacement_m = out.displacement_m;
+            st.reflected_n = out.reflected_n;
+            st.reflecting_contact = out.reflecting_contact;
+            st.rendered_n = out.rendered_n;
+            st.observed_j = pc.observed_j();
+            st.min_observed_j = pc.min_observed_j();
+            st.dissipated_j = pc.dissipated_j();
+            st.samples += 1;
+            if last_sample_s.is_some_and(|l| now - l > 2.0 * period) {
+                st.late_samples += 1;
+            }
+            if !new_sample {
+                st.repeated_samples += 1;
+            }
+        }
+        last_sample_s = Some(now);
+        if now >= next_view_s {
+            next_view_s = grid(next_view_s, now, VIEW_EVERY_S);
+            if let Ok(st) = g.shared.status.lock() {
+                station.tell(&crate::station::Update::Haptic(*st));
+            }
+        }
+        if let Some(t) = contact_seen {
+            g.driver.contact_seen(t);
+        }
+        // The target only while engaged; letting go (or an E-STOP) ends the live input
+        // for good: the task ends.
+        match out.f_d_target_n {
+            Some(target) if out.engaged && new_sample => g.live.set(target, now),
+            Some(_) if out.engaged => {}
+            _ if was_engaged => g.live.end(),
+            _ => {}
+        }
+        was_engaged |= out.engaged;
+        if now >= next_row_s {
+            next_row_s = grid(next_row_s, now, ROW_EVERY_S);
+            let row = HapticRow {
+                t_s: now,
+                intended_n: g.driver.intended_n(now),
+                engaged: out.engaged,
+                f_d_target_n: out.f_d_target_n,
+                displacement_m: out.displacement_m,
+                speed_mps: handle.velocity_mps.norm(),
+                reflected_n: out.reflected_n,
+                reflecting_contact: out.reflecting_contact,
+                rendered_n: out.rendered_n,
+                remote_force_n: remote.map(|r| r.force_n),
+                remote_in_contact: remote.is_some_and(|r| r.in_contact),
+                remote_age_s: remote.map(|r| r.age_s),
+                observed_j: teleop.passivity().observed_j(),
+                alpha_nspm: out.passivity.alpha_nspm,
+            };
+            if let Ok(mut rows) = g.shared.rows.lock() {
+                if rows.len() < MAX_ROWS {
+                    rows.push(row);
+                } else if let Ok(mut st) = g.shared.status.lock() {
+                    st.rows_dropped += 1;
+                }
+            }
+        }
+    }
+}
+
+/// The next due time on a grid of `every_s` after `due_s`, or from `now_s` when far
+/// behind (a stall), so jitter does not thin the events out.
+fn grid(due_s: f64, now_s: f64, every_s: f64) -> f64 {
+    if now_s - due_s < every_s {
+        due_s + every_s
+    } else {
+        now_s + every_s
+    }
+}
+
 impl Drop for DeviceLoop {
     fn drop(&mut self) {
         self.shared.stop.store(true, Ordering::Relaxed);
@@ -407,15 +483,125 @@ fn lose(shared: &LoopShared, live: &LiveInput, e: &DeviceError) {
     warn!("haptic device lost: {e}");
 }
 
+/// Why a haptic task ended.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Ended {
+    /// The operator let go of engage: the stream stops and a `retreat` goes out (the
+    /// agent ramps down as for a lost stream, and retreats).
+    Released,
+    /// E-STOP on the handle: the stream stops and a force `stop` goes out (and a `hold`
+    /// before contact).
+    Estop,
+    /// The device was lost (unplugged, its service gone, its loop ended): the stream
+    /// stops; in contact the agent ramps down as for a lost stream; before contact a
+    /// `stop` and a `hold` go out (the agent's lost-stream rule acts only in contact).
+    DeviceLost(String),
+    /// The device loop set no new target for [`LIVE_STALE_S`]: as a lost device.
+    Stalled,
+    /// Another input on this station took the stream (`off`: the panel's E-STOP; a
+    /// profile or the slider): nothing more is sent from the device.
+    StreamTakenOver(&'static str),
+    /// The agent left track on its own (a trip): it retreats.
+    AgentLeftTrack(Mode),
+    /// Ctrl-C: a `retreat`.
+    Interrupted,
+}
+
+impl std::fmt::Display for Ended {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Ended::Released => write!(f, "released"),
+            Ended::Estop => write!(f, "estop"),
+            Ended::DeviceLost(why) => write!(f, "device lost: {why}"),
+            Ended::Stalled => write!(f, "device loop stalled"),
+            Ended::StreamTakenOver(by) => write!(f, "the stream was taken over on this station (now `{by}`)"),
+            Ended::AgentLeftTrack(m) => write!(f, "agent left track ({m})"),
+            Ended::Interrupted => write!(f, "interrupted"),
+        }
+    }
+}
+
+/// What the task sends when it ends.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Send {
+    /// A force `stop` (the stream off first).
+    pub stop_force: bool,
+    /// A `hold` (before contact there is nothing to ramp down).
+    pub hold: bool,
+    pub retreat: bool,
+}
+
+/// What the task sees on one look.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observed {
+    /// E-STOP presses since the operator engaged for this task.
+    pub new_estops: u64,
+    /// The device lost (its loop's word).
+    pub lost: Option<String>,
+    pub live_ended: Option<LiveEnd>,
+    /// The station's stream source (`live` while the device drives).
+    pub source: &'static str,
+    /// The agent has tracked (contact) in this task, and its mode now.
+    pub contact_seen: bool,
+    pub mode: Option<Mode>,
+    pub interrupted: bool,
+}
+
+/// Whether the task ends now, why, and what it sends: the first that holds of E-STOP, the
+/// device lost or stalled, the stream taken by another input, a release, the agent out of
+/// track after contact, Ctrl-C.
+pub fn ending(o: &Observed) -> Option<(Ended, Send)> {
+    let before_contact = !o.contact_seen;
+    let stop_and_hold = Send {
+        stop_force: true,
+        hold: before_contact,
+        retreat: false,
+    };
+    // In contact a lost device sends nothing: its stream stops, and the agent's
+    // lost-stream rule ramps down, whatever else has failed on the ground.
+    let lost_send = if before_contact { stop_and_hold } else { Send::default() };
+    if o.new_estops > 0 {
+        return Some((Ended::Estop, stop_and_hold));
+    }
+    if let Some(why) = &o.lost {
+        return Some((Ended::DeviceLost(why.clone()), lost_send));
+    }
+    if o.live_ended == Some(LiveEnd::Stale) {
+        return Some((Ended::Stalled, lost_send));
+    }
+    if o.source != "live" {
+        return Some((Ended::StreamTakenOver(o.source), Send::default()));
+    }
+    if o.live_ended == Some(LiveEnd::Ended) {
+        let retreat = Send {
+            retreat: true,
+            ..Send::default()
+        };
+        return Some((Ended::Released, retreat));
+    }
+    if let Some(m) = o.mode.filter(|m| o.contact_seen && *m != Mode::Track) {
+        return Some((Ended::AgentLeftTrack(m), Send::default()));
+    }
+    if o.interrupted {
+        let retreat = Send {
+            retreat: true,
+            ..Send::default()
+        };
+        return Some((Ended::Interrupted, retreat));
+    }
+    None
+}
+
 /// How a haptic task went, as JSON.
 #[derive(Debug, Clone, Serialize)]
 pub struct HapticRun {
     pub label: String,
     pub device: String,
     pub passivity: bool,
+    /// `ok` (released after the window, the whole window in track), `no contact`,
+    /// `ended early at … s` (released sooner), or why it ended otherwise.
     pub outcome: String,
-    /// Why the task ended: `released`, `estop`, `device lost: …`, `agent left track
-    /// (…)`, `interrupted`.
+    /// Why the task ended ([`Ended`]'s text).
     pub ended_by: String,
     pub t0_s: Option<f64>,
     /// The agent's f_d against its measured and the true contact force (as `fly`).
@@ -428,10 +614,32 @@ pub struct HapticRun {
     pub reflected_error_rms_n: Option<f64>,
     pub speed_rms_mps: Option<f64>,
     pub speed_max_mps: Option<f64>,
+    /// The force limit and λ1 the task used (the agent's, when it answered).
+    pub max_force_n: f64,
+    pub lambda1: f64,
     pub status: HapticStatus,
     pub rows: usize,
     pub counters: aerotouch_proto::message::AgentCounters,
     pub latency: aerotouch_proto::message::LatencyStats,
+}
+
+/// The agent's force limit and λ1 (the stream's bounds), or `opts`' when it does not
+/// answer (said once).
+fn agent_bounds(station: &Station, opts: &HapticOptions) -> (f64, f64) {
+    let names = ["controller.modes.force_limit_n", "controller.gains.lambda1"].map(String::from);
+    match station.get_params(&names, Duration::from_secs(2)) {
+        Ok(r) => match (r.values.get(&names[0]), r.values.get(&names[1])) {
+            (Some(&max), Some(&l1)) => (max, l1),
+            _ => (opts.max_force_n, opts.lambda1),
+        },
+        Err(e) => {
+            warn!(
+                vehicle = station.keys.vehicle().as_str(),
+                "could not read the agent's force limit and λ1, using --max-force and --lambda1: {e:#}"
+            );
+            (opts.max_force_n, opts.lambda1)
+        }
+    }
 }
 
 /// The task: `device` drives `station`'s vehicle through one contact. `stop` (Ctrl-C)
@@ -449,9 +657,15 @@ pub fn fly_haptic(
         station.onboard_alive() && ready(&station.latest())
     })?;
     claim_command(station, opts.take_over, stop, health)?;
+    let (max_force_n, lambda1) = agent_bounds(station, opts);
+    let opts = &HapticOptions {
+        max_force_n: max_force_n.min(opts.max_force_n),
+        lambda1,
+        ..opts.clone()
+    };
     // The shaper is checked before anything moves.
     C4Shaper::new(opts.shaper_tau_s, opts.lambda1, opts.max_force_n, 0.0)
-        .context("the haptic stream's shaper (--shaper-tau must exceed 1/λ1)")?;
+        .context("the haptic stream's shaper (--shaper-tau must exceed the agent's 1/λ1)")?;
     let dev = DeviceLoop::start(device, station.clone(), opts)?;
     eprintln!(
         "aerotouch-ground: device {} at {:.0} Hz; hold engage to start (E-STOP on the handle stops the task)",
@@ -460,10 +674,15 @@ pub fn fly_haptic(
     wait_for("the operator to engage", opts.engage_timeout, stop, health, || {
         dev.status().engaged || !dev.running()
     })?;
-    if let Some(lost) = dev.lost() {
-        bail!("the device was lost before the task began: {lost}");
+    if !dev.running() {
+        bail!(
+            "the device was lost before the task began: {}",
+            dev.lost().unwrap_or_else(|| "its loop ended".into())
+        );
     }
-    let first = dev.status().f_d_target_n.unwrap_or(opts.mapping.min_f_d_n);
+    // Presses from here on end the task (one made before engaging does not).
+    let engaged = dev.status();
+    let first = engaged.f_d_target_n.unwrap_or(opts.mapping.min_f_d_n);
     let shaper = C4Shaper::new(opts.shaper_tau_s, opts.lambda1, opts.max_force_n, first)?;
     station.set_source(Source::Live {
         input: dev.live.clone(),
@@ -471,13 +690,17 @@ pub fn fly_haptic(
     });
     station.record(true);
     let commanded = unix_now_s();
-    station.mode(ModeCommand::Align)?;
+    if let Err(e) = station.mode(ModeCommand::Align) {
+        dev.live.end();
+        station.set_source(Source::Off);
+        return Err(e);
+    }
     eprintln!("aerotouch-ground: engaged; align (the agent approaches on its own and tracks from contact)");
     let mut last_mode = Mode::Hover;
     let mut t0: Option<f64> = None;
     let mut last_progress = commanded;
     let mut held = false;
-    let ended_by = loop {
+    let ended = loop {
         std::thread::sleep(Duration::from_millis(10));
         let now = unix_now_s();
         let s = station.latest();
@@ -495,47 +718,23 @@ pub fn fly_haptic(
                 }
             }
         }
+        if !station.onboard_alive() {
+            // The agent is gone (its liveliness): nothing it would obey is left to send;
+            // its own supervisor, or the flight controller's offboard loss, takes over.
+            dev.live.end();
+            station.set_source(Source::Off);
+            bail!("the agent of vehicle {vehicle} is gone (its liveliness token went)");
+        }
         held |= station.holds_lease();
         if let Some(other) = station.commanded_by_other().filter(|_| held) {
             dev.live.end();
             station.set_source(Source::Off);
             bail!("{other} took command of vehicle {vehicle} over");
         }
-        // The live input's end first: the loop says why (E-STOP, lost) before it ends it.
-        let ended = dev.live.ended();
-        let st = dev.status();
-        if st.estops > 0 {
-            // As the panel's E-STOP: the stream stops, the force ramps down, then a retreat;
-            // before contact there is nothing to ramp: hold.
+        if let Err(e) = health() {
             dev.live.end();
-            station.stop_force();
-            if matches!(last_mode, Mode::Align | Mode::Approach) {
-                station.mode(ModeCommand::Hold)?;
-            }
-            break "estop".to_string();
-        }
-        if station.source_name() != "live" {
-            // The panel's E-STOP or slider, or the terminal, took the stream over: the
-            // vehicle is theirs now, so nothing more is sent from here.
-            dev.live.end();
-            break format!(
-                "the stream was taken over on this station (now `{}`)",
-                station.source_name()
-            );
-        }
-        if let Some(lost) = dev.lost() {
-            // Nothing sent: the stream has stopped, and the agent ramps down as for a lost
-            // stream (then retreats).
-            break format!("device lost: {lost}");
-        }
-        if ended.is_some() {
-            // Let go of the handle (or its loop stalled): the task ends as `fly` ends it.
-            station.mode(ModeCommand::Retreat)?;
-            break "released".to_string();
-        }
-        if t0.is_some() && s.as_ref().is_some_and(|s| s.control.mode != Mode::Track) {
-            dev.live.end();
-            break format!("agent left track ({})", s.map_or("?", |s| s.control.mode.as_str()));
+            let _ = station.mode(ModeCommand::Retreat);
+            return Err(e);
         }
         if t0.is_none() && now - commanded > opts.contact_timeout.as_secs_f64() {
             dev.live.end();
@@ -543,15 +742,35 @@ pub fn fly_haptic(
             let _ = station.mode(ModeCommand::Retreat);
             bail!("no contact {:.0} s after the align", opts.contact_timeout.as_secs_f64());
         }
-        if stop.load(Ordering::Relaxed) {
-            dev.live.end();
-            let _ = station.mode(ModeCommand::Retreat);
-            break "interrupted".to_string();
-        }
-        if let Err(e) = health() {
-            dev.live.end();
-            let _ = station.mode(ModeCommand::Retreat);
-            return Err(e);
+        // The live input's end first: the loop says why (E-STOP, lost) before it ends it.
+        let live_ended = dev.live.ended();
+        let st = dev.status();
+        let observed = Observed {
+            new_estops: st.estops - engaged.estops,
+            lost: dev.lost(),
+            live_ended,
+            source: station.source_name(),
+            contact_seen: t0.is_some(),
+            mode: s.as_ref().map(|s| s.control.mode),
+            interrupted: stop.load(Ordering::Relaxed),
+        };
+        if let Some((ended, send)) = ending(&observed) {
+            if matches!(ended, Ended::StreamTakenOver(_)) {
+                // Theirs now: the device only lets go of it.
+                dev.live.end();
+            } else {
+                dev.live.end();
+                if send.stop_force {
+                    station.stop_force();
+                }
+                if send.hold {
+                    station.mode(ModeCommand::Hold)?;
+                }
+                if send.retreat {
+                    station.mode(ModeCommand::Retreat)?;
+                }
+            }
+            break ended;
         }
         if let (Some(t0), Some(s)) = (t0, &s) {
             if now - last_progress >= opts.progress_every_s {
@@ -569,15 +788,26 @@ pub fn fly_haptic(
             }
         }
     };
-    eprintln!("aerotouch-ground: the task ended: {ended_by}");
-    let back = wait_for(
-        "the vehicle back in hover",
-        Duration::from_secs(30),
-        &AtomicBool::new(false),
-        health,
-        || station.latest().is_some_and(|s| s.control.mode == Mode::Hover),
-    );
-    station.set_source(Source::Off);
+    eprintln!("aerotouch-ground: the task ended: {ended}");
+    // Taken over: the other input drives until the vehicle is back in hover (the panel
+    // lives as long as this process does), so there is no time limit but Ctrl-C.
+    let wait = match ended {
+        Ended::StreamTakenOver(_) => Duration::from_secs(86_400),
+        _ => Duration::from_secs(30),
+    };
+    let never = AtomicBool::new(false);
+    let wait_stop = if matches!(ended, Ended::StreamTakenOver(_)) {
+        stop
+    } else {
+        &never
+    };
+    let back = wait_for("the vehicle back in hover", wait, wait_stop, health, || {
+        station.latest().is_some_and(|s| s.control.mode == Mode::Hover)
+    });
+    // Only the device's own stream is switched off (another input's is theirs).
+    if station.source_name() == "live" {
+        station.set_source(Source::Off);
+    }
     station.record(false);
     if let Err(e) = back {
         warn!(vehicle = vehicle.as_str(), "{e:#}");
@@ -596,7 +826,7 @@ pub fn fly_haptic(
         &truth,
         &rows,
         status,
-        ended_by,
+        &ended,
         last.as_ref(),
     );
     Ok((run, rows))
@@ -611,7 +841,7 @@ fn score_haptic(
     truth: &[SimTruth],
     rows: &[HapticRow],
     status: HapticStatus,
-    ended_by: String,
+    ended: &Ended,
     last: Option<&aerotouch_proto::message::StateTelemetry>,
 ) -> HapticRun {
     let t0 = telemetry.iter().find(|r| r.mode == Mode::Track).map(|r| r.time_s);
@@ -656,9 +886,9 @@ fn score_haptic(
         }
     }
     let enough_truth = paired * 10 >= in_window.len() * 9;
-    let outcome = match (t0, ended_by.as_str()) {
+    let outcome = match (t0, ended) {
         (None, _) => "no contact".to_string(),
-        (Some(t0), "released") => {
+        (Some(t0), Ended::Released) => {
             let left = telemetry
                 .iter()
                 .filter(|r| r.time_s > t0)
@@ -671,6 +901,7 @@ fn score_haptic(
         }
         (Some(_), other) => other.to_string(),
     };
+    let ended_by = ended.to_string();
     HapticRun {
         label: vehicle.to_string(),
         device: device.to_string(),
@@ -684,6 +915,8 @@ fn score_haptic(
         reflected_error_rms_n: enough_truth.then(|| reflected.rms()).flatten(),
         speed_rms_mps: speed.rms(),
         speed_max_mps: speed_max,
+        max_force_n: opts.max_force_n,
+        lambda1: opts.lambda1,
         status,
         rows: rows.len(),
         counters: last.map(|s| s.counters).unwrap_or_default(),
@@ -764,6 +997,116 @@ mod tests {
         assert_eq!(live.ended(), Some(crate::station::LiveEnd::Ended));
     }
 
+    fn look() -> Observed {
+        Observed {
+            new_estops: 0,
+            lost: None,
+            live_ended: None,
+            source: "live",
+            contact_seen: false,
+            mode: Some(Mode::Approach),
+            interrupted: false,
+        }
+    }
+
+    #[test]
+    fn every_end_of_a_task_sends_what_takes_the_vehicle_off_the_surface() {
+        let none = Send::default();
+        let stop_hold = Send {
+            stop_force: true,
+            hold: true,
+            retreat: false,
+        };
+        let stop = Send {
+            hold: false,
+            ..stop_hold
+        };
+        let retreat = Send { retreat: true, ..none };
+        // Nothing to end: engaged, streaming, before and in contact.
+        assert_eq!(ending(&look()), None);
+        let in_track = Observed {
+            contact_seen: true,
+            mode: Some(Mode::Track),
+            ..look()
+        };
+        assert_eq!(ending(&in_track), None);
+        // E-STOP: a stop, and a hold before contact; first of all.
+        let estop = Observed {
+            new_estops: 1,
+            lost: Some("x".into()),
+            live_ended: Some(LiveEnd::Ended),
+            ..look()
+        };
+        assert_eq!(ending(&estop), Some((Ended::Estop, stop_hold)));
+        assert_eq!(
+            ending(&Observed {
+                new_estops: 1,
+                ..in_track.clone()
+            }),
+            Some((Ended::Estop, stop))
+        );
+        // The device lost or stalled: in contact nothing (the agent's lost-stream rule),
+        // before contact a stop and a hold (that rule acts only in contact).
+        let lost = |o: &Observed| Observed {
+            lost: Some("unplugged".into()),
+            live_ended: Some(LiveEnd::Ended),
+            ..o.clone()
+        };
+        assert_eq!(
+            ending(&lost(&in_track)),
+            Some((Ended::DeviceLost("unplugged".into()), none))
+        );
+        assert_eq!(
+            ending(&lost(&look())),
+            Some((Ended::DeviceLost("unplugged".into()), stop_hold))
+        );
+        let live_ended = |o: &Observed, end| Observed {
+            live_ended: Some(end),
+            ..o.clone()
+        };
+        assert_eq!(
+            ending(&live_ended(&in_track, LiveEnd::Stale)),
+            Some((Ended::Stalled, none))
+        );
+        assert_eq!(
+            ending(&live_ended(&look(), LiveEnd::Stale)),
+            Some((Ended::Stalled, stop_hold))
+        );
+        // Another input took the stream: nothing from here, even if the handle let go.
+        let taken = Observed {
+            source: "shaped",
+            live_ended: Some(LiveEnd::Ended),
+            ..in_track.clone()
+        };
+        assert_eq!(ending(&taken), Some((Ended::StreamTakenOver("shaped"), none)));
+        // Let go: a retreat, before contact too.
+        for o in [&in_track, &look()] {
+            assert_eq!(ending(&live_ended(o, LiveEnd::Ended)), Some((Ended::Released, retreat)));
+        }
+        // The agent out of track after contact (a trip): it retreats on its own. Before
+        // contact, align and approach are not an end.
+        let left = Observed {
+            mode: Some(Mode::Retreat),
+            ..in_track.clone()
+        };
+        assert_eq!(ending(&left), Some((Ended::AgentLeftTrack(Mode::Retreat), none)));
+        assert_eq!(
+            ending(&Observed {
+                mode: Some(Mode::Align),
+                ..look()
+            }),
+            None
+        );
+        // Ctrl-C: a retreat.
+        assert_eq!(
+            ending(&Observed {
+                interrupted: true,
+                ..in_track
+            }),
+            Some((Ended::Interrupted, retreat))
+        );
+    }
+
     #[test]
     fn the_realtime_sim_engages_then_leans_from_the_touch_down_and_lets_go_at_the_end() {
         let profile = ForceProfile::Constant {
@@ -777,14 +1120,17 @@ mod tests {
             &mapping,
             &profile,
             0.0,
-            Some(0.5),
+            SimFaults {
+                estop_after_s: None,
+                unplug_after_s: Some(0.5),
+            },
         );
         let now = unix_now_s();
         assert!(sim.read().expect("plugged").buttons.engage);
         sim.contact_seen(now);
         assert_eq!(sim.intended_n(now + 0.5), Some(2.0));
         // Unplugged half a second after the touch-down.
-        sim.epoch_s -= 0.6;
+        sim.epoch_s = sim.epoch_s.map(|e| e - 0.6);
         assert!(matches!(sim.read(), Err(DeviceError::Disconnected(_))));
     }
 }

@@ -481,6 +481,9 @@ struct DeviceArgs {
     /// sim: the device is unplugged this long after the touch-down, s (a lost device).
     #[arg(long)]
     sim_unplug_after: Option<f64>,
+    /// sim: the operator presses E-STOP on the handle this long after the touch-down, s.
+    #[arg(long)]
+    sim_estop_after: Option<f64>,
     /// Write the device loop's rows (every 10 ms: intent, target, handle, reflected and
     /// felt force, W) as CSV here.
     #[arg(long, value_name = "CSV")]
@@ -526,6 +529,7 @@ impl DeviceArgs {
                 for (name, v) in [
                     ("--sim-engage-after", Some(self.sim_engage_after)),
                     ("--sim-unplug-after", self.sim_unplug_after),
+                    ("--sim-estop-after", self.sim_estop_after),
                 ] {
                     if let Some(v) = v {
                         anyhow::ensure!(v.is_finite() && v >= 0.0, "{name} {v}: must be ≥ 0 s");
@@ -537,7 +541,10 @@ impl DeviceArgs {
                     &opts.mapping,
                     profile,
                     self.sim_engage_after,
-                    self.sim_unplug_after,
+                    haptic::SimFaults {
+                        estop_after_s: self.sim_estop_after,
+                        unplug_after_s: self.sim_unplug_after,
+                    },
                 )))
             }
         }
@@ -1114,7 +1121,10 @@ fn haptic_task(
         take_over,
     } = *task;
     let [station] = stations else {
-        bail!("a haptic device drives one vehicle: give one --vehicle");
+        bail!(
+            "a haptic device drives one vehicle, here {}: give one --vehicle (demo: --vehicles 1)",
+            stations.len()
+        );
     };
     let profile = haptic_profile(plan)?;
     let window = plan.window(&Plan::Profile(profile.clone()))?;

@@ -110,9 +110,13 @@ pub struct ButtonScript {
     pub engage_from_s: Option<f64>,
     /// …until here.
     pub release_at_s: Option<f64>,
-    /// E-STOP pressed at, for one sample period.
+    /// E-STOP pressed at, held for [`ESTOP_PRESS_S`].
     pub estop_at_s: Option<f64>,
 }
+
+/// How long a scripted E-STOP press holds the button down, s: a person's press, long
+/// enough that a real-time loop whose samples come late does not miss it.
+pub const ESTOP_PRESS_S: f64 = 0.1;
 
 /// The simulated device with its operator.
 #[derive(Debug, Clone)]
@@ -183,6 +187,11 @@ impl SimDevice {
         self.buttons.release_at_s = Some(t_s);
     }
 
+    /// The operator presses E-STOP at `t_s`.
+    pub fn estop_at(&mut self, t_s: f64) {
+        self.buttons.estop_at_s = Some(t_s);
+    }
+
     /// Unplugs (true) or plugs the device back in.
     pub fn set_unplugged(&mut self, unplugged: bool) {
         self.unplugged = unplugged;
@@ -235,8 +244,7 @@ impl SimDevice {
         let t = self.time_s;
         let b = &self.buttons;
         let engage = b.engage_from_s.is_some_and(|from| t >= from) && b.release_at_s.is_none_or(|until| t < until);
-        let period = 1.0 / self.device.rate_hz;
-        let estop = b.estop_at_s.is_some_and(|at| t >= at && t < at + period);
+        let estop = b.estop_at_s.is_some_and(|at| t >= at && t < at + ESTOP_PRESS_S);
         Buttons { engage, estop }
     }
 }
@@ -407,7 +415,7 @@ mod tests {
             estops += usize::from(b.estop);
         }
         assert!((199..=201).contains(&engaged), "{engaged}");
-        assert_eq!(estops, 1);
+        assert!((99..=101).contains(&estops), "{estops}");
         dev.set_unplugged(true);
         assert!(matches!(dev.read(), Err(DeviceError::Disconnected(_))));
         assert!(dev.set_force(&Vector3::zeros()).is_err());

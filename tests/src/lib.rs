@@ -101,8 +101,6 @@ impl Drop for TempDir {
     }
 }
 
-/// The last `lines` lines of every `*.log` in `dir`, each under its file name: what a
-/// failing test prints so the processes' own account of the failure reaches the CI log.
 /// Reads a Rerun recording back with `tests/python/check_rrd.py` (PyPI's rerun-sdk) and
 /// `args`; fails the test if a check failed. Its JSON report.
 pub fn check_rrd(path: &Path, args: &[&str]) -> String {
@@ -120,6 +118,8 @@ pub fn check_rrd(path: &Path, args: &[&str]) -> String {
     stdout
 }
 
+/// The last `lines` lines of every `*.log` in `dir`, each under its file name: what a
+/// failing test prints so the processes' own account of the failure reaches the CI log.
 pub fn log_tails(dir: &Path, lines: usize) -> String {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return format!("(no logs in {})", dir.display());

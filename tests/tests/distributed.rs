@@ -360,9 +360,10 @@ fn panel_haptic_messages(addr: &str, vehicle: &str, token: &str, listen: Duratio
 /// A haptic device drives the vehicle (`aerotouch-ground haptic --device sim`): the
 /// simulated operator engages, means the sine from the touch-down they see and lets go at
 /// its end; the hand feels the contact force. Then the device is unplugged mid-contact,
-/// and the agent ramps down as for a lost stream.
+/// and the agent ramps down as for a lost stream; then E-STOP is pressed on the handle, and
+/// the agent takes the stop.
 #[test]
-fn a_haptic_device_drives_the_force_and_losing_it_ramps_down() {
+fn a_haptic_device_drives_the_force_and_a_lost_device_or_an_estop_ends_it() {
     let _one = serial();
     let v = Vehicle::start("e2e-haptic");
     let w = Watcher::new(&v);
@@ -453,54 +454,55 @@ fn a_haptic_device_drives_the_force_and_losing_it_ramps_down() {
         s.control.mode == Mode::Hover
     });
 
-    // The device unplugged 3 s into contact: nothing more is streamed; the agent trips on
-    // the lost stream, ramps down and retreats to hover.
-    let json2 = path(&dir.path().join("lost.json"));
-    let mut ground = v.ground(
-        "haptic",
-        &[
-            "--device",
-            "sim",
-            "--profile",
-            "sine",
-            "--duration",
-            "20",
-            "--sim-unplug-after",
-            "3",
-            "--json",
-            &json2,
-        ],
-    );
-    let in_track = w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
-    let noticed = w.wait_for(
-        "the agent to notice the lost stream",
-        Duration::from_secs(10),
-        &v,
-        |s| s.safing == Some(Trip::StreamLost),
-    );
-    assert!(
-        w.since(in_track)
-            .iter()
-            .any(|(_, s)| s.f_d_source == FdSource::RampDown),
-        "no ramp-down after the device was lost"
-    );
-    let status = ground.wait(Duration::from_secs(60));
-    let log = ground.log();
-    assert_eq!(status.code(), Some(1), "a lost device is a failed task\n{log}");
-    assert!(log.contains("device lost"), "{log}");
-    let hover = w.wait_for("hover after the lost device", Duration::from_secs(30), &v, |s| {
-        s.control.mode == Mode::Hover
-    });
-    eprintln!(
-        "device unplugged 3 s into track: the agent tripped {:.2} s after the touch-down, hover {:.1} s after",
-        noticed - in_track,
-        hover - noticed
-    );
-    assert!(
-        noticed - in_track < 3.0 + 1.5,
-        "noticed {:.2} s after the touch-down",
-        noticed - in_track
-    );
+    // 3 s into contact, the device unplugged: nothing more is streamed, and the agent trips
+    // on the lost stream (its 0.25 s hold); E-STOP pressed on the handle: a force stop goes
+    // out. Either way the agent ramps down, retreats and hovers, and the task has failed.
+    for (fault, trip, says, within_s) in [
+        ("--sim-unplug-after", Trip::StreamLost, "device lost", 1.5),
+        ("--sim-estop-after", Trip::Stopped, "the task ended: estop", 1.0),
+    ] {
+        let json = path(&dir.path().join(format!("{}.json", &fault[2..])));
+        let mut ground = v.ground(
+            "haptic",
+            &[
+                "--device",
+                "sim",
+                "--profile",
+                "sine",
+                "--duration",
+                "20",
+                fault,
+                "3",
+                "--json",
+                &json,
+            ],
+        );
+        let in_track = w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
+        let noticed = w.wait_for(&format!("the agent's {trip:?}"), Duration::from_secs(10), &v, |s| {
+            s.safing == Some(trip)
+        });
+        let status = ground.wait(Duration::from_secs(60));
+        let log = ground.log();
+        assert_eq!(status.code(), Some(1), "{fault}: the task failed\n{log}");
+        assert!(log.contains(says), "{log}");
+        let hover = w.wait_for("hover", Duration::from_secs(30), &v, |s| s.control.mode == Mode::Hover);
+        assert!(
+            w.since(in_track)
+                .iter()
+                .any(|(_, s)| s.f_d_source == FdSource::RampDown),
+            "{fault}: no ramp-down"
+        );
+        eprintln!(
+            "{fault} 3: the agent's {trip:?} {:.2} s after the touch-down, hover {:.1} s after that",
+            noticed - in_track,
+            hover - noticed
+        );
+        assert!(
+            noticed - in_track < 3.0 + within_s,
+            "{fault}: {:.2} s after the touch-down",
+            noticed - in_track
+        );
+    }
 }
 
 /// Kill the ground mid-contact: the agent notices, ramps the force down, detaches and

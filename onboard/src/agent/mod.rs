@@ -645,7 +645,7 @@ pub fn run(cfg: AgentConfig, links: AgentLinks, devices: &dyn devices::DeviceSet
                 );
             }
         }
-        if now - last_contact_s >= contact_period_s - 1e-4 {
+        if contact_period_s.is_finite() && now - last_contact_s >= contact_period_s - 1e-4 {
             // On its grid, as the state below.
             last_contact_s = if now - last_contact_s < 2.0 * contact_period_s {
                 last_contact_s + contact_period_s
