@@ -204,6 +204,54 @@ pub fn haptic_line(h: &crate::haptic::HapticSummary) -> String {
     )
 }
 
+/// Two haptic runs side by side (with the passivity controller and without): the
+/// operator's intent and the true contact force, W at the handle, and the handle's
+/// displacement, from first contact.
+pub fn haptic_figure(scenario: &str, with: &RunResult, without: &RunResult) -> Figure {
+    let mut force = Panel::new("force [N]");
+    let mut energy = Panel::new("W [mJ]");
+    let mut handle = Panel::new("handle [mm]");
+    for (run, color) in [(with, PALETTE[0]), (without, PALETTE[1])] {
+        let (t0, rows) = contact_rows(run);
+        let label = run.label.clone();
+        force = force.with(
+            Series::new(
+                format!("{label}: true force"),
+                color,
+                series(&rows, t0, |r| Some(r.truth.force_n)),
+            )
+            .width(1.0),
+        );
+        let h: Vec<_> = run
+            .haptic
+            .iter()
+            .flat_map(|h| &h.rows)
+            .filter(|r| r.t_s >= t0 - 2.0)
+            .collect();
+        let at = |f: &dyn Fn(&crate::haptic::HapticRow) -> f64| -> Vec<(f64, f64)> {
+            h.iter().map(|r| (r.t_s - t0, f(r))).collect()
+        };
+        energy = energy.with(Series::new(label.clone(), color, at(&|r| r.observed_j * 1e3)).width(1.0));
+        handle = handle.with(Series::new(label, color, at(&|r| r.displacement_m * 1e3)).width(1.0));
+    }
+    let (t0, _) = contact_rows(with);
+    let intent: Vec<(f64, f64)> = with
+        .haptic
+        .iter()
+        .flat_map(|h| &h.rows)
+        .filter(|r| r.t_s >= t0 - 2.0)
+        .map(|r| (r.t_s - t0, r.intended_n))
+        .collect();
+    force = force.with(Series::new("intent", "#000000", intent).dashed().width(1.4));
+    Figure {
+        title: format!("{scenario}: {} and {}", with.label, without.label),
+        x_label: "time from first contact t − t0 [s]".into(),
+        panels: vec![force, energy, handle],
+        width: 700.0,
+        panel_height: 180.0,
+    }
+}
+
 /// A haptic run's rows as CSV (one per control tick, beside the trace's).
 pub fn write_haptic_csv(run: &RunResult, mut w: impl Write) -> io::Result<()> {
     writeln!(

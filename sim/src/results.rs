@@ -22,7 +22,7 @@ const PAPER_TABLE_III: [(&str, f64, f64, f64); 4] = [
 ];
 
 /// The scenarios on the page, in order.
-const SCENARIOS: [&str; 22] = [
+const SCENARIOS: [&str; 23] = [
     "reproducibility-markers",
     "reproducibility-grid",
     "reproducibility-paper-loop",
@@ -45,6 +45,7 @@ const SCENARIOS: [&str; 22] = [
     "sensitivity-attitude",
     "risate-disturbances",
     "frequency-response",
+    "haptic-delay",
 ];
 
 fn mean_metrics(ms: &[Metrics]) -> Option<Metrics> {
@@ -878,6 +879,38 @@ fn supervisor_table(md: &mut String, runs: &[RunResult]) {
 }
 
 /// Builds every file of the page: path relative to the page's directory → contents.
+/// The haptic runs: the whole loop against the operator's intent, and what the hand and
+/// the energy balance saw.
+fn haptic_table(s: &mut String, runs: &[RunResult]) {
+    let _ = writeln!(
+        s,
+        "| run | M true [N] | μ true [N] | reflected − contact rms [N] | handle speed rms [mm/s] | f_d ripple [N] | force ripple [N] | contact lost | min W [mJ] | dissipated [mJ] | outcome |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let n = |v: Option<f64>, k: f64, d: usize| v.map_or("–".to_string(), |v| format!("{:.d$}", v * k));
+    for r in runs {
+        let Some(h) = r.haptic.as_ref().map(|h| h.summary) else {
+            continue;
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} % | {:.1} | {:.1} | {} |",
+            r.label,
+            n(r.metrics_true.map(|m| m.max_abs_error_n), 1.0, 3),
+            n(r.metrics_true.map(|m| m.mean_abs_error_n), 1.0, 3),
+            n(h.reflected_error_rms_n, 1.0, 3),
+            n(h.speed_rms_mps, 1e3, 1),
+            n(h.f_d_ripple_n, 1.0, 3),
+            n(h.force_ripple_n, 1.0, 3),
+            n(h.contact_lost_share, 100.0, 1),
+            h.min_observed_j * 1e3,
+            h.dissipated_j * 1e3,
+            r.outcome.label()
+        );
+    }
+    let _ = writeln!(s);
+}
+
 pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
     let mut files = BTreeMap::new();
     let mut sets: BTreeMap<&str, (ScenarioSet, Vec<RunResult>)> = BTreeMap::new();
@@ -1238,6 +1271,38 @@ pub fn build(jobs: Option<usize>) -> Result<BTreeMap<String, String>> {
              docs/control-law.md, \"What limits the force loop's bandwidth\".\n"
         );
         response_table(&mut md, set, rs);
+    }
+
+    {
+        let (set, rs) = &sets["haptic-delay"];
+        heading(&mut md, "Haptic teleoperation over a delayed, lossy link", set);
+        window_note(&mut md, set);
+        let _ = writeln!(
+            md,
+            "A simulated operator's hand on a simulated 1 kHz device means f_sine from the touch-down it sees; \
+             the handle's displacement sets f_d (through the ground's C⁴ shaper), the hand feels half the \
+             contact force, and the link delays both ways by half the round trip and loses stream samples and \
+             force reports (docs/haptics.md). M and μ true are against the operator's intent, so they are the whole \
+             loop's, hand included. \"no PC\": the passivity controller off, its observer still counting W = \
+             Σ −F·v·Δt at the handle; with it, W is held above −{:.0} mJ. Ripple is what moves faster than about 1 Hz \
+             (RMS about a 1 s moving mean); contact lost is the window's share.\n",
+            set.runs[0].scenario.haptic.passivity.energy_bound_j * 1e3
+        );
+        haptic_table(&mut md, rs);
+        // The case for the controller: at 300 ms with 10 % loss, without it the vehicle
+        // bounces off the board and aborts; with it, it stays on.
+        let with = rs.iter().find(|r| r.label == "300 ms, 10 % loss");
+        let without = rs.iter().find(|r| r.label == "300 ms, 10 % loss, no PC");
+        if let (Some(a), Some(b)) = (with, without) {
+            let rel = "results/haptic-delay.svg".to_string();
+            files.insert(rel.clone(), report::haptic_figure(&set.name, a, b).to_svg());
+            let _ = writeln!(
+                md,
+                "At 300 ms round trip with 10 % loss, with the controller and without it: the operator's intent \
+                 and the true contact force, the energy balance W at the handle, and the handle's displacement.\n\n\
+                 ![haptic-delay]({rel})\n"
+            );
+        }
     }
 
     for (name, title) in [

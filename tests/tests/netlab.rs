@@ -8,7 +8,7 @@
 //! skipped (and fail under CI=true rather than skip).
 
 use aerotouch_e2e::{binary, run_with_deadline, serial, Proc, TempDir};
-use aerotouch_netlab::{namespaces, HostSpec, Lab};
+use aerotouch_netlab::{namespaces, HostSpec, Impairment, Lab};
 use std::net::{SocketAddr, UdpSocket};
 use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -346,34 +346,37 @@ impl VehicleHost {
         }
     }
 
+    /// `aerotouch-ground COMMAND` for `vehicle` on the ground host, listening where the
+    /// agent connects, with no views; then `args`.
+    fn ground(&self, lab: &Lab, command: &str, vehicle: &str, args: &[&str]) -> Proc {
+        let mut all = vec![
+            command,
+            "--rerun",
+            "off",
+            "--panel",
+            "off",
+            "--vehicle",
+            vehicle,
+            "--listen",
+            &self.ground_endpoint,
+            "--keys",
+            &self.keys,
+            "--no-shared-memory",
+        ];
+        all.extend_from_slice(args);
+        spawn_on(lab, "ground", "ground", "aerotouch-ground", &all)
+    }
+
     /// `aerotouch-ground fly` on the ground host: the sine for `duration_s`, the report
     /// to `json`.
     fn fly(&self, lab: &Lab, vehicle: &str, duration_s: u32, json: &std::path::Path) -> Proc {
-        spawn_on(
+        let duration = duration_s.to_string();
+        let json = json.to_str().expect("utf-8 path");
+        self.ground(
             lab,
-            "ground",
-            "ground",
-            "aerotouch-ground",
-            &[
-                "fly",
-                "--rerun",
-                "off",
-                "--panel",
-                "off",
-                "--vehicle",
-                vehicle,
-                "--listen",
-                &self.ground_endpoint,
-                "--keys",
-                &self.keys,
-                "--no-shared-memory",
-                "--profile",
-                "sine",
-                "--duration",
-                &duration_s.to_string(),
-                "--json",
-                json.to_str().expect("utf-8 path"),
-            ],
+            "fly",
+            vehicle,
+            &["--profile", "sine", "--duration", &duration, "--json", json],
         )
     }
 
@@ -423,6 +426,91 @@ fn a_vehicle_on_its_own_host_tracks_a_sine_over_50_ms_and_2_percent_loss() {
     let p50_ms = run["latency"]["f_d_ms"][0].as_f64().expect("f_d latency p50");
     assert!(p50_ms >= 25.0, "f_d latency p50 {p50_ms} ms: around the link?");
     assert!(link.from_host.lost > 0 && link.to_host.lost > 0, "{link:?}");
+}
+
+/// A haptic device drives a vehicle on its own host (`aerotouch-ground haptic --device
+/// sim`, the simulated operator meaning the sine from the touch-down they see) over the
+/// ground's link at 100 and 300 ms round trip: each task flown to its end, the intent
+/// tracked, the reflected force following the contact force, the passivity observer never
+/// below its bound and the handle calm (no sustained oscillation). Not with 10 % loss at
+/// 300 ms: such a link carries about 15 kB/s reliably, a fifth of the telemetry
+/// (docs/haptics.md), and the session drops.
+#[test]
+fn a_haptic_device_drives_a_vehicle_over_100_and_300_ms_round_trip() {
+    let Some(_one) = turn() else { return };
+    let lab = Lab::up(&lab_name("haptic"), &hosts(&["ground", "v1"]), 7).expect("lab up");
+    let v = VehicleHost::start(&lab, "v1");
+    for (delay_ms, loss) in [(50u64, 0.0), (150, 0.0)] {
+        lab.impair(
+            "ground",
+            Impairment {
+                delay: Duration::from_millis(delay_ms),
+                loss,
+                ..Impairment::default()
+            },
+        )
+        .expect("impair");
+        let case = format!("{} ms round trip, {:.0} % loss", 2 * delay_ms, loss * 100.0);
+        let json = v
+            .dir
+            .path()
+            .join(format!("haptic-{delay_ms}-{}.json", (loss * 100.0) as u32));
+        let json_s = json.to_str().expect("utf-8 path");
+        let mut ground = v.ground(
+            &lab,
+            "haptic",
+            "v1",
+            &[
+                "--device",
+                "sim",
+                "--profile",
+                "sine",
+                "--duration",
+                "20",
+                "--json",
+                json_s,
+            ],
+        );
+        let status = ground.wait(Duration::from_secs(180));
+        let logs = format!("{}\n{}", ground.log(), v.logs());
+        assert!(status.success(), "{case}: ground failed: {status}\n{logs}");
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parses");
+        let run = &report["runs"][0];
+        let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+        let intent = &run["intent_metrics_true"];
+        let st = &run["status"];
+        eprintln!(
+            "{case}: intent − true μ {:.3} N (contact lost {:.2} s), f_d − true μ {:.3} N, reflected − true rms {:.3} N, handle speed rms {:.1} max {:.1} mm/s, min W {:.1} mJ, dissipated {:.1} mJ, f_d latency p50 {:.1} ms",
+            f(&intent["mean_abs_error_n"]),
+            f(&intent["contact_lost_s"]),
+            f(&run["metrics_true"]["mean_abs_error_n"]),
+            f(&run["reflected_error_rms_n"]),
+            f(&run["speed_rms_mps"]) * 1e3,
+            f(&run["speed_max_mps"]) * 1e3,
+            f(&st["min_observed_j"]) * 1e3,
+            f(&st["dissipated_j"]) * 1e3,
+            f(&run["latency"]["f_d_ms"][0]),
+        );
+        assert_eq!(run["outcome"], "ok", "{case}: {run}\n{logs}");
+        // The lockstep runner measures 0.53–0.58 N at these delays with the controller
+        // (docs/haptics.md), loopback 0.60–0.74 N.
+        assert!(f(&intent["mean_abs_error_n"]) < 1.0, "{case}: {intent}");
+        assert!(f(&intent["contact_lost_s"]) < 1.0, "{case}: {intent}");
+        // The link's delay is in the reflected force (lockstep: 0.13 N at 100 ms, 0.33 N at
+        // 300 ms with 10 % loss).
+        assert!(f(&run["reflected_error_rms_n"]) < 0.6, "{case}: {run}");
+        assert!(f(&st["min_observed_j"]) >= -0.0201, "{case}: {st}");
+        // Calm: the loop without the controller moves the handle at 13–21 mm/s rms.
+        assert!(f(&run["speed_rms_mps"]) < 0.015, "{case}: {run}");
+        // The stream really crossed the emulated link.
+        assert!(
+            f(&run["latency"]["f_d_ms"][0]) >= delay_ms as f64,
+            "{case}: f_d latency {}",
+            run["latency"]
+        );
+    }
+    eprintln!("ground's link: {:?}", lab.stats("ground").expect("stats"));
 }
 
 /// How many of `log`'s lines contain `what`.
