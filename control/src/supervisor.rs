@@ -316,9 +316,15 @@ impl Supervisor {
             return self.refuse(Refusal::Latched(why));
         }
         if let ForceCommand::Stop = cmd {
-            // Never rate-limited, never refused: the operator's release.
-            if let Some(c) = self.trip(Trip::Stopped, now_s) {
-                self.pending = Some((c, None));
+            // Never rate-limited, never refused: the operator's release. In hover it also
+            // drops a flight command still waiting (for arming, or for the next tick): a
+            // stop ends what was asked, it does not let an `align` fly on into contact.
+            match self.trip(Trip::Stopped, now_s) {
+                Some(c) => self.pending = Some((c, None)),
+                None if matches!(self.pending, Some((ModeCommand::Align | ModeCommand::Approach, _))) => {
+                    self.pending = None;
+                }
+                None => {}
             }
             return Ok(());
         }
@@ -676,6 +682,40 @@ mod tests {
         let d = s.tick(0.01, Mode::Track, Some(0.01), &links());
         assert_eq!(d.command, Some(ModeCommand::Retreat));
         assert_eq!(d.source, FdSource::Latched);
+    }
+
+    #[test]
+    fn a_stop_in_hover_drops_a_flight_command_still_waiting() {
+        let not_ready = Links {
+            fc_ready: false,
+            ..links()
+        };
+        // Waiting for arming, or only for the next tick: the stop drops it either way.
+        for (waiting, ready_at) in [(&not_ready, &links()), (&links(), &links())] {
+            let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+            s.tick(0.0, Mode::Hover, None, waiting);
+            s.mode_command(ModeCommand::Align, waiting, 0.0).expect("accepted");
+            s.force_command(&ForceCommand::Stop, 0.0, 0.001, true)
+                .expect("stop is always taken");
+            for k in 1..50 {
+                let d = s.tick(f64::from(k) * 0.01, Mode::Hover, None, ready_at);
+                assert_eq!((d.command, d.request_flight), (None, false), "tick {k}");
+            }
+            // A new command is obeyed (and clears the latch).
+            s.mode_command(ModeCommand::Align, ready_at, 0.5).expect("accepted");
+            let d = s.tick(0.51, Mode::Hover, None, ready_at);
+            assert_eq!(d.command, Some(ModeCommand::Align));
+        }
+        // A hold waiting is kept (it moves nothing).
+        let mut s = Supervisor::new(SupervisorConfig::default(), LIMIT, LAMBDA1);
+        s.tick(0.0, Mode::Hover, None, &links());
+        s.mode_command(ModeCommand::Hold, &links(), 0.0).expect("accepted");
+        s.force_command(&ForceCommand::Stop, 0.0, 0.001, true)
+            .expect("stop is always taken");
+        assert_eq!(
+            s.tick(0.01, Mode::Hover, None, &links()).command,
+            Some(ModeCommand::Hold)
+        );
     }
 
     #[test]
