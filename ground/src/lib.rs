@@ -14,6 +14,8 @@ pub mod demo;
 pub mod fleet;
 pub mod fly;
 pub mod haptic;
+#[cfg(feature = "inverse3")]
+pub mod inverse3;
 pub mod keys;
 pub mod panel;
 pub mod station;

@@ -453,15 +453,33 @@ enum DeviceKind {
     /// A simulated 1 kHz device with a simulated operator's hand on it: the operator
     /// engages, means `--profile` from the touch-down they see, and lets go at its end.
     Sim,
+    /// A Haply Inverse3 with a VerseGrip, through Haply's Inverse Service
+    /// (`--inverse3-url`); `aerotouch-sim haply-service` stands in for both.
+    Inverse3,
 }
 
 /// A haptic device and how it drives f_d.
 #[derive(Debug, clap::Args)]
+#[cfg_attr(not(feature = "inverse3"), allow(dead_code))]
 struct DeviceArgs {
-    /// The device: `sim` (the Inverse3 and the gamepad are not in this build yet; see
-    /// docs/haptics.md).
+    /// The device: `sim`, or `inverse3` (docs/haptics.md).
     #[arg(long, value_enum, default_value = "sim")]
     device: DeviceKind,
+    /// inverse3: the Inverse Service's WebSocket.
+    #[arg(long, default_value = "ws://localhost:10001")]
+    inverse3_url: String,
+    /// inverse3: the device to drive, by its id (default: the only one there).
+    #[arg(long)]
+    inverse3_id: Option<String>,
+    /// inverse3: the wireless VerseGrip's engage (dead-man) button.
+    #[arg(long, value_enum, default_value = "a")]
+    inverse3_engage: GripButtonArg,
+    /// inverse3: the wireless VerseGrip's E-STOP button.
+    #[arg(long, value_enum, default_value = "b")]
+    inverse3_estop: GripButtonArg,
+    /// inverse3: the largest force rendered on the handle, N.
+    #[arg(long, default_value_t = 3.0)]
+    inverse3_max_force: f64,
     /// f_d per metre of handle travel past the dead band, N/m.
     #[arg(long, default_value_t = aerotouch_haptic::MappingConfig::default().scale_n_per_m)]
     scale: f64,
@@ -525,6 +543,7 @@ impl DeviceArgs {
     /// The device, for an operator who means `profile` (the simulated one).
     fn open(&self, opts: &HapticOptions, profile: &ForceProfile) -> Result<Box<dyn haptic::Driver>> {
         match self.device {
+            DeviceKind::Inverse3 => self.open_inverse3(),
             DeviceKind::Sim => {
                 for (name, v) in [
                     ("--sim-engage-after", Some(self.sim_engage_after)),
@@ -548,6 +567,45 @@ impl DeviceArgs {
                 )))
             }
         }
+    }
+}
+
+/// A VerseGrip button, by the Inverse Service's name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[cfg_attr(not(feature = "inverse3"), allow(dead_code))]
+enum GripButtonArg {
+    A,
+    B,
+    C,
+}
+
+impl DeviceArgs {
+    #[cfg(feature = "inverse3")]
+    fn open_inverse3(&self) -> Result<Box<dyn haptic::Driver>> {
+        use aerotouch_ground::inverse3::{GripButton, Inverse3, Inverse3Options};
+        let button = |b: GripButtonArg| match b {
+            GripButtonArg::A => GripButton::A,
+            GripButtonArg::B => GripButton::B,
+            GripButtonArg::C => GripButton::C,
+        };
+        eprintln!(
+            "aerotouch-ground: connecting to the Inverse Service at {}",
+            self.inverse3_url
+        );
+        let dev = Inverse3::connect(Inverse3Options {
+            url: self.inverse3_url.clone(),
+            device_id: self.inverse3_id.clone(),
+            engage: button(self.inverse3_engage),
+            estop: button(self.inverse3_estop),
+            max_force_n: self.inverse3_max_force,
+            ..Inverse3Options::default()
+        })?;
+        Ok(Box::new(dev))
+    }
+
+    #[cfg(not(feature = "inverse3"))]
+    fn open_inverse3(&self) -> Result<Box<dyn haptic::Driver>> {
+        bail!("this build has no Inverse3 backend: build aerotouch-ground with its feature `inverse3` (on by default)")
     }
 }
 

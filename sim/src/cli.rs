@@ -43,6 +43,51 @@ pub enum Command {
     /// Run the world in real time as the vehicle for `aerotouch-onboard run`: a MAVLink
     /// flight controller on UDP, camera, force sensor and arm over Zenoh.
     Serve(crate::serve::ServeArgs),
+    /// A stand-in for Haply's Inverse Service: one simulated Inverse3 with a wireless
+    /// VerseGrip and a simulated operator's hand on it, on a WebSocket, for
+    /// `aerotouch-ground haptic --device inverse3` without the device.
+    HaplyService(HaplyServiceArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct HaplyServiceArgs {
+    /// Where the service listens (Haply's own is ws://localhost:10001).
+    #[arg(long, default_value = "127.0.0.1:10001")]
+    pub listen: std::net::SocketAddr,
+    /// The operator takes the grip's engage button (a) this long after the client
+    /// connects, s.
+    #[arg(long, default_value_t = 0.5)]
+    pub engage_after: f64,
+    /// What the operator means: the paper's f_sine or trapezoid, held at its first value
+    /// until `--press-after`.
+    #[arg(long, value_enum, default_value = "sine")]
+    pub intent: HaplyIntent,
+    /// The operator starts the intended profile this long after the client connects, s.
+    #[arg(long, default_value_t = 20.0)]
+    pub press_after: f64,
+    /// N the operator feels per N of contact they mean (the ground's `--reflect`).
+    #[arg(long, default_value_t = aerotouch_haptic::MappingConfig::default().reflect_n_per_n)]
+    pub reflect: f64,
+    /// The operator lets go of engage this long after the client connects, s (default:
+    /// a second after the profile ends).
+    #[arg(long)]
+    pub release_after: Option<f64>,
+    /// The operator presses E-STOP (b) this long after the client connects, s.
+    #[arg(long)]
+    pub estop_after: Option<f64>,
+    /// The service quits this long after the client connects, s (a service that goes away).
+    #[arg(long)]
+    pub die_after: Option<f64>,
+    /// The service stops answering this long after the client connects, s (a service
+    /// that hangs, its socket open).
+    #[arg(long)]
+    pub mute_after: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum HaplyIntent {
+    Sine,
+    Trapezoid,
 }
 
 #[derive(Debug, clap::Args)]
@@ -147,7 +192,76 @@ pub fn main_with(cli: Cli) -> Result<i32> {
         Command::Bench(args) => crate::bench::bench_command(&args),
         Command::Render(args) => render_command(&args),
         Command::Serve(args) => crate::serve::serve_command(&args),
+        Command::HaplyService(args) => haply_service_command(&args),
     }
+}
+
+fn haply_service_command(args: &HaplyServiceArgs) -> Result<i32> {
+    use crate::haply_service::{Service, ServiceConfig};
+    use aerotouch_haptic::{ButtonScript, Intent};
+    use aerotouch_proto::ForceProfile;
+    for (name, v) in [
+        ("--engage-after", Some(args.engage_after)),
+        ("--press-after", Some(args.press_after)),
+        ("--reflect", Some(args.reflect)),
+        ("--release-after", args.release_after),
+        ("--estop-after", args.estop_after),
+        ("--die-after", args.die_after),
+        ("--mute-after", args.mute_after),
+    ] {
+        if let Some(v) = v {
+            anyhow::ensure!(v.is_finite() && v >= 0.0, "{name} {v}: must be ≥ 0");
+        }
+    }
+    let profile = match args.intent {
+        HaplyIntent::Sine => ForceProfile::operator_defaults()[0].clone(),
+        HaplyIntent::Trapezoid => ForceProfile::operator_defaults()[1].clone(),
+    };
+    let release = args
+        .release_after
+        .unwrap_or(args.press_after + profile.duration_s() + 1.0);
+    let axis = nalgebra::Vector3::from(aerotouch_haptic::MappingConfig::default().axis);
+    let config = ServiceConfig {
+        intent: Intent::Force {
+            profile,
+            start_s: args.press_after,
+            axis,
+            feel_n_per_n: args.reflect,
+        },
+        buttons: ButtonScript {
+            engage_from_s: Some(args.engage_after),
+            release_at_s: Some(release),
+            estop_at_s: args.estop_after,
+        },
+        die_after_s: args.die_after,
+        mute_after_s: args.mute_after,
+        ..ServiceConfig::default()
+    };
+    let service = Service::start(args.listen, config).with_context(|| format!("listening on {}", args.listen))?;
+    eprintln!(
+        "aerotouch-sim: Inverse Service stand-in on {} (Inverse3 049D, wireless VerseGrip 1102: a = engage, b = E-STOP)",
+        service.url()
+    );
+    let mut last = service.stats();
+    while service.running() {
+        std::thread::sleep(std::time::Duration::from_secs(5));
+        let s = service.stats();
+        if s.connections > 0 {
+            eprintln!(
+                "aerotouch-sim: device t {:.1} s, {} messages ({:.0}/s), {} malformed, force ({:.2}, {:.2}, {:.2}) N",
+                s.device_time_s,
+                s.messages,
+                (s.messages - last.messages) as f64 / 5.0,
+                s.malformed,
+                s.last_force_n[0],
+                s.last_force_n[1],
+                s.last_force_n[2]
+            );
+        }
+        last = s;
+    }
+    eprintln!("aerotouch-sim: the stand-in quit (--die-after)");
+    Ok(0)
 }
 
 fn render_command(args: &RenderArgs) -> Result<i32> {

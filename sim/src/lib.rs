@@ -14,6 +14,7 @@ pub mod collision;
 pub mod config;
 pub mod contact;
 pub mod flight_controller;
+pub mod haply_service;
 pub mod haptic;
 /// The tracking metrics live in proto (the ground computes them from live telemetry too).
 pub use aerotouch_proto::metrics;

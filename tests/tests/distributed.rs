@@ -454,30 +454,49 @@ fn a_haptic_device_drives_the_force_and_a_lost_device_or_an_estop_ends_it() {
         s.control.mode == Mode::Hover
     });
 
-    // 3 s into contact, the device unplugged: nothing more is streamed, and the agent trips
-    // on the lost stream (its 0.25 s hold); E-STOP pressed on the handle: a force stop goes
-    // out. Either way the agent ramps down, retreats and hovers, and the task has failed.
+    // 3 s into contact, the device lost (an Inverse3 through the stand-in for Haply's
+    // Inverse Service, killed: its socket gone): nothing more is streamed, and the agent
+    // trips on the lost stream (its 0.25 s hold); E-STOP pressed on the handle: a force stop
+    // goes out. Either way the agent ramps down, retreats and hovers, and the task failed.
     for (fault, trip, says, within_s) in [
-        ("--sim-unplug-after", Trip::StreamLost, "device lost", 1.5),
+        ("inverse3 service killed", Trip::StreamLost, "device lost", 1.5),
         ("--sim-estop-after", Trip::Stopped, "the task ended: estop", 1.0),
     ] {
-        let json = path(&dir.path().join(format!("{}.json", &fault[2..])));
-        let mut ground = v.ground(
-            "haptic",
-            &[
-                "--device",
-                "sim",
-                "--profile",
-                "sine",
-                "--duration",
-                "20",
-                fault,
-                "3",
-                "--json",
-                &json,
-            ],
-        );
+        let json = path(&dir.path().join("fault.json"));
+        let mut service = None;
+        let mut args: Vec<String> = ["--profile", "sine", "--duration", "20", "--json", &json]
+            .map(String::from)
+            .to_vec();
+        if fault.starts_with("inverse3") {
+            let port = aerotouch_e2e::free_tcp_port();
+            let svc = Proc::spawn(
+                "haply-service",
+                &binary("aerotouch-sim"),
+                &["haply-service".into(), "--listen".into(), format!("127.0.0.1:{port}")],
+            );
+            // Listening once it says so.
+            let t = Instant::now();
+            while !svc.log().contains("stand-in on ws://") {
+                assert!(t.elapsed() < Duration::from_secs(10), "the stand-in: {}", svc.log());
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            service = Some(svc);
+            args.extend([
+                "--device".into(),
+                "inverse3".into(),
+                "--inverse3-url".into(),
+                format!("ws://127.0.0.1:{port}"),
+            ]);
+        } else {
+            args.extend(["--device", "sim", fault, "3"].map(String::from));
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let mut ground = v.ground("haptic", &args);
         let in_track = w.wait_for("track", Duration::from_secs(90), &v, |s| s.control.mode == Mode::Track);
+        if let Some(svc) = &mut service {
+            std::thread::sleep(Duration::from_secs_f64((in_track + 3.0 - unix_now_s()).max(0.0)));
+            svc.kill();
+        }
         let noticed = w.wait_for(&format!("the agent's {trip:?}"), Duration::from_secs(10), &v, |s| {
             s.safing == Some(trip)
         });
@@ -493,7 +512,7 @@ fn a_haptic_device_drives_the_force_and_a_lost_device_or_an_estop_ends_it() {
             "{fault}: no ramp-down"
         );
         eprintln!(
-            "{fault} 3: the agent's {trip:?} {:.2} s after the touch-down, hover {:.1} s after that",
+            "{fault} 3 s into contact: the agent's {trip:?} {:.2} s after the touch-down, hover {:.1} s after that",
             noticed - in_track,
             hover - noticed
         );
