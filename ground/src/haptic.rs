@@ -266,12 +266,22 @@ impl DeviceLoop {
             driver.name(),
             limits.rate_hz
         );
-        let mapping = MappingConfig {
+        let mut mapping = MappingConfig {
             max_f_d_n: opts.mapping.max_f_d_n.min(opts.max_force_n),
             ..opts.mapping
         };
-        let teleop = Teleop::new(mapping, opts.passivity, limits.rate_hz, limits.max_force_n)
+        let mut passivity = opts.passivity;
+        if !limits.renders_force {
+            // A pad: nothing to feel, no energy through the hand, and its trigger's
+            // position is the command (from the device's zero, not from where it engaged).
+            mapping = aerotouch_haptic::gamepad::unilateral(mapping);
+            passivity.enabled = false;
+        }
+        let mut teleop = Teleop::new(mapping, passivity, limits.rate_hz, limits.max_force_n)
             .map_err(|e| anyhow::anyhow!("haptic {e}"))?;
+        if !limits.renders_force {
+            teleop = teleop.with_fixed_origin(Vector3::zeros());
+        }
         let name = driver.name().to_string();
         let live = LiveInput::new(LIVE_STALE_S);
         let shared = Arc::new(LoopShared::default());

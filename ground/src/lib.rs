@@ -13,6 +13,7 @@
 pub mod demo;
 pub mod fleet;
 pub mod fly;
+pub mod gamepad;
 pub mod haptic;
 #[cfg(feature = "inverse3")]
 pub mod inverse3;

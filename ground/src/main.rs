@@ -244,6 +244,10 @@ impl SurfaceArgs {
                         max_force_n: plan.max_force,
                         lambda1: plan.lambda1,
                         tau_s: plan.tau,
+                        gamepad: aerotouch_haptic::gamepad::PadMapping::new(
+                            &aerotouch_haptic::MappingConfig::default(),
+                            plan.max_force,
+                        ),
                     },
                     hardening: panel::Hardening {
                         hosts: self.panel_hosts.clone(),
@@ -456,13 +460,16 @@ enum DeviceKind {
     /// A Haply Inverse3 with a VerseGrip, through Haply's Inverse Service
     /// (`--inverse3-url`); `aerotouch-sim haply-service` stands in for both.
     Inverse3,
+    /// A gamepad on this machine (gilrs): RB held and RT set f_d, B is E-STOP; nothing
+    /// is felt.
+    Gamepad,
 }
 
 /// A haptic device and how it drives f_d.
 #[derive(Debug, clap::Args)]
 #[cfg_attr(not(feature = "inverse3"), allow(dead_code))]
 struct DeviceArgs {
-    /// The device: `sim`, or `inverse3` (docs/haptics.md).
+    /// The device: `sim`, `inverse3` or `gamepad` (docs/haptics.md).
     #[arg(long, value_enum, default_value = "sim")]
     device: DeviceKind,
     /// inverse3: the Inverse Service's WebSocket.
@@ -480,6 +487,9 @@ struct DeviceArgs {
     /// inverse3: the largest force rendered on the handle, N.
     #[arg(long, default_value_t = 3.0)]
     inverse3_max_force: f64,
+    /// gamepad: the pad whose name contains this (default: the first one connected).
+    #[arg(long, value_name = "NAME")]
+    gamepad: Option<String>,
     /// f_d per metre of handle travel past the dead band, N/m.
     #[arg(long, default_value_t = aerotouch_haptic::MappingConfig::default().scale_n_per_m)]
     scale: f64,
@@ -525,7 +535,8 @@ impl DeviceArgs {
         Ok(HapticOptions {
             mapping,
             passivity: aerotouch_haptic::PassivityConfig {
-                enabled: !self.no_passivity,
+                // A pad renders no force: nothing for the controller to act through.
+                enabled: !self.no_passivity && self.device != DeviceKind::Gamepad,
                 ..Default::default()
             },
             shaper_tau_s: self.shaper_tau,
@@ -544,6 +555,7 @@ impl DeviceArgs {
     fn open(&self, opts: &HapticOptions, profile: &ForceProfile) -> Result<Box<dyn haptic::Driver>> {
         match self.device {
             DeviceKind::Inverse3 => self.open_inverse3(),
+            DeviceKind::Gamepad => self.open_gamepad(&opts.mapping),
             DeviceKind::Sim => {
                 for (name, v) in [
                     ("--sim-engage-after", Some(self.sim_engage_after)),
@@ -606,6 +618,22 @@ impl DeviceArgs {
     #[cfg(not(feature = "inverse3"))]
     fn open_inverse3(&self) -> Result<Box<dyn haptic::Driver>> {
         bail!("this build has no Inverse3 backend: build aerotouch-ground with its feature `inverse3` (on by default)")
+    }
+
+    #[cfg(feature = "gamepad")]
+    fn open_gamepad(&self, mapping: &aerotouch_haptic::MappingConfig) -> Result<Box<dyn haptic::Driver>> {
+        use aerotouch_ground::gamepad::{Gamepad, Gilrs, PadSource};
+        let pad = Gilrs::open(self.gamepad.as_deref()).context("--device gamepad")?;
+        eprintln!(
+            "aerotouch-ground: gamepad {:?}: hold RB and pull RT for f_d; B is E-STOP",
+            pad.name()
+        );
+        Ok(Box::new(Gamepad::new(Box::new(pad), mapping)))
+    }
+
+    #[cfg(not(feature = "gamepad"))]
+    fn open_gamepad(&self, _mapping: &aerotouch_haptic::MappingConfig) -> Result<Box<dyn haptic::Driver>> {
+        bail!("this build has no gamepad backend: build aerotouch-ground with its feature `gamepad` (on by default)")
     }
 }
 

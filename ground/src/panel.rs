@@ -75,6 +75,8 @@ pub struct Limits {
     pub lambda1: f64,
     /// The shaper's stage time constant for live targets, s.
     pub tau_s: f64,
+    /// How a gamepad's trigger maps to f_d (the browser maps it: docs/panel.md).
+    pub gamepad: aerotouch_haptic::gamepad::PadMapping,
 }
 
 #[derive(Debug, Clone)]

@@ -12,6 +12,8 @@
 //! - [`passivity`]: the time-domain passivity observer and controller (Hannaford & Ryu
 //!   2002) on the handle's port, so that delay, loss and the remote loop's lag cannot
 //!   create energy the operator's hand would have to absorb.
+//! - [`gamepad`]: a gamepad as a unilateral input (its trigger a handle's travel; nothing
+//!   felt), for the terminal's pad and the panel's.
 //! - [`teleop`]: one tick of the operator's side: buttons (engage, E-STOP), mapping,
 //!   passivity, what to send and what to feel.
 //!
@@ -21,6 +23,7 @@
 //! pushing the handle along it presses the tool on the surface.
 
 pub mod device;
+pub mod gamepad;
 pub mod mapping;
 pub mod passivity;
 pub mod sim;

@@ -59,6 +59,9 @@ pub struct Teleop {
     mapping: Mapping,
     pc: PassivityController,
     origin_m: Option<Vector3<f64>>,
+    /// The origin every engagement starts from, if not where the handle is (a pad's
+    /// trigger: its f_d is where it is, not how far it moved).
+    fixed_origin_m: Option<Vector3<f64>>,
     /// Disengaged by an E-STOP: engage must be released first.
     estop_latched: bool,
     estop_held: bool,
@@ -81,6 +84,7 @@ impl Teleop {
             mapping: Mapping::new(mapping)?,
             pc: PassivityController::new(max_force_n, passivity),
             origin_m: None,
+            fixed_origin_m: None,
             estop_latched: false,
             estop_held: false,
             last_time_s: None,
@@ -92,6 +96,13 @@ impl Teleop {
             stale_samples: 0,
             estops: 0,
         })
+    }
+
+    /// Engagements map the handle from `origin_m` rather than from where it was when
+    /// engaged (a device whose position is the command itself: a pad's trigger).
+    pub fn with_fixed_origin(mut self, origin_m: Vector3<f64>) -> Self {
+        self.fixed_origin_m = Some(origin_m);
+        self
     }
 
     pub fn mapping(&self) -> &Mapping {
@@ -128,7 +139,7 @@ impl Teleop {
         if !engaged {
             self.origin_m = None;
         } else if self.origin_m.is_none() {
-            self.origin_m = Some(handle.position_m);
+            self.origin_m = Some(self.fixed_origin_m.unwrap_or(handle.position_m));
             self.mapping.reset();
         }
         let (force, f_d, displacement, reflecting_contact) = match self.origin_m {

@@ -91,6 +91,7 @@
     get plotPoints() { return series.t.length; },
     get latencies() { return latencies.slice(); },
     get drawLatencies() { return drawLatencies.slice(); },
+    get limits() { return { ...view.limits }; },
   });
 
   // ---- Formatting -------------------------------------------------------------------
@@ -772,16 +773,18 @@
     };
 
     function target(value) {
+      slider.value = String(value);
+      readout.value = value.toFixed(2);
       pending = { vehicle: view.vehicle, value };
       const wait = FORCE_SEND_PERIOD_MS - (Date.now() - lastSentMs);
       if (wait <= 0 && timer === null) send();
       else if (timer === null) timer = setTimeout(send, Math.max(wait, 0));
     }
 
+    forceTarget = target;
+
     slider.addEventListener('input', () => {
-      const value = Number(slider.value);
-      readout.value = value.toFixed(2);
-      target(value);
+      target(Number(slider.value));
     });
     readout.addEventListener('change', () => {
       const value = Number(readout.value);
@@ -789,18 +792,105 @@
         showStatus(`f_d: ${readout.value} is not within 0..${view.limits.max_force_n} N`, 'error');
         return;
       }
-      slider.value = String(value);
       target(value);
     });
   }
 
   let forgetForceTarget = () => {};
+  let forceTarget = () => {};
+
+  // ---- Gamepad ------------------------------------------------------------------------
+
+  // A pad through the browser's Gamepad API, in its standard layout
+  // (https://w3c.github.io/gamepad/#remapping): RB held is the dead-man switch, RT (0…1)
+  // sets f_d through the same path as the slider, B is E-STOP. The trigger's numbers are
+  // the ground's (`limits.gamepad`, the handle's mapping as a trigger's): f_d = min +
+  // (max − min)·clamp((RT − dead band)/(1 − dead band), 0, 1). Letting go of RB, the pad
+  // gone, the box unticked or another vehicle shown while driving: a retreat for the
+  // vehicle it drove (the stream would otherwise hold its last target).
+  const PAD_POLL_MS = 20;
+  const PAD_ENGAGE = 5;  // RB
+  const PAD_TRIGGER = 7; // RT
+  const PAD_ESTOP = 1;   // B
+
+  function padFd(trigger) {
+    const g = view.limits.gamepad;
+    if (!g) return null;
+    const t = Number.isFinite(trigger) ? trigger : 0;
+    const share = Math.min(Math.max((t - g.dead_band) / (1 - g.dead_band), 0), 1);
+    return g.min_f_d_n + (g.max_f_d_n - g.min_f_d_n) * share;
+  }
+
+  function setupGamepad() {
+    const box = $('pad-drive');
+    const status = $('pad-status');
+    let driving = null;  // the vehicle the pad drives, while RB is held
+    let estopWas = false;
+    // After a release or an E-STOP, RB must be let go before the pad drives again (so
+    // showing another vehicle with RB held does not start driving that one).
+    let latched = false;
+    const pressed = (p, i) => Boolean(p.buttons[i] && p.buttons[i].pressed);
+
+    function firstPad() {
+      if (typeof navigator.getGamepads !== 'function') return null;
+      return Array.from(navigator.getGamepads() || []).find((p) => p && p.connected) || null;
+    }
+
+    function release(why) {
+      if (driving === null) return;
+      const vehicle = driving;
+      driving = null;
+      latched = true;
+      command(`${vehicle}: gamepad ${why}: retreat`,
+        `/api/vehicles/${encodeURIComponent(vehicle)}/mode`, { command: 'retreat' });
+    }
+    releasePad = release;
+
+    setInterval(() => {
+      const pad = firstPad();
+      if (pad === null) {
+        setText(status, 'no gamepad (plug one in and press a button)');
+        release('gone');
+        return;
+      }
+      const trigger = pad.buttons[PAD_TRIGGER] ? Number(pad.buttons[PAD_TRIGGER].value) : NaN;
+      const engage = pressed(pad, PAD_ENGAGE);
+      const estop = pressed(pad, PAD_ESTOP);
+      const fd = padFd(trigger);
+      setText(status, `${pad.id.slice(0, 40)}: RB ${engage ? 'held' : 'up'}, RT ${fixed(trigger, 2)}` +
+        (driving !== null ? `, f_d ${fixed(fd, 2)} N to ${driving}` : ''));
+      if (!box.checked || view.access === 'read') {
+        release('off');
+        estopWas = estop;
+        return;
+      }
+      if (!engage) latched = false;
+      if (estop && !estopWas) {
+        driving = null;
+        latched = true;
+        box.checked = false;
+        command(`${view.vehicle}: E-STOP (gamepad)`, vehiclePath('/estop'), {});
+      } else if (engage && !estop && !latched && fd !== null) {
+        driving = driving === null ? view.vehicle : driving;
+        if (driving === view.vehicle) forceTarget(fd);
+      } else {
+        release('RB let go');
+      }
+      estopWas = estop;
+    }, PAD_POLL_MS);
+  }
+
+  let releasePad = () => {};
 
   function applyLimits(limits) {
     if (!limits || !Number.isFinite(limits.max_force_n)) return;
     view.limits = limits;
     for (const el of [$('fd-slider'), $('fd-value')]) el.max = String(limits.max_force_n);
     setText($('fd-max'), String(limits.max_force_n));
+    if (limits.gamepad) {
+      setText($('pad-min'), fixed(limits.gamepad.min_f_d_n, 1));
+      setText($('pad-max'), fixed(limits.gamepad.max_f_d_n, 1));
+    }
   }
 
   // ---- Parameters -------------------------------------------------------------------
@@ -1128,6 +1218,7 @@
   // Shows `name`: its telemetry, plots, features and parameters from now on.
   function selectVehicle(name) {
     if (!view.vehicles.includes(name) || name === view.vehicle) return;
+    releasePad('switched away');
     forgetForceTarget();
     view.vehicle = name;
     sessionStorage.setItem(VEHICLE_KEY, name);
@@ -1295,6 +1386,7 @@
     setupPlots();
     setupModeButtons();
     setupForceSlider();
+    setupGamepad();
     setupParams();
     setupFleet();
     drawFeatures();

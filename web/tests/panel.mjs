@@ -4,7 +4,8 @@
 //        --screenshot panel.png --json panel.json [--timeout 300] [--chromium /usr/bin/chromium]
 //
 // Against a fleet (`demo --vehicles 3`): it flies every vehicle from the panel at once
-// (align all, approach, a sine profile on all, E-STOP one, then E-STOP all), switches the
+// (align all, approach, a sine profile on all, E-STOP one, a gamepad drives a second
+// (the Gamepad API's `navigator.getGamepads` stubbed with a test pad), then E-STOP all), switches the
 // vehicle shown with the selector and the overview's rows, checks that a second browser
 // with the observers' read-only token sees the same state and cannot command, that
 // requests without a token or with a wrong one are refused, and writes the measured rates
@@ -247,8 +248,28 @@ async function main() {
       window.aerotouchCspViolations.push(`${e.violatedDirective} blocked ${e.blockedURI || 'inline'}`);
     });
   });
+  // No gamepad here: the first browser's `navigator.getGamepads` returns the pads the
+  // steps set (the Gamepad API's objects, in the standard layout).
+  await context.addInitScript(() => {
+    window.aerotouchTestPads = [];
+    Object.defineProperty(Navigator.prototype, 'getGamepads', {
+      value: () => window.aerotouchTestPads,
+      configurable: true,
+    });
+  });
   const page = context.pages()[0] || await context.newPage();
   watchErrors(page, 'page 1');
+  // The test pad: `buttons` index → value (0…1), or null for no pad.
+  const setPad = (buttons) => page.evaluate((b) => {
+    window.aerotouchTestPads = b === null ? [] : [{
+      id: 'aerotouch test pad (STANDARD GAMEPAD)', index: 0, connected: true, mapping: 'standard',
+      timestamp: performance.now(), axes: [0, 0, 0, 0],
+      buttons: Array.from({ length: 17 }, (_, i) => ({ pressed: (b[i] || 0) > 0.5, touched: (b[i] || 0) > 0, value: b[i] || 0 })),
+    }];
+  }, buttons);
+  const RB = 5;
+  const RT = 7;
+  const B = 1;
   const sampler = new Sampler(page);
 
   async function step(name, title, body) {
@@ -562,8 +583,64 @@ async function main() {
       if (others.length > 0) throw new StepFailed(`E-STOP of ${v1} took others out of track too: ${fleetModes()}`);
     });
 
+    await step('gamepad', 'a gamepad drives f_d (RB held, RT); letting go of RB retreats; B is E-STOP', async () => {
+      const v2 = vehicles[1];
+      await page.selectOption('#vehicle-select', v2);
+      await waitFor(`${v2} shown`, 5000, () => {
+        const s = sampler.latest();
+        return s.selected === v2 && s.vehicle === v2;
+      });
+      if (mode() !== 'track') throw new StepFailed(`${v2} shows mode ${mode()}, not track`);
+      await setPad({});
+      await waitFor('the pad shown', 2000, async () => (await page.textContent('#pad-status')).includes('aerotouch test pad'));
+      await page.check('#pad-drive');
+      const g = (await page.evaluate(() => window.aerotouchPanel.limits)).gamepad;
+      if (!g) throw new StepFailed('the panel has no gamepad mapping from the ground');
+      // Where the dead band shows: without it the panel would ask 0.21 N more.
+      const trigger = 0.3;
+      const expected = g.min_f_d_n + (g.max_f_d_n - g.min_f_d_n) * (trigger - g.dead_band) / (1 - g.dead_band);
+      const pulledMs = Date.now();
+      await setPad({ [RB]: 1, [RT]: trigger });
+      const near = (s) => s.vehicle === v2 && Math.abs(s.f_d_n - expected) < 0.05;
+      let padText = '';
+      const describe = () => `f_d ${sampler.latest().f_d_n?.toFixed(2)} N (source ${sampler.latest().f_d_source}), ` +
+        `expected ${expected.toFixed(2)} N; the pad: ${padText}`;
+      await waitFor(`${v2}'s f_d at ${expected.toFixed(2)} N for 1 s`, 15000, async () => {
+        padText = (await page.textContent('#pad-status')).trim();
+        return sampler.heldFor(near) >= 1000;
+      }, describe);
+      result.gamepad = {
+        expected_f_d_n: Number(expected.toFixed(3)),
+        reached_s: Number(((Date.now() - pulledMs) / 1000).toFixed(1)),
+        f_d_source: sampler.latest().f_d_source,
+      };
+      if (sampler.latest().mode !== 'track') throw new StepFailed(`${v2} left track while the pad drove it`);
+      // Letting go of RB: a retreat for the vehicle it drove.
+      const [retreat] = await Promise.all([
+        page.waitForRequest((r) => r.method() === 'POST' && new URL(r.url()).pathname === vpath(v2, '/mode'), { timeout: 3000 }),
+        setPad({ [RT]: trigger }),
+      ]);
+      if (JSON.parse(retreat.postData() || '{}').command !== 'retreat') {
+        throw new StepFailed(`letting go of RB sent ${retreat.postData()}, not a retreat`);
+      }
+      await waitFor(`${v2} leaving track`, 30000, () => mode() !== 'track', () => `mode ${mode()}`);
+      result.gamepad.mode_after_release = mode();
+      // B: E-STOP, once per press.
+      const [estop] = await Promise.all([
+        page.waitForResponse((r) => r.request().method() === 'POST' && new URL(r.url()).pathname === vpath(v2, '/estop'), { timeout: 3000 }),
+        setPad({ [B]: 1 }),
+      ]);
+      if (estop.status() !== 200) throw new StepFailed(`B → E-STOP answered ${estop.status()}`);
+      if (await page.isChecked('#pad-drive')) throw new StepFailed('the pad still drives after its E-STOP');
+      await setPad(null);
+      await page.click(`#fleet-table tr[data-vehicle="${v1}"]`);
+      await waitFor(`${v1} shown again`, 5000, () => sampler.latest().vehicle === v1);
+    });
+
     await step('estop-all', 'E-STOP ALL takes every vehicle out of track', async () => {
-      const stillTracking = vehicles.slice(1);
+      // The ones still tracking (the gamepad's vehicle retreated).
+      const stillTracking = vehicles.slice(1).filter((v) => row(sampler.latest(), v).mode === 'track');
+      if (stillTracking.length === 0) throw new StepFailed(`no vehicle is still tracking: ${fleetModes()}`);
       const clickedMs = Date.now();
       await expectOk(page, '#fleet-estop', '/api/fleet/estop');
       // Its own doing: the agents report the stop (not the profile's end, long after).
