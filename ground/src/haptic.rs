@@ -631,6 +631,10 @@ pub struct HapticRun {
     pub rows: usize,
     pub counters: aerotouch_proto::message::AgentCounters,
     pub latency: aerotouch_proto::message::LatencyStats,
+    /// What arrived from the vehicle from the align to the end, by key, and over how long
+    /// (s): what the link spent.
+    pub received: crate::station::ReceivedTraffic,
+    pub received_over_s: f64,
 }
 
 /// The agent's force limit and λ1 (the stream's bounds), or `opts`' when it does not
@@ -699,6 +703,7 @@ pub fn fly_haptic(
         shaper,
     });
     station.record(true);
+    let received_before = station.received();
     let commanded = unix_now_s();
     if let Err(e) = station.mode(ModeCommand::Align) {
         dev.live.end();
@@ -828,7 +833,9 @@ pub fn fly_haptic(
     drop(dev);
     let (telemetry, truth) = station.recorded();
     let last = station.latest();
-    let run = score_haptic(
+    let received = station.received().since(&received_before);
+    let received_over_s = unix_now_s() - commanded;
+    let mut run = score_haptic(
         &vehicle,
         &name,
         opts,
@@ -839,6 +846,8 @@ pub fn fly_haptic(
         &ended,
         last.as_ref(),
     );
+    run.received = received;
+    run.received_over_s = received_over_s;
     Ok((run, rows))
 }
 
@@ -931,6 +940,8 @@ fn score_haptic(
         rows: rows.len(),
         counters: last.map(|s| s.counters).unwrap_or_default(),
         latency: last.map(|s| s.latency).unwrap_or_default(),
+        received: Default::default(),
+        received_over_s: 0.0,
     }
 }
 

@@ -1180,6 +1180,18 @@ fn print_haptic(run: &HapticRun) {
         run.status.samples,
         run.status.late_samples
     );
+    let r = &run.received;
+    let kbps = |bytes: u64| bytes as f64 / 1e3 / run.received_over_s.max(1e-9);
+    println!(
+        "from the vehicle: {:.1} kB/s over {:.0} s (state {:.1}, truth {:.1}, features {:.1}, contact {:.1}, image {:.1} kB/s)",
+        kbps(r.total_bytes()),
+        run.received_over_s,
+        kbps(r.state.bytes),
+        kbps(r.truth.bytes),
+        kbps(r.features.bytes),
+        kbps(r.contact.bytes),
+        kbps(r.image.bytes)
+    );
 }
 
 /// What one haptic task is flown with.

@@ -239,6 +239,85 @@ impl LiveInput {
     }
 }
 
+/// Messages and payload bytes received on one key.
+#[derive(Debug, Default)]
+struct Count {
+    messages: AtomicU64,
+    bytes: AtomicU64,
+}
+
+impl Count {
+    fn add(&self, bytes: usize) {
+        self.messages.fetch_add(1, Ordering::Relaxed);
+        self.bytes.fetch_add(bytes as u64, Ordering::Relaxed);
+    }
+
+    fn get(&self) -> Traffic {
+        Traffic {
+            messages: self.messages.load(Ordering::Relaxed),
+            bytes: self.bytes.load(Ordering::Relaxed),
+        }
+    }
+}
+
+#[derive(Debug, Default)]
+struct Received {
+    state: Arc<Count>,
+    truth: Arc<Count>,
+    features: Arc<Count>,
+    contact: Arc<Count>,
+    image: Arc<Count>,
+}
+
+/// Messages and payload bytes (what the link carried, before its framing).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Traffic {
+    pub messages: u64,
+    pub bytes: u64,
+}
+
+impl std::ops::Sub for Traffic {
+    type Output = Traffic;
+    fn sub(self, o: Traffic) -> Traffic {
+        Traffic {
+            messages: self.messages.saturating_sub(o.messages),
+            bytes: self.bytes.saturating_sub(o.bytes),
+        }
+    }
+}
+
+/// What a station received from its vehicle, by key, since it started: `telemetry/state`,
+/// `sim/truth` (the simulator's, for scoring), `telemetry/features`, `telemetry/contact`
+/// and `telemetry/image`. Only what a subscriber asked for crosses the link.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ReceivedTraffic {
+    pub state: Traffic,
+    pub truth: Traffic,
+    pub features: Traffic,
+    pub contact: Traffic,
+    pub image: Traffic,
+}
+
+impl ReceivedTraffic {
+    /// What arrived between `earlier` and this.
+    pub fn since(&self, earlier: &ReceivedTraffic) -> ReceivedTraffic {
+        ReceivedTraffic {
+            state: self.state - earlier.state,
+            truth: self.truth - earlier.truth,
+            features: self.features - earlier.features,
+            contact: self.contact - earlier.contact,
+            image: self.image - earlier.image,
+        }
+    }
+
+    pub fn total_bytes(&self) -> u64 {
+        [self.state, self.truth, self.features, self.contact, self.image]
+            .iter()
+            .map(|t| t.bytes)
+            .sum()
+    }
+}
+
 pub struct Station {
     pub keys: Keys,
     /// The `sender` of this station's commands and the name of its liveliness token
@@ -252,6 +331,8 @@ pub struct Station {
     onboard_alive: Arc<AtomicBool>,
     /// Telemetry messages that did not decode.
     pub rejected: Arc<AtomicU64>,
+    /// What arrived from the vehicle, by key (what its link spends).
+    received: Arc<Received>,
     source: Arc<Mutex<Source>>,
     /// The jet the stream sent last.
     last_jet: Arc<Mutex<Option<Jet>>>,
@@ -306,6 +387,7 @@ impl Station {
     pub fn attach(session: aerotouch_link::zenoh::Session, keys: Keys, identity: &str) -> Result<Self> {
         let telemetry = Arc::new(Mutex::new(Telemetry::default()));
         let rejected = Arc::new(AtomicU64::new(0));
+        let received = Arc::new(Received::default());
         let onboard_alive = Arc::new(AtomicBool::new(false));
         let taps = Arc::new(Taps::default());
         let mut subs = Vec::new();
@@ -315,6 +397,7 @@ impl Station {
                 &session,
                 keys.telemetry_state(),
                 &rejected,
+                &received.state,
                 move |env: Envelope<StateTelemetry>| {
                     let b = env.body;
                     if let Ok(mut g) = t.lock() {
@@ -337,6 +420,7 @@ impl Station {
                 &session,
                 keys.sim_truth(),
                 &rejected,
+                &received.truth,
                 move |env: Envelope<SimTruth>| {
                     if let Ok(mut g) = t.lock() {
                         if g.recording {
@@ -352,6 +436,7 @@ impl Station {
                 &session,
                 keys.telemetry_features(),
                 &rejected,
+                &received.features,
                 move |env: Envelope<FeaturesTelemetry>| taps.send(&Update::Features(env.body)),
             )?);
         }
@@ -416,6 +501,7 @@ impl Station {
             telemetry,
             onboard_alive,
             rejected,
+            received,
             source,
             last_jet,
             stop_stream,
@@ -451,12 +537,13 @@ impl Station {
     pub fn want_images(&self) -> Result<Interest> {
         let mut images = self.images.lock().map_err(|_| anyhow!("image subscription poisoned"))?;
         if images.subscriber.is_none() {
-            let (r, taps) = (self.rejected.clone(), self.taps.clone());
+            let (r, taps, count) = (self.rejected.clone(), self.taps.clone(), self.received.image.clone());
             images.subscriber = Some(
                 self.session
                     .declare_subscriber(self.keys.telemetry_image())
                     .callback(move |s| {
                         let bytes = s.payload().to_bytes();
+                        count.add(bytes.len());
                         match FrameHeader::decode(&bytes) {
                             Ok((header, pixels)) => taps.send(&Update::Image {
                                 header,
@@ -489,6 +576,7 @@ impl Station {
                 &self.session,
                 self.keys.telemetry_contact(),
                 &self.rejected,
+                &self.received.contact,
                 move |env: Envelope<ContactTelemetry>| {
                     let report = ContactReport {
                         body: env.body,
@@ -503,6 +591,18 @@ impl Station {
         }
         contact.wanted += 1;
         Ok(Interest(self.contact.clone()))
+    }
+
+    /// What arrived from the vehicle so far, by key.
+    pub fn received(&self) -> ReceivedTraffic {
+        let r = &self.received;
+        ReceivedTraffic {
+            state: r.state.get(),
+            truth: r.truth.get(),
+            features: r.features.get(),
+            contact: r.contact.get(),
+            image: r.image.get(),
+        }
     }
 
     /// The latest contact report ([`Station::want_contact`]).
@@ -703,19 +803,23 @@ fn subscribe_json<T>(
     session: &aerotouch_link::zenoh::Session,
     key: String,
     rejected: &Arc<AtomicU64>,
+    count: &Arc<Count>,
     on_message: impl Fn(Envelope<T>) + Send + Sync + 'static,
 ) -> Result<aerotouch_link::zenoh::pubsub::Subscriber<()>>
 where
     T: serde::de::DeserializeOwned + Kind + Send + 'static,
 {
-    let rejected = rejected.clone();
+    let (rejected, count) = (rejected.clone(), count.clone());
     session
         .declare_subscriber(key.clone())
-        .callback(move |s| match decode_sample::<T>(&s) {
-            Ok(env) => on_message(env),
-            Err(e) => {
-                if rejected.fetch_add(1, Ordering::Relaxed) < 5 {
-                    warn!(key = %key, error = %e, "rejected a message on {key}: {e}");
+        .callback(move |s| {
+            count.add(s.payload().len());
+            match decode_sample::<T>(&s) {
+                Ok(env) => on_message(env),
+                Err(e) => {
+                    if rejected.fetch_add(1, Ordering::Relaxed) < 5 {
+                        warn!(key = %key, error = %e, "rejected a message on {key}: {e}");
+                    }
                 }
             }
         })

@@ -303,3 +303,25 @@ pub fn zenoh_keys(dir: &Path, vehicle: &str) {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// `node` for a browser test (`web/tests/*.mjs`), at a lower CPU priority than the vehicle's processes.
+///
+/// On a vehicle the operator's browser is on another computer; here it shares two cores
+/// with the real-time simulator and the agent, and a panel page opening once starved the
+/// simulator until the agent declared its flight controller lost. `nice` alone is not
+/// enough as root: Chromium sets its compositor and display threads to nice −8 itself
+/// (seen in `top` during this test), above the simulator. Without CAP_SYS_NICE in its
+/// bounding set (`setpriv`, util-linux) it cannot; a user other than root cannot anyway.
+pub fn browser_command() -> Command {
+    use std::os::unix::fs::MetadataExt;
+    let root = std::fs::metadata("/proc/self").is_ok_and(|m| m.uid() == 0);
+    let mut cmd = if root {
+        let mut c = Command::new("setpriv");
+        c.args(["--bounding-set", "-sys_nice", "--", "nice"]);
+        c
+    } else {
+        Command::new("nice")
+    };
+    cmd.args(["-n", "10", "node"]);
+    cmd
+}

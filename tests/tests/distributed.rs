@@ -416,6 +416,29 @@ fn a_haptic_device_drives_the_force_and_a_lost_device_or_an_estop_ends_it() {
         haptic.len()
     );
     assert!(haptic.iter().any(|m| m.contains("\"engaged\":true")), "{haptic:?}");
+    // And a browser shows them: the panel's "Haptic device" box, engaged, its figures moving.
+    let web = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../web");
+    let box_json = dir.path().join("haptic-box.json");
+    let out = run_with_deadline(
+        aerotouch_e2e::browser_command()
+            .arg(web.join("tests/haptic.mjs"))
+            .args([
+                "--url",
+                &format!("http://{addr}/"),
+                "--token",
+                &token,
+                "--json",
+                &path(&box_json),
+            ]),
+        Duration::from_secs(90),
+    );
+    assert!(
+        out.status.success(),
+        "the panel's haptic box:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    eprint!("{}", String::from_utf8_lossy(&out.stdout));
     let status = ground.wait(Duration::from_secs(150));
     let log = ground.log();
     assert!(status.success(), "ground failed: {status}\n{log}\n{}", v.logs());

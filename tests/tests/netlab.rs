@@ -492,6 +492,17 @@ fn a_haptic_device_drives_a_vehicle_over_100_and_300_ms_round_trip() {
             f(&st["dissipated_j"]) * 1e3,
             f(&run["latency"]["f_d_ms"][0]),
         );
+        // What the vehicle's side sent the ground, by key (kB/s over the task).
+        let over = f(&run["received_over_s"]);
+        let kbps = |k: &str| f(&run["received"][k]["bytes"]) / 1e3 / over;
+        eprintln!(
+            "{case}: from the vehicle over {over:.0} s: state {:.1}, truth {:.1}, features {:.1}, contact {:.1}, image {:.1} kB/s",
+            kbps("state"),
+            kbps("truth"),
+            kbps("features"),
+            kbps("contact"),
+            kbps("image"),
+        );
         assert_eq!(run["outcome"], "ok", "{case}: {run}\n{logs}");
         // The lockstep runner measures 0.53–0.58 N at these delays with the controller
         // (docs/haptics.md), loopback 0.60–0.74 N.

@@ -5,7 +5,7 @@
 //! Needs what scripts/setup installs: node + web/node_modules (playwright-core), chromium,
 //! and python3 with rerun-sdk==0.36.3.
 
-use aerotouch_e2e::{binary, log_tails, run_with_deadline, serial, Proc, TempDir};
+use aerotouch_e2e::{binary, browser_command, log_tails, run_with_deadline, serial, Proc, TempDir};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -83,28 +83,6 @@ fn wait_for_line(p: &mut Proc, needle: &str, deadline: Duration) -> String {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-}
-
-/// `node` for the browser test, at a lower CPU priority than the vehicle's processes.
-///
-/// On a vehicle the operator's browser is on another computer; here it shares two cores
-/// with the real-time simulator and the agent, and a panel page opening once starved the
-/// simulator until the agent declared its flight controller lost. `nice` alone is not
-/// enough as root: Chromium sets its compositor and display threads to nice −8 itself
-/// (seen in `top` during this test), above the simulator. Without CAP_SYS_NICE in its
-/// bounding set (`setpriv`, util-linux) it cannot; a user other than root cannot anyway.
-fn browser_command() -> Command {
-    use std::os::unix::fs::MetadataExt;
-    let root = std::fs::metadata("/proc/self").is_ok_and(|m| m.uid() == 0);
-    let mut cmd = if root {
-        let mut c = Command::new("setpriv");
-        c.args(["--bounding-set", "-sys_nice", "--", "nice"]);
-        c
-    } else {
-        Command::new("nice")
-    };
-    cmd.args(["-n", "10", "node"]);
-    cmd
 }
 
 /// The browser test's fleet: `demo --vehicles 3` names them so.

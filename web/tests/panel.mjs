@@ -15,37 +15,7 @@ import { chromium } from 'playwright-core';
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
-
-// Playwright starts Chromium in a session of its own. With the kernel's autogroup
-// scheduling (/proc/sys/kernel/sched_autogroup_enabled) a session is one scheduling group
-// with the same CPU share as the test's whole session (the real-time simulator, the agent,
-// the ground), whatever the processes' nice values: a page opening could starve the
-// simulator. The browser's group is niced instead (lowering a priority needs no privilege).
-const BROWSER_GROUP_NICE = 10;
-
-/// Sets the autogroup nice of every group holding a process whose command line names
-/// `marker` (the browser's user-data directory); returns what it did, for the figures.
-function lowerBrowserGroups(marker, nice) {
-  const done = new Map();
-  let pids = [];
-  try {
-    pids = fs.readdirSync('/proc').filter((d) => /^\d+$/.test(d));
-  } catch {
-    return 'no /proc';
-  }
-  for (const pid of pids) {
-    try {
-      if (!fs.readFileSync(`/proc/${pid}/cmdline`, 'latin1').includes(marker)) continue;
-      const group = fs.readFileSync(`/proc/${pid}/autogroup`, 'latin1').split(' ')[0];
-      if (done.has(group)) continue;
-      fs.writeFileSync(`/proc/${pid}/autogroup`, `${nice}`);
-      done.set(group, fs.readFileSync(`/proc/${pid}/autogroup`, 'latin1').trim());
-    } catch {
-      // Gone, not ours, or no autogroup support: nothing to lower.
-    }
-  }
-  return done.size > 0 ? [...done.values()].join(', ') : 'none (no autogroup scheduling)';
-}
+import { BROWSER_GROUP_NICE, lowerBrowserGroups } from './browser.mjs';
 
 const USAGE = 'usage: node web/tests/panel.mjs --url URL --token TOKEN --read-token TOKEN ' +
   '--screenshot OUT.png --json OUT.json [--timeout SECONDS] [--chromium PATH]';
