@@ -105,6 +105,14 @@ struct LinkArgs {
     connect: Vec<String>,
     #[command(flatten)]
     security: aerotouch_link::SecurityArgs,
+    /// The f_d stream's rate, Hz (20…200; lower for a link that carries little:
+    /// docs/fleet.md, "A long, lossy link").
+    #[arg(long, default_value_t = aerotouch_ground::station::STREAM_HZ)]
+    stream_hz: f64,
+    /// The Zenoh link's lease, ms: a vehicle silent this long is gone. Longer for a long,
+    /// lossy link (docs/fleet.md, "A long, lossy link").
+    #[arg(long, default_value_t = aerotouch_link::DEFAULT_LEASE_MS, value_parser = clap::value_parser!(u64).range(500..=10_000))]
+    lease_ms: u64,
 }
 
 impl LinkArgs {
@@ -125,6 +133,14 @@ impl LinkArgs {
     /// The ground's session and the stations of the selected vehicles.
     fn open(&self, stop: &AtomicBool) -> Result<(Fleet, Vec<Arc<Station>>)> {
         let selection = self.selection()?;
+        {
+            use aerotouch_ground::station::{MAX_STREAM_HZ, MIN_STREAM_HZ};
+            anyhow::ensure!(
+                self.stream_hz.is_finite() && (MIN_STREAM_HZ..=MAX_STREAM_HZ).contains(&self.stream_hz),
+                "--stream-hz {}: must be {MIN_STREAM_HZ}…{MAX_STREAM_HZ} Hz",
+                self.stream_hz
+            );
+        }
         // The station's router lets through only the conversations with its vehicles:
         // those named, or (--all) every vehicle with a certificate of the deployment.
         let allowed = match (&selection, &self.security.keys) {
@@ -142,11 +158,14 @@ impl LinkArgs {
                 vec![self.security.endpoint(&self.listen)]
             },
             connect: self.connect.iter().map(|e| self.security.endpoint(e)).collect(),
-            lease_ms: aerotouch_link::DEFAULT_LEASE_MS,
+            lease_ms: self.lease_ms,
             security: self.security.security(aerotouch_link::Principal::Ground, acl)?,
         };
         let mut fleet = Fleet::open(&link)?;
         let stations = fleet.select(&selection, Duration::from_secs_f64(fleet::DISCOVERY_S), stop)?;
+        for s in &stations {
+            s.set_stream_hz(self.stream_hz)?;
+        }
         if stations.len() > 1 {
             let names: Vec<String> = stations.iter().map(|s| s.keys.vehicle().to_string()).collect();
             eprintln!(
@@ -955,6 +974,8 @@ fn demo_command(args: &DemoArgs) -> Result<i32> {
             keys: Some(key_dir.clone()),
             ..Default::default()
         },
+        stream_hz: aerotouch_ground::station::STREAM_HZ,
+        lease_ms: aerotouch_link::DEFAULT_LEASE_MS,
     };
     let (fleet, stations) = link
         .open(&stop)

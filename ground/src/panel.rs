@@ -458,10 +458,15 @@ impl Panel {
         let mut threads = Vec::new();
         for v in &shared.vehicles {
             let (shared, v, stop, updates) = (shared.clone(), v.clone(), stop.clone(), v.station.tap(1024));
+            // The panel draws the camera's features for as long as it serves.
+            let features = v.station.want_features()?;
             threads.push(
                 std::thread::Builder::new()
                     .name(format!("panel hub {}", v.name))
-                    .spawn(move || hub(&shared, &v, &updates, &stop))?,
+                    .spawn(move || {
+                        let _features = features;
+                        hub(&shared, &v, &updates, &stop)
+                    })?,
             );
         }
         {

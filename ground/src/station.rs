@@ -26,6 +26,9 @@ use std::time::Duration;
 /// this long while tracking and it ramps down).
 pub const STREAM_HZ: f64 = 50.0;
 pub const SAMPLE_HOLD_S: f64 = 0.25;
+/// The slowest and fastest stream a station sends ([`Station::set_stream_hz`]).
+pub const MIN_STREAM_HZ: f64 = 20.0;
+pub const MAX_STREAM_HZ: f64 = 200.0;
 
 /// Where the streamed f_d comes from.
 #[derive(Debug, Clone)]
@@ -338,12 +341,16 @@ pub struct Station {
     last_jet: Arc<Mutex<Option<Jet>>>,
     stop_stream: Arc<AtomicBool>,
     streamer: Option<std::thread::JoinHandle<()>>,
+    /// The stream's rate, Hz (f64 bits; [`Station::set_stream_hz`]).
+    stream_hz: Arc<AtomicU64>,
     /// One-shot force commands (stop, profile) for the stream thread to send in order.
     oneshot: Arc<Mutex<Vec<ForceCommand>>>,
     /// The camera frames' subscription while a view wants them ([`Station::want_images`]).
     images: Arc<Mutex<Wanted>>,
     /// The contact reports' subscription while a haptic loop wants them, and the latest.
     contact: Arc<Mutex<Wanted>>,
+    /// The camera features' subscription while a view wants them ([`Station::want_features`]).
+    features: Arc<Mutex<Wanted>>,
     latest_contact: Arc<Mutex<Option<ContactReport>>>,
     _token: aerotouch_link::zenoh::liveliness::LivelinessToken,
     _subs: Vec<aerotouch_link::zenoh::pubsub::Subscriber<()>>,
@@ -431,16 +438,6 @@ impl Station {
             )?);
         }
         {
-            let taps = taps.clone();
-            subs.push(subscribe_json(
-                &session,
-                keys.telemetry_features(),
-                &rejected,
-                &received.features,
-                move |env: Envelope<FeaturesTelemetry>| taps.send(&Update::Features(env.body)),
-            )?);
-        }
-        {
             let (alive, taps) = (onboard_alive.clone(), taps.clone());
             let vehicle = keys.vehicle().as_str().to_string();
             subs.push(
@@ -483,13 +480,19 @@ impl Station {
         let stop_stream = Arc::new(AtomicBool::new(false));
         let oneshot = Arc::new(Mutex::new(Vec::new()));
         let last_jet = Arc::new(Mutex::new(None));
+        let stream_hz = Arc::new(AtomicU64::new(STREAM_HZ.to_bits()));
         let streamer = {
-            let (source, stop, oneshot, last) =
-                (source.clone(), stop_stream.clone(), oneshot.clone(), last_jet.clone());
+            let (source, stop, oneshot, last, rate) = (
+                source.clone(),
+                stop_stream.clone(),
+                oneshot.clone(),
+                last_jet.clone(),
+                stream_hz.clone(),
+            );
             let vehicle = keys.vehicle().as_str().to_string();
             std::thread::Builder::new()
                 .name("f_d stream".into())
-                .spawn(move || stream_loop(force_out, &vehicle, &source, &oneshot, &last, &stop))?
+                .spawn(move || stream_loop(force_out, &vehicle, &source, &oneshot, &last, &rate, &stop))?
         };
         Ok(Station {
             identity,
@@ -506,9 +509,11 @@ impl Station {
             last_jet,
             stop_stream,
             streamer: Some(streamer),
+            stream_hz,
             oneshot,
             images: Arc::default(),
             contact: Arc::default(),
+            features: Arc::default(),
             latest_contact: Arc::default(),
             _token: token,
             _subs: subs,
@@ -591,6 +596,42 @@ impl Station {
         }
         contact.wanted += 1;
         Ok(Interest(self.contact.clone()))
+    }
+
+    /// Subscribes to the camera's features (`telemetry/features`) while the returned
+    /// interest lives, for the views that draw them (the panel, Rerun): without a
+    /// subscriber the vehicle's router sends none over the link (about 7 kB/s at the
+    /// camera's rate; `fly` and `haptic` alone never ask).
+    pub fn want_features(&self) -> Result<Interest> {
+        let mut features = self
+            .features
+            .lock()
+            .map_err(|_| anyhow!("features subscription poisoned"))?;
+        if features.subscriber.is_none() {
+            let taps = self.taps.clone();
+            features.subscriber = Some(subscribe_json(
+                &self.session,
+                self.keys.telemetry_features(),
+                &self.rejected,
+                &self.received.features,
+                move |env: Envelope<FeaturesTelemetry>| taps.send(&Update::Features(env.body)),
+            )?);
+        }
+        features.wanted += 1;
+        Ok(Interest(self.features.clone()))
+    }
+
+    /// The f_d stream's rate, Hz: [`STREAM_HZ`] by default, lower for a link that carries
+    /// little (docs/fleet.md, "A long, lossy link"). At least [`MIN_STREAM_HZ`]: each
+    /// sample is held for [`SAMPLE_HOLD_S`], so at 20 Hz it takes five lost in a row to
+    /// starve the agent.
+    pub fn set_stream_hz(&self, hz: f64) -> Result<()> {
+        anyhow::ensure!(
+            hz.is_finite() && (MIN_STREAM_HZ..=MAX_STREAM_HZ).contains(&hz),
+            "the f_d stream's rate {hz} Hz: must be {MIN_STREAM_HZ}…{MAX_STREAM_HZ} Hz"
+        );
+        self.stream_hz.store(hz.to_bits(), Ordering::Relaxed);
+        Ok(())
     }
 
     /// What arrived from the vehicle so far, by key.
@@ -827,17 +868,25 @@ where
         .map_err(|e| anyhow!(e))
 }
 
+#[allow(clippy::too_many_arguments)]
 fn stream_loop(
     mut out: Outlet,
     vehicle: &str,
     source: &Mutex<Source>,
     oneshot: &Mutex<Vec<ForceCommand>>,
     last_jet: &Mutex<Option<Jet>>,
+    rate_hz: &AtomicU64,
     stop: &AtomicBool,
 ) {
-    let mut ticker = Ticker::new(STREAM_HZ);
+    let mut hz = f64::from_bits(rate_hz.load(Ordering::Relaxed));
+    let mut ticker = Ticker::new(hz);
     let mut last = unix_now_s();
     while !stop.load(Ordering::Relaxed) {
+        let now_hz = f64::from_bits(rate_hz.load(Ordering::Relaxed));
+        if now_hz != hz {
+            hz = now_hz;
+            ticker = Ticker::new(hz);
+        }
         ticker.wait();
         let now = unix_now_s();
         let pending: Vec<ForceCommand> = oneshot.lock().map(|mut g| std::mem::take(&mut *g)).unwrap_or_default();

@@ -55,12 +55,13 @@ fn record(
 ) -> Result<std::thread::JoinHandle<()>> {
     let updates = station.tap(512);
     let images = station.want_images()?;
+    let features = station.want_features()?;
     let vehicle = station.keys.vehicle().to_string();
     let thread = {
         let (station, stop) = (station.clone(), stop.clone());
         std::thread::Builder::new().name("rerun".into()).spawn(move || {
-            // The frames are wanted for as long as this records.
-            let _images = images;
+            // The frames and features are wanted for as long as this records.
+            let (_images, _features) = (images, features);
             let mut geometry = GeometryWatch::default();
             while !stop.load(Ordering::Relaxed) {
                 let Ok(update) = updates.recv_timeout(Duration::from_millis(100)) else {

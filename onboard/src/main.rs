@@ -48,6 +48,11 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct RunArgs {
+    /// The Zenoh link's lease, ms: the ground silent this long is gone (a `ground_lost`
+    /// trip). Longer for a long, lossy link, whose one reliable stream can stall past a
+    /// second behind its retransmissions (docs/fleet.md, "A long, lossy link").
+    #[arg(long, default_value_t = aerotouch_link::DEFAULT_LEASE_MS, value_parser = clap::value_parser!(u64).range(500..=10_000))]
+    lease_ms: u64,
     /// The vehicle's name: its keys are under aerotouch/<vehicle>/.
     #[arg(long, default_value = "demo")]
     vehicle: String,
@@ -109,6 +114,7 @@ fn run(args: &RunArgs) -> Result<i32> {
     let vehicle = VehicleId::new(&args.vehicle)?;
     let mut zenoh = LinkConfig::client(&args.security.endpoint(&args.connect));
     zenoh.role = args.role;
+    zenoh.lease_ms = args.lease_ms;
     if args.role != aerotouch_link::Role::Client {
         zenoh.listen = vec![args.security.endpoint(&args.listen)];
     }

@@ -278,6 +278,12 @@ impl VehicleHost {
     /// The vehicle on `host` with the deployment's certificates in `keys`; its own files
     /// (the MAVLink key) in `dir`.
     fn start_with(lab: &Lab, host: &str, dir: TempDir, keys: String) -> VehicleHost {
+        VehicleHost::start_budgeted(lab, host, dir, keys, None)
+    }
+
+    /// The same, the agent's telemetry on `budget` (`[agent]` keys: docs/fleet.md, "A
+    /// long, lossy link") and the simulator's truth at 5 Hz when one is given.
+    fn start_budgeted(lab: &Lab, host: &str, dir: TempDir, keys: String, budget: Option<&str>) -> VehicleHost {
         let ground_ip = lab.host("ground").expect("ground").address;
         let fc_key = dir.path().join("fc.key").to_str().expect("utf-8 path").to_string();
         let made = run_with_deadline(
@@ -288,6 +294,9 @@ impl VehicleHost {
         // Fixed ports: each is on an address of this lab's own namespaces, which nothing
         // else uses, and the tests take turns.
         let ground_endpoint = format!("quic/{ground_ip}:7447");
+        let config = dir.path().join("agent.toml").to_str().expect("utf-8 path").to_string();
+        std::fs::write(&config, budget.unwrap_or("")).expect("agent config");
+        let truth_hz = if budget.is_some() { "5" } else { "50" };
         // The agent is the vehicle's router; the simulator reaches it on the vehicle's own
         // loopback (one host: shared memory is theirs to use).
         let onboard = spawn_on(
@@ -310,6 +319,10 @@ impl VehicleHost {
                 "--keys",
                 &keys,
                 "--no-shared-memory",
+                "--config",
+                &config,
+                "--lease-ms",
+                if budget.is_some() { "8000" } else { "1000" },
                 "--status-every",
                 "5",
                 "--exit-on-stdin-close",
@@ -332,6 +345,8 @@ impl VehicleHost {
                 &fc_key,
                 "--keys",
                 &keys,
+                "--truth-hz",
+                truth_hz,
                 "--status-every",
                 "5",
                 "--exit-on-stdin-close",
@@ -441,87 +456,157 @@ fn a_haptic_device_drives_a_vehicle_over_100_and_300_ms_round_trip() {
     let lab = Lab::up(&lab_name("haptic"), &hosts(&["ground", "v1"]), 7).expect("lab up");
     let v = VehicleHost::start(&lab, "v1");
     for (delay_ms, loss) in [(50u64, 0.0), (150, 0.0)] {
-        lab.impair(
-            "ground",
-            Impairment {
-                delay: Duration::from_millis(delay_ms),
-                loss,
-                ..Impairment::default()
-            },
-        )
-        .expect("impair");
-        let case = format!("{} ms round trip, {:.0} % loss", 2 * delay_ms, loss * 100.0);
-        let json = v
-            .dir
-            .path()
-            .join(format!("haptic-{delay_ms}-{}.json", (loss * 100.0) as u32));
-        let json_s = json.to_str().expect("utf-8 path");
-        let mut ground = v.ground(
-            &lab,
-            "haptic",
-            "v1",
-            &[
-                "--device",
-                "sim",
-                "--profile",
-                "sine",
-                "--duration",
-                "20",
-                "--json",
-                json_s,
-            ],
-        );
-        let status = ground.wait(Duration::from_secs(180));
-        let logs = format!("{}\n{}", ground.log(), v.logs());
-        assert!(status.success(), "{case}: ground failed: {status}\n{logs}");
-        let report: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parses");
-        let run = &report["runs"][0];
-        let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
-        let intent = &run["intent_metrics_true"];
-        let st = &run["status"];
-        eprintln!(
-            "{case}: intent − true μ {:.3} N (contact lost {:.2} s), f_d − true μ {:.3} N, reflected − true rms {:.3} N, handle speed rms {:.1} max {:.1} mm/s, min W {:.1} mJ, dissipated {:.1} mJ, f_d latency p50 {:.1} ms",
-            f(&intent["mean_abs_error_n"]),
-            f(&intent["contact_lost_s"]),
-            f(&run["metrics_true"]["mean_abs_error_n"]),
-            f(&run["reflected_error_rms_n"]),
-            f(&run["speed_rms_mps"]) * 1e3,
-            f(&run["speed_max_mps"]) * 1e3,
-            f(&st["min_observed_j"]) * 1e3,
-            f(&st["dissipated_j"]) * 1e3,
-            f(&run["latency"]["f_d_ms"][0]),
-        );
-        // What the vehicle's side sent the ground, by key (kB/s over the task).
-        let over = f(&run["received_over_s"]);
-        let kbps = |k: &str| f(&run["received"][k]["bytes"]) / 1e3 / over;
-        eprintln!(
-            "{case}: from the vehicle over {over:.0} s: state {:.1}, truth {:.1}, features {:.1}, contact {:.1}, image {:.1} kB/s",
-            kbps("state"),
-            kbps("truth"),
-            kbps("features"),
-            kbps("contact"),
-            kbps("image"),
-        );
-        assert_eq!(run["outcome"], "ok", "{case}: {run}\n{logs}");
-        // The lockstep runner measures 0.53–0.58 N at these delays with the controller
-        // (docs/haptics.md), loopback 0.60–0.74 N.
-        assert!(f(&intent["mean_abs_error_n"]) < 1.0, "{case}: {intent}");
-        assert!(f(&intent["contact_lost_s"]) < 1.0, "{case}: {intent}");
-        // The link's delay is in the reflected force (lockstep: 0.13 N at 100 ms, 0.33 N at
-        // 300 ms with 10 % loss).
-        assert!(f(&run["reflected_error_rms_n"]) < 0.6, "{case}: {run}");
-        assert!(f(&st["min_observed_j"]) >= -0.0201, "{case}: {st}");
-        // Calm: the loop without the controller moves the handle at 13–21 mm/s rms.
-        assert!(f(&run["speed_rms_mps"]) < 0.015, "{case}: {run}");
-        // The stream really crossed the emulated link.
-        assert!(
-            f(&run["latency"]["f_d_ms"][0]) >= delay_ms as f64,
-            "{case}: f_d latency {}",
-            run["latency"]
-        );
+        haptic_case(&lab, &v, delay_ms, loss, &[]);
     }
     eprintln!("ground's link: {:?}", lab.stats("ground").expect("stats"));
+}
+
+/// The same loop over a long, lossy link (300 ms round trip, 10 % of the frames dropped
+/// each way) on the telemetry budget for such a link (docs/fleet.md, "A long, lossy
+/// link"): the state at 2 Hz, the contact reports at 25 Hz, the simulator's truth at 5 Hz,
+/// the f_d stream at 20 Hz, an 8 s lease. The session holds through the task and, however
+/// it ends, the vehicle leaves the surface and hovers. It does not yet end well: QUIC's
+/// congestion control holds the stream's datagrams back (p99 0.43–0.66 s), past the
+/// samples' 0.25 s hold, and the agent trips on the lost stream 2–5 s into contact
+/// (docs/haptics.md); the figures are printed.
+#[test]
+fn over_a_long_lossy_link_on_its_budget_the_session_holds_and_the_task_ends_safely() {
+    let Some(_one) = turn() else { return };
+    let lab = Lab::up(&lab_name("hlossy"), &hosts(&["ground", "v1"]), 7).expect("lab up");
+    let dir = TempDir::new("netlab-v1");
+    let keys = fleet_keys(&lab, &dir, &["v1"]);
+    let v = VehicleHost::start_budgeted(&lab, "v1", dir, keys, Some(LONG_LINK_BUDGET));
+    lab.impair(
+        "ground",
+        Impairment {
+            delay: Duration::from_millis(150),
+            loss: 0.10,
+            ..Impairment::default()
+        },
+    )
+    .expect("impair");
+    let json = v.dir.path().join("haptic-lossy.json");
+    let json_s = json.to_str().expect("utf-8 path");
+    let hovers = count(&v.onboard.log(), "→ hover");
+    let mut args = SIM_SINE_20.to_vec();
+    args.extend_from_slice(&["--json", json_s, "--stream-hz", "20", "--lease-ms", "8000"]);
+    let mut ground = v.ground(&lab, "haptic", "v1", &args);
+    let status = ground.wait(Duration::from_secs(180));
+    let logs = format!("{}\n{}", ground.log(), v.logs());
+    // The task ran (0: to its end; 1: the agent or the device ended it), the link never
+    // went: neither side lost the other.
+    assert!(matches!(status.code(), Some(0 | 1)), "ground failed: {status}\n{logs}");
+    assert!(!ground.log().contains("is gone"), "the session dropped\n{logs}");
+    assert_eq!(count(&v.onboard.log(), "ground gone"), 0, "the session dropped\n{logs}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parses");
+    let run = &report["runs"][0];
+    assert!(
+        run["t0_s"].as_f64().is_some(),
+        "the vehicle never touched down: {run}\n{logs}"
+    );
+    // However it ended, off the surface and hovering, flyable.
+    wait_log(&v, "→ hover", hovers, Duration::from_secs(60));
+    assert_eq!(count(&v.sim.log(), "crashed"), 0, "{logs}");
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    let over = f(&run["received_over_s"]);
+    let kbps = |k: &str| f(&run["received"][k]["bytes"]) / 1e3 / over;
+    eprintln!(
+        "300 ms round trip, 10 % loss, on the budget: {} (ended by {}), contact lost {:.2} s; f_d latency p50 {:.0} p99 {:.0} ms; from the vehicle over {over:.0} s: state {:.1}, truth {:.1}, features {:.1}, contact {:.1} kB/s",
+        run["outcome"],
+        run["ended_by"],
+        f(&run["metrics_true"]["contact_lost_s"]),
+        f(&run["latency"]["f_d_ms"][0]),
+        f(&run["latency"]["f_d_ms"][1]),
+        kbps("state"),
+        kbps("truth"),
+        kbps("features"),
+        kbps("contact"),
+    );
+    if let Some(trip) = v.onboard.log().lines().rfind(|l| l.contains("supervisor took over")) {
+        eprintln!("the agent: {trip}");
+    }
+    eprintln!("ground's link: {:?}", lab.stats("ground").expect("stats"));
+}
+
+/// A haptic task from the simulated operator: 20 s of the paper's sine.
+const SIM_SINE_20: [&str; 6] = ["--device", "sim", "--profile", "sine", "--duration", "20"];
+
+/// The agent's telemetry for a long, lossy link (docs/fleet.md).
+const LONG_LINK_BUDGET: &str = "[agent]\ntelemetry_hz = 2.0\ncontact_hz = 25.0\n";
+
+/// One haptic task over `lab`'s ground link delayed `delay_ms` each way and dropping `loss`
+/// of its frames, the ground given `args` too; checked, and the run returned.
+fn haptic_case(lab: &Lab, v: &VehicleHost, delay_ms: u64, loss: f64, args: &[&str]) -> serde_json::Value {
+    lab.impair(
+        "ground",
+        Impairment {
+            delay: Duration::from_millis(delay_ms),
+            loss,
+            ..Impairment::default()
+        },
+    )
+    .expect("impair");
+    let case = format!("{} ms round trip, {:.0} % loss", 2 * delay_ms, loss * 100.0);
+    let json = v
+        .dir
+        .path()
+        .join(format!("haptic-{delay_ms}-{}.json", (loss * 100.0) as u32));
+    let json_s = json.to_str().expect("utf-8 path");
+    let mut all = SIM_SINE_20.to_vec();
+    all.extend_from_slice(&["--json", json_s]);
+    all.extend_from_slice(args);
+    let mut ground = v.ground(lab, "haptic", "v1", &all);
+    let status = ground.wait(Duration::from_secs(180));
+    let logs = format!("{}\n{}", ground.log(), v.logs());
+    assert!(status.success(), "{case}: ground failed: {status}\n{logs}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parses");
+    let run = &report["runs"][0];
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    let intent = &run["intent_metrics_true"];
+    let st = &run["status"];
+    eprintln!(
+        "{case}: intent − true μ {:.3} N (contact lost {:.2} s), f_d − true μ {:.3} N, reflected − true rms {:.3} N, handle speed rms {:.1} max {:.1} mm/s, min W {:.1} mJ, dissipated {:.1} mJ, f_d latency p50 {:.1} ms",
+        f(&intent["mean_abs_error_n"]),
+        f(&intent["contact_lost_s"]),
+        f(&run["metrics_true"]["mean_abs_error_n"]),
+        f(&run["reflected_error_rms_n"]),
+        f(&run["speed_rms_mps"]) * 1e3,
+        f(&run["speed_max_mps"]) * 1e3,
+        f(&st["min_observed_j"]) * 1e3,
+        f(&st["dissipated_j"]) * 1e3,
+        f(&run["latency"]["f_d_ms"][0]),
+    );
+    // What the vehicle's side sent the ground, by key (kB/s over the task).
+    let over = f(&run["received_over_s"]);
+    let kbps = |k: &str| f(&run["received"][k]["bytes"]) / 1e3 / over;
+    eprintln!(
+        "{case}: from the vehicle over {over:.0} s: state {:.1}, truth {:.1}, features {:.1}, contact {:.1}, image {:.1} kB/s",
+        kbps("state"),
+        kbps("truth"),
+        kbps("features"),
+        kbps("contact"),
+        kbps("image"),
+    );
+    assert_eq!(run["outcome"], "ok", "{case}: {run}\n{logs}");
+    // The lockstep runner measures 0.53–0.58 N at these delays with the controller
+    // (docs/haptics.md), loopback 0.60–0.74 N.
+    assert!(f(&intent["mean_abs_error_n"]) < 1.0, "{case}: {intent}");
+    assert!(f(&intent["contact_lost_s"]) < 1.0, "{case}: {intent}");
+    // The link's delay is in the reflected force (lockstep: 0.13 N at 100 ms, 0.33 N at
+    // 300 ms with 10 % loss).
+    assert!(f(&run["reflected_error_rms_n"]) < 0.6, "{case}: {run}");
+    assert!(f(&st["min_observed_j"]) >= -0.0201, "{case}: {st}");
+    // Calm: the loop without the controller moves the handle at 13–21 mm/s rms.
+    assert!(f(&run["speed_rms_mps"]) < 0.015, "{case}: {run}");
+    // The stream really crossed the emulated link.
+    assert!(
+        f(&run["latency"]["f_d_ms"][0]) >= delay_ms as f64,
+        "{case}: f_d latency {}",
+        run["latency"]
+    );
+    run.clone()
 }
 
 /// How many of `log`'s lines contain `what`.

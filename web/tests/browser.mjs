@@ -33,3 +33,21 @@ export function lowerBrowserGroups(marker, nice) {
   }
   return done.size > 0 ? [...done.values()].join(', ') : 'none (no autogroup scheduling)';
 }
+
+// `--key value` pairs over `defaults`; each of `required` must be given, `--timeout` a
+// positive number of seconds (as `timeoutS`). A malformed line throws `usage`.
+export function parseArgs(argv, defaults, required, usage) {
+  const options = { ...defaults };
+  for (let i = 0; i < argv.length; i += 2) {
+    const key = argv[i];
+    const value = argv[i + 1];
+    if (!key.startsWith('--') || value === undefined) throw new Error(usage);
+    options[key.slice(2)] = value;
+  }
+  for (const name of required) {
+    if (!options[name]) throw new Error(`--${name} is missing\n${usage}`);
+  }
+  const timeoutS = Number(options.timeout);
+  if (!Number.isFinite(timeoutS) || timeoutS <= 0) throw new Error(`--timeout ${options.timeout}: not a positive number`);
+  return { ...options, timeoutS };
+}

@@ -11,25 +11,9 @@ import { chromium } from 'playwright-core';
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
-import { BROWSER_GROUP_NICE, lowerBrowserGroups } from './browser.mjs';
+import { BROWSER_GROUP_NICE, lowerBrowserGroups, parseArgs } from './browser.mjs';
 
 const USAGE = 'usage: node web/tests/haptic.mjs --url URL --token TOKEN --json OUT.json [--timeout S] [--chromium PATH]';
-
-function parseArgs(argv) {
-  const options = { timeout: '60', chromium: '/usr/bin/chromium' };
-  for (let i = 0; i < argv.length; i += 2) {
-    const key = argv[i];
-    const value = argv[i + 1];
-    if (!key.startsWith('--') || value === undefined) throw new Error(USAGE);
-    options[key.slice(2)] = value;
-  }
-  for (const required of ['url', 'token', 'json']) {
-    if (!options[required]) throw new Error(`--${required} is missing\n${USAGE}`);
-  }
-  const timeoutS = Number(options.timeout);
-  if (!Number.isFinite(timeoutS) || timeoutS <= 0) throw new Error(`--timeout ${options.timeout}: not a positive number`);
-  return { ...options, timeoutS };
-}
 
 const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 
@@ -37,7 +21,8 @@ const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 const CELLS = ['hp-engaged', 'hp-target', 'hp-handle', 'hp-felt', 'hp-energy', 'hp-dissipated', 'hp-samples'];
 
 async function main() {
-  const options = parseArgs(process.argv.slice(2));
+  const options = parseArgs(process.argv.slice(2), { timeout: '60', chromium: '/usr/bin/chromium' },
+    ['url', 'token', 'json'], USAGE);
   const result = { ok: false, error: null, first: null, later: null, page_errors: [] };
   const deadline = Date.now() + options.timeoutS * 1000;
   const userDataDir = fs.mkdtempSync(path.join(os.tmpdir(), 'aerotouch-haptic-'));

@@ -15,29 +15,19 @@ import { chromium } from 'playwright-core';
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
-import { BROWSER_GROUP_NICE, lowerBrowserGroups } from './browser.mjs';
+import { BROWSER_GROUP_NICE, lowerBrowserGroups, parseArgs } from './browser.mjs';
 
 const USAGE = 'usage: node web/tests/panel.mjs --url URL --token TOKEN --read-token TOKEN ' +
   '--screenshot OUT.png --json OUT.json [--timeout SECONDS] [--chromium PATH]';
 
 const SAMPLE_PERIOD_MS = 100;
 
-function parseArgs(argv) {
-  const options = { timeout: '300', chromium: '/usr/bin/chromium' };
-  for (let i = 0; i < argv.length; i += 2) {
-    const key = argv[i];
-    const value = argv[i + 1];
-    if (!key.startsWith('--') || value === undefined) throw new Error(USAGE);
-    options[key.slice(2)] = value;
-  }
-  for (const required of ['url', 'token', 'read-token', 'screenshot', 'json']) {
-    if (!options[required]) throw new Error(`--${required} is missing\n${USAGE}`);
-  }
-  const timeoutS = Number(options.timeout);
-  if (!Number.isFinite(timeoutS) || timeoutS <= 0) throw new Error(`--timeout ${options.timeout}: not a positive number`);
+function panelArgs(argv) {
+  const options = parseArgs(argv, { timeout: '300', chromium: '/usr/bin/chromium' },
+    ['url', 'token', 'read-token', 'screenshot', 'json'], USAGE);
   const url = new URL(options.url);
   url.hash = '';
-  return { ...options, readToken: options['read-token'], url: url.href, timeoutS };
+  return { ...options, readToken: options['read-token'], url: url.href };
 }
 
 class StepFailed extends Error {}
@@ -172,7 +162,7 @@ const vpath = (vehicle, rest) => `/api/vehicles/${encodeURIComponent(vehicle)}${
 const row = (sample, vehicle) => (sample && sample.fleet ? sample.fleet.find((r) => r.vehicle === vehicle) : null) || {};
 
 async function main() {
-  const options = parseArgs(process.argv.slice(2));
+  const options = panelArgs(process.argv.slice(2));
   const result = {
     ok: false, failed_step: null, error: null,
     state_rate_hz: null, state_rate_window_s: null, state_rate_10s_min_hz: null,
