@@ -696,7 +696,9 @@ pub fn fly_haptic(
     }
     // Presses from here on end the task (one made before engaging does not).
     let engaged = dev.status();
-    let first = engaged.f_d_target_n.unwrap_or(opts.mapping.min_f_d_n);
+    // From the light touch, whatever the first target: a pad engaged with its trigger
+    // pulled asks for more at once, and the shaper brings f_d there smoothly.
+    let first = opts.mapping.min_f_d_n;
     let shaper = C4Shaper::new(opts.shaper_tau_s, opts.lambda1, opts.max_force_n, first)?;
     station.set_source(Source::Live {
         input: dev.live.clone(),

@@ -486,7 +486,7 @@ enum DeviceKind {
 
 /// A haptic device and how it drives f_d.
 #[derive(Debug, clap::Args)]
-#[cfg_attr(not(feature = "inverse3"), allow(dead_code))]
+#[cfg_attr(not(all(feature = "inverse3", feature = "gamepad")), allow(dead_code))]
 struct DeviceArgs {
     /// The device: `sim`, `inverse3` or `gamepad` (docs/haptics.md).
     #[arg(long, value_enum, default_value = "sim")]
@@ -572,6 +572,14 @@ impl DeviceArgs {
 
     /// The device, for an operator who means `profile` (the simulated one).
     fn open(&self, opts: &HapticOptions, profile: &ForceProfile) -> Result<Box<dyn haptic::Driver>> {
+        if self.device != DeviceKind::Sim {
+            for (name, given) in [
+                ("--sim-unplug-after", self.sim_unplug_after.is_some()),
+                ("--sim-estop-after", self.sim_estop_after.is_some()),
+            ] {
+                anyhow::ensure!(!given, "{name} is for --device sim (the simulated operator's)");
+            }
+        }
         match self.device {
             DeviceKind::Inverse3 => self.open_inverse3(),
             DeviceKind::Gamepad => self.open_gamepad(&opts.mapping),

@@ -985,9 +985,12 @@ where
             Ok(mut value) => {
                 sh.counters.accepted.fetch_add(1, Ordering::Relaxed);
                 let detail = value.get("event").and_then(Value::as_str).map(str::to_string);
-                sh.event(Some(&v), detail.unwrap_or_else(|| name.to_string()));
+                if value.get("quiet") != Some(&Value::Bool(true)) {
+                    sh.event(Some(&v), detail.unwrap_or_else(|| name.to_string()));
+                }
                 if let Some(m) = value.as_object_mut() {
                     m.remove("event");
+                    m.remove("quiet");
                     m.insert("ok".into(), Value::Bool(true));
                 }
                 one = Some(reply(StatusCode::OK, value.clone()));
@@ -1163,7 +1166,14 @@ fn profile_stop_one(sh: &Shared, v: &Vehicle, _: &Empty) -> Result<Value, Refusa
 #[serde(deny_unknown_fields)]
 struct ForceBody {
     f_d_n: f64,
+    /// Held only this long past the last (an input that keeps sending: the gamepad), s.
+    #[serde(default)]
+    hold_s: Option<f64>,
 }
+
+/// The range of a held target's hold, s: at least two of the panel's sends, at most the
+/// agent's own longest hold's order.
+const HOLD_RANGE_S: std::ops::RangeInclusive<f64> = 0.25..=2.0;
 
 /// Why f_d must not be streamed now: another ground commands the vehicle, or the agent is
 /// latched after a trip (it would ignore it).
@@ -1194,8 +1204,39 @@ fn live_target(sh: &Shared, v: &Vehicle, f_d_n: f64) -> Result<(), Refusal> {
 }
 
 fn force_one(sh: &Shared, v: &Vehicle, b: &ForceBody) -> Result<Value, Refusal> {
-    live_target(sh, v, b.f_d_n)?;
-    Ok(json!({"event": format!("live f_d target {:.2} N", b.f_d_n)}))
+    let Some(hold_s) = b.hold_s else {
+        live_target(sh, v, b.f_d_n)?;
+        return Ok(json!({"event": format!("live f_d target {:.2} N", b.f_d_n)}));
+    };
+    if !(hold_s.is_finite() && HOLD_RANGE_S.contains(&hold_s)) {
+        return Err(Refusal::Bad(format!(
+            "hold_s {hold_s}: must be in [{}, {}] s",
+            HOLD_RANGE_S.start(),
+            HOLD_RANGE_S.end()
+        )));
+    }
+    may_stream(v)?;
+    let l = sh.limits;
+    if !(b.f_d_n.is_finite() && (0.0..=l.max_force_n).contains(&b.f_d_n)) {
+        return Err(Refusal::Bad(format!(
+            "f_d {} N: must be in [0, {}] N",
+            b.f_d_n, l.max_force_n
+        )));
+    }
+    use crate::station::Held;
+    match v
+        .station
+        .held_target(b.f_d_n, hold_s, l.tau_s, l.lambda1, l.max_force_n)
+    {
+        Ok(Held::Started) => {
+            Ok(json!({"event": format!("held f_d target from {:.2} N (held {hold_s:.2} s past each)", b.f_d_n)}))
+        }
+        // The next of a stream of them: not an event of its own (the events would be
+        // nothing else).
+        Ok(Held::Updated) => Ok(json!({"quiet": true})),
+        Ok(Held::Refused) => Err(Refusal::Bad(format!("f_d {} N refused by the shaper", b.f_d_n))),
+        Err(e) => Err(Refusal::Bad(format!("{e:#}"))),
+    }
 }
 
 fn estop_one(_: &Shared, v: &Vehicle, _: &Empty) -> Result<Value, Refusal> {

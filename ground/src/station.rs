@@ -170,6 +170,17 @@ pub struct ContactReport {
     pub arrived_s: f64,
 }
 
+/// What [`Station::held_target`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Held {
+    /// A new held input streams (from the jet streaming now).
+    Started,
+    /// The held input streaming took the new target.
+    Updated,
+    /// The shaper refused the target.
+    Refused,
+}
+
 /// A live input's latest target ([`Source::Live`]): set by its device loop, read by the
 /// stream. Once the input has been silent for longer than `stale_after_s`, or has been
 /// ended, the stream streams nothing from it ever again (the agent ramps down as for a
@@ -343,6 +354,8 @@ pub struct Station {
     streamer: Option<std::thread::JoinHandle<()>>,
     /// The stream's rate, Hz (f64 bits; [`Station::set_stream_hz`]).
     stream_hz: Arc<AtomicU64>,
+    /// The input of the last [`Station::held_target`].
+    held: Mutex<Option<Arc<LiveInput>>>,
     /// One-shot force commands (stop, profile) for the stream thread to send in order.
     oneshot: Arc<Mutex<Vec<ForceCommand>>>,
     /// The camera frames' subscription while a view wants them ([`Station::want_images`]).
@@ -510,6 +523,7 @@ impl Station {
             stop_stream,
             streamer: Some(streamer),
             stream_hz,
+            held: Mutex::new(None),
             oneshot,
             images: Arc::default(),
             contact: Arc::default(),
@@ -765,6 +779,39 @@ impl Station {
             }
             None => Ok(false),
         }
+    }
+
+    /// A target from an input that must keep sending it (the panel's gamepad): shaped as
+    /// [`Station::live_target`]'s, but held only `hold_s` past the last one. When they
+    /// stop (the tab closed or hidden, the operator's network gone) nothing more is
+    /// streamed, and the agent ramps down as for any lost stream. A held target from
+    /// another input (a haptic device's) is replaced, as any target replaces it.
+    pub fn held_target(&self, target_n: f64, hold_s: f64, tau_s: f64, lambda1: f64, max_force_n: f64) -> Result<Held> {
+        let now_s = unix_now_s();
+        let from_n = self.latest().map_or(target_n, |s| s.control.f_d_n.max(0.0));
+        let mut held = self.held.lock().map_err(|_| anyhow!("held input poisoned"))?;
+        let mut src = self.source.lock().map_err(|_| anyhow!("stream state poisoned"))?;
+        if let (Source::Live { input, .. }, Some(mine)) = (&*src, held.as_ref()) {
+            if Arc::ptr_eq(input, mine) && input.ended().is_none() {
+                input.set(target_n, now_s);
+                return Ok(Held::Updated);
+            }
+        }
+        let now = self
+            .last_jet
+            .lock()
+            .ok()
+            .and_then(|j| *j)
+            .filter(|_| !matches!(*src, Source::Off));
+        let start = now.unwrap_or(Jet::constant(from_n.clamp(0.0, max_force_n)));
+        let Some(shaper) = C4Shaper::continuing(&start, target_n, tau_s, lambda1, max_force_n)? else {
+            return Ok(Held::Refused);
+        };
+        let input = LiveInput::new(hold_s);
+        input.set(target_n, now_s);
+        *held = Some(input.clone());
+        *src = Source::Live { input, shaper };
+        Ok(Held::Started)
     }
 
     /// Stops streaming and asks the agent to ramp down and detach.

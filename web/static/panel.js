@@ -755,11 +755,12 @@
     function send() {
       timer = null;
       if (pending === null) return;
-      const { vehicle, value } = pending;
+      const { vehicle, value, holdS } = pending;
       pending = null;
       lastSentMs = Date.now();
+      const body = holdS === undefined ? { f_d_n: value } : { f_d_n: value, hold_s: holdS };
       command(`${vehicle}: f_d ${value.toFixed(2)} N`,
-        `/api/vehicles/${encodeURIComponent(vehicle)}/force`, { f_d_n: value });
+        `/api/vehicles/${encodeURIComponent(vehicle)}/force`, body);
     }
 
     // Another vehicle shown: a target not yet sent is dropped (it was meant for the other),
@@ -772,10 +773,12 @@
       readout.value = '0';
     };
 
-    function target(value) {
+    // `holdS`: the ground holds it only that long past the last (the gamepad's, which
+    // keeps sending); none: until the next (the slider's).
+    function target(value, holdS) {
       slider.value = String(value);
       readout.value = value.toFixed(2);
-      pending = { vehicle: view.vehicle, value };
+      pending = { vehicle: view.vehicle, value, holdS };
       const wait = FORCE_SEND_PERIOD_MS - (Date.now() - lastSentMs);
       if (wait <= 0 && timer === null) send();
       else if (timer === null) timer = setTimeout(send, Math.max(wait, 0));
@@ -809,6 +812,10 @@
   // gone, the box unticked or another vehicle shown while driving: a retreat for the
   // vehicle it drove (the stream would otherwise hold its last target).
   const PAD_POLL_MS = 20;
+  // The ground holds each of the pad's targets this long (four of the slider path's sends):
+  // if they stop (the tab closed, or hidden and its timers slowed to a second), the stream
+  // stops and the agent ramps down.
+  const PAD_HOLD_S = 0.5;
   const PAD_ENGAGE = 5;  // RB
   const PAD_TRIGGER = 7; // RT
   const PAD_ESTOP = 1;   // B
@@ -841,6 +848,8 @@
       const vehicle = driving;
       driving = null;
       latched = true;
+      // A target still waiting to be sent would follow the retreat: it goes.
+      forgetForceTarget();
       command(`${vehicle}: gamepad ${why}: retreat`,
         `/api/vehicles/${encodeURIComponent(vehicle)}/mode`, { command: 'retreat' });
     }
@@ -851,6 +860,12 @@
       if (pad === null) {
         setText(status, 'no gamepad (plug one in and press a button)');
         release('gone');
+        return;
+      }
+      if (pad.mapping !== 'standard') {
+        // The indices below mean RB, RT and B only in the standard layout.
+        setText(status, `${pad.id.slice(0, 40)}: not in the standard layout (this browser does not know the pad)`);
+        release('not in the standard layout');
         return;
       }
       const trigger = pad.buttons[PAD_TRIGGER] ? Number(pad.buttons[PAD_TRIGGER].value) : NaN;
@@ -869,10 +884,11 @@
         driving = null;
         latched = true;
         box.checked = false;
+        forgetForceTarget();
         command(`${view.vehicle}: E-STOP (gamepad)`, vehiclePath('/estop'), {});
       } else if (engage && !estop && !latched && fd !== null) {
         driving = driving === null ? view.vehicle : driving;
-        if (driving === view.vehicle) forceTarget(fd);
+        if (driving === view.vehicle) forceTarget(fd, PAD_HOLD_S);
       } else {
         release('RB let go');
       }

@@ -56,10 +56,14 @@ async function main() {
     result.first = (await waitFor('the haptic box shown, engaged, with figures', (r) =>
       r.shown && r.cells['hp-engaged'] === 'yes' && /^\d+\.\d\d N$/.test(r.cells['hp-target'] || '') &&
       /mm$/.test(r.cells['hp-handle'] || '') && /mJ/.test(r.cells['hp-energy'] || ''))).cells;
+    // The device loop runs at 1 kHz and the box is pushed at 10 Hz: within 1.5 s of a
+    // reading its sample count has grown by more than 500.
     const samples = number(result.first['hp-samples']);
-    // The device loop runs at 1 kHz and the box is pushed at 10 Hz: its sample count grows.
+    const readMs = Date.now();
     await sleep(1000);
     result.later = (await waitFor('the sample count growing', (r) => number(r.cells['hp-samples']) > samples + 500)).cells;
+    const grewMs = Date.now() - readMs;
+    if (grewMs > 1500) throw new Error(`the sample count took ${grewMs} ms to grow by 500`);
     if (result.page_errors.length > 0) throw new Error(`page errors: ${result.page_errors.join('; ')}`);
     result.ok = true;
     console.log(`haptic box: ${JSON.stringify(result.later)}`);

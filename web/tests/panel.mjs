@@ -551,6 +551,13 @@ async function main() {
         return s.selected === v2 && s.vehicle === v2;
       });
       if (mode() !== 'track') throw new StepFailed(`${v2} shows mode ${mode()}, not track`);
+      // A hold past its range is refused, and nothing streams from it.
+      const badHold = await page.evaluate(async ({ path, token }) => (await fetch(path, {
+        method: 'POST',
+        headers: { 'Content-Type': 'application/json', Authorization: `Bearer ${token}` },
+        body: JSON.stringify({ f_d_n: 1, hold_s: 5 }),
+      })).status, { path: vpath(v2, '/force'), token: options.token });
+      if (badHold !== 400) throw new StepFailed(`a hold of 5 s answered ${badHold}, not 400`);
       await setPad({});
       await waitFor('the pad shown', 2000, async () => (await page.textContent('#pad-status')).includes('aerotouch test pad'));
       await page.check('#pad-drive');
@@ -575,6 +582,16 @@ async function main() {
         f_d_source: sampler.latest().f_d_source,
       };
       if (sampler.latest().mode !== 'track') throw new StepFailed(`${v2} left track while the pad drove it`);
+      // The pad's targets stop reaching the ground (RB still held: a tab whose requests
+      // stall): the ground holds the last only 0.5 s, the stream stops, the agent trips.
+      const forcePath = vpath(v2, '/force');
+      const stall = (route) => route.abort();
+      await page.route((url) => url.pathname === forcePath, stall);
+      const stalledMs = Date.now();
+      await waitFor(`${v2} tripping on the lost stream`, 5000, () => sampler.latest().safing === 'stream_lost',
+        () => `safing ${sampler.latest().safing}, f_d_source ${sampler.latest().f_d_source}`);
+      result.gamepad.stream_lost_after_s = Number(((Date.now() - stalledMs) / 1000).toFixed(2));
+      await page.unroute((url) => url.pathname === forcePath, stall);
       // Letting go of RB: a retreat for the vehicle it drove.
       const [retreat] = await Promise.all([
         page.waitForRequest((r) => r.method() === 'POST' && new URL(r.url()).pathname === vpath(v2, '/mode'), { timeout: 3000 }),
