@@ -765,13 +765,7 @@ impl Station {
         if let Source::Shaped(s) = &mut *src {
             return Ok(s.set_target(target_n));
         }
-        let now = self
-            .last_jet
-            .lock()
-            .ok()
-            .and_then(|j| *j)
-            .filter(|_| !matches!(*src, Source::Off));
-        let start = now.unwrap_or(Jet::constant(from_n.clamp(0.0, max_force_n)));
+        let start = self.start_jet(&src, from_n, max_force_n);
         match C4Shaper::continuing(&start, target_n, tau_s, lambda1, max_force_n)? {
             Some(s) => {
                 *src = Source::Shaped(s);
@@ -779,6 +773,17 @@ impl Station {
             }
             None => Ok(false),
         }
+    }
+
+    /// Where a new shaper starts: the jet streaming now, or, with nothing streaming, the
+    /// f_d the agent last reported (`from_n`).
+    fn start_jet(&self, src: &Source, from_n: f64, max_force_n: f64) -> Jet {
+        self.last_jet
+            .lock()
+            .ok()
+            .and_then(|j| *j)
+            .filter(|_| !matches!(*src, Source::Off))
+            .unwrap_or(Jet::constant(from_n.clamp(0.0, max_force_n)))
     }
 
     /// A target from an input that must keep sending it (the panel's gamepad): shaped as
@@ -797,13 +802,7 @@ impl Station {
                 return Ok(Held::Updated);
             }
         }
-        let now = self
-            .last_jet
-            .lock()
-            .ok()
-            .and_then(|j| *j)
-            .filter(|_| !matches!(*src, Source::Off));
-        let start = now.unwrap_or(Jet::constant(from_n.clamp(0.0, max_force_n)));
+        let start = self.start_jet(&src, from_n, max_force_n);
         let Some(shaper) = C4Shaper::continuing(&start, target_n, tau_s, lambda1, max_force_n)? else {
             return Ok(Held::Refused);
         };
